@@ -1,0 +1,49 @@
+"""The one family of errors the tool raises on purpose.
+
+Every message says what went wrong, where, and how to fix it. The CLI turns a
+`FlowcamError` into one red line and a non-zero exit code; anything else is a bug.
+"""
+
+from __future__ import annotations
+
+
+class FlowcamError(Exception):
+    """Base class. `exit_code` is what the CLI exits with."""
+
+    exit_code = 1
+
+    def __init__(self, message: str, hint: str | None = None):
+        super().__init__(message)
+        self.message = message
+        self.hint = hint
+
+    def __str__(self) -> str:
+        return f"{self.message} ({self.hint})" if self.hint else self.message
+
+
+class InputError(FlowcamError):
+    """The user's input (video, images, folder) cannot be used."""
+
+
+class ConfigError(FlowcamError):
+    """Options that contradict each other or are out of range."""
+
+    exit_code = 2
+
+
+class CheckpointError(FlowcamError):
+    """A model checkpoint is missing, corrupt or does not match the network."""
+
+
+class GeometryError(FlowcamError):
+    """A geometric solve is degenerate (too few points, zero weight, collinear)."""
+
+
+class ExportError(FlowcamError):
+    """Writing the output failed or would overwrite the user's data."""
+
+
+class NotImplementedYet(FlowcamError):
+    """A command that a later release fills in."""
+
+    exit_code = 2
