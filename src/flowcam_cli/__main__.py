@@ -1,0 +1,5 @@
+"""`python -m flowcam_cli` (also what torchrun launches with -m)."""
+
+from .cli import main
+
+main()

@@ -1,0 +1,202 @@
+"""Optical flow between frames (the home of OpenCV DIS and of the optional RAFT).
+
+Conventions: flow is in pixels, ``flow_px[..., 0]`` along x (columns), ``[..., 1]`` along y
+(rows). A flow ``a_to_b`` maps the pixel centre ``p`` of image a to ``p + flow(p)`` in image b.
+For a clip of keyframes, pair ``i`` joins keyframe ``i`` and ``i + 1``:
+
+- ``forward_px[i]``  (pair, height, width, 2): keyframe i → i + 1,
+- ``backward_px[i]`` (pair, height, width, 2): keyframe i + 1 → i (FlowCam's backward flow V_t),
+- ``forward_valid`` / ``backward_valid`` (pair, height, width) bool: forward-backward consistent
+  and landing inside the other image (Sundaram et al. 2010 test).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .errors import CheckpointError, ConfigError, InputError
+
+DIS_PRESETS = {
+    "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+    "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+    "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+}
+FLOW_METHODS = ("dis", "raft")
+
+# forward-backward test |f + b(p + f)|^2 < ALPHA (|f|^2 + |b(p + f)|^2) + BETA  (Sundaram et al.)
+FB_ALPHA = 0.01
+FB_BETA = 0.5
+
+
+def _gray(image: np.ndarray) -> np.ndarray:
+    return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+
+
+class DISFlow:
+    """OpenCV's Dense Inverse Search flow on grayscale images (CPU, fast)."""
+
+    name = "dis"
+
+    def __init__(self, preset: str = "medium"):
+        if preset not in DIS_PRESETS:
+            raise ConfigError(f"unknown DIS preset {preset!r}", f"choose one of {', '.join(DIS_PRESETS)}")
+        self.preset = preset
+        self._dis = cv2.DISOpticalFlow_create(DIS_PRESETS[preset])
+
+    def __call__(self, image_a: np.ndarray, image_b: np.ndarray) -> np.ndarray:
+        """(height, width[, 3]) uint8 images → (height, width, 2) float32 flow a → b."""
+        return self._dis.calc(_gray(image_a), _gray(image_b), None)
+
+
+class RAFTFlow:
+    """RAFT from torchvision with weights from a local file (never downloaded)."""
+
+    name = "raft"
+
+    def __init__(self, weights: str | Path | None, device: str = "cpu", iterations: int = 12):
+        if weights is None:
+            raise ConfigError(
+                "--flow raft needs a local weights file",
+                "pass --flow-weights PATH to a torchvision RAFT state dict (raft_large or raft_small)",
+            )
+        weights = Path(weights).expanduser()
+        if not weights.is_file():
+            raise CheckpointError(f"RAFT weights not found: {weights}")
+        try:
+            import torch
+            from torchvision.models.optical_flow import raft_large, raft_small
+        except Exception as exc:  # ImportError, or torchvision built for another torch
+            raise ConfigError(
+                f"--flow raft needs torchvision, which cannot be imported here ({exc.__class__.__name__}: {exc})",
+                "install a torchvision matching your torch, or use the default --flow dis",
+            ) from None
+        state = torch.load(weights, map_location="cpu", weights_only=True)
+        state = state.get("state_dict", state) if isinstance(state, dict) else state
+        errors = []
+        for build in (raft_large, raft_small):
+            model = build(weights=None)
+            try:
+                model.load_state_dict(state)  # strict: a partial match is an error
+                break
+            except RuntimeError as exc:
+                errors.append(str(exc).splitlines()[0])
+        else:
+            raise CheckpointError(
+                f"{weights} is not a torchvision RAFT (large or small) state dict", "; ".join(errors)
+            )
+        self._torch = torch
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+        self.iterations = iterations
+
+    def __call__(self, image_a: np.ndarray, image_b: np.ndarray) -> np.ndarray:
+        torch = self._torch
+        height, width = image_a.shape[:2]
+        pad_h, pad_w = (-height) % 8, (-width) % 8
+
+        def prep(image):
+            rgb = image if image.ndim == 3 else np.repeat(image[..., None], 3, 2)
+            t = torch.from_numpy(rgb).permute(2, 0, 1)[None].float().to(self.device) / 127.5 - 1.0
+            return torch.nn.functional.pad(t, (0, pad_w, 0, pad_h), mode="replicate")
+
+        with torch.inference_mode():
+            flow = self.model(prep(image_a), prep(image_b), num_flow_updates=self.iterations)[-1]
+        return flow[0, :, :height, :width].permute(1, 2, 0).cpu().numpy().astype(np.float32)
+
+
+def make_flow_estimator(method: str = "dis", *, preset: str = "medium", weights=None, device: str = "cpu"):
+    if method == "dis":
+        return DISFlow(preset)
+    if method == "raft":
+        return RAFTFlow(weights, device=device)
+    raise ConfigError(f"unknown flow method {method!r}", f"choose one of {', '.join(FLOW_METHODS)}")
+
+
+def warp(image: np.ndarray, flow_px: np.ndarray) -> np.ndarray:
+    """Sample `image` (height, width[, c]) at p + flow(p), bilinear, border replicated."""
+    height, width = flow_px.shape[:2]
+    grid_x, grid_y = np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
+    return cv2.remap(
+        image, grid_x + flow_px[..., 0], grid_y + flow_px[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+    )
+
+
+def consistency_mask(flow_ab: np.ndarray, flow_ba: np.ndarray) -> np.ndarray:
+    """(height, width) bool: pixels of a whose flow lands inside b and comes back to itself."""
+    height, width = flow_ab.shape[:2]
+    back = warp(flow_ba, flow_ab)
+    loop = flow_ab + back
+    bound = FB_ALPHA * ((flow_ab**2).sum(-1) + (back**2).sum(-1)) + FB_BETA
+    grid_x, grid_y = np.meshgrid(np.arange(width), np.arange(height))
+    target_x, target_y = grid_x + flow_ab[..., 0], grid_y + flow_ab[..., 1]
+    inside = (target_x >= -0.5) & (target_x <= width - 0.5) & (target_y >= -0.5) & (target_y <= height - 0.5)
+    return ((loop**2).sum(-1) < bound) & inside
+
+
+@dataclass
+class PairFlow:
+    """Forward and backward flow between consecutive keyframes (see the module docstring)."""
+
+    forward_px: np.ndarray
+    backward_px: np.ndarray
+    forward_valid: np.ndarray
+    backward_valid: np.ndarray
+    method: str = "dis"
+
+    @property
+    def num_pairs(self) -> int:
+        return len(self.forward_px)
+
+    def save(self, path: Path) -> None:
+        """Cache to an .npz (flow as float16, plenty for sub-pixel accuracy below ~500 px)."""
+        np.savez_compressed(
+            path,
+            forward_px=self.forward_px.astype(np.float16),
+            backward_px=self.backward_px.astype(np.float16),
+            forward_valid=self.forward_valid,
+            backward_valid=self.backward_valid,
+            method=np.array(self.method),
+        )
+
+    @staticmethod
+    def load(path: Path) -> PairFlow:
+        try:
+            with np.load(path) as data:
+                return PairFlow(
+                    data["forward_px"].astype(np.float32),
+                    data["backward_px"].astype(np.float32),
+                    data["forward_valid"],
+                    data["backward_valid"],
+                    str(data["method"]),
+                )
+        except (OSError, KeyError, ValueError) as exc:
+            raise InputError(f"flow cache {path} is unreadable ({exc})", "delete it to recompute") from None
+
+
+def pair_flows(
+    images: Sequence[np.ndarray], estimator, *, on_pair: Callable[[], None] | None = None
+) -> PairFlow:
+    """Flow both ways between consecutive images (frame, height, width, 3) uint8."""
+    if len(images) < 2:
+        raise InputError("flow needs at least two frames")
+    forward, backward, fwd_valid, bwd_valid = [], [], [], []
+    for image_a, image_b in zip(images[:-1], images[1:]):
+        flow_ab = estimator(image_a, image_b)
+        flow_ba = estimator(image_b, image_a)
+        forward.append(flow_ab)
+        backward.append(flow_ba)
+        fwd_valid.append(consistency_mask(flow_ab, flow_ba))
+        bwd_valid.append(consistency_mask(flow_ba, flow_ab))
+        if on_pair is not None:
+            on_pair()
+    return PairFlow(np.stack(forward), np.stack(backward), np.stack(fwd_valid), np.stack(bwd_valid), estimator.name)
+
+
+def mean_magnitude(flow_px: np.ndarray) -> float:
+    """Mean flow length in pixels."""
+    return float(np.sqrt((flow_px.astype(np.float32) ** 2).sum(-1)).mean())

@@ -1,0 +1,370 @@
+"""Reading and writing pixels: videos, image folders, PNG/NPY outputs (the OpenCV home for I/O).
+
+Frames are streamed: a `FrameSource` yields one `Frame` at a time, so a long video is never held
+in memory at full resolution. Every frame keeps its **source frame number** (the 0-based index
+of the frame in the video, or of the image in the naturally sorted folder) and, for videos, its
+timestamp in seconds. Images are always returned as RGB ``uint8`` (grayscale is repeated to
+three channels, alpha dropped, 16-bit and float images rescaled), upright (EXIF orientation for
+images, rotation metadata for videos via ``CAP_PROP_ORIENTATION_AUTO``).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .errors import ConfigError, ExportError, InputError
+
+VIDEO_EXTENSIONS = (".mp4", ".mov", ".mkv", ".avi", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv")
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp")
+# consecutive failed reads after which a video is considered ended
+_MAX_CONSECUTIVE_FAILURES = 25
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One decoded frame. `image` is (height, width, 3) uint8 RGB."""
+
+    index: int
+    timestamp_s: float | None
+    image: np.ndarray
+    name: str = ""
+
+
+@dataclass
+class SourceInfo:
+    """What is known about an input before decoding it all."""
+
+    path: Path
+    kind: str  # "video" or "images"
+    width: int  # upright (after rotation metadata)
+    height: int
+    fps: float | None
+    frame_count: int  # as reported by the container, or the number of image files
+    names: list[str] = field(default_factory=list)  # image file names (folders only)
+
+
+@dataclass(frozen=True)
+class FrameRange:
+    """Which part of the input to use: bounds in frames, or in seconds (videos only).
+
+    `start`/`end` given as strings like ``"12"`` (frame number) or ``"1.5s"`` (seconds)
+    are parsed by `FrameRange.parse`. `end` is exclusive.
+    """
+
+    start_frame: int = 0
+    end_frame: int | None = None
+    start_s: float | None = None
+    end_s: float | None = None
+
+    @staticmethod
+    def parse(start: str | None, end: str | None) -> FrameRange:
+        kwargs: dict = {}
+        for key, text in (("start", start), ("end", end)):
+            if text is None or str(text).strip() == "":
+                continue
+            text = str(text).strip().lower()
+            match = re.fullmatch(r"(\d+(?:\.\d*)?|\.\d+)\s*(s|sec|seconds)?", text)
+            if not match:
+                raise ConfigError(
+                    f"--{key} {text!r} is neither a frame number nor a time",
+                    "write a frame number like 120 or seconds like 4.5s",
+                )
+            value, unit = match.groups()
+            if unit:
+                kwargs[f"{key}_s"] = float(value)
+            elif "." in value:
+                raise ConfigError(
+                    f"--{key} {text!r}: frame numbers are whole numbers",
+                    "add an 's' for seconds, e.g. 4.5s",
+                )
+            else:
+                kwargs[f"{key}_frame"] = int(value)
+        rng = FrameRange(**kwargs)
+        if rng.end_frame is not None and rng.end_frame <= rng.start_frame:
+            raise ConfigError(f"--end {end} is not after --start {start or 0}")
+        if rng.start_s is not None and rng.end_s is not None and rng.end_s <= rng.start_s:
+            raise ConfigError(f"--end {end} is not after --start {start}")
+        return rng
+
+    def contains(self, index: int, timestamp_s: float | None) -> bool:
+        if index < self.start_frame or (self.end_frame is not None and index >= self.end_frame):
+            return False
+        if timestamp_s is not None:
+            if self.start_s is not None and timestamp_s < self.start_s - 1e-6:
+                return False
+            if self.end_s is not None and timestamp_s >= self.end_s - 1e-6:
+                return False
+        return True
+
+    def past_end(self, index: int, timestamp_s: float | None) -> bool:
+        if self.end_frame is not None and index >= self.end_frame:
+            return True
+        return self.end_s is not None and timestamp_s is not None and timestamp_s >= self.end_s - 1e-6
+
+
+@dataclass
+class DecodeStats:
+    """Counts kept while decoding, reported in the summary."""
+
+    decoded: int = 0
+    skipped_unreadable: int = 0
+    warnings: list[str] = field(default_factory=list)
+
+
+def natural_key(name: str) -> list:
+    """Sort key that orders ``img2`` before ``img10``."""
+    return [int(part) if part.isdigit() else part.lower() for part in re.split(r"(\d+)", name)]
+
+
+def to_rgb8(image: np.ndarray) -> np.ndarray:
+    """Any OpenCV-decoded image (gray, BGR, BGRA; 8/16-bit or float) → (height, width, 3) uint8 RGB."""
+    if image.dtype == np.uint16:
+        image = (image.astype(np.float32) / 257.0 + 0.5).astype(np.uint8)
+    elif image.dtype.kind == "f":
+        scale = 255.0 if float(np.nanmax(image)) <= 1.0 + 1e-6 else 1.0
+        image = np.clip(np.nan_to_num(image) * scale + 0.5, 0, 255).astype(np.uint8)
+    elif image.dtype != np.uint8:
+        image = np.clip(image, 0, 255).astype(np.uint8)
+    if image.ndim == 2:
+        return np.repeat(image[:, :, None], 3, axis=2)
+    if image.shape[2] == 1:
+        return np.repeat(image, 3, axis=2)
+    if image.shape[2] == 4:
+        return cv2.cvtColor(image, cv2.COLOR_BGRA2RGB)
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def read_image(path: Path) -> np.ndarray | None:
+    """Decode one image file to RGB uint8, applying EXIF orientation; None when undecodable."""
+    try:
+        data = np.fromfile(str(path), dtype=np.uint8)  # works with any path encoding
+    except OSError:
+        return None
+    if data.size == 0:
+        return None
+    # ANYDEPTH|ANYCOLOR keeps 16-bit and gray as they are and still applies EXIF orientation
+    image = cv2.imdecode(data, cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR)
+    return None if image is None else to_rgb8(image)
+
+
+def working_size(width: int, height: int, long_side: int | None) -> tuple[int, int]:
+    """(width, height) after scaling so the long side is at most `long_side` (never upscaled)."""
+    if long_side is None or max(width, height) <= long_side:
+        return width, height
+    scale = long_side / max(width, height)
+    return max(8, round(width * scale)), max(8, round(height * scale))
+
+
+def resize(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Resize to (width, height) with area averaging when shrinking."""
+    if (image.shape[1], image.shape[0]) == tuple(size):
+        return image
+    shrinking = size[0] < image.shape[1]
+    return cv2.resize(image, size, interpolation=cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR)
+
+
+def to_gray(image: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+
+
+class FrameSource:
+    """A video file or a folder of images, opened and checked; iterate with `frames()`."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path).expanduser()
+        if not self.path.exists():
+            raise InputError(f"input not found: {self.path}", "check the path (quote it if it has spaces)")
+        if self.path.is_dir():
+            self.info = self._probe_folder()
+        else:
+            self.info = self._probe_video()
+
+    # -- probing ------------------------------------------------------------------------------
+
+    def _probe_folder(self) -> SourceInfo:
+        names = sorted(
+            (p.name for p in self.path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS),
+            key=natural_key,
+        )
+        if not names:
+            raise InputError(
+                f"no images in folder {self.path}",
+                f"a folder input needs image files ({', '.join(IMAGE_EXTENSIONS)})",
+            )
+        first = None
+        for name in names:
+            first = read_image(self.path / name)
+            if first is not None:
+                break
+        if first is None:
+            raise InputError(f"none of the {len(names)} images in {self.path} can be decoded")
+        height, width = first.shape[:2]
+        return SourceInfo(self.path, "images", width, height, None, len(names), names)
+
+    def _open_capture(self) -> cv2.VideoCapture:
+        capture = cv2.VideoCapture(str(self.path))
+        if capture.isOpened():
+            # apply phone rotation metadata; set explicitly, defaults differ between builds
+            capture.set(cv2.CAP_PROP_ORIENTATION_AUTO, 1)
+        return capture
+
+    def _probe_video(self) -> SourceInfo:
+        capture = self._open_capture()
+        try:
+            if not capture.isOpened():
+                raise InputError(
+                    f"cannot open {self.path} as a video",
+                    "give a video OpenCV can decode (mp4, mov, mkv, avi, webm) or a folder of images",
+                )
+            ok, first = capture.read()
+            if not ok or first is None:
+                raise InputError(f"{self.path} has no decodable frames", "the file may be empty or corrupt")
+            fps = capture.get(cv2.CAP_PROP_FPS)
+            count = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
+        finally:
+            capture.release()
+        height, width = first.shape[:2]
+        fps = float(fps) if fps and math.isfinite(fps) and fps > 0 else None
+        return SourceInfo(self.path, "video", width, height, fps, max(count, 1))
+
+    # -- decoding -----------------------------------------------------------------------------
+
+    def frames(
+        self,
+        frame_range: FrameRange = FrameRange(),
+        *,
+        only: set[int] | None = None,
+        stats: DecodeStats | None = None,
+    ) -> Iterator[Frame]:
+        """Yield upright RGB frames in order. `only`: decode just these source frame numbers
+        (others are skipped without converting them). Unreadable frames are skipped and
+        counted in `stats` with a warning."""
+        stats = stats if stats is not None else DecodeStats()
+        if self.info.kind == "images":
+            yield from self._folder_frames(frame_range, only, stats)
+        else:
+            yield from self._video_frames(frame_range, only, stats)
+
+    def _folder_frames(self, frame_range, only, stats) -> Iterator[Frame]:
+        if frame_range.start_s is not None or frame_range.end_s is not None:
+            raise ConfigError(
+                "--start/--end in seconds need a video; an image folder has no timestamps",
+                "give frame numbers instead (e.g. --start 10 --end 200)",
+            )
+        for index, name in enumerate(self.info.names):
+            if frame_range.past_end(index, None):
+                return
+            if not frame_range.contains(index, None) or (only is not None and index not in only):
+                continue
+            image = read_image(self.path / name)
+            if image is None:
+                stats.skipped_unreadable += 1
+                stats.warnings.append(f"skipped unreadable image {name} (frame {index})")
+                continue
+            stats.decoded += 1
+            yield Frame(index, None, image, name)
+
+    def _video_frames(self, frame_range, only, stats) -> Iterator[Frame]:
+        capture = self._open_capture()
+        fps = self.info.fps
+        try:
+            index = -1
+            failures = 0
+            while True:
+                index += 1
+                wanted = only is None or index in only
+                timestamp = index / fps if fps else None
+                if frame_range.past_end(index, timestamp):
+                    return
+                if only is not None and index > max(only, default=-1):
+                    return
+                needed = wanted and frame_range.contains(index, timestamp)
+                if needed:
+                    ok, image = capture.read()
+                else:
+                    ok, image = capture.grab(), None
+                if not ok:
+                    failures += 1
+                    # end of stream, or a broken frame mid-stream: keep going while the
+                    # container says more frames follow
+                    if index >= self.info.frame_count - 1 or failures >= _MAX_CONSECUTIVE_FAILURES:
+                        if failures > 1:
+                            stats.skipped_unreadable += failures - 1
+                            stats.warnings.append(
+                                f"{failures - 1} unreadable frame(s) at the end of {self.path.name}"
+                            )
+                        return
+                    continue
+                if failures:
+                    stats.skipped_unreadable += failures
+                    stats.warnings.append(
+                        f"skipped {failures} unreadable frame(s) before frame {index} of {self.path.name}"
+                    )
+                    failures = 0
+                if not needed:
+                    continue
+                stats.decoded += 1
+                yield Frame(index, timestamp, to_rgb8(image), f"{self.path.stem}#{index}")
+        finally:
+            capture.release()
+
+
+# -- writing ---------------------------------------------------------------------------------
+
+
+def write_image(path: Path, image: np.ndarray) -> None:
+    """Write an RGB (or single-channel) uint8/uint16 image; the format follows the suffix."""
+    data = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
+    ok, encoded = cv2.imencode(path.suffix or ".png", data)
+    if not ok:
+        raise ExportError(f"could not encode image {path}")
+    encoded.tofile(str(path))
+
+
+def write_video(path: Path, images, fps: float) -> int:
+    """Write RGB uint8 frames (an iterable) to an MP4 (mp4v). Returns the number written."""
+    writer = None
+    count = 0
+    try:
+        for image in images:
+            if writer is None:
+                height, width = image.shape[:2]
+                writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (width, height))
+                if not writer.isOpened():
+                    raise ExportError(f"cannot open a video writer for {path}")
+            writer.write(cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2BGR))
+            count += 1
+    finally:
+        if writer is not None:
+            writer.release()
+    return count
+
+
+def colorize_depth(depth: np.ndarray, near: float | None = None, far: float | None = None) -> np.ndarray:
+    """A colour preview of a z-depth map (for people, not data): inverse depth, turbo colormap,
+    invalid (0) pixels black. Returns (height, width, 3) uint8 RGB."""
+    valid = depth > 0
+    out = np.zeros(depth.shape + (3,), np.uint8)
+    if not valid.any():
+        return out
+    inv = np.zeros_like(depth, dtype=np.float32)
+    inv[valid] = 1.0 / depth[valid]
+    lo = 1.0 / far if far else float(np.percentile(inv[valid], 2))
+    hi = 1.0 / near if near else float(np.percentile(inv[valid], 98))
+    norm = np.clip((inv - lo) / max(hi - lo, 1e-12), 0, 1)
+    colored = cv2.applyColorMap((norm * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
+    out[valid] = cv2.cvtColor(colored, cv2.COLOR_BGR2RGB)[valid]
+    return out
+
+
+def check_readable_range(info: SourceInfo, frame_range: FrameRange) -> None:
+    """Fail early when --start lies beyond the input."""
+    if frame_range.start_frame >= info.frame_count and info.kind == "images":
+        raise ConfigError(f"--start {frame_range.start_frame} is past the last image ({info.frame_count - 1})")

@@ -1,0 +1,97 @@
+"""Optical flow: direction convention, accuracy on known motion, consistency mask, cache."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import sliding_frames
+from flowcam_cli import flow
+from flowcam_cli.errors import CheckpointError, ConfigError
+
+
+def test_dis_recovers_a_known_translation_with_the_documented_sign():
+    a, b = sliding_frames(2, 3.0, width=128, height=96)  # content moves 3 px left from a to b
+    f = flow.DISFlow("medium")(a, b)
+    inner = f[8:-8, 8:-16]
+    assert np.median(inner[..., 0]) == pytest.approx(-3.0, abs=0.1)
+    assert np.median(inner[..., 1]) == pytest.approx(0.0, abs=0.1)
+    epe = np.sqrt(((inner - np.array([-3.0, 0.0])) ** 2).sum(-1)).mean()
+    assert epe < 0.3
+
+
+def test_pair_flows_are_forward_and_backward_with_masks():
+    frames = sliding_frames(4, 4.0, width=128, height=96)
+    pf = flow.pair_flows(frames, flow.DISFlow("medium"))
+    assert pf.forward_px.shape == (3, 96, 128, 2) and pf.forward_valid.shape == (3, 96, 128)
+    assert np.median(pf.forward_px[..., 0]) == pytest.approx(-4.0, abs=0.15)
+    assert np.median(pf.backward_px[..., 0]) == pytest.approx(4.0, abs=0.15)
+    # content leaving the view: forward flow of a's leftmost columns points outside b
+    assert pf.forward_valid[:, 20:-20, :2].mean() < 0.2
+    assert pf.forward_valid[:, 10:-10, 10:-10].mean() > 0.95
+
+
+def test_consistency_mask_flags_inconsistent_flow():
+    height, width = 40, 50
+    forward = np.full((height, width, 2), (2.0, 0.0), np.float32)
+    backward = np.full((height, width, 2), (-2.0, 0.0), np.float32)
+    assert flow.consistency_mask(forward, backward)[:, :-3].all()
+    backward[10:20, 10:20] = (5.0, 5.0)  # an occlusion-like disagreement
+    mask = flow.consistency_mask(forward, backward)
+    assert not mask[12:18, 9:16].any()
+    assert mask[30:, :-3].all()
+
+
+def test_cache_round_trip(tmp_path):
+    frames = sliding_frames(3, 2.0)
+    pf = flow.pair_flows(frames, flow.DISFlow("fast"))
+    pf.save(tmp_path / "flow.npz")
+    back = flow.PairFlow.load(tmp_path / "flow.npz")
+    assert np.abs(back.forward_px - pf.forward_px).max() < 0.02
+    assert np.array_equal(back.backward_valid, pf.backward_valid)
+    assert back.method == "dis"
+
+
+def test_raft_needs_weights_and_unknown_methods_fail(tmp_path):
+    with pytest.raises(ConfigError, match="flow-weights"):
+        flow.make_flow_estimator("raft")
+    with pytest.raises(CheckpointError):
+        flow.make_flow_estimator("raft", weights=tmp_path / "missing.pth")
+    with pytest.raises(ConfigError):
+        flow.make_flow_estimator("farneback")
+
+
+def _ground_truth_flow(seq, a, b):
+    """Flow a → b implied by the renderer's depth and poses, and where it is visible in b."""
+    import torch
+
+    from flowcam_cli import geometry
+
+    intrinsics = torch.tensor(seq.intrinsics)
+    world = torch.tensor(seq.world_from_cam)
+    depth = torch.tensor(seq.depth, dtype=torch.float64)
+    b_from_a = geometry.relative(world[b], world[a])
+    gt = geometry.pose_induced_flow(depth[a], intrinsics, b_from_a).numpy()
+    points = geometry.transform_points(b_from_a, geometry.unproject_depth(depth[a], intrinsics).reshape(-1, 3))
+    pixels, z = geometry.project_points(points, intrinsics)
+    height, width = seq.depth.shape[1:]
+    pixels, z = pixels.numpy().reshape(height, width, 2), z.numpy().reshape(height, width)
+    inside = (pixels[..., 0] > 0) & (pixels[..., 0] < width) & (pixels[..., 1] > 0) & (pixels[..., 1] < height)
+    col = np.clip(pixels[..., 0].astype(int), 0, width - 1)
+    row = np.clip(pixels[..., 1].astype(int), 0, height - 1)
+    visible = inside & (np.abs(seq.depth[b][row, col] - z) < 0.02 * z)
+    return gt, visible
+
+
+@pytest.mark.parametrize("kind", ["orbit", "forward", "pan"])
+def test_dis_agrees_with_the_renderers_ground_truth_flow(kind):
+    from flowcam_cli import synthetic
+
+    seq = synthetic.render_sequence(kind, "room", n_frames=4, width=256, height=192, seed=2)
+    gt, visible = _ground_truth_flow(seq, 0, 3)
+    assert visible.mean() > 0.7
+    estimate = flow.DISFlow("medium")(seq.images[0], seq.images[3])
+    epe = np.sqrt(((estimate - gt) ** 2).sum(-1))[visible]
+    # measured: mean end-point error 0.34 px (orbit, 11 px mean motion), 0.25 (forward), 0.15 (pan)
+    assert np.sqrt((gt**2).sum(-1))[visible].mean() > 4.0  # the motion is not trivial
+    assert epe.mean() < 0.6 and np.median(epe) < 0.3

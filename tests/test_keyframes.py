@@ -1,0 +1,79 @@
+"""Keyframes by the dynamic frame skip: even spacing for even motion, static detection."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import sliding_frames, texture, write_video
+from flowcam_cli import pipeline, video
+from flowcam_cli.errors import ConfigError
+from flowcam_cli.keyframes import select_keyframes
+
+
+def grays(frames):
+    return [video.to_gray(f) for f in frames]
+
+
+def test_constant_motion_gives_evenly_spaced_keyframes():
+    # 96x72: diagonal 120 px; target 3 % = 3.6 px; 2 px/frame → every 2nd frame (4 px)
+    choice = select_keyframes(grays(sliding_frames(21, 2.0)), target_fraction=0.03)
+    assert choice.method == "dynamic" and not choice.static
+    assert choice.positions == list(range(0, 21, 2))
+    assert np.allclose(np.array(choice.motion_fraction) * 120, 4.0, atol=0.3)
+
+
+def test_faster_motion_gives_denser_keyframes_in_the_same_video():
+    # one texture strip: 16 frames at 1 px per frame, then 16 at 4 px per frame
+    strip = sliding_frames(16 + 16 * 4, 1.0, seed=3)
+    slow = strip[:16]
+    fast = [strip[15 + 4 * k] for k in range(1, 17)]
+    choice = select_keyframes(grays(slow + fast), target_fraction=0.05)  # 6 px target
+    gaps = np.diff(choice.positions)
+    assert set(gaps[:2]) == {6}  # slow part: 6 frames of 1 px
+    assert set(gaps[-4:]) <= {1, 2}  # fast part: 4 px per frame → every frame or two
+    assert choice.positions[-1] == 31  # the tail is kept
+
+
+def test_stride_and_max_frames():
+    frames = grays(sliding_frames(20, 2.0))
+    assert select_keyframes(frames, stride=6).positions == [0, 6, 12, 18, 19]
+    limited = select_keyframes(frames, target_fraction=0.02, max_frames=5)
+    assert len(limited.positions) <= 5
+    assert limited.positions[0] == 0
+    assert limited.positions == sorted(set(limited.positions))
+
+
+def test_deterministic():
+    frames = grays(sliding_frames(15, 1.7))
+    assert select_keyframes(frames).positions == select_keyframes(frames).positions
+
+
+def test_static_video_is_detected():
+    rng = np.random.default_rng(0)
+    base = texture(72, 96).astype(int)
+    frames = [np.clip(base + rng.integers(-2, 3, base.shape), 0, 255).astype(np.uint8) for _ in range(12)]
+    choice = select_keyframes(grays(frames))
+    assert choice.static
+    assert "does not move" in choice.warnings[0]
+    moving = select_keyframes(grays(sliding_frames(12, 2.0)))
+    assert not moving.static
+
+
+def test_bad_options():
+    frames = grays(sliding_frames(5, 1.0))
+    with pytest.raises(ConfigError):
+        select_keyframes(frames, target_fraction=0.9)
+    with pytest.raises(ConfigError):
+        select_keyframes(frames[:1])
+
+
+def test_decode_keyframes_reports_source_frame_numbers(tmp_path):
+    path = write_video(tmp_path / "clip.mp4", sliding_frames(30, 2.0), fps=10)
+    options = pipeline.InputOptions(start="4", end="26", resolution=64)
+    keyframes = pipeline.decode_keyframes(path, options)
+    assert keyframes.frames_in_range == 22
+    assert keyframes.indices[0] == 4 and keyframes.indices[-1] == 25
+    assert keyframes.indices == sorted(keyframes.indices)
+    assert keyframes.images.shape[1:] == (48, 64, 3)  # 96x72 scaled to a long side of 64
+    assert keyframes.timestamps[0] == pytest.approx(0.4)
