@@ -12,8 +12,8 @@ from typing import Annotated, Optional
 import typer
 
 from . import __version__
-from .errors import FlowcamError, NotImplementedYet
-from .pipeline import DEFAULT_RESOLUTION, InputOptions, Reporter, compute_flow, decode_keyframes
+from .errors import ConfigError, FlowcamError, NotImplementedYet
+from .pipeline import DEFAULT_RESOLUTION, Reporter
 from .keyframes import DEFAULT_TARGET_FRACTION
 
 app = typer.Typer(
@@ -115,6 +115,18 @@ Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars or 
 JsonOut = Annotated[bool, typer.Option("--json", help="Print the result as JSON on stdout.")]
 
 
+def _parse_intrinsics(text: str | None):
+    if text is None:
+        return None
+    try:
+        values = tuple(float(v) for v in text.replace(" ", "").split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 4:
+        raise ConfigError(f"--intrinsics {text!r}: expected four numbers fx,fy,cx,cy in pixels of the input")
+    return values
+
+
 @app.command()
 def poses(
     video_path: Annotated[Path, typer.Argument(metavar="VIDEO", help="A video file or a folder of images.")],
@@ -127,40 +139,74 @@ def poses(
     flow_target: FlowTarget = DEFAULT_TARGET_FRACTION,
     flow: FlowMethod = "dis",
     flow_weights: FlowWeights = None,
+    focal: Annotated[Optional[float], typer.Option(help="Known focal length in pixels of the input video.")] = None,
+    fov: Annotated[Optional[float], typer.Option(help="Known horizontal field of view in degrees.")] = None,
+    intrinsics: Annotated[
+        Optional[str], typer.Option(help="Known intrinsics 'fx,fy,cx,cy' in pixels of the input video.")
+    ] = None,
+    model: Annotated[Optional[Path], typer.Option(help="Model checkpoint (default: the one shipped with flowcam).")] = None,
+    device: Annotated[str, typer.Option(help="'auto' (CUDA when available), 'cpu' or 'cuda'.")] = "auto",
+    window: Annotated[int, typer.Option(min=3, help="Keyframes per feed-forward window.")] = 15,
+    overlap: Annotated[int, typer.Option(min=2, help="Keyframes shared by consecutive windows (Sim(3)-chained).")] = 3,
+    refine: Annotated[
+        str, typer.Option(help="'ba': bundle adjustment over flow tracks (removes drift); 'none': feed-forward poses.")
+    ] = "ba",
+    finetune_steps: Annotated[int, typer.Option(min=0, help="Test-time fine-tuning steps before estimating (0 = off).")] = 0,
+    image_size: Annotated[
+        str, typer.Option(help="Size of the written images and camera: 'original' (input size) or 'working'.")
+    ] = "original",
+    depth_size: Annotated[int, typer.Option(min=16, help="Long side of the rendered depth maps before upsampling (the network sees 128 px).")] = 64,
+    text: Annotated[bool, typer.Option("--text", help="Also write the COLMAP model as text files.")] = False,
+    dense_depth: Annotated[
+        bool, typer.Option("--dense-depth", help="Also write COLMAP dense depth maps (stereo/depth_maps/*.geometric.bin).")
+    ] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output folder written by flowcam.")] = False,
     json_out: JsonOut = False,
     quiet: Quiet = False,
     verbose: Verbose = False,
 ) -> None:
-    """Estimate camera poses, intrinsics and depth for VIDEO and write them to --out."""
+    """Estimate camera poses, intrinsics and depth for VIDEO and write them to --out
+    (COLMAP model in sparse/0, images, depth maps, transforms.json, trajectory.tum, summary.json)."""
+    from .pipeline import PosesOptions, run_poses
+
     reporter = TqdmReporter(quiet)
-    options = InputOptions(
-        start=start, end=end, max_frames=max_frames, resolution=resolution, stride=stride,
-        flow_target=flow_target, flow=flow, flow_weights=flow_weights,
-    )
     with _errors(verbose):
-        keyframes = decode_keyframes(video_path, options, reporter)
-        flows = compute_flow(keyframes, options, reporter)
-        result = {
-            "input": str(video_path),
-            "frames_in_range": keyframes.frames_in_range,
-            "keyframes": keyframes.indices,
-            "keyframe_method": keyframes.choice.method,
-            "static": keyframes.choice.static,
-            "working_size": list(keyframes.working_size),
-            "flow_pairs": flows.num_pairs,
-            "timings_s": {k: round(v, 3) for k, v in keyframes.timings.items()},
-            "warnings": reporter.warnings,
-        }
+        options = PosesOptions(
+            start=start, end=end, max_frames=max_frames, resolution=resolution, stride=stride,
+            flow_target=flow_target, flow=flow, flow_weights=flow_weights, focal=focal, fov=fov,
+            intrinsics=_parse_intrinsics(intrinsics), model=model, device=device, window=window, overlap=overlap,
+            refine=refine, finetune_steps=finetune_steps, image_size=image_size, depth_size=depth_size,
+            text=text, dense_depth=dense_depth, overwrite=overwrite,
+        )
+        summary = run_poses(video_path, out, options, reporter)
         if json_out:
-            typer.echo(json.dumps(result))
+            typer.echo(json.dumps(summary, default=str))
         elif not quiet:
-            typer.echo(
-                f"decoded {result['frames_in_range']} frames, chose {len(result['keyframes'])} keyframes "
-                f"({result['keyframe_method']}): {result['keyframes']}\n"
-                f"computed flow for {result['flow_pairs']} keyframe pairs at "
-                f"{result['working_size'][0]}x{result['working_size'][1]}"
-            )
-        raise NotImplementedYet("pose estimation is not implemented yet: decode, keyframes and flow ran")
+            typer.echo(_poses_report(out, summary))
+
+
+def _poses_report(out: Path, summary: dict) -> str:
+    k = summary["keyframes"]
+    intr = {**summary["intrinsics"], "written": summary["intrinsics_written"], "fov_deg": summary["fov_deg"]}
+    ref = summary["refinement"]
+    lines = [
+        f"wrote {out}/",
+        f"  keyframes      {len(k['indices'])} of {summary['input']['frames_in_range']} frames ({k['method']}), "
+        f"all registered",
+        f"  intrinsics     fx {intr['written']['fx']:.1f}  fy {intr['written']['fy']:.1f}  "
+        f"({intr['fov_deg']:.1f}° horizontal; {intr['method'].split(':')[0]})",
+        f"  sparse model   {ref['points3D']} points from {ref['tracks']} flow tracks; reprojection error "
+        f"{ref['reprojection_error_px_before']:.2f} px → {ref['reprojection_error_px_after']:.2f} px"
+        + (" (bundle adjusted)" if ref["mode"] == "ba" else ""),
+        f"  images         {summary['written_image_size'][0]}x{summary['written_image_size'][1]}; depth maps "
+        f"{summary['depth_size'][0]}x{summary['depth_size'][1]}",
+        f"  time           {summary['timings_s']['total']:.1f} s ("
+        + ", ".join(f"{name} {value:.1f}" for name, value in summary["timings_s"].items() if name != "total")
+        + ")",
+    ]
+    if summary["warnings"]:
+        lines.append(f"  warnings       {len(summary['warnings'])} (see summary.json)")
+    return "\n".join(lines)
 
 
 def _not_yet(command: str):
@@ -184,8 +230,8 @@ def train(
     synthetic: Annotated[bool, typer.Option(help="Also draw clips from synthetic scenes generated on the fly.")] = True,
     lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 3e-4,
     clip_frames: Annotated[int, typer.Option(min=3, help="Keyframes per training clip.")] = 6,
-    width: Annotated[int, typer.Option(min=32, help="Training image width in pixels.")] = 96,
-    height: Annotated[int, typer.Option(min=24, help="Training image height in pixels.")] = 72,
+    width: Annotated[int, typer.Option(min=32, help="Training image width in pixels (the network later runs at this size).")] = 128,
+    height: Annotated[int, typer.Option(min=24, help="Training image height in pixels.")] = 96,
     depth_weight: Annotated[
         float, typer.Option(help="Weight of the scale-invariant ground-truth depth loss on synthetic clips (0 = purely self-supervised).")
     ] = 0.0,

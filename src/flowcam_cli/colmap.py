@@ -44,3 +44,167 @@ def read_world_from_cam(model_dir: str | Path) -> dict[int, np.ndarray]:
         matrix[:3] = image.cam_from_world().inverse().matrix()
         world_from_cam[frame] = matrix
     return world_from_cam
+
+
+# --------------------------------------------------------------------------------------------
+# Writing and bundle adjustment
+
+
+def build_reconstruction(
+    world_from_cam: np.ndarray,
+    names: list[str],
+    intrinsics: np.ndarray,
+    size: tuple[int, int],
+    observations: tuple[np.ndarray, np.ndarray, np.ndarray],
+    points: np.ndarray,
+    colors: np.ndarray,
+    *,
+    shared_focal: bool = False,
+) -> pycolmap.Reconstruction:
+    """A COLMAP model with one shared pinhole camera.
+
+    world_from_cam (frame, 4, 4); names (frame,) image file names; intrinsics (3, 3) in pixels of
+    size (width, height); observations = (point index (obs,), frame index (obs,), xy (obs, 2) in
+    pixels, centres at +0.5 as COLMAP's); points (point, 3) world; colors (point, 3) uint8.
+    `shared_focal`: a SIMPLE_PINHOLE camera (one focal), which bundle adjustment can refine
+    without fx and fy drifting apart; otherwise PINHOLE."""
+    width, height = size
+    fx, fy, cx, cy = intrinsics[0, 0], intrinsics[1, 1], intrinsics[0, 2], intrinsics[1, 2]
+    if shared_focal:
+        camera = pycolmap.Camera(model="SIMPLE_PINHOLE", width=width, height=height,
+                                 params=[(fx + fy) / 2, cx, cy], camera_id=1)
+    else:
+        camera = pycolmap.Camera(model="PINHOLE", width=width, height=height,
+                                 params=[fx, fy, cx, cy], camera_id=1)
+    rec = pycolmap.Reconstruction()
+    rec.add_camera_with_trivial_rig(camera)
+    point_of_obs, frame_of_obs, xy = observations
+    order = np.lexsort((point_of_obs, frame_of_obs))
+    point_of_obs, frame_of_obs, xy = point_of_obs[order], frame_of_obs[order], xy[order]
+    starts = np.searchsorted(frame_of_obs, np.arange(len(names) + 1))
+    elements: list[list] = [[] for _ in range(len(points))]
+    for frame, name in enumerate(names):
+        lo, hi = starts[frame], starts[frame + 1]
+        image = pycolmap.Image(name=name, keypoints=xy[lo:hi].astype(np.float64), camera_id=1, image_id=frame + 1)
+        cam_from_world = np.linalg.inv(world_from_cam[frame])
+        rigid = pycolmap.Rigid3d(pycolmap.Rotation3d(cam_from_world[:3, :3]), cam_from_world[:3, 3])
+        rec.add_image_with_trivial_frame(image, rigid)
+        for k, point in enumerate(point_of_obs[lo:hi]):
+            elements[point].append((frame + 1, k))
+    for point, (xyz, color) in enumerate(zip(points, colors)):
+        if not elements[point]:
+            continue
+        track = pycolmap.Track()
+        for image_id, index in elements[point]:
+            track.add_element(image_id, index)
+        rec.add_point3D(np.asarray(xyz, np.float64), track, np.asarray(color, np.uint8))
+    return rec
+
+
+def bundle_adjust(rec: pycolmap.Reconstruction, *, refine_focal: bool, loss_scale_px: float = 2.0,
+                  max_iterations: int = 50) -> dict:
+    """Refine poses and points (and the focal length when asked) with a robust (Cauchy) loss.
+    The first two cameras fix the gauge (the first pose, and the scale by the second's position)."""
+    options = pycolmap.BundleAdjustmentOptions(
+        refine_focal_length=refine_focal, refine_principal_point=False, refine_extra_params=False,
+        print_summary=False,
+    )
+    options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    options.ceres.loss_function_scale = loss_scale_px
+    options.ceres.solver_options.max_num_iterations = max_iterations
+    options.ceres.solver_options.function_tolerance = 1e-6  # relative cost change: converged
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in rec.reg_image_ids():
+        config.add_image(image_id)
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    summary = pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
+    return {
+        "usable": bool(summary.is_solution_usable()),
+        "termination": str(summary.termination_type).split(".")[-1],
+        "report": summary.brief_report().strip(),
+    }
+
+
+def reprojection_errors(rec: pycolmap.Reconstruction) -> dict[int, float]:
+    """Mean reprojection error (pixels) of each 3D point over its observations."""
+    rec.update_point_3d_errors()
+    return {pid: float(p.error) for pid, p in rec.points3D.items()}
+
+
+def mean_reprojection_error(rec: pycolmap.Reconstruction) -> float:
+    rec.update_point_3d_errors()
+    return float(rec.compute_mean_reprojection_error())
+
+
+def remove_outliers(rec: pycolmap.Reconstruction, max_error_px: float) -> int:
+    """Delete observations that reproject worse than max_error_px, or lie behind their camera;
+    points left with fewer than two observations go too. Returns the observations removed."""
+    removed = 0
+    for point_id in list(rec.point3D_ids()):
+        point = rec.points3D[point_id]
+        # copy the ids: pycolmap hands out references into the track, which deletions shift
+        elements = [(e.image_id, e.point2D_idx) for e in point.track.elements]
+        bad = []
+        for image_id, point2d_idx in elements:
+            image = rec.images[image_id]
+            local = image.cam_from_world() * point.xyz
+            if local[2] <= 1e-6:
+                bad.append((image_id, point2d_idx))
+                continue
+            projected = rec.cameras[image.camera_id].img_from_cam(local)
+            if np.linalg.norm(projected - image.points2D[point2d_idx].xy) > max_error_px:
+                bad.append((image_id, point2d_idx))
+        if len(elements) - len(bad) < 2:
+            removed += len(elements)
+            rec.delete_point3D(point_id)
+            continue
+        for image_id, point2d_idx in bad:
+            rec.delete_observation(image_id, point2d_idx)
+            removed += 1
+    return removed
+
+
+def read_model(rec: pycolmap.Reconstruction, frame_count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The refined state: world_from_cam (frame, 4, 4) in image-id order (image id = frame + 1),
+    intrinsics (3, 3), points (point, 3) and their colours (point, 3)."""
+    world_from_cam = np.zeros((frame_count, 4, 4))
+    for frame in range(frame_count):
+        matrix = np.eye(4)
+        matrix[:3] = rec.images[frame + 1].cam_from_world().inverse().matrix()
+        world_from_cam[frame] = matrix
+    camera = rec.cameras[1]
+    intrinsics = np.array(camera.calibration_matrix(), np.float64)
+    ids = list(rec.point3D_ids())
+    points = np.array([rec.points3D[i].xyz for i in ids]).reshape(-1, 3)
+    colors = np.array([rec.points3D[i].color for i in ids], np.uint8).reshape(-1, 3)
+    return world_from_cam, intrinsics, points, colors
+
+
+def rescaled(rec: pycolmap.Reconstruction, size: tuple[int, int]) -> pycolmap.Reconstruction:
+    """A copy whose camera and 2D points are for images resized to size (width, height)."""
+    out = pycolmap.Reconstruction(rec)
+    camera = out.cameras[1]
+    sx, sy = size[0] / camera.width, size[1] / camera.height
+    params = np.array(camera.params, np.float64)
+    if camera.model.name == "SIMPLE_PINHOLE":
+        params = [params[0] * sx, params[1] * sx, params[2] * sy]
+        if abs(sx - sy) > 1e-3:  # non-uniform resize: needs two focal lengths
+            params = [params[0], params[0] * sy / sx, params[1], params[2]]
+            camera = pycolmap.Camera(model="PINHOLE", width=size[0], height=size[1], params=params, camera_id=1)
+    else:
+        params = [params[0] * sx, params[1] * sy, params[2] * sx, params[3] * sy]
+    camera.width, camera.height = size
+    camera.params = params
+    out.cameras[1] = camera
+    for image in out.images.values():
+        for point in image.points2D:
+            point.xy = np.array([point.xy[0] * sx, point.xy[1] * sy])
+    return out
+
+
+def write_model(rec: pycolmap.Reconstruction, folder: Path, *, text: bool = False) -> None:
+    """cameras, images, points3D (+ rigs, frames) as .bin, and as .txt too when asked."""
+    folder.mkdir(parents=True, exist_ok=True)
+    rec.write_binary(str(folder))
+    if text:
+        rec.write_text(str(folder))

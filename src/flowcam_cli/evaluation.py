@@ -284,10 +284,11 @@ def _text(img, text, org, scale=0.5, thickness=1, anchor="left"):
                 cv2.LINE_AA)
 
 
-def _draw_panel(img, box, gt_xy, est_xy, labels, name):
-    """One equal-aspect 2D view in box = (x0, y0, width, height) of the image."""
+def _draw_panel(img, box, paths, labels, name):
+    """One equal-aspect 2D view in box = (x0, y0, width, height) of the image; paths is a list
+    of ((n, 2) coordinates, colour)."""
     x0, y0, width, height = box
-    points = np.concatenate([gt_xy, est_xy])
+    points = np.concatenate([xy for xy, _ in paths])
     lo, hi = points.min(0), points.max(0)
     centre, half = (lo + hi) / 2, (hi - lo).max() / 2 * 1.08
     if not half > 0:
@@ -317,7 +318,7 @@ def _draw_panel(img, box, gt_xy, est_xy, labels, name):
                 _text(img, label, (x0 - 6, p[1]), 0.4, anchor="right")
     cv2.rectangle(img, (x0, y0), (x0 + width, y0 + height), _INK, 1)
     # 2. Trajectories and start markers.
-    for xy, colour in ((gt_xy, _GT_COLOUR), (est_xy, _EST_COLOUR)):
+    for xy, colour in paths:
         px = np.round(to_px(xy)).astype(np.int32)
         cv2.polylines(img, [px[:, None]], False, colour, 2, cv2.LINE_AA)
         cv2.circle(img, tuple(int(c) for c in px[0]), 7, colour, -1, cv2.LINE_AA)
@@ -328,31 +329,34 @@ def _draw_panel(img, box, gt_xy, est_xy, labels, name):
     _text(img, name, (x0 + width, y0 - 12), 0.55, anchor="right")
 
 
-def plot_trajectories(gt_centres: np.ndarray, est_centres_aligned: np.ndarray, path: str | Path,
-                      title: str = "camera trajectory", unit: str = "GT units") -> None:
-    """Write a PNG with two equal-aspect views of the GT and the aligned estimated centres.
+def plot_trajectories(gt_centres: np.ndarray, est_centres_aligned: np.ndarray | None, path: str | Path,
+                      title: str = "camera trajectory", unit: str = "GT units",
+                      labels: tuple[str, str] = ("ground truth", "estimate (Sim(3)-aligned)")) -> None:
+    """Write a PNG with two equal-aspect views of the GT and the aligned estimated centres
+    (or of one trajectory alone, when `est_centres_aligned` is None: `labels[0]` names it).
 
-    Views are in the GT's principal axes (PC1 most variance, oriented along the travel):
-    top view PC1 vs PC2 and side view PC1 vs PC3 (least variance). Centres are (n, 3) and
-    (m, 3) in GT units; unit labels the axes.
+    Views are in the first trajectory's principal axes (PC1 most variance, oriented along the
+    travel): top view PC1 vs PC2 and side view PC1 vs PC3 (least variance). Centres are (n, 3)
+    and (m, 3) in GT units; unit labels the axes.
     """
     gt = np.asarray(gt_centres, dtype=np.float64).reshape(-1, 3)
-    est = np.asarray(est_centres_aligned, dtype=np.float64).reshape(-1, 3)
-    if len(gt) == 0 or len(est) == 0:
+    est = None if est_centres_aligned is None else np.asarray(est_centres_aligned, np.float64).reshape(-1, 3)
+    if len(gt) == 0 or (est is not None and len(est) == 0):
         raise InputError("plot_trajectories needs at least one centre on each side")
-    # 1. GT principal axes, right-handed, PC1 pointing from the first to the last GT centre.
+    # 1. Principal axes, right-handed, PC1 pointing from the first to the last centre.
     mean = gt.mean(0)
-    axes = np.linalg.svd(gt - mean)[2]
+    axes = np.linalg.svd(gt - mean)[2] if len(gt) > 1 else np.eye(3)
     if (gt[-1] - gt[0]) @ axes[0] < 0:
         axes[0] = -axes[0]
     axes[2] = np.cross(axes[0], axes[1])
-    gt_pc, est_pc = (gt - mean) @ axes.T, (est - mean) @ axes.T
+    gt_pc = (gt - mean) @ axes.T
+    est_pc = None if est is None else (est - mean) @ axes.T
 
     # 2. Canvas: title, legend, two panels side by side.
     img = np.full((660, 1300, 3), 255, np.uint8)
     _text(img, title, (650, 24), 0.7, anchor="centre", thickness=2)
-    for i, (label, colour) in enumerate((("ground truth", _GT_COLOUR),
-                                         ("estimate (Sim(3)-aligned)", _EST_COLOUR))):
+    legend = [(labels[0], _GT_COLOUR)] + ([] if est is None else [(labels[1], _EST_COLOUR)])
+    for i, (label, colour) in enumerate(legend):
         x = 420 + 300 * i
         cv2.line(img, (x, 58), (x + 36, 58), colour, 3, cv2.LINE_AA)
         _text(img, label, (x + 44, 58))
@@ -360,9 +364,11 @@ def plot_trajectories(gt_centres: np.ndarray, est_centres_aligned: np.ndarray, p
     cv2.circle(img, (1080, 58), 7, _INK, 1, cv2.LINE_AA)
     _text(img, "start", (1094, 58))
     for i, (name, second) in enumerate((("top view", 1), ("side view", 2))):
-        labels = (f"PC1 [{unit}]", f"PC{second + 1} [{unit}]")
-        _draw_panel(img, (90 + 640 * i, 110, 540, 480), gt_pc[:, [0, second]],
-                    est_pc[:, [0, second]], labels, name)
+        axis_labels = (f"PC1 [{unit}]", f"PC{second + 1} [{unit}]")
+        paths = [(gt_pc[:, [0, second]], _GT_COLOUR)]
+        if est_pc is not None:
+            paths.append((est_pc[:, [0, second]], _EST_COLOUR))
+        _draw_panel(img, (90 + 640 * i, 110, 540, 480), paths, axis_labels, name)
 
     ok, png = cv2.imencode(".png", img)
     try:

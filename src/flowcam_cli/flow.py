@@ -152,6 +152,23 @@ class PairFlow:
     def num_pairs(self) -> int:
         return len(self.forward_px)
 
+    def resized(self, size: tuple[int, int]) -> PairFlow:
+        """The same flows for images resized to (width, height): fields area-averaged and
+        their vectors scaled; masks by nearest neighbour."""
+        height, width = self.forward_px.shape[1:3]
+        if (width, height) == tuple(size):
+            return self
+        scale = np.array([size[0] / width, size[1] / height], np.float32)
+
+        def fields(flows):
+            return np.stack([cv2.resize(f, tuple(size), interpolation=cv2.INTER_AREA) * scale for f in flows])
+
+        def masks(valid):
+            return np.stack([cv2.resize(v.astype(np.uint8), tuple(size), interpolation=cv2.INTER_NEAREST) > 0 for v in valid])
+
+        return PairFlow(fields(self.forward_px), fields(self.backward_px), masks(self.forward_valid),
+                        masks(self.backward_valid), self.method)
+
     def save(self, path: Path) -> None:
         """Cache to an .npz (flow as float16, plenty for sub-pixel accuracy below ~500 px)."""
         np.savez_compressed(

@@ -23,6 +23,7 @@ DEFAULT_TARGET_FRACTION = 0.03  # 3 % of the diagonal: ~10 px at 256×192, ~14 p
 STATIC_FRACTION = 0.004  # below 0.4 % of the diagonal (~0.8 px at 160 px thumbnails) nothing moved
 TAIL_FRACTION = 0.25  # keep the last frame when it moved at least this share of the target
 THUMBNAIL_LONG_SIDE = 160
+STATIC_KEYFRAMES = 10  # a static video is still reported with this many evenly spaced frames
 
 
 @dataclass
@@ -167,6 +168,10 @@ def select_keyframes(
             f"the camera does not move: the largest mean flow from the first frame is {peak:.2f} px "
             f"({100 * peak / diagonal:.2f} % of the diagonal)"
         )
+        count = min(n, STATIC_KEYFRAMES, max_frames or STATIC_KEYFRAMES)
+        positions = np.unique(np.round(np.linspace(0, n - 1, count)).astype(int)).tolist()
+        motions = [meter.between(a, b) for a, b in zip(positions[:-1], positions[1:])]
+        method = "even"
     if max_frames is not None and len(positions) > max_frames:
         keep = np.unique(np.round(np.linspace(0, len(positions) - 1, max_frames)).astype(int))
         positions = [positions[k] for k in keep]

@@ -254,15 +254,20 @@ class RadianceField(nn.Module):
         return positional_encoding(torch.cat([points[..., :2] / z, s], -1), self.config.pe_frequencies)
 
     def conditioned(self, points: Tensor, condition: Tensor) -> Tensor:
-        """points (..., sample, 3) in the context camera; condition (..., [sample or 1], feature+3)."""
+        """points (..., sample, 3) in the context camera; condition (..., [sample or 1], feature+3).
+
+        relu(W (h + A c) + b) is computed as relu(W h + (W A c + b)): the conditioning term is
+        formed at the condition's shape (once per ray for a single view), not per sample."""
         h = self.inp(self.coordinates(points))
         for i in range(self.config.conditioned_layers):
-            h = F.relu(self.layers[i](h + self.cond[i](condition)))
+            layer = self.layers[i]
+            shift = F.linear(self.cond[i](condition), layer.weight, layer.bias)
+            h = torch.relu(torch.matmul(h, layer.weight.t()) + shift)
         return h
 
     def head(self, h: Tensor) -> tuple[Tensor, Tensor]:
         for layer in self.layers[self.config.conditioned_layers :]:
-            h = F.relu(layer(h))
+            h = torch.relu(layer(h))
         raw = self.out(h)
         return F.softplus(raw[..., 0] - 1.0), torch.sigmoid(raw[..., 1:])
 
@@ -430,7 +435,7 @@ class FlowCamModel(nn.Module):
 
     # -- rendering --------------------------------------------------------------------------
     def render_single(self, features: Tensor, images: Tensor, pixels: Tensor, intrinsics: Tensor, *,
-                      jitter: bool = False, chunk: int = 4096) -> RenderOutput:
+                      jitter: bool = False, chunk: int = 1024) -> RenderOutput:
         """Render pixels (frame, point, 2) of each frame from its own features (single-view
         pixelNeRF) in its own camera. Chunked over rays, so memory stays bounded."""
         frames, points = pixels.shape[:2]
@@ -450,7 +455,7 @@ class FlowCamModel(nn.Module):
         return _stack_renders(outputs, (frames, points))
 
     def render_multi(self, features: Tensor, images: Tensor, context_from_target: Tensor, pixels: Tensor,
-                     intrinsics: Tensor, *, jitter: bool = False, chunk: int = 2048) -> RenderOutput:
+                     intrinsics: Tensor, *, jitter: bool = False, chunk: int = 1024) -> RenderOutput:
         """Render pixels (target, point, 2) of target cameras from several context views.
 
         features/images: of the contexts (context, ...); context_from_target (target, context, 4, 4)."""

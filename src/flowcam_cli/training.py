@@ -64,14 +64,15 @@ class TrainConfig:
     steps: int = 2000
     lr: float = 3e-4
     clip_frames: int = 6  # keyframes per training clip
-    width: int = 96  # training resolution (synthetic scenes are rendered at it)
-    height: int = 72
+    width: int = 128  # training resolution (synthetic scenes are rendered at it; the network runs at it)
+    height: int = 96
     rays_per_frame: int = 64  # random pixels per frame for the RGB losses
     pose_grid: int = 16  # evenly spaced pixels (long side) for the pose solve while training
     flow_target: tuple[float, float] = (0.02, 0.06)  # dynamic frame skip target range (of diagonal)
     synthetic: bool = True  # draw clips from synthetic scenes
-    synthetic_frames: int = 40  # frames rendered per synthetic scene
+    synthetic_frames: int = 48  # frames rendered per synthetic scene
     clips_per_scene: int = 4  # clips drawn from each rendered scene before rendering another
+    motion_scale: tuple[float, float] = (1.0, 2.5)  # synthetic camera speed (1 = the renderer's default)
     fov_range_deg: tuple[float, float] = (45.0, 90.0)  # synthetic cameras' horizontal FOV
     default_fov_deg: float = 60.0  # for real videos without intrinsics.txt
     checkpoint_every: int = 100
@@ -141,7 +142,7 @@ class SyntheticClips:
             seq = synthetic.render_sequence(
                 kind=self.rng.choice(kinds), scene=self.rng.choice(synthetic.SCENE_KINDS),
                 n_frames=cfg.synthetic_frames, width=cfg.width, height=cfg.height, fov_deg=fov,
-                seed=self.scene_seed, motion_scale=self.rng.uniform(0.6, 1.6),
+                seed=self.scene_seed, motion_scale=self.rng.uniform(*cfg.motion_scale),
             )
             gray = [video.to_gray(im) for im in seq.images]
             for _ in range(cfg.clips_per_scene):
@@ -279,11 +280,12 @@ def validation_sequences(config: TrainConfig, count_per_kind: int = 1, frames: i
     for k, kind in enumerate(k for k in synthetic.TRAJECTORY_KINDS if k != "static"):
         for i in range(count_per_kind):
             seq = synthetic.render_sequence(
-                kind=kind, scene=synthetic.SCENE_KINDS[(k + i) % 2], n_frames=3 * frames,
+                kind=kind, scene=synthetic.SCENE_KINDS[(k + i) % 2], n_frames=4 * frames,
                 width=config.width, height=config.height, fov_deg=60.0, seed=-(1000 + 10 * k + i) % 2**31,
+                motion_scale=1.5,
             )
             gray = [video.to_gray(im) for im in seq.images]
-            positions = select_keyframes(gray, target_fraction=0.04, max_frames=frames).positions
+            positions = select_keyframes(gray, target_fraction=0.03, max_frames=frames).positions
             out.append((kind, make_clip(seq.images[positions], seq.intrinsics,
                                         depth=seq.depth[positions], world_from_cam=seq.world_from_cam[positions],
                                         fov_deg=60.0)))

@@ -1,0 +1,130 @@
+"""Test-time adaptation (FlowCam §3.5): fine-tune the network's weights on one video.
+
+The encoder, radiance field and confidence MLP are trained on random sub-clips of the video's
+own keyframes with the training losses (`flowcam_cli.training.clip_losses`); there are no free
+pose or scene variables. Afterwards inference runs again with the adapted weights.
+"""
+
+from __future__ import annotations
+
+import random
+import signal
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+
+import torch
+
+from .errors import ConfigError
+from .model import ClipInputs, FlowCamModel
+from .training import LossWeights, TrainConfig, TrainingClip, clip_losses
+
+
+@dataclass
+class FinetuneOptions:
+    """Budget and sizes of the adaptation."""
+
+    steps: int | None = 200  # optimisation steps (None: only the time budget)
+    time_s: float | None = None  # wall-clock budget in seconds (None: only the steps)
+    lr: float = 5e-5  # Adam learning rate (lower than training: small, careful updates)
+    clip_frames: int = 6  # keyframes per sub-clip
+    rays_per_frame: int = 64
+    pose_grid: int = 16
+    checkpoint_every: int = 50
+    seed: int = 0
+
+
+@dataclass
+class AdaptState:
+    step: int = 0
+    optimizer: dict | None = None
+    losses: list | None = None
+    seconds: float = 0.0
+
+
+def adapt(
+    model: FlowCamModel,
+    clip: ClipInputs,
+    *,
+    options: FinetuneOptions = FinetuneOptions(),
+    state: AdaptState | None = None,
+    reporter=None,
+    save: Callable[[FlowCamModel, AdaptState], None] | None = None,
+) -> tuple[FlowCamModel, dict]:
+    """Fine-tune `model` in place on sub-clips of `clip` (all keyframes, intrinsics set).
+
+    `state` resumes an earlier run (step count, optimizer, loss history); `save(model, state)` is
+    called every `checkpoint_every` steps and at the end (also after Ctrl-C, which stops the
+    loop cleanly and is reported as ``interrupted``). Returns the model in eval mode and a
+    record of the run."""
+    frames = clip.images.shape[0]
+    if frames < 3:
+        raise ConfigError("fine-tuning needs at least 3 keyframes")
+    if options.steps is None and options.time_s is None:
+        raise ConfigError("give a fine-tuning budget: --steps and/or --time")
+    length = min(options.clip_frames, frames)
+    state = state or AdaptState()
+    state.losses = list(state.losses or [])
+    config = TrainConfig(rays_per_frame=options.rays_per_frame, pose_grid=options.pose_grid, losses=LossWeights())
+    rng = random.Random(options.seed + state.step)
+    generator = torch.Generator().manual_seed(options.seed + state.step)
+    optimizer = torch.optim.Adam(model.parameters(), lr=options.lr)
+    if state.optimizer is not None:
+        optimizer.load_state_dict(state.optimizer)
+
+    interrupted = {"flag": False}
+
+    def on_sigint(signum, frame):
+        interrupted["flag"] = True
+
+    previous = signal.signal(signal.SIGINT, on_sigint)
+    started = time.perf_counter()
+    target = None if options.steps is None else options.steps
+    first_step = state.step
+    model.train()
+    stage = reporter.stage("finetune", total=target) if reporter is not None else None
+    advance = stage.__enter__() if stage is not None else (lambda n=1: None)
+    try:
+        while not interrupted["flag"]:
+            if target is not None and state.step >= target:
+                break
+            if options.time_s is not None and time.perf_counter() - started >= options.time_s:
+                break
+            start = rng.randrange(0, frames - length + 1)
+            sub = TrainingClip(clip.subset(slice(start, start + length)))
+            loss, parts = clip_losses(model, sub, config, generator=generator)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            if torch.isfinite(grad_norm):
+                optimizer.step()
+            state.step += 1
+            parts["loss"] = float(loss.detach())
+            state.losses.append(parts)
+            advance(1)
+            if save is not None and state.step % options.checkpoint_every == 0:
+                state.optimizer = optimizer.state_dict()
+                state.seconds += time.perf_counter() - started
+                started = time.perf_counter()
+                save(model, state)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if stage is not None:
+            stage.__exit__(None, None, None)
+        state.optimizer = optimizer.state_dict()
+        state.seconds += time.perf_counter() - started
+        model.eval()
+        if save is not None:
+            save(model, state)
+    done = state.losses[first_step:]
+    window = max(1, min(10, len(done)))
+    info = {
+        "steps": state.step,
+        "steps_this_run": state.step - first_step,
+        "seconds": round(state.seconds, 2),
+        "interrupted": interrupted["flag"],
+        "loss_first": sum(p["loss"] for p in state.losses[:window]) / window if state.losses else None,
+        "loss_last": sum(p["loss"] for p in state.losses[-window:]) / window if state.losses else None,
+        "options": asdict(options),
+    }
+    return model, info

@@ -1,0 +1,243 @@
+"""`flowcam poses` end to end on synthetic video with exact ground truth, with the shipped model."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pycolmap
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from conftest import write_video
+from flowcam_cli import export, geometry, pipeline, synthetic
+from flowcam_cli.cli import app
+from flowcam_cli.errors import ExportError, InputError
+from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
+from flowcam_cli.flow import PairFlow
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def sequence(tmp_path_factory):
+    seq = synthetic.render_sequence("orbit", "room", n_frames=36, width=192, height=144, seed=11, motion_scale=1.5)
+    folder = tmp_path_factory.mktemp("seq")
+    synthetic.write_sequence(seq, folder)
+    return seq, folder
+
+
+@pytest.fixture(scope="module")
+def result(sequence, tmp_path_factory):
+    _, folder = sequence
+    out = tmp_path_factory.mktemp("run") / "out"
+    summary = pipeline.run_poses(folder / "video.mp4", out, pipeline.PosesOptions(text=True, dense_depth=True))
+    return out, summary
+
+
+def load_model(out):
+    return pycolmap.Reconstruction(str(out / "sparse" / "0"))
+
+
+def test_layout_and_summary(result, sequence):
+    out, summary = result
+    for name in ("images", "sparse/0/cameras.bin", "sparse/0/images.bin", "sparse/0/points3D.bin",
+                 "sparse/0/images.txt", "depth", "transforms.json", "trajectory.tum", "trajectory.png",
+                 "summary.json", "sparse_pc.ply", "cache/flow.npz", "cache/keyframes.npz", "stereo/depth_maps"):
+        assert (out / name).exists(), name
+    on_disk = json.loads((out / "summary.json").read_text())
+    assert on_disk["frames_registered"] == len(on_disk["keyframes"]["indices"]) >= 3
+    assert on_disk["timings_s"]["total"] > 0
+    indices = on_disk["keyframes"]["indices"]
+    assert sorted(p.name for p in (out / "images").iterdir()) == [f"frame_{i:06d}.png" for i in indices]
+    assert not list(out.parent.glob(".out.tmp-*"))  # no temporary folder left behind
+
+
+def test_model_reads_back_with_pinhole_camera_at_image_size(result):
+    out, summary = result
+    rec = load_model(out)
+    assert rec.num_reg_images() == len(summary["keyframes"]["indices"])
+    camera = rec.cameras[1]
+    assert camera.model.name in ("PINHOLE", "SIMPLE_PINHOLE")
+    assert (camera.width, camera.height) == (192, 144)  # the input's size ("original")
+    assert rec.num_points3D() > 100
+
+
+def test_points_reproject_onto_their_observations(result):
+    rec = load_model(result[0])
+    errors = []
+    for point in rec.points3D.values():
+        for element in point.track.elements:
+            image = rec.images[element.image_id]
+            projected = rec.cameras[image.camera_id].img_from_cam(image.cam_from_world() * point.xyz)
+            errors.append(np.linalg.norm(projected - image.points2D[element.point2D_idx].xy))
+    errors = np.array(errors)
+    # measured: median 0.1-0.3 px after bundle adjustment on this sequence
+    assert np.median(errors) < 1.0 and np.percentile(errors, 95) < 4.0
+
+
+def test_trajectory_is_accurate_on_synthetic_ground_truth(result, sequence):
+    out, _ = result
+    _, folder = sequence
+    metrics = evaluate_trajectory(read_trajectory(out), read_trajectory(folder))
+    # measured: about 0.1-0.5 % of the path; the bound leaves room for model changes
+    assert metrics["ate_pct_path"] < 2.0
+    assert metrics["rpe_rot_deg_mean"] < 1.0
+
+
+def test_focal_length_is_estimated(result, sequence):
+    seq, _ = sequence
+    _, summary = result
+    true_fx = seq.intrinsics[0, 0]
+    assert summary["intrinsics_given"] is False
+    assert abs(summary["intrinsics_written"]["fx"] / true_fx - 1) < 0.1
+
+
+def test_transforms_json_is_the_inverse_and_axis_flip_of_images_bin(result):
+    out, _ = result
+    rec = load_model(out)
+    transforms = json.loads((out / "transforms.json").read_text())
+    assert transforms["w"] == rec.cameras[1].width and transforms["h"] == rec.cameras[1].height
+    by_name = {im.name: im for im in rec.images.values()}
+    for frame in transforms["frames"]:
+        image = by_name[frame["file_path"].split("/")[-1]]
+        cam_from_world = np.eye(4)
+        cam_from_world[:3] = image.cam_from_world().matrix()
+        opencv = np.linalg.inv(cam_from_world)
+        opengl = opencv @ np.diag([1.0, -1.0, -1.0, 1.0])
+        assert np.allclose(frame["transform_matrix"], opengl, atol=1e-6)
+        assert (out / frame["depth_file_path"]).is_file()
+
+
+def test_tum_file_matches_the_model(result):
+    out, _ = result
+    from flowcam_cli.evaluation import read_tum
+
+    tum = read_tum(out / "trajectory.tum")
+    colmap_poses = read_trajectory(out / "sparse" / "0")
+    assert tum.keys() == colmap_poses.keys()
+    for key in tum:
+        assert np.allclose(tum[key], colmap_poses[key], atol=1e-6)
+
+
+def test_depth_maps_agree_with_cameras_and_flow(result):
+    """Unproject keyframe i's depth, move it into keyframe i+1 with the estimated cameras,
+    project: the displacement must match the optical flow (the depth and poses are one model)."""
+    out, summary = result
+    rec = load_model(out)
+    flows = PairFlow.load(out / "cache" / "flow.npz")
+    width, height = summary["working_size"]
+    k = summary["intrinsics_working"]
+    intrinsics = torch.tensor([[k["fx"], 0, k["cx"]], [0, k["fy"], k["cy"]], [0, 0, 1]], dtype=torch.float64)
+    world = read_trajectory(out)
+    indices = summary["keyframes"]["indices"]
+    errors = []
+    for i in range(len(indices) - 1):
+        depth = np.load(out / "depth" / f"frame_{indices[i]:06d}.npy")
+        assert depth.shape == (height, width) and depth.dtype == np.float32
+        next_from_this = geometry.relative(torch.tensor(world[indices[i + 1]]), torch.tensor(world[indices[i]]))
+        induced = geometry.pose_induced_flow(torch.tensor(depth, dtype=torch.float64), intrinsics, next_from_this)
+        valid = flows.forward_valid[i] & (depth > 0)
+        errors.append(np.linalg.norm(induced.numpy() - flows.forward_px[i], axis=-1)[valid])
+    errors = np.concatenate(errors)
+    motion = np.linalg.norm(flows.forward_px, axis=-1).mean()
+    # the network's depth is coarse (rendered at 64 px), so allow a fraction of the motion
+    assert np.median(errors) < max(1.5, 0.35 * motion), (np.median(errors), motion)
+    assert rec.num_points3D() > 0
+
+
+def test_dense_depth_maps_round_trip(result):
+    out, summary = result
+    name = f"frame_{summary['keyframes']['indices'][0]:06d}.png"
+    dense = export.read_colmap_depth(out / "stereo" / "depth_maps" / f"{name}.geometric.bin")
+    assert dense.shape == (144, 192)
+    npy = np.load(out / "depth" / name.replace(".png", ".npy"))
+    assert np.median(dense[dense > 0]) == pytest.approx(np.median(npy[npy > 0]), rel=0.05)
+
+
+def test_known_intrinsics_are_kept_and_working_size_export(sequence, tmp_path):
+    seq, folder = sequence
+    fx = seq.intrinsics[0, 0]
+    out = tmp_path / "known"
+    summary = pipeline.run_poses(folder / "video.mp4", out, pipeline.PosesOptions(
+        focal=fx, refine="none", image_size="working", resolution=96))
+    rec = load_model(out)
+    camera = rec.cameras[1]
+    assert (camera.width, camera.height) == (96, 72)
+    assert camera.params[0] == pytest.approx(fx / 2, rel=1e-6)
+    assert summary["refinement"]["mode"] == "none" and rec.num_points3D() > 0
+
+
+def test_existing_output_is_refused_then_replaced_with_overwrite(sequence, tmp_path):
+    _, folder = sequence
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "mine.txt").write_text("user data")
+    result = runner.invoke(app, ["poses", str(folder / "video.mp4"), "--out", str(out)])
+    assert result.exit_code == 1 and "not empty" in result.output
+    result = runner.invoke(app, ["poses", str(folder / "video.mp4"), "--out", str(out), "--overwrite"])
+    assert result.exit_code == 1 and "not written by flowcam" in result.output
+    assert (out / "mine.txt").read_text() == "user data"  # never deleted
+
+
+def test_interrupted_run_leaves_the_previous_result_untouched(result, sequence, tmp_path, monkeypatch):
+    import shutil
+
+    _, folder = sequence
+    out = tmp_path / "out"
+    shutil.copytree(result[0], out)
+    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(export, "write_scene", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        pipeline.run_poses(folder / "video.mp4", out, pipeline.PosesOptions(overwrite=True, refine="none",
+                                                                             resolution=96))
+    after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert after == before
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".out.")]
+
+
+def test_static_camera_gives_one_pose_and_a_warning(tmp_path):
+    seq = synthetic.render_sequence("static", "room", n_frames=12, width=128, height=96, seed=4)
+    path = write_video(tmp_path / "static.mp4", list(seq.images))
+    summary = pipeline.run_poses(path, tmp_path / "out", pipeline.PosesOptions())
+    assert summary["keyframes"]["static"]
+    assert any("static" in w for w in summary["warnings"])
+    poses = read_trajectory(tmp_path / "out")
+    centres = np.stack([m[:3, 3] for m in poses.values()])
+    assert np.allclose(centres, centres[0])
+
+
+def test_too_few_keyframes_is_an_error(tmp_path):
+    seq = synthetic.render_sequence("orbit", "room", n_frames=2, width=96, height=72, seed=4)
+    path = write_video(tmp_path / "short.mp4", list(seq.images))
+    with pytest.raises(InputError, match="at least 3"):
+        pipeline.run_poses(path, tmp_path / "out", pipeline.PosesOptions())
+    result = runner.invoke(app, ["poses", str(path), "--out", str(tmp_path / "out2")])
+    assert result.exit_code == 1 and "at least 3" in result.output
+
+
+def test_window_starts_cover_every_keyframe_with_overlap():
+    for frames in (3, 15, 16, 27, 40, 100):
+        starts = pipeline.window_starts(frames, 15, 3)
+        covered = set()
+        for a, b in zip(starts, starts[1:]):
+            assert a + 15 - b >= 3  # shared keyframes
+        for s in starts:
+            covered |= set(range(s, min(s + 15, frames)))
+        assert covered == set(range(frames))
+    with pytest.raises(Exception):
+        pipeline.window_starts(20, 5, 1)
+
+
+def test_check_output_rules(tmp_path):
+    export.check_output(tmp_path / "new", overwrite=False)  # absent: fine
+    (tmp_path / "empty").mkdir()
+    export.check_output(tmp_path / "empty", overwrite=False)  # empty: fine
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(ExportError):
+        export.check_output(tmp_path / "file", overwrite=True)
