@@ -12,7 +12,7 @@ from typing import Annotated, Optional
 import typer
 
 from . import __version__
-from .errors import ConfigError, FlowcamError, NotImplementedYet
+from .errors import ConfigError, FlowcamError
 from .pipeline import DEFAULT_RESOLUTION, Reporter
 from .keyframes import DEFAULT_TARGET_FRACTION
 
@@ -107,6 +107,10 @@ FlowTarget = Annotated[
     typer.Option(help="Dynamic frame skip: mean optical flow between keyframes, as a fraction of the image diagonal."),
 ]
 FlowMethod = Annotated[str, typer.Option("--flow", help="Optical flow: 'dis' (OpenCV, CPU) or 'raft' (needs --flow-weights).")]
+FlowPreset = Annotated[
+    str,
+    typer.Option(help="DIS flow preset: 'fine' (full-resolution MEDIUM, most precise), 'medium', 'fast', 'ultrafast'."),
+]
 FlowWeights = Annotated[
     Optional[Path], typer.Option(help="Local torchvision RAFT weights file for --flow raft (never downloaded).")
 ]
@@ -138,6 +142,7 @@ def poses(
     stride: Stride = None,
     flow_target: FlowTarget = DEFAULT_TARGET_FRACTION,
     flow: FlowMethod = "dis",
+    flow_preset: FlowPreset = "fine",
     flow_weights: FlowWeights = None,
     focal: Annotated[Optional[float], typer.Option(help="Known focal length in pixels of the input video.")] = None,
     fov: Annotated[Optional[float], typer.Option(help="Known horizontal field of view in degrees.")] = None,
@@ -173,7 +178,7 @@ def poses(
     with _errors(verbose):
         options = PosesOptions(
             start=start, end=end, max_frames=max_frames, resolution=resolution, stride=stride,
-            flow_target=flow_target, flow=flow, flow_weights=flow_weights, focal=focal, fov=fov,
+            flow_target=flow_target, flow=flow, flow_preset=flow_preset, flow_weights=flow_weights, focal=focal, fov=fov,
             intrinsics=_parse_intrinsics(intrinsics), model=model, device=device, window=window, overlap=overlap,
             refine=refine, finetune_steps=finetune_steps, image_size=image_size, depth_size=depth_size,
             text=text, dense_depth=dense_depth, overwrite=overwrite,
@@ -207,14 +212,6 @@ def _poses_report(out: Path, summary: dict) -> str:
     if summary["warnings"]:
         lines.append(f"  warnings       {len(summary['warnings'])} (see summary.json)")
     return "\n".join(lines)
-
-
-def _not_yet(command: str):
-    def run(verbose: Verbose = False) -> None:
-        with _errors(verbose):
-            raise NotImplementedYet(f"'flowcam {command}' is not implemented yet")
-
-    return run
 
 
 @app.command()
@@ -366,11 +363,105 @@ def _fmt(value, pattern: str) -> str:
     return "n/a" if value is None else pattern.format(value)
 
 
-for _name, _help in (
-    ("finetune", "Fine-tune the model on one scene written by 'flowcam poses' (test-time adaptation)."),
-    ("render", "Render novel views of a scene written by 'flowcam poses'."),
-):
-    app.command(_name, help=_help)(_not_yet(_name))
+@app.command()
+def finetune(
+    folder: Annotated[Path, typer.Argument(metavar="DIR", help="A folder written by 'flowcam poses'.")],
+    steps: Annotated[
+        Optional[int], typer.Option(min=1, help="Optimisation steps, counting resumed ones [default: 200 when --time is not given].")
+    ] = None,
+    time_budget: Annotated[
+        Optional[str], typer.Option("--time", help="Wall-clock budget, e.g. 90s, 10m, 1h30m (stops at whichever of --steps/--time comes first).")
+    ] = None,
+    lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 5e-5,
+    clip_frames: Annotated[int, typer.Option(min=3, help="Keyframes per fine-tuning sub-clip.")] = 6,
+    checkpoint_every: Annotated[int, typer.Option(min=1, help="Save DIR/finetune/checkpoint.pt every N steps.")] = 50,
+    resume: Annotated[bool, typer.Option(help="Continue from DIR/finetune/checkpoint.pt.")] = False,
+    video_path: Annotated[
+        Optional[Path], typer.Option("--video", help="Where the source video is now (only needed when DIR/cache is gone).")
+    ] = None,
+    device: Annotated[str, typer.Option(help="'auto', 'cpu' or 'cuda'.")] = "auto",
+    json_out: JsonOut = False,
+    quiet: Quiet = False,
+    verbose: Verbose = False,
+) -> None:
+    """Fine-tune the network on the scene in DIR (test-time adaptation, FlowCam §3.5), then
+    re-estimate and rewrite poses, depth and every export. The previous result stays in place
+    until the new one is complete; summary.json records both and the losses. Ctrl-C saves the
+    checkpoint and leaves DIR as it was (continue with --resume)."""
+    from .pipeline import FinetuneCommand, run_finetune
+
+    reporter = TqdmReporter(quiet)
+    with _errors(verbose):
+        if steps is None and time_budget is None:
+            steps = 200
+        command = FinetuneCommand(steps=steps, time=time_budget,
+                                  lr=lr, clip_frames=clip_frames, checkpoint_every=checkpoint_every, resume=resume,
+                                  video=video_path, device=device)
+        summary = run_finetune(folder, command, reporter)
+        info = summary["finetune"]
+        if summary.get("interrupted"):
+            typer.secho(f"interrupted at step {info['steps']}: checkpoint saved to {folder / info['checkpoint']}; "
+                        f"{folder} is unchanged (continue with --resume)", fg="yellow", err=True)
+            raise typer.Exit(130)
+        if json_out:
+            typer.echo(json.dumps(summary, default=str))
+        elif not quiet:
+            before = summary["previous"]["refinement"]
+            after = summary["refinement"]
+            typer.echo(
+                f"fine-tuned {info['steps_this_run']} steps in {info['seconds']:.0f} s (loss {info['loss_first']:.4f} → "
+                f"{info['loss_last']:.4f}); rewrote {folder}/\n"
+                f"  reprojection error before bundle adjustment {before['reprojection_error_px_before']:.2f} px → "
+                f"{after['reprojection_error_px_before']:.2f} px"
+            )
+
+
+@app.command()
+def render(
+    folder: Annotated[Path, typer.Argument(metavar="DIR", help="A folder written by 'flowcam poses' (or finetune).")],
+    trajectory: Annotated[
+        str,
+        typer.Option(help="Camera path: orbit, spiral (forward captures), interp (through the cameras), "
+                          "input (the keyframe cameras), or a TUM file of camera-to-world poses."),
+    ] = "orbit",
+    frames: Annotated[int, typer.Option(min=1, help="Frames on generated paths.")] = 120,
+    degrees: Annotated[float, typer.Option(help="Orbit: the arc in degrees (360 = a full circle).")] = 360.0,
+    radius_scale: Annotated[float, typer.Option(help="Orbit/spiral: scale of the radius taken from the cameras.")] = 1.0,
+    elevation: Annotated[
+        Optional[float], typer.Option(help="Orbit: elevation in degrees above the focus point [default: the cameras' mean].")
+    ] = None,
+    resolution: Annotated[int, typer.Option(min=16, help="Long side of the rendered frames in pixels.")] = 128,
+    fps: Annotated[float, typer.Option(help="Frame rate of the written videos.")] = 24.0,
+    context: Annotated[
+        Optional[str], typer.Option(help="Context keyframes for --renderer nerf: source frame numbers, e.g. 0,40,80 [default: first, middle, last].")
+    ] = None,
+    renderer: Annotated[
+        str, typer.Option(help="'nerf': the multi-context radiance field; 'points': depth maps splatted as points (fast preview).")
+    ] = "nerf",
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Output folder [default: DIR/render/TRAJECTORY].")] = None,
+    device: Annotated[str, typer.Option(help="'auto', 'cpu' or 'cuda'.")] = "auto",
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing render folder.")] = False,
+    json_out: JsonOut = False,
+    quiet: Quiet = False,
+    verbose: Verbose = False,
+) -> None:
+    """Render novel views of the scene in DIR along a camera path: render.mp4, depth.mp4
+    (colour-mapped), frames/*.png, depth/*.npy (z-depth) and cameras.tum."""
+    from .pipeline import RenderCommand, run_render
+
+    reporter = TqdmReporter(quiet)
+    with _errors(verbose):
+        command = RenderCommand(
+            trajectory=trajectory, frames=frames, degrees=degrees, radius_scale=radius_scale, elevation=elevation,
+            resolution=resolution, fps=fps, context=context, renderer=renderer, out=out, device=device,
+            overwrite=overwrite,
+        )
+        record = run_render(folder, command, reporter)
+        if json_out:
+            typer.echo(json.dumps(record, default=str))
+        elif not quiet:
+            typer.echo(f"rendered {record['frames']} frames at {record['size'][0]}x{record['size'][1]} "
+                       f"({record['renderer']}, {record['seconds_per_frame']:.2f} s per frame) to {record['out']}/")
 
 
 def main() -> None:

@@ -41,9 +41,3 @@ class GeometryError(FlowcamError):
 
 class ExportError(FlowcamError):
     """Writing the output failed or would overwrite the user's data."""
-
-
-class NotImplementedYet(FlowcamError):
-    """A command that a later release fills in."""
-
-    exit_code = 2

@@ -38,16 +38,17 @@ def image_name(index: int) -> str:
     return f"frame_{index:06d}.png"
 
 
-def check_output(out: Path, overwrite: bool) -> None:
-    """Refuse a non-empty DIR unless --overwrite, and never replace a folder flowcam did not write."""
+def check_output(out: Path, overwrite: bool, marker: str = SUMMARY) -> None:
+    """Refuse a non-empty DIR unless --overwrite, and never replace a folder flowcam did not
+    write (one without its `marker` file)."""
     if out.exists() and not out.is_dir():
         raise ExportError(f"output {out} exists and is not a folder")
     if out.is_dir() and any(out.iterdir()):
         if not overwrite:
             raise ExportError(f"output folder {out} is not empty", "choose another --out or pass --overwrite")
-        if not (out / SUMMARY).is_file():
+        if not (out / marker).is_file():
             raise ExportError(
-                f"{out} was not written by flowcam (no {SUMMARY}); refusing to replace it even with --overwrite",
+                f"{out} was not written by flowcam (no {marker}); refusing to replace it even with --overwrite",
                 "choose another --out",
             )
 
@@ -55,8 +56,8 @@ def check_output(out: Path, overwrite: bool) -> None:
 class AtomicFolder:
     """A temporary folder beside `out` that becomes `out` on `commit()`; removed on failure."""
 
-    def __init__(self, out: Path, overwrite: bool):
-        check_output(out, overwrite)
+    def __init__(self, out: Path, overwrite: bool, marker: str = SUMMARY):
+        check_output(out, overwrite, marker)
         self.out = out
         out.parent.mkdir(parents=True, exist_ok=True)
         self.path = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
@@ -189,9 +190,13 @@ def write_scene(folder: Path, *, indices: list[int], images_out, size_out: tuple
 
 def write_summary(folder: Path, summary: dict) -> None:
     """summary.json, written to a temporary file and renamed (never half-written)."""
-    tmp = folder / f".{SUMMARY}.tmp"
+    write_summary_as(folder, SUMMARY, summary)
+
+
+def write_summary_as(folder: Path, name: str, summary: dict) -> None:
+    tmp = folder / f".{name}.tmp"
     tmp.write_text(json.dumps(summary, indent=2, default=_json_default))
-    tmp.replace(folder / SUMMARY)
+    tmp.replace(folder / name)
 
 
 def _json_default(value):

@@ -21,10 +21,14 @@ import numpy as np
 
 from .errors import CheckpointError, ConfigError, InputError
 
+# name → (OpenCV preset, finest pyramid scale or None for the preset's own). "fine" is MEDIUM
+# solved down to full resolution (MEDIUM stops at half resolution and upsamples): about 3x the
+# time, and sub-pixel precision that bundle adjustment turns into much less drift.
 DIS_PRESETS = {
-    "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
-    "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
-    "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+    "ultrafast": (cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, None),
+    "fast": (cv2.DISOPTICAL_FLOW_PRESET_FAST, None),
+    "medium": (cv2.DISOPTICAL_FLOW_PRESET_MEDIUM, None),
+    "fine": (cv2.DISOPTICAL_FLOW_PRESET_MEDIUM, 0),
 }
 FLOW_METHODS = ("dis", "raft")
 
@@ -46,7 +50,10 @@ class DISFlow:
         if preset not in DIS_PRESETS:
             raise ConfigError(f"unknown DIS preset {preset!r}", f"choose one of {', '.join(DIS_PRESETS)}")
         self.preset = preset
-        self._dis = cv2.DISOpticalFlow_create(DIS_PRESETS[preset])
+        opencv_preset, finest_scale = DIS_PRESETS[preset]
+        self._dis = cv2.DISOpticalFlow_create(opencv_preset)
+        if finest_scale is not None:
+            self._dis.setFinestScale(finest_scale)
 
     def __call__(self, image_a: np.ndarray, image_b: np.ndarray) -> np.ndarray:
         """(height, width[, 3]) uint8 images → (height, width, 2) float32 flow a → b."""

@@ -168,10 +168,11 @@ def select_keyframes(
             f"the camera does not move: the largest mean flow from the first frame is {peak:.2f} px "
             f"({100 * peak / diagonal:.2f} % of the diagonal)"
         )
-        count = min(n, STATIC_KEYFRAMES, max_frames or STATIC_KEYFRAMES)
-        positions = np.unique(np.round(np.linspace(0, n - 1, count)).astype(int)).tolist()
-        motions = [meter.between(a, b) for a, b in zip(positions[:-1], positions[1:])]
-        method = "even"
+        if stride is None:  # the dynamic choice has nothing to go by: evenly spaced frames
+            count = min(n, STATIC_KEYFRAMES, max_frames or STATIC_KEYFRAMES)
+            positions = np.unique(np.round(np.linspace(0, n - 1, count)).astype(int)).tolist()
+            motions = [meter.between(a, b) for a, b in zip(positions[:-1], positions[1:])]
+            method = "even"
     if max_frames is not None and len(positions) > max_frames:
         keep = np.unique(np.round(np.linspace(0, len(positions) - 1, max_frames)).astype(int))
         positions = [positions[k] for k in keep]

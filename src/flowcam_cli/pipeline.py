@@ -48,7 +48,7 @@ class InputOptions:
     flow_target: float = DEFAULT_TARGET_FRACTION  # mean flow between keyframes, fraction of diagonal
     flow: str = "dis"  # "dis" (OpenCV, CPU) or "raft" (torchvision + local weights)
     flow_weights: Path | None = None
-    flow_preset: str = "medium"
+    flow_preset: str = "fine"  # DIS preset: "fine" (default), "medium", "fast", "ultrafast"
 
 
 @dataclass
@@ -506,9 +506,13 @@ def write_result(out: Path, *, overwrite: bool, scene: Scene, indices: list[int]
         flows.save(cache / "flow.npz")
         np.savez_compressed(cache / "keyframes.npz", images=keyframe_images, indices=np.array(indices))
         for name, source in (extra_files or {}).items():
-            shutil.copy2(source, folder.path / name)
+            (folder.path / name).parent.mkdir(parents=True, exist_ok=True)
+            if Path(source).is_dir():
+                shutil.copytree(source, folder.path / name)
+            else:
+                shutil.copy2(source, folder.path / name)
         summary.update(scene_summary(scene, files["intrinsics_written"]))
-        summary["warnings"] = summary.get("warnings", []) + scene.warnings
+        summary["warnings"] = summary.get("input_warnings", []) + scene.warnings
         summary.setdefault("timings_s", {}).update({k: round(v, 3) for k, v in scene.timings.items()})
         summary["timings_s"]["export"] = round(time.perf_counter() - tick, 3)
         summary["cache"] = {"flow": "cache/flow.npz", "keyframes": "cache/keyframes.npz"}
@@ -614,7 +618,7 @@ def run_poses(video_path: Path, out: Path, options: PosesOptions, reporter: Repo
         "intrinsics": intrinsics_info,
         "intrinsics_given": given is not None,
         "finetune": finetune_info,
-        "warnings": keyframes.decode.warnings + keyframes.choice.warnings,
+        "input_warnings": keyframes.decode.warnings + keyframes.choice.warnings,
         "timings_s": {k: round(v, 3) for k, v in timings.items()},
     }
     write_result(out, overwrite=options.overwrite, scene=scene, indices=keyframes.indices, images_out=images_out,
@@ -635,3 +639,343 @@ def _version() -> str:
     from . import __version__
 
     return __version__
+
+
+# -- finetune ---------------------------------------------------------------------------------
+
+
+def parse_duration(text: str | None) -> float | None:
+    """'90s', '10m', '1h30m', '45' (seconds) → seconds."""
+    if text is None:
+        return None
+    import re
+
+    match = re.fullmatch(r"\s*(?:(\d+(?:\.\d+)?)h)?\s*(?:(\d+(?:\.\d+)?)m)?\s*(?:(\d+(?:\.\d+)?)s?)?\s*", text.lower())
+    if not match or not any(match.groups()):
+        raise ConfigError(f"--time {text!r} is not a duration", "write e.g. 90s, 10m or 1h30m")
+    hours, minutes, seconds = (float(g) if g else 0.0 for g in match.groups())
+    return hours * 3600 + minutes * 60 + seconds
+
+
+def read_result(folder: Path) -> dict:
+    """summary.json of a folder written by `flowcam poses` (or `finetune`), checked."""
+    import json
+
+    folder = Path(folder)
+    path = folder / "summary.json"
+    if not folder.is_dir():
+        raise InputError(f"{folder} is not a folder", "give the --out folder of 'flowcam poses'")
+    if not path.is_file():
+        raise InputError(f"{folder} was not written by 'flowcam poses' (no summary.json)",
+                         "run 'flowcam poses VIDEO --out DIR' first")
+    try:
+        summary = json.loads(path.read_text())
+    except ValueError as exc:
+        raise InputError(f"{path} is not valid JSON ({exc})") from None
+    if summary.get("command") not in ("poses", "finetune") or "keyframes" not in summary:
+        raise InputError(f"{path} does not describe a 'flowcam poses' result")
+    return summary
+
+
+def load_cached_inputs(folder: Path, summary: dict, video_path: Path | None,
+                       reporter: Reporter = Reporter()) -> tuple[np.ndarray, PairFlow]:
+    """The keyframes (working size) and flows of a result: from its cache, or decoded again from
+    the source video (at `video_path`, or where the summary says it was)."""
+    cache = folder / "cache"
+    indices = summary["keyframes"]["indices"]
+    if (cache / "keyframes.npz").is_file() and (cache / "flow.npz").is_file():
+        with np.load(cache / "keyframes.npz") as data:
+            images, cached = data["images"], data["indices"].tolist()
+        if cached == indices:
+            return images, PairFlow.load(cache / "flow.npz")
+    source_path = Path(video_path or summary["input"]["path"])
+    if not source_path.exists():
+        raise InputError(
+            f"the cache in {cache} is missing and the source video is not at {source_path}",
+            "pass --video PATH to where the video is now",
+        )
+    settings = summary["settings"]
+    source = video.FrameSource(source_path)
+    size = tuple(summary["working_size"])
+    frame_range = video.FrameRange.parse(settings.get("start"), settings.get("end"))
+    with reporter.stage("load keyframes", total=len(indices)) as advance:
+        images = []
+        for frame in source.frames(frame_range, only=set(indices)):
+            images.append(video.resize(frame.image, size))
+            advance(1)
+    if len(images) != len(indices):
+        raise InputError(f"{source_path} does not hold the keyframes {folder} was made from",
+                         "was the video replaced? pass --video PATH to the original")
+    images = np.stack(images)
+    keyframes = Keyframes(source.info, indices, [None] * len(indices), [""] * len(indices), images, None,
+                          video.DecodeStats(), len(indices))
+    options = InputOptions(flow=settings.get("flow", "dis"), flow_preset=settings.get("flow_preset", "fine"),
+                           flow_weights=settings.get("flow_weights"))
+    return images, compute_flow(keyframes, options, reporter)
+
+
+@dataclass
+class FinetuneCommand:
+    """Options of `flowcam finetune`."""
+
+    steps: int | None = 200
+    time: str | None = None  # wall-clock budget, e.g. "10m"
+    lr: float = 5e-5
+    clip_frames: int = 6
+    checkpoint_every: int = 50
+    resume: bool = False
+    video: Path | None = None  # where the source video is now (only needed without the cache)
+    device: str = "auto"
+
+
+FINETUNE_CHECKPOINT = "finetune/checkpoint.pt"
+
+
+def run_finetune(folder: Path, command: FinetuneCommand, reporter: Reporter = Reporter()) -> dict:
+    """`flowcam finetune DIR`: adapt the network to the scene, then rewrite every export.
+
+    The adapted checkpoint is saved to DIR/finetune/checkpoint.pt every `checkpoint_every`
+    steps (and on Ctrl-C, after which DIR's results stay as they were: resume with
+    `resume=True`). The new result replaces DIR atomically once complete; its summary keeps
+    the previous one's key numbers under "previous"."""
+    from . import export
+    from .finetune import AdaptState, FinetuneOptions, adapt
+    from .model import load_checkpoint, resolve_device, save_checkpoint
+
+    started = time.perf_counter()
+    folder = Path(folder)
+    previous = read_result(folder)
+    settings = previous["settings"]
+    device = resolve_device(command.device)
+    checkpoint_path = folder / FINETUNE_CHECKPOINT
+    if command.resume:
+        if not checkpoint_path.is_file():
+            raise ConfigError(f"--resume: no fine-tuning checkpoint at {checkpoint_path}")
+        checkpoint = load_checkpoint(checkpoint_path, device=device)
+        state = AdaptState(checkpoint.step, checkpoint.optimizer_state, checkpoint.metadata.get("losses"),
+                           checkpoint.metadata.get("seconds", 0.0))
+        base_model = checkpoint.metadata.get("base_model", settings.get("model"))
+    else:  # always from the model `poses` used, so runs with different budgets compare
+        base_model = (previous.get("finetune") or {}).get("base_model") or settings.get("model")
+        checkpoint = load_checkpoint(base_model, device=device)
+        state = AdaptState()
+    model = checkpoint.model
+    train_size = checkpoint.metadata.get("train_config")
+
+    images, flows = load_cached_inputs(folder, previous, command.video, reporter)
+    size = (images.shape[2], images.shape[1])
+    k = previous["intrinsics_working"]
+    intrinsics = np.array([[k["fx"], 0, k["cx"]], [0, k["fy"], k["cy"]], [0, 0, 1]], np.float64)
+    model_size = video.working_size(size[0], size[1], model_resolution(checkpoint))
+    clip = clip_tensors(np.stack([video.resize(im, model_size) for im in images]), flows.resized(model_size),
+                        _scale_to(intrinsics, size, model_size), device)
+
+    options = FinetuneOptions(
+        steps=command.steps, time_s=parse_duration(command.time), lr=command.lr, clip_frames=command.clip_frames,
+        checkpoint_every=command.checkpoint_every,
+    )
+    if options.steps is not None and options.steps <= state.step and command.resume:
+        raise ConfigError(f"the checkpoint is already at step {state.step}; ask for more --steps to continue")
+    metadata_base = {"train_config": train_size, "base_model": str(base_model)}
+
+    def save(model, state):
+        save_checkpoint(checkpoint_path, model, step=state.step, optimizer_state=state.optimizer,
+                        metadata={**metadata_base, "losses": state.losses, "seconds": state.seconds})
+
+    checkpoint_path.parent.mkdir(exist_ok=True)
+    model, info = adapt(model, clip, options=options, state=state, reporter=reporter, save=save)
+    info["base_model"] = str(base_model)
+    info["checkpoint"] = FINETUNE_CHECKPOINT
+    if info["interrupted"]:
+        return {"command": "finetune", "interrupted": True, "finetune": info, "folder": str(folder)}
+
+    poses_options = PosesOptions(**{k: v for k, v in settings.items() if k in PosesOptions.__dataclass_fields__})
+    poses_options.intrinsics = None
+    scene = estimate_scene(model, clip, images, flows, intrinsics, previous["keyframes"]["indices"],
+                           intrinsics_given=previous.get("intrinsics_given", False),
+                           static=previous["keyframes"]["static"], options=poses_options, reporter=reporter)
+    indices = previous["keyframes"]["indices"]
+    names = [export.image_name(i) for i in indices]
+    images_out = (video.read_image(folder / "images" / name) for name in names)
+    summary = {key: value for key, value in previous.items() if key not in ("previous",)}
+    summary.update(
+        command="finetune",
+        previous={key: previous.get(key) for key in ("command", "frames_registered", "intrinsics_written",
+                                                     "refinement", "finetune", "timings_s")},
+        finetune={**info, "losses": state.losses[-200:]},
+        timings_s={"finetune": round(info["seconds"], 3)},
+    )
+    write_result(folder, overwrite=True, scene=scene, indices=indices, images_out=images_out,
+                 size_out=tuple(previous["written_image_size"]), flows=flows, keyframe_images=images, summary=summary,
+                 text=poses_options.text, dense_depth=poses_options.dense_depth, reporter=reporter,
+                 extra_files={FINETUNE_CHECKPOINT: checkpoint_path,
+                              **({"render": folder / "render"} if (folder / "render").is_dir() else {})})
+    summary["timings_s"]["total"] = round(time.perf_counter() - started, 3)
+    export.write_summary(folder, summary)
+    return summary
+
+
+# -- render -----------------------------------------------------------------------------------
+
+
+@dataclass
+class RenderCommand:
+    """Options of `flowcam render`."""
+
+    trajectory: str = "orbit"  # orbit, spiral, interp, input, or a TUM file of world_from_cam
+    frames: int = 120
+    degrees: float = 360.0  # orbit: the arc
+    radius_scale: float = 1.0
+    elevation: float | None = None  # orbit: degrees above the cameras' horizontal plane
+    resolution: int = 128  # long side of the rendered frames
+    fps: float = 24.0
+    context: str | None = None  # comma-separated source frame numbers of the context keyframes
+    renderer: str = "nerf"  # "nerf" (radiance field) or "points" (depth-map splatting)
+    out: Path | None = None  # default DIR/render/TRAJECTORY
+    device: str = "auto"
+    overwrite: bool = False
+
+
+RENDER_MARKER = "render.json"
+
+
+def scene_cameras(folder: Path, summary: dict) -> np.ndarray:
+    """The keyframe cameras of a result, in keyframe order, from its COLMAP model."""
+    from .evaluation import read_trajectory
+
+    poses = read_trajectory(folder / "sparse" / "0")
+    indices = summary["keyframes"]["indices"]
+    missing = [i for i in indices if i not in poses]
+    if missing:
+        raise InputError(f"{folder}/sparse/0 lacks keyframes {missing[:5]}", "rerun 'flowcam poses'")
+    return np.stack([poses[i] for i in indices])
+
+
+def run_render(folder: Path, command: RenderCommand, reporter: Reporter = Reporter()) -> dict:
+    """`flowcam render DIR`: frames, an MP4 and a depth MP4 along a camera path."""
+    from . import export, render
+    from .evaluation import read_tum
+    from .model import load_checkpoint, resolve_device
+
+    started = time.perf_counter()
+    folder = Path(folder)
+    summary = read_result(folder)
+    if command.renderer not in ("nerf", "points"):
+        raise ConfigError(f"--renderer {command.renderer!r}: choose 'nerf' or 'points'")
+    name = Path(command.trajectory).stem if command.trajectory not in render.TRAJECTORIES else command.trajectory
+    out = Path(command.out) if command.out else folder / "render" / name
+    export.check_output(out, command.overwrite, RENDER_MARKER)
+
+    world = scene_cameras(folder, summary)
+    if command.trajectory in render.TRAJECTORIES:
+        path = render.camera_path(command.trajectory, world, frames=command.frames, degrees=command.degrees,
+                                  radius_scale=command.radius_scale, elevation_deg=command.elevation)
+    elif Path(command.trajectory).is_file():
+        poses = read_tum(command.trajectory)
+        path = np.stack([poses[k] for k in sorted(poses)]) if poses else np.zeros((0, 4, 4))
+    else:
+        raise ConfigError(f"unknown trajectory {command.trajectory!r}",
+                          f"choose one of {', '.join(render.TRAJECTORIES)} or give a TUM file")
+    if len(path) == 0:
+        raise ConfigError("the camera path is empty", "check --frames or the TUM file")
+
+    images, flows = load_cached_inputs(folder, summary, None, reporter)
+    size = (images.shape[2], images.shape[1])
+    k = summary["intrinsics_working"]
+    intrinsics = np.array([[k["fx"], 0, k["cx"]], [0, k["fy"], k["cy"]], [0, 0, 1]], np.float64)
+    render_size = video.working_size(size[0], size[1], command.resolution)
+    render_k = _scale_to(intrinsics, size, render_size)
+    indices = summary["keyframes"]["indices"]
+
+    frames_rgb, frames_depth = [], []
+    tick = time.perf_counter()
+    if command.renderer == "points":
+        depth = np.stack([np.load(folder / "depth" / export.image_name(i).replace(".png", ".npy")) for i in indices])
+        # about 400k points in all: plenty for a preview at the render size, quick to sort
+        stride = max(1, math.ceil(math.sqrt(depth.size / 400_000)))
+        points, colors = render.depth_point_cloud(images, depth, world, intrinsics, stride=stride)
+        with reporter.stage("render (points)", total=len(path)) as advance:
+            for camera in path:
+                rgb, z = render.splat_points(points, colors, camera, render_k, render_size,
+                                             radius=max(1, round(render_size[0] / 256)))
+                frames_rgb.append(rgb)
+                frames_depth.append(z)
+                advance(1)
+        contexts = []
+    else:
+        device = resolve_device(command.device)
+        finetuned = folder / FINETUNE_CHECKPOINT
+        model_path = finetuned if summary.get("command") == "finetune" and finetuned.is_file() else summary["settings"].get("model")
+        checkpoint = load_checkpoint(model_path, device=device)
+        model = checkpoint.model
+        model_size = video.working_size(size[0], size[1], model_resolution(checkpoint))
+        clip = clip_tensors(np.stack([video.resize(im, model_size) for im in images]), flows.resized(model_size),
+                            _scale_to(intrinsics, size, model_size), device)
+        contexts = _context_positions(command.context, indices)
+        # the radiance field works in the network's depth units; bundle adjustment may have
+        # rescaled the world slightly (recorded per frame): undo the median factor
+        rescale = summary.get("refinement", {}).get("depth_rescale_per_frame") or [1.0]
+        unit = float(np.median(rescale)) or 1.0
+        world_net = world.copy()
+        world_net[:, :3, 3] /= unit
+        path_net = path.copy()
+        path_net[:, :3, 3] /= unit
+        with torch.no_grad():
+            features, _ = model.encode(clip)
+        context_features = features[contexts]
+        context_images = clip.images[contexts]
+        world_from_context = torch.from_numpy(world_net[contexts]).to(features)
+        k_render = torch.from_numpy(render_k).to(features)
+        with reporter.stage("render (nerf)", total=len(path)) as advance:
+            for camera in path_net:
+                rgb, z = render.render_nerf(model, context_features, context_images, world_from_context, camera,
+                                            k_render, render_size)
+                frames_rgb.append(rgb)
+                frames_depth.append(z * unit)
+                advance(1)
+    seconds = time.perf_counter() - tick
+
+    with export.AtomicFolder(out, command.overwrite, RENDER_MARKER) as target:
+        (target.path / "frames").mkdir()
+        (target.path / "depth").mkdir()
+        valid = np.concatenate([d[d > 0] for d in frames_depth]) if any((d > 0).any() for d in frames_depth) else None
+        near, far = (np.percentile(valid, 2), np.percentile(valid, 98)) if valid is not None else (None, None)
+        previews = [video.colorize_depth(d, near, far) for d in frames_depth]
+        for i, (rgb, preview, z) in enumerate(zip(frames_rgb, previews, frames_depth)):
+            video.write_image(target.path / "frames" / f"{i:06d}.png", rgb)
+            np.save(target.path / "depth" / f"{i:06d}.npy", z.astype(np.float32))
+        written = video.write_video(target.path / "render.mp4", frames_rgb, command.fps)
+        video.write_video(target.path / "depth.mp4", previews, command.fps)
+        (target.path / "cameras.tum").write_text(export.tum_lines(list(range(len(path))), path))
+        record = {
+            "command": "render",
+            "scene": str(folder.resolve()),
+            "settings": _settings(command),
+            "renderer": command.renderer,
+            "context_keyframes": [indices[c] for c in contexts],
+            "frames": written,
+            "size": list(render_size),
+            "seconds_per_frame": round(seconds / max(written, 1), 4),
+            "seconds_total": round(time.perf_counter() - started, 3),
+            "files": {"video": "render.mp4", "depth_video": "depth.mp4", "frames": "frames/", "depth": "depth/",
+                      "cameras": "cameras.tum"},
+        }
+        export.write_summary_as(target.path, RENDER_MARKER, record)
+        target.commit()
+    record["out"] = str(out)
+    return record
+
+
+def _context_positions(text: str | None, indices: list[int]) -> list[int]:
+    """Positions of the context keyframes: given source frame numbers, or first, middle, last."""
+    if text is None:
+        return sorted({0, len(indices) // 2, len(indices) - 1})
+    try:
+        wanted = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ConfigError(f"--context {text!r}: give source frame numbers separated by commas") from None
+    missing = [w for w in wanted if w not in indices]
+    if missing or not wanted:
+        raise ConfigError(f"--context: {missing or text} not among the keyframes",
+                          f"keyframes are {indices[:8]}{'…' if len(indices) > 8 else ''}")
+    return [indices.index(w) for w in wanted]

@@ -12,6 +12,7 @@ Pixel positions use the project convention (centres at +0.5), which is also COLM
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import cv2
@@ -22,7 +23,7 @@ from .flow import PairFlow
 
 MIN_TRACK_LENGTH = 2
 OUTLIER_PX = 4.0  # observations reprojecting worse than this after the first pass are dropped
-TRACK_GRID = 32  # new tracks start on a grid of this many cells along the long side
+TRACK_CELLS = 1024  # new tracks start on a grid of about this many square cells per image
 
 
 @dataclass
@@ -163,7 +164,7 @@ def sparse_model(world_from_cam: np.ndarray, intrinsics: np.ndarray, size: tuple
                  spacing_px: float | None = None) -> Refinement:
     """Tracks → initial points → (bundle adjustment, outlier removal, again) → the model."""
     width, height = size
-    spacing = spacing_px or max(4.0, max(width, height) / TRACK_GRID)
+    spacing = spacing_px or max(4.0, math.sqrt(width * height / TRACK_CELLS))
     tracks = build_tracks(flows, spacing_px=spacing)
     points, ok = initial_points(tracks, world_from_cam, intrinsics, depth, size)
     keep_obs = ok[tracks.point]
@@ -180,9 +181,10 @@ def sparse_model(world_from_cam: np.ndarray, intrinsics: np.ndarray, size: tuple
         "reprojection_error_px_before": colmap.mean_reprojection_error(rec),
     }
     if adjust and tracks.count >= 10:
-        stats["bundle_adjustment"] = [colmap.bundle_adjust(rec, refine_focal=refine_focal)]
+        stats["bundle_adjustment"] = [colmap.bundle_adjust(rec, refine_focal=refine_focal, max_iterations=100)]
         stats["outliers_removed"] = colmap.remove_outliers(rec, OUTLIER_PX)
         stats["bundle_adjustment"].append(colmap.bundle_adjust(rec, refine_focal=refine_focal))
+        stats["outliers_removed"] += colmap.remove_outliers(rec, OUTLIER_PX)  # what the last pass broke
     else:
         # no adjustment: keep the points that agree with the feed-forward poses reasonably
         stats["outliers_removed"] = colmap.remove_outliers(rec, 4 * OUTLIER_PX)

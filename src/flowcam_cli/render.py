@@ -1,0 +1,197 @@
+"""Novel views of a recovered scene: camera paths and the two renderers.
+
+Camera paths (pure functions of the estimated cameras, numpy float64, `world_from_cam`,
+OpenCV axes):
+
+- `orbit_path`: around the point the cameras look at (the least-squares nearest point to their
+  optical axes), about the mean camera up, at the cameras' mean radius and elevation;
+- `spiral_path`: a forward-facing spiral around the mean camera, for forward captures;
+- `interp_path`: a smooth path through the estimated cameras;
+- the keyframe cameras themselves (`input`) or a TUM file.
+
+Renderers: `nerf` re-renders with the multi-context radiance field (context = first, middle and
+last keyframes by default); `points` splats the depth maps as coloured points with a z-buffer
+(a fast preview).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from . import geometry
+from .errors import ConfigError, GeometryError
+
+TRAJECTORIES = ("orbit", "spiral", "interp", "input")
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """world_from_cam (4, 4) of a camera at `eye` looking at `target`, its image up along `up`
+    (OpenCV: z forward, y down)."""
+    forward = target - eye
+    norm = np.linalg.norm(forward)
+    if norm < 1e-12:
+        raise GeometryError("look_at: the camera sits on its target")
+    z = forward / norm
+    x = np.cross(z, up)  # right-handed with y ≈ -up (down in the image): x = y × z = z × up
+    if np.linalg.norm(x) < 1e-9:
+        x = np.cross(z, np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0]))
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    out = np.eye(4)
+    out[:3, 0], out[:3, 1], out[:3, 2], out[:3, 3] = x, y, z, eye
+    return out
+
+
+def focus_point(world_from_cam: np.ndarray) -> np.ndarray:
+    """The point nearest (least squares) to all optical axes."""
+    centres = world_from_cam[:, :3, 3]
+    axes = world_from_cam[:, :3, 2]
+    a = np.zeros((3, 3))
+    b = np.zeros(3)
+    for c, d in zip(centres, axes):
+        m = np.eye(3) - np.outer(d, d)
+        a += m
+        b += m @ c
+    if np.linalg.cond(a) > 1e8:  # parallel axes (a forward capture): a point ahead of the cameras
+        return centres.mean(0) + axes.mean(0) * max(np.linalg.norm(centres - centres.mean(0), axis=1).max(), 1.0)
+    return np.linalg.solve(a, b)
+
+
+def mean_up(world_from_cam: np.ndarray) -> np.ndarray:
+    """Mean camera up direction in the world (OpenCV cameras: up is -y)."""
+    up = -world_from_cam[:, :3, 1].mean(0)
+    return up / np.linalg.norm(up)
+
+
+def orbit_path(world_from_cam: np.ndarray, frames: int = 120, *, degrees: float = 360.0, radius_scale: float = 1.0,
+               elevation_deg: float | None = None) -> np.ndarray:
+    """(frames, 4, 4) cameras on a circle about the focus point, looking at it, starting at the
+    first camera's azimuth."""
+    if frames < 1:
+        raise ConfigError("--frames must be at least 1")
+    centre = focus_point(world_from_cam)
+    up = mean_up(world_from_cam)
+    offsets = world_from_cam[:, :3, 3] - centre
+    heights = offsets @ up
+    planar = offsets - heights[:, None] * up
+    radius = float(np.linalg.norm(offsets, axis=1).mean()) * radius_scale
+    if radius <= 0:
+        raise GeometryError("the cameras sit on their focus point: no orbit radius")
+    elevation = (math.degrees(math.atan2(float(heights.mean()), float(np.linalg.norm(planar, axis=1).mean())))
+                 if elevation_deg is None else elevation_deg)
+    first = planar[0] if np.linalg.norm(planar[0]) > 1e-9 else np.cross(up, [1.0, 0.0, 0.0])
+    e1 = first / np.linalg.norm(first)
+    e2 = np.cross(up, e1)
+    out = []
+    for t in np.linspace(0.0, math.radians(degrees), frames, endpoint=abs(degrees) < 360.0):
+        direction = math.cos(t) * e1 + math.sin(t) * e2
+        el = math.radians(elevation)
+        eye = centre + radius * (math.cos(el) * direction + math.sin(el) * up)
+        out.append(look_at(eye, centre, up))
+    return np.stack(out)
+
+
+def spiral_path(world_from_cam: np.ndarray, frames: int = 120, *, rotations: float = 2.0, radius_scale: float = 1.0,
+                focus_depth: float | None = None) -> np.ndarray:
+    """(frames, 4, 4) forward-facing spiral about the mean camera, looking at a point
+    `focus_depth` ahead (default: the distance to the focus point)."""
+    rotation = geometry.orthonormalize(torch.from_numpy(world_from_cam[:, :3, :3].mean(0))).numpy()
+    centre = world_from_cam[:, :3, 3].mean(0)
+    local = (world_from_cam[:, :3, 3] - centre) @ rotation  # offsets in the mean camera's axes
+    radii = np.percentile(np.abs(local[:, :2]), 90, axis=0) * radius_scale
+    radii = np.where(radii > 1e-9, radii, max(float(np.abs(local).max()), 1e-3) * 0.1)
+    if focus_depth is None:
+        focus_depth = float(np.linalg.norm(focus_point(world_from_cam) - centre)) or 1.0
+    target = centre + rotation[:, 2] * focus_depth
+    up = -rotation[:, 1]
+    out = []
+    for t in np.linspace(0.0, 2 * math.pi * rotations, frames, endpoint=False):
+        offset = rotation @ np.array([radii[0] * math.cos(t), radii[1] * math.sin(t), 0.0])
+        out.append(look_at(centre + offset, target, up))
+    return np.stack(out)
+
+
+def interp_path(world_from_cam: np.ndarray, frames: int = 120) -> np.ndarray:
+    """(frames, 4, 4) smooth path through all cameras (first to last)."""
+    if len(world_from_cam) < 2:
+        return np.repeat(world_from_cam[:1], frames, 0)
+    times = torch.linspace(0, len(world_from_cam) - 1, frames, dtype=torch.float64)
+    return geometry.interpolate_path(torch.from_numpy(world_from_cam), times).numpy()
+
+
+def camera_path(kind: str, world_from_cam: np.ndarray, *, frames: int, degrees: float, radius_scale: float,
+                elevation_deg: float | None) -> np.ndarray:
+    if kind == "orbit":
+        return orbit_path(world_from_cam, frames, degrees=degrees, radius_scale=radius_scale,
+                          elevation_deg=elevation_deg)
+    if kind == "spiral":
+        return spiral_path(world_from_cam, frames, radius_scale=radius_scale)
+    if kind == "interp":
+        return interp_path(world_from_cam, frames)
+    if kind == "input":
+        return world_from_cam.copy()
+    raise ConfigError(f"unknown trajectory {kind!r}", f"choose one of {', '.join(TRAJECTORIES)} or a .tum file")
+
+
+# -- renderers --------------------------------------------------------------------------------
+
+
+def splat_points(points: np.ndarray, colors: np.ndarray, world_from_cam: np.ndarray, intrinsics: np.ndarray,
+                 size: tuple[int, int], radius: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Z-buffered splat of world points (point, 3) with colours (point, 3) uint8 into one camera.
+    Returns the image (height, width, 3) uint8 (black where empty) and z-depth (0 = empty)."""
+    width, height = size
+    cam_from_world = np.linalg.inv(world_from_cam)
+    local = points @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+    front = local[:, 2] > 1e-6
+    local, colors = local[front], colors[front]
+    pix = local[:, :2] / local[:, 2:3] * np.diag(intrinsics)[:2] + intrinsics[:2, 2]
+    image = np.zeros((height, width, 3), np.uint8)
+    depth = np.full((height, width), np.inf)
+    cols, rows = np.floor(pix[:, 0]).astype(int), np.floor(pix[:, 1]).astype(int)
+    order = np.argsort(-local[:, 2])  # far to near: nearer points overwrite
+    for dy in range(-radius + 1, radius):
+        for dx in range(-radius + 1, radius):
+            r, c = rows[order] + dy, cols[order] + dx
+            ok = (r >= 0) & (r < height) & (c >= 0) & (c < width)
+            z = local[order, 2][ok]
+            rr, cc = r[ok], c[ok]
+            # keep the nearest per pixel: write far-to-near, so the last write (nearest) wins
+            image[rr, cc] = colors[order][ok]
+            depth[rr, cc] = np.minimum(depth[rr, cc], z)
+    depth[~np.isfinite(depth)] = 0.0
+    return image, depth.astype(np.float32)
+
+
+def depth_point_cloud(images: np.ndarray, depth: np.ndarray, world_from_cam: np.ndarray,
+                      intrinsics: np.ndarray, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Every (stride-th) valid depth pixel of every keyframe as a coloured world point."""
+    frames, height, width = depth.shape
+    grid = geometry.pixel_grid(height, width, dtype=torch.float64).numpy()[::stride, ::stride]
+    inv_k = np.linalg.inv(intrinsics)
+    points, colors = [], []
+    for f in range(frames):
+        d = depth[f, ::stride, ::stride]
+        valid = d > 0
+        rays = np.concatenate([grid[valid], np.ones((int(valid.sum()), 1))], 1) @ inv_k.T
+        local = rays * d[valid][:, None]
+        points.append(local @ world_from_cam[f, :3, :3].T + world_from_cam[f, :3, 3])
+        colors.append(images[f, ::stride, ::stride][valid])
+    return np.concatenate(points), np.concatenate(colors)
+
+
+@torch.no_grad()
+def render_nerf(model, features: torch.Tensor, context_images: torch.Tensor, world_from_context: torch.Tensor,
+                world_from_cam: np.ndarray, intrinsics: torch.Tensor, size: tuple[int, int],
+                chunk: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+    """One novel view from the contexts' features: (height, width, 3) uint8 and z-depth."""
+    width, height = size
+    target = torch.from_numpy(world_from_cam).to(features)
+    context_from_target = geometry.compose(geometry.invert(world_from_context), target[None])[None]
+    pixels = geometry.pixel_grid(height, width, dtype=features.dtype, device=features.device).reshape(1, -1, 2)
+    out = model.render_multi(features, context_images, context_from_target, pixels, intrinsics, chunk=chunk)
+    rgb = (out.rgb.reshape(height, width, 3).clamp(0, 1) * 255 + 0.5).byte().cpu().numpy()
+    return rgb, out.depth.reshape(height, width).float().cpu().numpy()
