@@ -64,3 +64,16 @@ def shared_sequence(name: str) -> Path:
     if not path.is_dir():
         pytest.skip(f"shared test data {path} is not present")
     return path
+
+
+@pytest.fixture(scope="session")
+def small_scene(tmp_path_factory):
+    """A `flowcam poses` result on a small synthetic orbit (128x96), with its ground truth."""
+    from flowcam_cli import pipeline, synthetic
+
+    seq = synthetic.render_sequence("orbit", "room", n_frames=30, width=128, height=96, seed=21, motion_scale=1.5)
+    folder = tmp_path_factory.mktemp("small_seq")
+    synthetic.write_sequence(seq, folder)
+    out = tmp_path_factory.mktemp("small_run") / "scene"
+    pipeline.run_poses(folder / "video.mp4", out, pipeline.PosesOptions())
+    return out, folder, seq

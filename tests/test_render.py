@@ -1,0 +1,114 @@
+"""Novel views: camera paths, both renderers, the written videos, bad input."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from flowcam_cli import pipeline, render, video
+from flowcam_cli.cli import app
+from flowcam_cli.errors import ConfigError, InputError
+
+runner = CliRunner()
+
+
+def cameras_around(n=8, radius=3.0):
+    """Cameras on a circle looking at the origin (y down = world up is -y)."""
+    up = np.array([0.0, -1.0, 0.0])
+    out = []
+    for t in np.linspace(0, math.pi / 2, n):
+        eye = np.array([radius * math.sin(t), -0.5, -radius * math.cos(t)])
+        out.append(render.look_at(eye, np.zeros(3), up))
+    return np.stack(out)
+
+
+def assert_valid_rotations(path):
+    rotations = path[:, :3, :3]
+    assert np.allclose(rotations @ rotations.transpose(0, 2, 1), np.eye(3), atol=1e-9)
+    assert np.allclose(np.linalg.det(rotations), 1.0, atol=1e-9)
+
+
+def test_look_at_convention():
+    camera = render.look_at(np.array([0.0, 0.0, -2.0]), np.zeros(3), np.array([0.0, -1.0, 0.0]))
+    assert np.allclose(camera[:3, :3], np.eye(3))  # looking down +z with y down: the identity
+
+
+def test_orbit_looks_at_the_centre_and_keeps_the_radius():
+    cams = cameras_around()
+    assert np.allclose(render.focus_point(cams), 0.0, atol=1e-6)
+    path = render.orbit_path(cams, 24, degrees=360)
+    assert_valid_rotations(path)
+    for camera in path:
+        to_centre = -camera[:3, 3] / np.linalg.norm(camera[:3, 3])
+        assert np.dot(camera[:3, 2], to_centre) > 1 - 1e-9  # optical axis through the centre
+    radii = np.linalg.norm(path[:, :3, 3], axis=1)
+    assert np.allclose(radii, np.linalg.norm(cams[:, :3, 3], axis=1).mean())
+    half = render.orbit_path(cams, 10, degrees=90, radius_scale=2.0)
+    assert np.allclose(np.linalg.norm(half[:, :3, 3], axis=1), 2 * radii[0])
+
+
+def test_interp_passes_through_the_cameras_and_spiral_is_valid():
+    cams = cameras_around(5)
+    path = render.interp_path(cams, 9)  # times 0, 0.5, 1, … 4
+    assert np.allclose(path[::2], cams, atol=1e-9)
+    assert_valid_rotations(path)
+    spiral = render.spiral_path(cams, 30)
+    assert_valid_rotations(spiral)
+    assert len(spiral) == 30
+
+
+def psnr(a, b):
+    mse = np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2)
+    return 10 * math.log10(255**2 / max(mse, 1e-12))
+
+
+@pytest.mark.parametrize("renderer", ["points", "nerf"])
+def test_input_renders_reproduce_the_keyframes_better_than_a_constant_image(small_scene, tmp_path, renderer):
+    scene, _, _ = small_scene
+    record = pipeline.run_render(scene, pipeline.RenderCommand(trajectory="input", renderer=renderer,
+                                                               resolution=64, out=tmp_path / renderer))
+    summary = pipeline.read_result(scene)
+    indices = summary["keyframes"]["indices"]
+    assert record["frames"] == len(indices)
+    gains = []
+    for i, index in enumerate(indices):
+        truth = video.read_image(scene / "images" / f"frame_{index:06d}.png")
+        truth = video.resize(truth, tuple(record["size"]))
+        rendered = video.read_image(tmp_path / renderer / "frames" / f"{i:06d}.png")
+        constant = np.broadcast_to(truth.reshape(-1, 3).mean(0), truth.shape)
+        gains.append(psnr(rendered, truth) - psnr(constant, truth))
+    assert np.mean(gains) > 0.5, gains
+
+
+def test_videos_decode_with_the_stated_frame_count(small_scene, tmp_path):
+    scene, _, _ = small_scene
+    record = pipeline.run_render(scene, pipeline.RenderCommand(trajectory="orbit", frames=7, renderer="points",
+                                                               resolution=64, out=tmp_path / "orbit"))
+    for name in ("render.mp4", "depth.mp4"):
+        capture = cv2.VideoCapture(str(tmp_path / "orbit" / name))
+        count = 0
+        while capture.read()[0]:
+            count += 1
+        assert count == record["frames"] == 7
+    assert len(list((tmp_path / "orbit" / "depth").glob("*.npy"))) == 7
+
+
+def test_render_cli_and_errors(small_scene, tmp_path):
+    scene, _, _ = small_scene
+    result = runner.invoke(app, ["render", str(scene), "--trajectory", "sideways", "--out", str(tmp_path / "x")])
+    assert result.exit_code == 2 and "unknown trajectory" in result.output
+    empty = tmp_path / "empty.tum"
+    empty.write_text("# nothing\n")
+    with pytest.raises((ConfigError, InputError)):
+        pipeline.run_render(scene, pipeline.RenderCommand(trajectory=str(empty), out=tmp_path / "e"))
+    (tmp_path / "bare").mkdir()
+    result = runner.invoke(app, ["render", str(tmp_path / "bare")])
+    assert result.exit_code == 1 and "summary.json" in result.output
+    result = runner.invoke(app, ["render", str(scene), "--renderer", "points", "--frames", "3", "--resolution", "48",
+                                 "--out", str(tmp_path / "cli")])
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "cli" / "render.json").is_file()
