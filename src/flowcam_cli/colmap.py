@@ -117,7 +117,12 @@ def bundle_adjust(rec: pycolmap.Reconstruction, *, refine_focal: bool, loss_scal
     for image_id in rec.reg_image_ids():
         config.add_image(image_id)
     config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
-    summary = pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
+    # Ceres logs recoverable step failures as warnings on stderr: keep them out of the output
+    level, pycolmap.logging.minloglevel = pycolmap.logging.minloglevel, 2
+    try:
+        summary = pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
+    finally:
+        pycolmap.logging.minloglevel = level
     return {
         "usable": bool(summary.is_solution_usable()),
         "termination": str(summary.termination_type).split(".")[-1],

@@ -22,7 +22,7 @@ from .flow import PairFlow, make_flow_estimator, pair_flows
 from .keyframes import DEFAULT_TARGET_FRACTION, THUMBNAIL_LONG_SIDE, KeyframeChoice, select_keyframes
 from .model import ClipInputs, FlowCamModel, induced_flow_residual
 
-DEFAULT_RESOLUTION = 384
+DEFAULT_RESOLUTION = 640
 
 
 class Reporter:
