@@ -455,10 +455,14 @@ class FlowCamModel(nn.Module):
         return _stack_renders(outputs, (frames, points))
 
     def render_multi(self, features: Tensor, images: Tensor, context_from_target: Tensor, pixels: Tensor,
-                     intrinsics: Tensor, *, jitter: bool = False, chunk: int = 1024) -> RenderOutput:
+                     intrinsics: Tensor, *, context_intrinsics: Tensor | None = None, jitter: bool = False,
+                     chunk: int = 1024) -> RenderOutput:
         """Render pixels (target, point, 2) of target cameras from several context views.
 
-        features/images: of the contexts (context, ...); context_from_target (target, context, 4, 4)."""
+        features/images: of the contexts (context, ...); context_from_target (target, context, 4, 4);
+        intrinsics: the targets'; context_intrinsics: the contexts' at the size of `images`
+        (default: the same)."""
+        context_intrinsics = intrinsics if context_intrinsics is None else context_intrinsics
         targets, points = pixels.shape[:2]
         contexts = features.shape[0]
         size = images.shape[-2:]
@@ -475,7 +479,7 @@ class FlowCamModel(nn.Module):
             for c in range(contexts):
                 transform = context_from_target[owner, c]  # (ray, 4, 4)
                 pts_c = pts @ transform[:, :3, :3].transpose(-1, -2) + transform[:, None, :3, 3]
-                pix, depth_c = geometry.project_points(pts_c, intrinsics)
+                pix, depth_c = geometry.project_points(pts_c, context_intrinsics)
                 inside = (
                     (depth_c > 1e-3) & (pix[..., 0] >= 0) & (pix[..., 0] <= size[1]) & (pix[..., 1] >= 0) & (pix[..., 1] <= size[0])
                 ).to(d.dtype)

@@ -23,6 +23,7 @@ from .keyframes import DEFAULT_TARGET_FRACTION, THUMBNAIL_LONG_SIDE, KeyframeCho
 from .model import ClipInputs, FlowCamModel, induced_flow_residual
 
 DEFAULT_RESOLUTION = 640
+BROKEN_FLOW_FRACTION = 0.2  # a keyframe pair with fewer consistent flow pixels has no usable flow
 
 
 class Reporter:
@@ -435,6 +436,16 @@ def estimate_scene(model: FlowCamModel, clip: ClipInputs, images: np.ndarray, fl
             f"the pose solve was ill-posed for {len(diagnostics['invalid_pairs'])} keyframe pair(s) "
             f"(too few consistent flow matches); their motion was taken from a neighbour"
         )
+    consistent = flows.forward_valid.reshape(len(flows.forward_valid), -1).mean(1)
+    broken = [(indices[i], indices[i + 1]) for i in np.flatnonzero(consistent < BROKEN_FLOW_FRACTION)]
+    if broken and not static:
+        pairs = ", ".join(f"{a}→{b}" for a, b in broken[:5]) + ("…" if len(broken) > 5 else "")
+        warnings.append(
+            f"optical flow failed between {len(broken)} keyframe pair(s) ({pairs}: under "
+            f"{100 * BROKEN_FLOW_FRACTION:.0f} % of pixels consistent); the path may be wrong there — "
+            f"a jump or cut in the video? split it there, or lower --flow-target"
+        )
+    diagnostics["flow_consistent_fraction"] = [round(float(c), 3) for c in consistent]
     if static:
         world_from_cam = np.repeat(np.eye(4)[None], frames, 0)
         warnings.append("static camera: all keyframes get the same pose; depth comes from single views")
@@ -928,8 +939,8 @@ def run_render(folder: Path, command: RenderCommand, reporter: Reporter = Report
         k_render = torch.from_numpy(render_k).to(features)
         with reporter.stage("render (nerf)", total=len(path)) as advance:
             for camera in path_net:
-                rgb, z = render.render_nerf(model, context_features, context_images, world_from_context, camera,
-                                            k_render, render_size)
+                rgb, z = render.render_nerf(model, context_features, context_images, world_from_context,
+                                            clip.intrinsics, camera, k_render, render_size)
                 frames_rgb.append(rgb)
                 frames_depth.append(z * unit)
                 advance(1)

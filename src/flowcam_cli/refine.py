@@ -86,7 +86,10 @@ def build_tracks(flows: PairFlow, *, spacing_px: float, min_length: int = MIN_TR
         col = np.clip(live_xy[:, 0].astype(int), 0, width - 1)
         row = np.clip(live_xy[:, 1].astype(int), 0, height - 1)
         keep = flows.forward_valid[frame][row, col]
-        moved = live_xy + _sample(flows.forward_px[frame], live_xy)
+        # both flow directions measure the same displacement: average them (less noise, no drift)
+        forward = _sample(flows.forward_px[frame], live_xy)
+        backward = _sample(flows.backward_px[frame], live_xy + forward)
+        moved = live_xy + 0.5 * (forward - backward)
         inside = (moved[:, 0] > 0) & (moved[:, 0] < width) & (moved[:, 1] > 0) & (moved[:, 1] < height)
         keep &= inside
         live_xy, live_id = moved[keep], live_id[keep]

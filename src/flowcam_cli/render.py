@@ -185,13 +185,15 @@ def depth_point_cloud(images: np.ndarray, depth: np.ndarray, world_from_cam: np.
 
 @torch.no_grad()
 def render_nerf(model, features: torch.Tensor, context_images: torch.Tensor, world_from_context: torch.Tensor,
-                world_from_cam: np.ndarray, intrinsics: torch.Tensor, size: tuple[int, int],
-                chunk: int = 1024) -> tuple[np.ndarray, np.ndarray]:
-    """One novel view from the contexts' features: (height, width, 3) uint8 and z-depth."""
+                context_intrinsics: torch.Tensor, world_from_cam: np.ndarray, intrinsics: torch.Tensor,
+                size: tuple[int, int], chunk: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+    """One novel view (intrinsics at `size`) from the contexts' features (context_intrinsics at
+    the contexts' size): (height, width, 3) uint8 and z-depth."""
     width, height = size
     target = torch.from_numpy(world_from_cam).to(features)
     context_from_target = geometry.compose(geometry.invert(world_from_context), target[None])[None]
     pixels = geometry.pixel_grid(height, width, dtype=features.dtype, device=features.device).reshape(1, -1, 2)
-    out = model.render_multi(features, context_images, context_from_target, pixels, intrinsics, chunk=chunk)
+    out = model.render_multi(features, context_images, context_from_target, pixels, intrinsics,
+                             context_intrinsics=context_intrinsics, chunk=chunk)
     rgb = (out.rgb.reshape(height, width, 3).clamp(0, 1) * 255 + 0.5).byte().cpu().numpy()
     return rgb, out.depth.reshape(height, width).float().cpu().numpy()
