@@ -95,3 +95,27 @@ def test_dis_agrees_with_the_renderers_ground_truth_flow(kind):
     # measured: mean end-point error 0.34 px (orbit, 11 px mean motion), 0.25 (forward), 0.15 (pan)
     assert np.sqrt((gt**2).sum(-1))[visible].mean() > 4.0  # the motion is not trivial
     assert epe.mean() < 0.6 and np.median(epe) < 0.3
+
+
+def test_sift_matches_and_pnp_recover_a_wide_baseline_pose():
+    """Where flow fails (a jump), feature matches + the first view's depth give the pose."""
+    import torch
+
+    from flowcam_cli import geometry, synthetic
+
+    seq = synthetic.render_sequence("orbit", "room", n_frames=24, width=256, height=192, seed=2, motion_scale=2.0)
+    a, b = 0, 12  # a wide jump: tens of pixels of motion
+    xy_a, xy_b = flow.sift_matches(seq.images[a], seq.images[b], seq.intrinsics)
+    assert len(xy_a) >= 30
+    rows = np.clip((xy_a[:, 1]).astype(int), 0, 191)
+    cols = np.clip((xy_a[:, 0]).astype(int), 0, 255)
+    rays = np.c_[xy_a, np.ones(len(xy_a))] @ np.linalg.inv(seq.intrinsics).T
+    points = rays * seq.depth[a][rows, cols][:, None]
+    b_from_a, inliers = flow.pose_from_matches(points, xy_b, seq.intrinsics)
+    truth = geometry.relative(torch.tensor(seq.world_from_cam[b]), torch.tensor(seq.world_from_cam[a])).numpy()
+    assert b_from_a is not None and inliers >= 20
+    angle = np.degrees(np.arccos(np.clip((np.trace(b_from_a[:3, :3].T @ truth[:3, :3]) - 1) / 2, -1, 1)))
+    assert angle < 1.0
+    assert np.linalg.norm(b_from_a[:3, 3] - truth[:3, 3]) < 0.05 * np.linalg.norm(truth[:3, 3]) + 0.02
+    empty = flow.sift_matches(np.zeros((64, 64, 3), np.uint8), np.zeros((64, 64, 3), np.uint8), seq.intrinsics)
+    assert len(empty[0]) == 0

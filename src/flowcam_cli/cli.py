@@ -13,8 +13,8 @@ import typer
 
 from . import __version__
 from .errors import ConfigError, FlowcamError
-from .pipeline import DEFAULT_RESOLUTION, Reporter
 from .keyframes import DEFAULT_TARGET_FRACTION
+from .pipeline import DEFAULT_RESOLUTION, Reporter
 
 app = typer.Typer(
     name="flowcam",
@@ -65,11 +65,10 @@ def _errors(verbose: bool):
     except typer.Exit:
         raise
     except KeyboardInterrupt:
-        typer.secho("interrupted", fg="red", err=True)
+        typer.secho("interrupted: outputs are written whole or not at all, nothing half-done was left",
+                    fg="red", err=True)
         raise typer.Exit(130) from None
-    except FlowcamError as exc:
-        _fail(exc, verbose)
-    except Exception as exc:  # a bug: say so, traceback only when asked
+    except Exception as exc:  # FlowcamError: one red line; anything else is a bug, said as such
         _fail(exc, verbose)
 
 

@@ -130,12 +130,6 @@ def bundle_adjust(rec: pycolmap.Reconstruction, *, refine_focal: bool, loss_scal
     }
 
 
-def reprojection_errors(rec: pycolmap.Reconstruction) -> dict[int, float]:
-    """Mean reprojection error (pixels) of each 3D point over its observations."""
-    rec.update_point_3d_errors()
-    return {pid: float(p.error) for pid, p in rec.points3D.items()}
-
-
 def mean_reprojection_error(rec: pycolmap.Reconstruction) -> float:
     rec.update_point_3d_errors()
     return float(rec.compute_mean_reprojection_error())

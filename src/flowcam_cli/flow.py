@@ -221,6 +221,53 @@ def pair_flows(
     return PairFlow(np.stack(forward), np.stack(backward), np.stack(fwd_valid), np.stack(bwd_valid), estimator.name)
 
 
-def mean_magnitude(flow_px: np.ndarray) -> float:
-    """Mean flow length in pixels."""
-    return float(np.sqrt((flow_px.astype(np.float32) ** 2).sum(-1)).mean())
+def sift_matches(image_a: np.ndarray, image_b: np.ndarray, intrinsics: np.ndarray, *, max_features: int = 4000,
+                 ratio: float = 0.8, min_matches: int = 15) -> tuple[np.ndarray, np.ndarray]:
+    """Wide-baseline correspondences where optical flow fails (a jump or cut in the video):
+    SIFT with Lowe's ratio test, verified by an essential matrix (RANSAC, 1 px). Returns matched
+    pixels xy_a, xy_b (match, 2) in the project convention (pixel centres at +0.5), possibly empty."""
+    sift = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=0.02)  # more features in low texture
+    keys_a, desc_a = sift.detectAndCompute(_gray(image_a), None)
+    keys_b, desc_b = sift.detectAndCompute(_gray(image_b), None)
+    empty = np.zeros((0, 2)), np.zeros((0, 2))
+    if desc_a is None or desc_b is None or len(keys_a) < min_matches or len(keys_b) < min_matches:
+        return empty
+    pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(desc_a, desc_b, k=2)
+    good = [m for m, *rest in pairs if rest and m.distance < ratio * rest[0].distance]
+    if len(good) < min_matches:
+        return empty
+    # OpenCV puts pixel centres at integers; ours are at +0.5
+    xy_a = np.array([keys_a[m.queryIdx].pt for m in good], np.float64) + 0.5
+    xy_b = np.array([keys_b[m.trainIdx].pt for m in good], np.float64) + 0.5
+    try:
+        _, inliers = cv2.findEssentialMat(xy_a, xy_b, intrinsics, method=cv2.RANSAC, prob=0.999, threshold=1.0)
+    except cv2.error:  # degenerate samples (OpenCV's polynomial solver gives up)
+        return empty
+    if inliers is None:
+        return empty
+    keep = inliers.ravel().astype(bool)
+    return (xy_a[keep], xy_b[keep]) if keep.sum() >= min_matches else empty
+
+
+def pose_from_matches(points_a: np.ndarray, xy_b: np.ndarray, intrinsics: np.ndarray,
+                      min_inliers: int = 12) -> tuple[np.ndarray | None, int]:
+    """cam_b_from_cam_a (4, 4) from 3D points in camera a (match, 3) seen at pixels xy_b of
+    camera b (PnP, RANSAC at 2 px, then Levenberg-Marquardt on the inliers), and the inlier
+    count; None when fewer than `min_inliers` agree."""
+    if len(points_a) < min_inliers:
+        return None, 0
+    try:
+        ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+            points_a.astype(np.float64), xy_b.astype(np.float64), intrinsics, None, reprojectionError=2.0,
+            iterationsCount=500, confidence=0.999, flags=cv2.SOLVEPNP_EPNP,
+        )
+    except cv2.error:
+        return None, 0
+    if not ok or inliers is None or len(inliers) < min_inliers:
+        return None, 0 if inliers is None else len(inliers)
+    idx = inliers.ravel()
+    rvec, tvec = cv2.solvePnPRefineLM(points_a[idx], xy_b[idx], intrinsics, None, rvec, tvec)
+    out = np.eye(4)
+    out[:3, :3] = cv2.Rodrigues(rvec)[0]
+    out[:3, 3] = tvec.ravel()
+    return out, len(idx)

@@ -170,19 +170,6 @@ class PosesOptions(InputOptions):
     finetune_steps: int = 0  # test-time adaptation steps before the final estimate
 
 
-@dataclass
-class Estimate:
-    """Everything `flowcam poses` has estimated, at the working resolution."""
-
-    keyframes: Keyframes
-    flows: PairFlow
-    world_from_cam: np.ndarray  # (frame, 4, 4) float64
-    intrinsics: np.ndarray  # (3, 3) pixels at the working size
-    depth: np.ndarray  # (frame, height, width) float32 z-depth at the working size, 0 = invalid
-    refinement: object | None  # refine.Refinement
-    summary: dict = field(default_factory=dict)
-
-
 def _input_intrinsics(options: PosesOptions, info: video.SourceInfo) -> np.ndarray | None:
     """User-given intrinsics in pixels of the input, or None when they must be estimated."""
     given = [name for name in ("focal", "fov", "intrinsics") if getattr(options, name) is not None]
@@ -308,10 +295,11 @@ def estimate_intrinsics(model: FlowCamModel, clip: ClipInputs, max_pairs: int = 
 
 @torch.no_grad()
 def infer_windows(model: FlowCamModel, clip: ClipInputs, *, window: int, overlap: int, depth_size: int,
-                  reporter: Reporter = Reporter()) -> tuple[np.ndarray, np.ndarray, dict]:
+                  reporter: Reporter = Reporter(), use_confidence: bool = True) -> tuple[np.ndarray, np.ndarray, dict]:
     """Feed-forward poses and depth for all keyframes, window by window, windows chained by a
     Sim(3) fit on their shared keyframes. Returns world_from_cam (frame, 4, 4) float64,
-    depth (frame, hd, wd) float32 and diagnostics."""
+    depth (frame, hd, wd) float32 and diagnostics. `use_confidence=False` weighs every
+    consistent flow match equally (the paper's ablation)."""
     frames = clip.images.shape[0]
     height, width = clip.size
     starts = window_starts(frames, window, overlap)
@@ -332,7 +320,7 @@ def infer_windows(model: FlowCamModel, clip: ClipInputs, *, window: int, overlap
             end = min(start + window, frames)
             sub = clip.subset(slice(start, end))
             features, _ = model.encode(sub)
-            estimate = model.estimate_poses(sub, features)
+            estimate = model.estimate_poses(sub, features, use_confidence=use_confidence)
             rel = estimate.cam_prev_from_cam.double().cpu().numpy()
             ok = estimate.valid.cpu().numpy()
             for k in np.flatnonzero(~ok):  # an ill-posed pair: assume the motion of its neighbour
@@ -437,15 +425,23 @@ def estimate_scene(model: FlowCamModel, clip: ClipInputs, images: np.ndarray, fl
             f"(too few consistent flow matches); their motion was taken from a neighbour"
         )
     consistent = flows.forward_valid.reshape(len(flows.forward_valid), -1).mean(1)
-    broken = [(indices[i], indices[i + 1]) for i in np.flatnonzero(consistent < BROKEN_FLOW_FRACTION)]
-    if broken and not static:
-        pairs = ", ".join(f"{a}→{b}" for a, b in broken[:5]) + ("…" if len(broken) > 5 else "")
-        warnings.append(
-            f"optical flow failed between {len(broken)} keyframe pair(s) ({pairs}: under "
-            f"{100 * BROKEN_FLOW_FRACTION:.0f} % of pixels consistent); the path may be wrong there — "
-            f"a jump or cut in the video? split it there, or lower --flow-target"
-        )
     diagnostics["flow_consistent_fraction"] = [round(float(c), 3) for c in consistent]
+    broken = [int(i) for i in np.flatnonzero(consistent < BROKEN_FLOW_FRACTION)] if not static else []
+    links = []
+    if broken:  # a jump or cut: reconnect with wide-baseline feature matches where possible
+        world_from_cam, links, diagnostics["bridges"] = refine.bridge_broken_pairs(
+            world_from_cam, intrinsics, images, depth_low, broken)
+        failed = [b["pair"] for b in diagnostics["bridges"] if not b["bridged"]]
+        named = ", ".join(f"{indices[a]}→{indices[b]}" for a, b in failed[:5]) + ("…" if len(failed) > 5 else "")
+        if len(links):
+            warnings.append(f"optical flow failed between {len(broken)} keyframe pair(s); {len(links)} reconnected "
+                            f"with SIFT matches")
+        if failed:
+            warnings.append(
+                f"optical flow failed between keyframes {named} (under {100 * BROKEN_FLOW_FRACTION:.0f} % of pixels "
+                f"consistent) and feature matching could not bridge them: the path may be wrong there — a cut in "
+                f"the video? split it there, or lower --flow-target"
+            )
     if static:
         world_from_cam = np.repeat(np.eye(4)[None], frames, 0)
         warnings.append("static camera: all keyframes get the same pose; depth comes from single views")
@@ -457,12 +453,12 @@ def estimate_scene(model: FlowCamModel, clip: ClipInputs, images: np.ndarray, fl
     adjust = options.refine == "ba" and not static
     with reporter.stage("bundle adjustment" if adjust else "sparse points"):
         refinement = refine.sparse_model(world_from_cam, intrinsics, size, names, images, depth_low, flows,
-                                         adjust=adjust, refine_focal=not intrinsics_given)
+                                         adjust=adjust, refine_focal=not intrinsics_given, links=links)
         if adjust and not all(r["usable"] for r in refinement.stats.get("bundle_adjustment", [])):
             warnings.append("bundle adjustment did not give a usable solution; kept the feed-forward poses")
             adjust = False
             refinement = refine.sparse_model(world_from_cam, intrinsics, size, names, images, depth_low, flows,
-                                             adjust=False, refine_focal=False)
+                                             adjust=False, refine_focal=False, links=links)
     if refinement.stats["points3D"] == 0:
         raise GeometryError(
             "no 3D points could be triangulated from the flow tracks",

@@ -19,7 +19,8 @@ import cv2
 import numpy as np
 
 from . import colmap
-from .flow import PairFlow
+from .flow import PairFlow, pose_from_matches
+from .flow import sift_matches as flow_matches
 
 MIN_TRACK_LENGTH = 2
 OUTLIER_PX = 4.0  # observations reprojecting worse than this after the first pass are dropped
@@ -86,10 +87,8 @@ def build_tracks(flows: PairFlow, *, spacing_px: float, min_length: int = MIN_TR
         col = np.clip(live_xy[:, 0].astype(int), 0, width - 1)
         row = np.clip(live_xy[:, 1].astype(int), 0, height - 1)
         keep = flows.forward_valid[frame][row, col]
-        # both flow directions measure the same displacement: average them (less noise, no drift)
-        forward = _sample(flows.forward_px[frame], live_xy)
-        backward = _sample(flows.backward_px[frame], live_xy + forward)
-        moved = live_xy + 0.5 * (forward - backward)
+        # (averaging with the backward flow at the target was tried: 0.19 vs 0.15 % ATE on kitti06)
+        moved = live_xy + _sample(flows.forward_px[frame], live_xy)
         inside = (moved[:, 0] > 0) & (moved[:, 0] < width) & (moved[:, 1] > 0) & (moved[:, 1] < height)
         keep &= inside
         live_xy, live_id = moved[keep], live_id[keep]
@@ -152,6 +151,39 @@ def track_colors(tracks: Tracks, images: np.ndarray) -> np.ndarray:
     return colors
 
 
+def bridge_broken_pairs(world_from_cam: np.ndarray, intrinsics: np.ndarray, images: np.ndarray, depth: np.ndarray,
+                        pairs: list[int]) -> tuple[np.ndarray, list[tuple[int, int, np.ndarray, np.ndarray]], list[dict]]:
+    """Reconnect the trajectory across keyframe pairs (i, i+1) where optical flow failed.
+
+    SIFT matches verified by an essential matrix, lifted to 3D with keyframe i's depth, give
+    ``cam_{i+1}_from_cam_i`` by PnP; every later camera moves rigidly with keyframe i+1. The
+    matches are returned as two-view tracks (i, i+1, xy_i, xy_{i+1}) for bundle adjustment.
+    images (frame, height, width, 3) and intrinsics at the working size; depth (frame, hd, wd)."""
+    world = world_from_cam.copy()
+    height, width = images.shape[1:3]
+    hd, wd = depth.shape[1:]
+    inv_k = np.linalg.inv(intrinsics)
+    links, report = [], []
+    for i in pairs:
+        xy_a, xy_b = flow_matches(images[i], images[i + 1], intrinsics)
+        entry = {"pair": [i, i + 1], "matches": int(len(xy_a)), "bridged": False}
+        report.append(entry)
+        if not len(xy_a):
+            continue
+        z = _sample(depth[i].astype(np.float32)[..., None], xy_a * np.array([wd / width, hd / height]))[:, 0]
+        valid = z > 0
+        rays = np.concatenate([xy_a[valid], np.ones((int(valid.sum()), 1))], 1) @ inv_k.T
+        next_from_this, inliers = pose_from_matches(rays * z[valid, None], xy_b[valid], intrinsics)
+        entry["pnp_inliers"] = inliers
+        if next_from_this is None:
+            continue
+        moved = world[i] @ np.linalg.inv(next_from_this)
+        world[i + 1 :] = (moved @ np.linalg.inv(world[i + 1]))[None] @ world[i + 1 :]
+        links.append((i, i + 1, xy_a, xy_b))
+        entry["bridged"] = True
+    return world, links, report
+
+
 @dataclass
 class Refinement:
     """Result of building (and optionally adjusting) the sparse model."""
@@ -162,34 +194,99 @@ class Refinement:
     stats: dict = field(default_factory=dict)
 
 
-def sparse_model(world_from_cam: np.ndarray, intrinsics: np.ndarray, size: tuple[int, int], names: list[str],
-                 images: np.ndarray, depth: np.ndarray, flows: PairFlow, *, adjust: bool, refine_focal: bool,
-                 spacing_px: float | None = None) -> Refinement:
-    """Tracks → initial points → (bundle adjustment, outlier removal, again) → the model."""
-    width, height = size
-    spacing = spacing_px or max(4.0, math.sqrt(width * height / TRACK_CELLS))
-    tracks = build_tracks(flows, spacing_px=spacing)
-    points, ok = initial_points(tracks, world_from_cam, intrinsics, depth, size)
+def add_links(tracks: Tracks, links: list[tuple[int, int, np.ndarray, np.ndarray]]) -> Tracks:
+    """Tracks plus two-view tracks from matches between keyframes (see `bridge_broken_pairs`)."""
+    point, frame, xy, count = [tracks.point], [tracks.frame], [tracks.xy], tracks.count
+    for a, b, xy_a, xy_b in links:
+        ids = np.arange(count, count + len(xy_a))
+        point += [ids, ids]
+        frame += [np.full(len(ids), a), np.full(len(ids), b)]
+        xy += [xy_a, xy_b]
+        count += len(ids)
+    return Tracks(np.concatenate(point), np.concatenate(frame), np.concatenate(xy), count)
+
+
+def triangulate(tracks: Tracks, world_from_cam: np.ndarray, intrinsics: np.ndarray, *,
+                max_error_px: float = OUTLIER_PX, min_angle_deg: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """Linear (DLT) triangulation of every track from the given cameras. Returns points
+    (point, 3) and which are usable: in front of every camera, reprojecting within
+    `max_error_px`, seen under at least `min_angle_deg` of parallax."""
+    projections = intrinsics @ np.linalg.inv(world_from_cam)[:, :3]  # (frame, 3, 4)
+    order = np.argsort(tracks.point, kind="stable")
+    point, frame, xy = tracks.point[order], tracks.frame[order], tracks.xy[order]
+    lengths = np.bincount(point, minlength=tracks.count)
+    points = np.zeros((tracks.count, 3))
+    ok = np.zeros(tracks.count, bool)
+    starts = np.concatenate([[0], np.cumsum(lengths)])
+    for length in np.unique(lengths[lengths >= 2]):  # batched by track length
+        ids = np.flatnonzero(lengths == length)
+        idx = starts[ids][:, None] + np.arange(length)  # (track, length)
+        p = projections[frame[idx]]  # (track, length, 3, 4)
+        u, v = xy[idx][..., 0:1], xy[idx][..., 1:2]
+        rows = np.concatenate([u * p[..., 2, :] - p[..., 0, :], v * p[..., 2, :] - p[..., 1, :]], axis=1)
+        homogeneous = np.linalg.svd(rows)[2][:, -1]  # (track, 4)
+        w = homogeneous[:, 3:4]
+        good = np.abs(w[:, 0]) > 1e-12
+        x = homogeneous[:, :3] / np.where(good[:, None], w, 1.0)
+        local = np.einsum("tlij,tj->tli", p, np.concatenate([x, np.ones((len(x), 1))], 1))  # (track, length, 3)
+        in_front = (local[..., 2] > 1e-9).all(1)
+        error = np.linalg.norm(local[..., :2] / np.where(local[..., 2:] > 1e-9, local[..., 2:], 1.0) - xy[idx], axis=-1)
+        centres = world_from_cam[frame[idx], :3, 3]
+        rays = centres - x[:, None]
+        rays /= np.linalg.norm(rays, axis=-1, keepdims=True) + 1e-12
+        cos = np.clip(np.einsum("ti,ti->t", rays[:, 0], rays[:, -1]), -1, 1)
+        parallax = np.degrees(np.arccos(cos))
+        points[ids] = x
+        ok[ids] = good & in_front & (error.max(1) <= max_error_px) & (parallax >= min_angle_deg)
+    return points, ok
+
+
+def _keep(tracks: Tracks, ok: np.ndarray) -> Tracks:
     keep_obs = ok[tracks.point]
     remap = np.cumsum(ok) - 1
-    tracks = Tracks(remap[tracks.point[keep_obs]], tracks.frame[keep_obs], tracks.xy[keep_obs], int(ok.sum()))
-    points = points[ok]
+    return Tracks(remap[tracks.point[keep_obs]], tracks.frame[keep_obs], tracks.xy[keep_obs], int(ok.sum()))
+
+
+def sparse_model(world_from_cam: np.ndarray, intrinsics: np.ndarray, size: tuple[int, int], names: list[str],
+                 images: np.ndarray, depth: np.ndarray, flows: PairFlow, *, adjust: bool, refine_focal: bool,
+                 spacing_px: float | None = None, links: list | None = None) -> Refinement:
+    """The sparse model from the flow tracks (+ `links`).
+
+    With `adjust`: points from the network's depth → bundle adjustment → every track
+    re-triangulated from the adjusted cameras (so the result depends little on the network's
+    depth) → bundle adjustment → outliers removed → bundle adjustment. Without: the points
+    from the depth, kept where they agree with the feed-forward cameras."""
+    width, height = size
+    spacing = spacing_px or max(4.0, math.sqrt(width * height / TRACK_CELLS))
+    all_tracks = add_links(build_tracks(flows, spacing_px=spacing), links or [])
+    points, ok = initial_points(all_tracks, world_from_cam, intrinsics, depth, size)
+    tracks = _keep(all_tracks, ok)
     colors = track_colors(tracks, images)
-    rec = colmap.build_reconstruction(world_from_cam, names, intrinsics, size, (tracks.point, tracks.frame, tracks.xy),
-                                      points, colors, shared_focal=refine_focal)
+    observations = (tracks.point, tracks.frame, tracks.xy)
+    rec = colmap.build_reconstruction(world_from_cam, names, intrinsics, size, observations, points[ok], colors,
+                                      shared_focal=refine_focal)
     stats = {
-        "tracks": tracks.count,
-        "observations": int(len(tracks.point)),
-        "mean_track_length": float(len(tracks.point) / max(tracks.count, 1)),
+        "tracks": all_tracks.count,
+        "observations": int(len(all_tracks.point)),
+        "mean_track_length": float(len(all_tracks.point) / max(all_tracks.count, 1)),
         "reprojection_error_px_before": colmap.mean_reprojection_error(rec),
     }
     if adjust and tracks.count >= 10:
-        stats["bundle_adjustment"] = [colmap.bundle_adjust(rec, refine_focal=refine_focal, max_iterations=100)]
+        runs = [colmap.bundle_adjust(rec, refine_focal=refine_focal, max_iterations=100)]
+        cameras, camera_k, _, _ = colmap.read_model(rec, len(names))
+        points, ok = triangulate(all_tracks, cameras, camera_k)
+        if ok.sum() >= 10:
+            tracks = _keep(all_tracks, ok)
+            observations = (tracks.point, tracks.frame, tracks.xy)
+            rec = colmap.build_reconstruction(cameras, names, camera_k, size, observations, points[ok],
+                                              track_colors(tracks, images), shared_focal=refine_focal)
+            runs.append(colmap.bundle_adjust(rec, refine_focal=refine_focal))
+        stats["retriangulated"] = int(ok.sum())
         stats["outliers_removed"] = colmap.remove_outliers(rec, OUTLIER_PX)
-        stats["bundle_adjustment"].append(colmap.bundle_adjust(rec, refine_focal=refine_focal))
+        runs.append(colmap.bundle_adjust(rec, refine_focal=refine_focal))
         stats["outliers_removed"] += colmap.remove_outliers(rec, OUTLIER_PX)  # what the last pass broke
+        stats["bundle_adjustment"] = runs
     else:
-        # no adjustment: keep the points that agree with the feed-forward poses reasonably
         stats["outliers_removed"] = colmap.remove_outliers(rec, 4 * OUTLIER_PX)
     stats["reprojection_error_px_after"] = colmap.mean_reprojection_error(rec)
     stats["points3D"] = int(rec.num_points3D())

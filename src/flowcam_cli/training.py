@@ -318,6 +318,18 @@ def validate(model: FlowCamModel, clips: list[tuple[str, TrainingClip]], *, use_
 # -- the loop ---------------------------------------------------------------------------------
 
 
+class ClipObjective(torch.nn.Module):
+    """The training loss as a module, so DistributedDataParallel can wrap its forward."""
+
+    def __init__(self, model: FlowCamModel, config: TrainConfig):
+        super().__init__()
+        self.model = model
+        self.config = config
+
+    def forward(self, clip: TrainingClip, generator: torch.Generator | None = None):
+        return clip_losses(self.model, clip, self.config, generator=generator)
+
+
 @dataclass
 class TrainResult:
     step: int
@@ -377,9 +389,9 @@ def train(out: Path, config: TrainConfig, *, data: Path | None = None, model_con
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
     if optimizer_state is not None:
         optimizer.load_state_dict(optimizer_state)
-    wrapped = model
-    if world > 1:
-        wrapped = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
+    objective = ClipObjective(model, config)
+    if world > 1:  # gradients are averaged over the processes during backward
+        objective = torch.nn.parallel.DistributedDataParallel(objective, find_unused_parameters=True)
 
     sources = []
     if config.synthetic:
@@ -408,7 +420,7 @@ def train(out: Path, config: TrainConfig, *, data: Path | None = None, model_con
         while step < config.steps and not interrupted["flag"] and not (stop and stop()):
             clip = sources[step % len(sources)].next()
             clip = _to_device(clip, torch_device)
-            loss, parts = clip_losses(wrapped.module if world > 1 else model, clip, config, generator=generator)
+            loss, parts = objective(clip, generator)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)

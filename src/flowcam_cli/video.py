@@ -368,9 +368,3 @@ def colorize_depth(depth: np.ndarray, near: float | None = None, far: float | No
     colored = cv2.applyColorMap((norm * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
     out[valid] = cv2.cvtColor(colored, cv2.COLOR_BGR2RGB)[valid]
     return out
-
-
-def check_readable_range(info: SourceInfo, frame_range: FrameRange) -> None:
-    """Fail early when --start lies beyond the input."""
-    if frame_range.start_frame >= info.frame_count and info.kind == "images":
-        raise ConfigError(f"--start {frame_range.start_frame} is past the last image ({info.frame_count - 1})")

@@ -1,0 +1,170 @@
+"""What test-time fine-tuning buys, and how well the scene re-renders.
+
+    python benchmarks/finetune_render.py [--budgets 0 50 200] [--sequences orbit forward kitti06_f0000-0050]
+        [--work DIR] [--resolution 128]
+
+For each sequence (synthetic kinds rendered at 320x240 with exact depth; shared sequences from
+../shared/data with their true intrinsics) it runs `flowcam poses` twice (--refine ba and
+--refine none), then `flowcam finetune --steps B` from the shipped model for every budget B,
+and reports after each budget:
+
+- ATE (% of the GT path, Sim(3)) of the bundle-adjusted and of the feed-forward poses;
+- depth error (synthetic only): mean absolute relative error of the written depth maps against
+  the renderer's z-depth after one global median scale (the monocular scale is arbitrary);
+- novel-view quality: PSNR and SSIM of the held-out keyframes (every keyframe that is not a
+  render context: not the first, middle or last) re-rendered by the radiance field at their
+  estimated poses at --resolution, against the keyframes; and seconds per rendered frame for
+  the radiance field and for the point renderer;
+- the fine-tuning wall time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from flowcam_cli import pipeline, synthetic, video
+from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared" / "data"
+
+
+def psnr(a: np.ndarray, b: np.ndarray) -> float:
+    mse = float(np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2))
+    return 10 * math.log10(255.0**2 / max(mse, 1e-12))
+
+
+def ssim(a: np.ndarray, b: np.ndarray) -> float:
+    """Mean SSIM over the grey images (Gaussian window, sigma 1.5; Wang et al. 2004 constants)."""
+    x = cv2.cvtColor(a, cv2.COLOR_RGB2GRAY).astype(np.float64)
+    y = cv2.cvtColor(b, cv2.COLOR_RGB2GRAY).astype(np.float64)
+    c1, c2 = (0.01 * 255) ** 2, (0.03 * 255) ** 2
+    blur = lambda z: cv2.GaussianBlur(z, (11, 11), 1.5)  # noqa: E731
+    mx, my = blur(x), blur(y)
+    sxx, syy, sxy = blur(x * x) - mx**2, blur(y * y) - my**2, blur(x * y) - mx * my
+    num = (2 * mx * my + c1) * (2 * sxy + c2)
+    den = (mx**2 + my**2 + c1) * (sxx + syy + c2)
+    return float((num / den).mean())
+
+
+def prepare(name: str, work: Path) -> tuple[Path, Path, str | None]:
+    """(video, ground-truth folder, intrinsics argument) for a sequence name."""
+    if name in synthetic.TRAJECTORY_KINDS:
+        folder = work / f"synthetic_{name}"
+        if not (folder / "video.mp4").is_file():
+            seq = synthetic.render_sequence(name, "room", n_frames=60, width=320, height=240, seed=77)
+            synthetic.write_sequence(seq, folder, overwrite=True)
+        return folder / "video.mp4", folder, None
+    folder = SHARED / name
+    if not folder.is_dir():
+        raise SystemExit(f"no sequence {name} in {SHARED}")
+    path = work / f"{name}.mp4"
+    if not path.is_file():
+        fps = {"kitti06_f0000-0050": 10, "7scenes_redkitchen_f0000-0299": 30}.get(name, 10)
+        frames = folder / "frames_undistorted" if (folder / "frames_undistorted").is_dir() else folder / "frames"
+        video.write_video(path, (f.image for f in video.FrameSource(frames).frames()), fps)
+    fx, fy, cx, cy = (folder / "intrinsics.txt").read_text().split()[:4]
+    return path, folder, f"{fx},{fy},{cx},{cy}"
+
+
+def depth_error(out: Path, gt_folder: Path) -> float | None:
+    if not (gt_folder / "depth").is_dir():
+        return None
+    summary = pipeline.read_result(out)
+    ratios, pairs = [], []
+    for index in summary["keyframes"]["indices"]:
+        estimate = np.load(out / "depth" / f"frame_{index:06d}.npy")
+        truth = np.load(gt_folder / "depth" / f"{index:06d}.npy")
+        truth = cv2.resize(truth, estimate.shape[::-1], interpolation=cv2.INTER_NEAREST)
+        valid = (estimate > 0) & (truth > 0)
+        pairs.append((estimate[valid], truth[valid]))
+        ratios.append(truth[valid] / estimate[valid])
+    scale = float(np.median(np.concatenate(ratios)))
+    errors = np.concatenate([np.abs(scale * e - t) / t for e, t in pairs])
+    return float(errors.mean())
+
+
+def render_quality(out: Path, resolution: int) -> tuple[float, float, float, float]:
+    summary = pipeline.read_result(out)
+    indices = summary["keyframes"]["indices"]
+    contexts = {0, len(indices) // 2, len(indices) - 1}
+    timings = {}
+    for renderer in ("nerf", "points"):
+        record = pipeline.run_render(out, pipeline.RenderCommand(trajectory="input", renderer=renderer,
+                                                                 resolution=resolution, out=out / "render" / f"bench_{renderer}",
+                                                                 overwrite=True))
+        timings[renderer] = record["seconds_per_frame"]
+        size = tuple(record["size"])
+    scores = []
+    for i, index in enumerate(indices):
+        if i in contexts:
+            continue
+        truth = video.resize(video.read_image(out / "images" / f"frame_{index:06d}.png"), size)
+        rendered = video.read_image(out / "render" / "bench_nerf" / "frames" / f"{i:06d}.png")
+        scores.append((psnr(rendered, truth), ssim(rendered, truth)))
+    mean = np.mean(np.array(scores), axis=0) if scores else (float("nan"), float("nan"))
+    return float(mean[0]), float(mean[1]), timings["nerf"], timings["points"]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--budgets", type=int, nargs="+", default=[0, 50, 200])
+    parser.add_argument("--sequences", nargs="+", default=["orbit", "forward", "kitti06_f0000-0050"])
+    parser.add_argument("--work", type=Path, default=None)
+    parser.add_argument("--resolution", type=int, default=128, help="long side of the re-rendered keyframes")
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args()
+    work = args.work or Path(tempfile.mkdtemp(prefix="flowcam_ft_"))
+    work.mkdir(parents=True, exist_ok=True)
+    rows = []
+    header = (f"{'sequence':<26} {'steps':>5} {'ft s':>6} {'ATE% ba':>8} {'ATE% ff':>8} {'depth rel':>9} "
+              f"{'PSNR':>6} {'SSIM':>6} {'s/f nerf':>8} {'s/f pts':>8}")
+    print(header)
+    print("-" * len(header))
+    for name in args.sequences:
+        video_path, gt_folder, intrinsics = prepare(name, work)
+        gt = read_trajectory(gt_folder)
+        base = {}
+        for refine in ("ba", "none"):
+            out = work / f"{name}_{refine}"
+            options = pipeline.PosesOptions(refine=refine, overwrite=True)
+            if intrinsics:
+                options.intrinsics = tuple(float(v) for v in intrinsics.split(","))
+            pipeline.run_poses(video_path, out, options)
+            base[refine] = out
+        for budget in args.budgets:
+            current = {}
+            seconds = 0.0
+            for refine, out in base.items():
+                target = work / f"{name}_{refine}_ft{budget}"
+                if target.exists():
+                    shutil.rmtree(target)
+                shutil.copytree(out, target)
+                if budget > 0:
+                    tick = time.perf_counter()
+                    pipeline.run_finetune(target, pipeline.FinetuneCommand(steps=budget, checkpoint_every=max(budget, 1)))
+                    seconds = time.perf_counter() - tick if refine == "ba" else seconds
+                current[refine] = target
+            ate = {r: evaluate_trajectory(read_trajectory(p), gt)["ate_pct_path"] for r, p in current.items()}
+            rel = depth_error(current["ba"], gt_folder)
+            p, s, t_nerf, t_points = render_quality(current["ba"], args.resolution)
+            row = dict(sequence=name, steps=budget, finetune_s=seconds, ate_ba=ate["ba"], ate_ff=ate["none"],
+                       depth_abs_rel=rel, psnr=p, ssim=s, s_per_frame_nerf=t_nerf, s_per_frame_points=t_points)
+            rows.append(row)
+            print(f"{name:<26} {budget:>5} {seconds:>6.0f} {ate['ba']:>8.3f} {ate['none']:>8.2f} "
+                  f"{'-' if rel is None else f'{rel:.3f}':>9} {p:>6.2f} {s:>6.3f} {t_nerf:>8.3f} {t_points:>8.3f}")
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=2))
+
+
+if __name__ == "__main__":
+    main()
