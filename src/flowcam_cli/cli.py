@@ -437,7 +437,7 @@ def render(
     renderer: Annotated[
         str, typer.Option(help="'nerf': the multi-context radiance field; 'points': depth maps splatted as points (fast preview).")
     ] = "nerf",
-    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Output folder [default: DIR/render/TRAJECTORY].")] = None,
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Output folder [default: DIR/render/TRAJECTORY, or TRAJECTORY_points with --renderer points].")] = None,
     device: Annotated[str, typer.Option(help="'auto', 'cpu' or 'cuda'.")] = "auto",
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing render folder.")] = False,
     json_out: JsonOut = False,

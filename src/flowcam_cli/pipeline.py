@@ -838,7 +838,7 @@ class RenderCommand:
     fps: float = 24.0
     context: str | None = None  # comma-separated source frame numbers of the context keyframes
     renderer: str = "nerf"  # "nerf" (radiance field) or "points" (depth-map splatting)
-    out: Path | None = None  # default DIR/render/TRAJECTORY
+    out: Path | None = None  # default DIR/render/TRAJECTORY (TRAJECTORY_points for the point renderer)
     device: str = "auto"
     overwrite: bool = False
 
@@ -870,7 +870,7 @@ def run_render(folder: Path, command: RenderCommand, reporter: Reporter = Report
     if command.renderer not in ("nerf", "points"):
         raise ConfigError(f"--renderer {command.renderer!r}: choose 'nerf' or 'points'")
     name = Path(command.trajectory).stem if command.trajectory not in render.TRAJECTORIES else command.trajectory
-    out = Path(command.out) if command.out else folder / "render" / name
+    out = Path(command.out) if command.out else folder / "render" / (name if command.renderer == "nerf" else f"{name}_{command.renderer}")
     export.check_output(out, command.overwrite, RENDER_MARKER)
 
     world = scene_cameras(folder, summary)

@@ -368,11 +368,13 @@ def train(out: Path, config: TrainConfig, *, data: Path | None = None, model_con
     generator = torch.Generator().manual_seed(seed)
 
     step = 0
+    earlier_seconds = 0.0  # training wall time of the runs this one resumes
     history: list[dict] = []
     if resume and out.is_file():
         checkpoint = load_checkpoint(out, device=torch_device)
         model, step = checkpoint.model, checkpoint.step
         history = checkpoint.metadata.get("history", [])
+        earlier_seconds = float(checkpoint.metadata.get("train_seconds", 0.0))
         optimizer_state = checkpoint.optimizer_state
     elif init is not None:
         model, optimizer_state = load_checkpoint(init, device=torch_device).model, None
@@ -413,7 +415,8 @@ def train(out: Path, config: TrainConfig, *, data: Path | None = None, model_con
 
     def save():
         if rank == 0:
-            metadata = {"train_config": asdict(config), "history": history[-2000:], "validation": validation}
+            metadata = {"train_config": asdict(config), "history": history[-2000:], "validation": validation,
+                        "train_seconds": earlier_seconds + time.perf_counter() - started}
             save_checkpoint(out, model, step=step, metadata=metadata, optimizer_state=optimizer.state_dict())
 
     try:
