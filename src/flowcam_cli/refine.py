@@ -87,7 +87,8 @@ def build_tracks(flows: PairFlow, *, spacing_px: float, min_length: int = MIN_TR
         col = np.clip(live_xy[:, 0].astype(int), 0, width - 1)
         row = np.clip(live_xy[:, 1].astype(int), 0, height - 1)
         keep = flows.forward_valid[frame][row, col]
-        # (averaging with the backward flow at the target was tried: 0.19 vs 0.15 % ATE on kitti06)
+        # (tried and measured worse on kitti06: averaging with the backward flow at the target,
+        # 0.19 vs 0.15 % ATE; starting tracks at corners instead of cell centres, 0.28 vs 0.16 %)
         moved = live_xy + _sample(flows.forward_px[frame], live_xy)
         inside = (moved[:, 0] > 0) & (moved[:, 0] < width) & (moved[:, 1] > 0) & (moved[:, 1] < height)
         keep &= inside
