@@ -121,3 +121,22 @@ def test_duration_parsing():
     with pytest.raises(ConfigError):
         pipeline.parse_duration("soon")
     assert AdaptState().step == 0
+
+
+def test_time_budget_stops_and_a_second_run_starts_from_the_base_model(scene):
+    import time
+
+    tick = time.perf_counter()
+    first = pipeline.run_finetune(scene, pipeline.FinetuneCommand(steps=None, time="2s", checkpoint_every=1))
+    assert time.perf_counter() - tick < 60  # --time alone ends the run (checkpoints do not reset it)
+    assert first["finetune"]["steps"] >= 1 and first["finetune"]["base_model"] is None
+    second = pipeline.run_finetune(scene, pipeline.FinetuneCommand(steps=2))
+    assert second["finetune"]["steps"] == 2 and second["finetune"]["base_model"] is None
+
+
+def test_poses_with_inline_finetuning_keeps_the_adapted_weights(small_scene, tmp_path):
+    _, folder, _ = small_scene
+    out = tmp_path / "inline"
+    summary = pipeline.run_poses(folder / "video.mp4", out, pipeline.PosesOptions(finetune_steps=2, refine="none"))
+    assert summary["finetune"]["steps"] == 2
+    assert load_checkpoint(out / pipeline.FINETUNE_CHECKPOINT).step == 2

@@ -113,7 +113,7 @@ def test_sift_matches_and_pnp_recover_a_wide_baseline_pose():
     points = rays * seq.depth[a][rows, cols][:, None]
     b_from_a, inliers = flow.pose_from_matches(points, xy_b, seq.intrinsics)
     truth = geometry.relative(torch.tensor(seq.world_from_cam[b]), torch.tensor(seq.world_from_cam[a])).numpy()
-    assert b_from_a is not None and inliers >= 20
+    assert b_from_a is not None and len(inliers) >= 20
     angle = np.degrees(np.arccos(np.clip((np.trace(b_from_a[:3, :3].T @ truth[:3, :3]) - 1) / 2, -1, 1)))
     assert angle < 1.0
     assert np.linalg.norm(b_from_a[:3, 3] - truth[:3, 3]) < 0.05 * np.linalg.norm(truth[:3, 3]) + 0.02

@@ -39,8 +39,8 @@ def test_stride_and_max_frames():
     frames = grays(sliding_frames(20, 2.0))
     assert select_keyframes(frames, stride=6).positions == [0, 6, 12, 18, 19]
     limited = select_keyframes(frames, target_fraction=0.02, max_frames=5)
-    assert len(limited.positions) <= 5
-    assert limited.positions[0] == 0
+    assert 3 <= len(limited.positions) <= 5
+    assert limited.positions[0] == 0 and limited.positions[-1] == 19  # first and last kept
     assert limited.positions == sorted(set(limited.positions))
 
 

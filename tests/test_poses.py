@@ -11,9 +11,9 @@ import torch
 from typer.testing import CliRunner
 
 from conftest import write_video
-from flowcam_cli import export, geometry, pipeline, synthetic
+from flowcam_cli import export, geometry, pipeline, synthetic, video
 from flowcam_cli.cli import app
-from flowcam_cli.errors import ExportError, InputError
+from flowcam_cli.errors import ConfigError, ExportError, InputError
 from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
 from flowcam_cli.flow import PairFlow
 
@@ -147,13 +147,28 @@ def test_depth_maps_agree_with_cameras_and_flow(result):
     assert rec.num_points3D() > 0
 
 
-def test_dense_depth_maps_round_trip(result):
+def read_colmap_depth(path):
+    """COLMAP's own reader (scripts/python/read_write_dense.py), restated: Fortran-order
+    (width, height) reshape, then transposed."""
+    data = path.read_bytes()
+    width, height, channels, rest = data.split(b"&", 3)
+    values = np.frombuffer(rest, np.float32)
+    return values.reshape((int(width), int(height), int(channels)), order="F").transpose(1, 0, 2).squeeze()
+
+
+def test_dense_depth_maps_are_in_colmap_layout(result):
     out, summary = result
     name = f"frame_{summary['keyframes']['indices'][0]:06d}.png"
-    dense = export.read_colmap_depth(out / "stereo" / "depth_maps" / f"{name}.geometric.bin")
-    assert dense.shape == (144, 192)
+    dense = read_colmap_depth(out / "stereo" / "depth_maps" / f"{name}.geometric.bin")
+    assert dense.shape == (144, 192)  # at the written image size (here the working size too)
     npy = np.load(out / "depth" / name.replace(".png", ".npy"))
-    assert np.median(dense[dense > 0]) == pytest.approx(np.median(npy[npy > 0]), rel=0.05)
+    assert np.array_equal(dense, npy)  # element for element: not transposed or scrambled
+
+
+def test_colmap_depth_writer_layout_on_a_non_square_map(tmp_path):
+    depth = np.arange(6, dtype=np.float32).reshape(2, 3)
+    export.write_colmap_depth(tmp_path / "d.bin", depth)
+    assert np.array_equal(read_colmap_depth(tmp_path / "d.bin"), depth)
 
 
 def test_known_intrinsics_are_kept_and_working_size_export(sequence, tmp_path):
@@ -230,7 +245,7 @@ def test_window_starts_cover_every_keyframe_with_overlap():
         for s in starts:
             covered |= set(range(s, min(s + 15, frames)))
         assert covered == set(range(frames))
-    with pytest.raises(Exception):
+    with pytest.raises(ConfigError):
         pipeline.window_starts(20, 5, 1)
 
 
@@ -241,3 +256,24 @@ def test_check_output_rules(tmp_path):
     (tmp_path / "file").write_text("x")
     with pytest.raises(ExportError):
         export.check_output(tmp_path / "file", overwrite=True)
+
+
+def test_original_size_export_scales_the_camera_and_the_points(sequence, tmp_path):
+    """Working at 96 px, writing the 192 px originals: camera and 2D points scale by 2."""
+    _, folder = sequence
+    out = tmp_path / "orig"
+    summary = pipeline.run_poses(folder / "video.mp4", out, pipeline.PosesOptions(resolution=96, dense_depth=True))
+    assert summary["working_size"] == [96, 72] and summary["written_image_size"] == [192, 144]
+    rec = load_model(out)
+    camera = rec.cameras[1]
+    assert (camera.width, camera.height) == (192, 144)
+    k = summary["intrinsics_working"]
+    assert camera.calibration_matrix()[0, 0] == pytest.approx(2 * k["fx"], rel=1e-6)
+    assert camera.calibration_matrix()[1, 2] == pytest.approx(2 * k["cy"], rel=1e-6)
+    image = next(iter(rec.images.values()))
+    assert video.read_image(out / "images" / image.name).shape == (144, 192, 3)
+    errors = [np.linalg.norm(camera.img_from_cam(image.cam_from_world() * rec.points3D[p.point3D_id].xyz) - p.xy)
+              for p in image.points2D if p.has_point3D()]
+    assert np.median(errors) < 2.0  # 2D points scaled with the camera (else ~ half the image off)
+    dense = read_colmap_depth(out / "stereo" / "depth_maps" / f"{image.name}.geometric.bin")
+    assert dense.shape == (144, 192)

@@ -112,3 +112,16 @@ def test_render_cli_and_errors(small_scene, tmp_path):
                                  "--out", str(tmp_path / "cli")])
     assert result.exit_code == 0, result.output
     assert (tmp_path / "cli" / "render.json").is_file()
+
+
+@pytest.mark.parametrize("radius", [1, 3])
+def test_point_splatting_keeps_the_nearest_point(radius):
+    intrinsics = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
+    near = np.array([[0.0, 0.0, 2.0]])
+    far = np.array([[0.0, 0.0, 5.0]])
+    for points in (np.concatenate([near, far]), np.concatenate([far, near])):  # either order
+        colors = np.array([[255, 0, 0], [0, 0, 255]], np.uint8) if points[0, 2] == 2 else \
+            np.array([[0, 0, 255], [255, 0, 0]], np.uint8)
+        image, depth = render.splat_points(points, colors, np.eye(4), intrinsics, (64, 48), radius=radius)
+        assert depth[24, 32] == pytest.approx(2.0) and tuple(image[24, 32]) == (255, 0, 0)
+    assert (depth > 0).sum() == (2 * radius - 1) ** 2  # the splat's footprint, nothing else

@@ -9,6 +9,7 @@ import subprocess
 import sys
 import textwrap
 
+import numpy as np
 import pytest
 
 from flowcam_cli import training
@@ -66,7 +67,9 @@ def test_validation_reports_pose_error_per_kind(tmp_path):
 
     summary = training.validate(FlowCamModel(TINY), clips)
     assert {"forward", "orbit", "pan", "shake", "all"} <= set(summary)
-    assert all(v["ate_pct"] >= 0 and v["rpe_rot_deg"] >= 0 for v in summary.values())
+    assert all(np.isfinite(v["ate_pct"]) and v["rpe_rot_deg"] > 0 for v in summary.values())
+    # a random network is far from the truth: validation would notice a perfect-looking bug
+    assert summary["all"]["rpe_rot_deg"] > 0.05
 
 
 @pytest.mark.slow

@@ -196,7 +196,7 @@ def _poses_report(out: Path, summary: dict) -> str:
     lines = [
         f"wrote {out}/",
         f"  keyframes      {len(k['indices'])} of {summary['input']['frames_in_range']} frames ({k['method']}), "
-        f"all registered",
+        f"{summary['frames_registered']} registered",
         f"  intrinsics     fx {intr['written']['fx']:.1f}  fy {intr['written']['fy']:.1f}  "
         f"({intr['fov_deg']:.1f}° horizontal; {intr['method'].split(':')[0]})",
         f"  sparse model   {ref['points3D']} points from {ref['tracks']} flow tracks; reprojection error "
@@ -407,9 +407,10 @@ def finetune(
         elif not quiet:
             before = summary["previous"]["refinement"]
             after = summary["refinement"]
+            losses = (f"loss {info['loss_first']:.4f} → {info['loss_last']:.4f}" if info["loss_first"] is not None
+                      else "no steps taken")
             typer.echo(
-                f"fine-tuned {info['steps_this_run']} steps in {info['seconds']:.0f} s (loss {info['loss_first']:.4f} → "
-                f"{info['loss_last']:.4f}); rewrote {folder}/\n"
+                f"fine-tuned {info['steps_this_run']} steps in {info['seconds']:.0f} s ({losses}); rewrote {folder}/\n"
                 f"  reprojection error before bundle adjustment {before['reprojection_error_px_before']:.2f} px → "
                 f"{after['reprojection_error_px_before']:.2f} px"
             )

@@ -130,6 +130,26 @@ def bundle_adjust(rec: pycolmap.Reconstruction, *, refine_focal: bool, loss_scal
     }
 
 
+def point_observations(rec: pycolmap.Reconstruction, frame_count: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """For each image (id = frame + 1): the pixels (obs, 2) of its observations of 3D points and
+    those points' z-depth (obs,) in that camera."""
+    out = []
+    for frame in range(frame_count):
+        image = rec.images[frame + 1]
+        cam_from_world = image.cam_from_world()
+        xy, z = [], []
+        for point2d in image.points2D:
+            if point2d.has_point3D():
+                xy.append(point2d.xy)
+                z.append((cam_from_world * rec.points3D[point2d.point3D_id].xyz)[2])
+        out.append((np.array(xy, np.float64).reshape(-1, 2), np.array(z, np.float64)))
+    return out
+
+
+def write_ply(rec: pycolmap.Reconstruction, path: Path) -> None:
+    rec.export_PLY(str(path))
+
+
 def mean_reprojection_error(rec: pycolmap.Reconstruction) -> float:
     rec.update_point_3d_errors()
     return float(rec.compute_mean_reprojection_error())

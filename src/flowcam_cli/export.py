@@ -89,19 +89,11 @@ class AtomicFolder:
 
 def write_colmap_depth(path: Path, depth: np.ndarray) -> None:
     """COLMAP's dense depth-map format: a text header 'width&height&channels&', then float32
-    values in column-major order."""
+    values row by row (COLMAP's Mat<float> layout)."""
     height, width = depth.shape
     with open(path, "wb") as f:
         f.write(f"{width}&{height}&1&".encode())
-        f.write(np.asarray(depth, np.float32).T.reshape(-1).tobytes())
-
-
-def read_colmap_depth(path: Path) -> np.ndarray:
-    data = Path(path).read_bytes()
-    parts = data.split(b"&", 3)
-    width, height = int(parts[0]), int(parts[1])
-    values = np.frombuffer(parts[3], np.float32, count=width * height)
-    return values.reshape(width, height).T
+        f.write(np.ascontiguousarray(depth, np.float32).tobytes())
 
 
 def tum_lines(indices: list[int], world_from_cam: np.ndarray) -> str:
@@ -163,7 +155,7 @@ def write_scene(folder: Path, *, indices: list[int], images_out, size_out: tuple
 
     model = reconstruction if tuple(size_out) == tuple(working_size) else colmap.rescaled(reconstruction, size_out)
     colmap.write_model(model, folder / "sparse" / "0", text=text)
-    model.export_PLY(str(folder / "sparse_pc.ply"))
+    colmap.write_ply(model, folder / "sparse_pc.ply")
     _, intrinsics_out, _, _ = colmap.read_model(model, len(names))
 
     (folder / "depth").mkdir()

@@ -78,9 +78,11 @@ def adapt(
         interrupted["flag"] = True
 
     previous = signal.signal(signal.SIGINT, on_sigint)
-    started = time.perf_counter()
+    started = time.perf_counter()  # for the running total in `state.seconds` (reset at each save)
+    budget_start = started  # for --time: never reset
     target = None if options.steps is None else options.steps
     first_step = state.step
+    earlier_seconds = state.seconds
     model.train()
     stage = reporter.stage("finetune", total=target) if reporter is not None else None
     advance = stage.__enter__() if stage is not None else (lambda n=1: None)
@@ -88,7 +90,7 @@ def adapt(
         while not interrupted["flag"]:
             if target is not None and state.step >= target:
                 break
-            if options.time_s is not None and time.perf_counter() - started >= options.time_s:
+            if options.time_s is not None and time.perf_counter() - budget_start >= options.time_s:
                 break
             start = rng.randrange(0, frames - length + 1)
             sub = TrainingClip(clip.subset(slice(start, start + length)))
@@ -116,15 +118,16 @@ def adapt(
         model.eval()
         if save is not None:
             save(model, state)
-    done = state.losses[first_step:]
-    window = max(1, min(10, len(done)))
+    this_run = state.losses[first_step:]
+    window = max(1, min(10, len(this_run)))
     info = {
         "steps": state.step,
         "steps_this_run": state.step - first_step,
-        "seconds": round(state.seconds, 2),
+        "seconds": round(state.seconds - earlier_seconds, 2),  # this run
+        "seconds_total": round(state.seconds, 2),
         "interrupted": interrupted["flag"],
-        "loss_first": sum(p["loss"] for p in state.losses[:window]) / window if state.losses else None,
-        "loss_last": sum(p["loss"] for p in state.losses[-window:]) / window if state.losses else None,
+        "loss_first": sum(p["loss"] for p in this_run[:window]) / window if this_run else None,
+        "loss_last": sum(p["loss"] for p in this_run[-window:]) / window if this_run else None,
         "options": asdict(options),
     }
     return model, info

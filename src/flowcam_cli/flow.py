@@ -12,6 +12,7 @@ For a clip of keyframes, pair ``i`` joins keyframe ``i`` and ``i + 1``:
 
 from __future__ import annotations
 
+import zipfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -82,7 +83,10 @@ class RAFTFlow:
                 f"--flow raft needs torchvision, which cannot be imported here ({exc.__class__.__name__}: {exc})",
                 "install a torchvision matching your torch, or use the default --flow dis",
             ) from None
-        state = torch.load(weights, map_location="cpu", weights_only=True)
+        try:
+            state = torch.load(weights, map_location="cpu", weights_only=True)
+        except Exception as exc:
+            raise CheckpointError(f"cannot read RAFT weights {weights}: {exc}") from None
         state = state.get("state_dict", state) if isinstance(state, dict) else state
         errors = []
         for build in (raft_large, raft_small):
@@ -198,7 +202,7 @@ class PairFlow:
                     data["backward_valid"],
                     str(data["method"]),
                 )
-        except (OSError, KeyError, ValueError) as exc:
+        except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
             raise InputError(f"flow cache {path} is unreadable ({exc})", "delete it to recompute") from None
 
 
@@ -250,24 +254,25 @@ def sift_matches(image_a: np.ndarray, image_b: np.ndarray, intrinsics: np.ndarra
 
 
 def pose_from_matches(points_a: np.ndarray, xy_b: np.ndarray, intrinsics: np.ndarray,
-                      min_inliers: int = 12) -> tuple[np.ndarray | None, int]:
+                      min_inliers: int = 12) -> tuple[np.ndarray | None, np.ndarray]:
     """cam_b_from_cam_a (4, 4) from 3D points in camera a (match, 3) seen at pixels xy_b of
-    camera b (PnP, RANSAC at 2 px, then Levenberg-Marquardt on the inliers), and the inlier
-    count; None when fewer than `min_inliers` agree."""
+    camera b (PnP, RANSAC at 2 px, then Levenberg-Marquardt on the inliers), and the indices of
+    the inliers; None when fewer than `min_inliers` agree."""
+    none = np.zeros(0, dtype=int)
     if len(points_a) < min_inliers:
-        return None, 0
+        return None, none
     try:
         ok, rvec, tvec, inliers = cv2.solvePnPRansac(
             points_a.astype(np.float64), xy_b.astype(np.float64), intrinsics, None, reprojectionError=2.0,
             iterationsCount=500, confidence=0.999, flags=cv2.SOLVEPNP_EPNP,
         )
     except cv2.error:
-        return None, 0
+        return None, none
     if not ok or inliers is None or len(inliers) < min_inliers:
-        return None, 0 if inliers is None else len(inliers)
+        return None, none if inliers is None else inliers.ravel()
     idx = inliers.ravel()
     rvec, tvec = cv2.solvePnPRefineLM(points_a[idx], xy_b[idx], intrinsics, None, rvec, tvec)
     out = np.eye(4)
     out[:3, :3] = cv2.Rodrigues(rvec)[0]
     out[:3, 3] = tvec.ravel()
-    return out, len(idx)
+    return out, idx

@@ -205,7 +205,12 @@ class ResNet34Encoder(nn.Module):
 
     def load_imagenet_backbone(self, path: str | Path) -> None:
         """Load torchvision resnet34 ImageNet weights (a local .pth) into conv1…layer3."""
-        state = torch.load(Path(path), map_location="cpu", weights_only=True)
+        try:
+            state = torch.load(Path(path), map_location="cpu", weights_only=True)
+        except Exception as exc:
+            raise CheckpointError(f"cannot read ImageNet weights {path}: {exc}") from None
+        if not isinstance(state, dict):
+            raise CheckpointError(f"{path} is not a state dict")
         wanted = {k for k in self.state_dict() if not k.startswith("fuse.")}
         picked = {k: v for k, v in state.items() if k in wanted}
         missing = sorted(wanted - set(picked))
@@ -621,8 +626,11 @@ def load_checkpoint(path: str | Path | None = None, *, device: str | torch.devic
             f"{path} has checkpoint version {payload['version']}, this flowcam reads up to {CHECKPOINT_VERSION}",
             "upgrade flowcam-cli",
         )
-    model = FlowCamModel(ModelConfig.from_dict(payload["config"]))
-    state = {k: v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()}
+    try:
+        model = FlowCamModel(ModelConfig.from_dict(payload["config"]))
+        state = {k: v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()}
+    except (KeyError, TypeError, AttributeError, ValueError, RuntimeError) as exc:
+        raise CheckpointError(f"checkpoint {path} is damaged or incomplete ({exc.__class__.__name__}: {exc})") from None
     own = set(model.state_dict())
     missing, unexpected = sorted(own - set(state)), sorted(set(state) - own)
     if missing or unexpected:
@@ -643,7 +651,12 @@ def resolve_device(name: str = "auto") -> torch.device:
     """'auto' → CUDA when available, else CPU; otherwise the named device (checked)."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    device = torch.device(name)
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        raise ConfigError(f"--device {name!r} is not a device", "use auto, cpu, cuda or cuda:N") from None
+    if device.type not in ("cpu", "cuda"):
+        raise ConfigError(f"--device {name!r} is not supported", "use auto, cpu, cuda or cuda:N")
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ConfigError("--device cuda was asked for but no CUDA device is available", "use --device cpu")
     return device

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import contextlib
 import math
+import shutil
+import tempfile
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -24,6 +26,7 @@ from .model import ClipInputs, FlowCamModel, induced_flow_residual
 
 DEFAULT_RESOLUTION = 640
 BROKEN_FLOW_FRACTION = 0.2  # a keyframe pair with fewer consistent flow pixels has no usable flow
+MIN_FRAME_OBSERVATIONS = 10  # a keyframe seen by fewer point tracks counts as not registered
 
 
 class Reporter:
@@ -280,15 +283,15 @@ def estimate_intrinsics(model: FlowCamModel, clip: ClipInputs, max_pairs: int = 
             lo, a, fa = a, b, fb
             b = lo + golden * (hi - lo)
             fb = _focal_score(model, clip, features, math.exp(b), (height, width))
-    focal = math.exp((lo + hi) / 2)
-    if min(fa, fb) > scores[best]:
-        focal = best
+    scores[math.exp(a)], scores[math.exp(b)] = fa, fb
+    focal = min(scores, key=scores.get)  # the best focal length actually scored
     fov = math.degrees(2 * math.atan(width / 2 / focal))
     info = {
         "method": "estimated: FOV regressor + focal sweep scored by pose-induced flow error",
         "regressor_fov_deg": regressed_fov,
         "sweep_fov_deg": fov,
-        "sweep": [{"fov_deg": math.degrees(2 * math.atan(width / 2 / f)), "residual_px": s} for f, s in scores.items()],
+        "sweep": [{"fov_deg": math.degrees(2 * math.atan(width / 2 / f)), "residual_px": s}
+                  for f, s in sorted(scores.items())],
     }
     return np.array([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1]]), info
 
@@ -324,7 +327,8 @@ def infer_windows(model: FlowCamModel, clip: ClipInputs, *, window: int, overlap
             rel = estimate.cam_prev_from_cam.double().cpu().numpy()
             ok = estimate.valid.cpu().numpy()
             for k in np.flatnonzero(~ok):  # an ill-posed pair: assume the motion of its neighbour
-                invalid_pairs.append(start + int(k) + 1)
+                if start + int(k) + 1 not in invalid_pairs:  # windows overlap: count each pair once
+                    invalid_pairs.append(start + int(k) + 1)
                 neighbours = [j for j in (k - 1, k + 1) if 0 <= j < len(ok) and ok[j]]
                 rel[k] = rel[neighbours[0]] if neighbours else np.eye(4)
             local = geometry.chain_relative(torch.from_numpy(rel)).numpy()
@@ -346,8 +350,8 @@ def infer_windows(model: FlowCamModel, clip: ClipInputs, *, window: int, overlap
                 pixels = depth_pixels.expand(len(new), -1, -1)
                 rendered = model.render_single(features[new], sub.images[new], pixels, sub.intrinsics)
                 z = rendered.depth.reshape(len(new), hd, wd).float().cpu().numpy() * s
-                background = rendered.depth.reshape(len(new), hd, wd).cpu().numpy() >= 0.98 * model.config.far
-                z[background] = 0.0  # rays that hit nothing before the far plane: invalid
+                opacity = rendered.opacity.reshape(len(new), hd, wd).float().cpu().numpy()
+                z[opacity < 0.5] = 0.0  # rays mostly passing the far plane hit nothing: invalid
                 for j, k in enumerate(new):
                     world[start + k] = placed[k]
                     depth[start + k] = z[j]
@@ -357,33 +361,29 @@ def infer_windows(model: FlowCamModel, clip: ClipInputs, *, window: int, overlap
 
 
 def upsample_depth(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """(frame, hd, wd) → (frame, height, width): bilinear where valid, 0 where the nearest
-    low-resolution pixel is invalid."""
+    """(frame, hd, wd) → (frame, height, width) by normalised bilinear interpolation: valid
+    (> 0) pixels are averaged among themselves, so invalid ones never pull depths towards 0
+    at object borders; pixels with less than half valid support stay 0 (invalid)."""
     out = np.zeros((len(depth), size[1], size[0]), np.float32)
     for i, d in enumerate(depth):
-        smooth = video.resize(d, size) if d.shape[::-1] != tuple(size) else d
-        out[i] = np.where(video.resize_nearest(d, size) > 0, smooth, 0.0)
+        valid = (d > 0).astype(np.float32)
+        weight = video.resize(valid, size)
+        total = video.resize(d * valid, size)
+        out[i] = np.where(weight > 0.5, total / np.maximum(weight, 1e-6), 0.0)
     return out
 
 
-def rescale_depth_to_points(depth: np.ndarray, reconstruction, size: tuple[int, int]) -> list[float]:
+def rescale_depth_to_points(depth: np.ndarray, observations: list[tuple[np.ndarray, np.ndarray]],
+                            size: tuple[int, int]) -> list[float]:
     """Scale each frame's depth map so it agrees with the refined sparse points (median ratio of
     the points' z in that camera to the depth map at their observations). Returns the factors."""
     factors = []
-    for frame in range(len(depth)):
-        image = reconstruction.images[frame + 1]
-        cam_from_world = image.cam_from_world()
-        ratios = []
-        for point2d in image.points2D:
-            if not point2d.has_point3D():
-                continue
-            z_point = (cam_from_world * reconstruction.points3D[point2d.point3D_id].xyz)[2]
-            col = min(int(point2d.xy[0]), size[0] - 1)
-            row = min(int(point2d.xy[1]), size[1] - 1)
-            z_map = depth[frame, row, col]
-            if z_map > 0 and z_point > 0:
-                ratios.append(z_point / z_map)
-        factor = float(np.median(ratios)) if len(ratios) >= 5 else 1.0
+    for frame, (xy, z_points) in enumerate(observations):
+        col = np.clip(xy[:, 0].astype(int), 0, size[0] - 1)
+        row = np.clip(xy[:, 1].astype(int), 0, size[1] - 1)
+        z_map = depth[frame, row, col]
+        ok = (z_map > 0) & (z_points > 0)
+        factor = float(np.median(z_points[ok] / z_map[ok])) if ok.sum() >= 5 else 1.0
         depth[frame] *= factor
         factors.append(factor)
     return factors
@@ -408,7 +408,7 @@ def estimate_scene(model: FlowCamModel, clip: ClipInputs, images: np.ndarray, fl
     """Feed-forward poses and depth in windows (the network's `clip` at its own resolution),
     then the sparse model and (optionally) bundle adjustment at the working resolution of
     `images` (frame, height, width, 3), `flows` and `intrinsics`."""
-    from . import export, refine
+    from . import colmap, export, refine
 
     timings: dict[str, float] = {}
     warnings: list[str] = []
@@ -454,8 +454,10 @@ def estimate_scene(model: FlowCamModel, clip: ClipInputs, images: np.ndarray, fl
     with reporter.stage("bundle adjustment" if adjust else "sparse points"):
         refinement = refine.sparse_model(world_from_cam, intrinsics, size, names, images, depth_low, flows,
                                          adjust=adjust, refine_focal=not intrinsics_given, links=links)
-        if adjust and not all(r["usable"] for r in refinement.stats.get("bundle_adjustment", [])):
-            warnings.append("bundle adjustment did not give a usable solution; kept the feed-forward poses")
+        runs = refinement.stats.get("bundle_adjustment")
+        if adjust and (not runs or not all(r["usable"] for r in runs)):
+            warnings.append("bundle adjustment did not give a usable solution (or had too few tracks to run); "
+                            "kept the feed-forward poses")
             adjust = False
             refinement = refine.sparse_model(world_from_cam, intrinsics, size, names, images, depth_low, flows,
                                              adjust=False, refine_focal=False, links=links)
@@ -464,9 +466,22 @@ def estimate_scene(model: FlowCamModel, clip: ClipInputs, images: np.ndarray, fl
             "no 3D points could be triangulated from the flow tracks",
             "the video may be too short, too blurry or without texture",
         )
-    refinement.stats["depth_rescale_per_frame"] = (
-        rescale_depth_to_points(depth, refinement.reconstruction, size) if adjust else None
-    )
+    observations = colmap.point_observations(refinement.reconstruction, frames)
+    refinement.stats["depth_rescale_per_frame"] = rescale_depth_to_points(depth, observations, size) if adjust else None
+    counts = np.array([len(z) for _, z in observations])
+    refinement.stats["observations_per_frame"] = counts.tolist()
+    weak = [indices[i] for i in np.flatnonzero(counts < MIN_FRAME_OBSERVATIONS)] if not static else []
+    if len(weak) > frames / 2:
+        raise GeometryError(
+            f"the estimate is unusable: {len(weak)} of {frames} keyframes are seen by fewer than "
+            f"{MIN_FRAME_OBSERVATIONS} consistent point tracks",
+            "the video may lack texture or parallax, or have cuts; try another clip, a lower --flow-target, "
+            "or --stride 1",
+        )
+    if weak:
+        warnings.append(f"{len(weak)} keyframe(s) are weakly constrained (fewer than {MIN_FRAME_OBSERVATIONS} "
+                        f"point tracks): {weak[:8]}{'…' if len(weak) > 8 else ''}")
+    diagnostics["weak_keyframes"] = weak
     refinement.stats["mode"] = options.refine if adjust or options.refine == "none" else "none (fallback)"
     timings["refine"] = time.perf_counter() - tick
     for message in warnings:
@@ -479,7 +494,7 @@ def scene_summary(scene: Scene, written_intrinsics: np.ndarray) -> dict:
     k, w = scene.intrinsics, written_intrinsics
     width = scene.depth.shape[2]
     return {
-        "frames_registered": len(scene.world_from_cam),
+        "frames_registered": len(scene.world_from_cam) - len(scene.diagnostics.get("weak_keyframes", [])),
         "intrinsics_working": {"fx": k[0, 0], "fy": k[1, 1], "cx": k[0, 2], "cy": k[1, 2]},
         "intrinsics_written": {"fx": w[0, 0], "fy": w[1, 1], "cx": w[0, 2], "cy": w[1, 2]},
         "fov_deg": math.degrees(2 * math.atan(width / 2 / k[0, 0])),
@@ -495,8 +510,6 @@ def write_result(out: Path, *, overwrite: bool, scene: Scene, indices: list[int]
                  reporter: Reporter = Reporter(), extra_files: dict[str, Path] | None = None) -> dict:
     """Write the whole output folder atomically; `summary` is completed with the estimate's
     parts and returned. `extra_files`: name in the folder → file to copy in (checkpoints)."""
-    import shutil
-
     from . import export
 
     tick = time.perf_counter()
@@ -541,7 +554,11 @@ def run_poses(video_path: Path, out: Path, options: PosesOptions, reporter: Repo
     if options.image_size not in ("original", "working"):
         raise ConfigError(f"--image-size {options.image_size!r}: choose 'original' or 'working'")
     window_starts(options.window * 2, options.window, options.overlap)  # validate early
+    if not 0 < options.flow_target < 0.5:
+        raise ConfigError(f"--flow-target {options.flow_target} must be a fraction of the diagonal in (0, 0.5)")
+    given = _input_intrinsics(options, video.FrameSource(video_path).info)
     device = resolve_device(options.device)
+    make_flow_estimator(options.flow, preset=options.flow_preset, weights=options.flow_weights, device=str(device))
     checkpoint = load_checkpoint(options.model, device=device)
     model = checkpoint.model
 
@@ -557,7 +574,7 @@ def run_poses(video_path: Path, out: Path, options: PosesOptions, reporter: Repo
     timings = keyframes.timings
 
     tick = time.perf_counter()
-    given = _input_intrinsics(options, info)
+    input_warnings: list[str] = []
     model_size = video.working_size(size[0], size[1], model_resolution(checkpoint))
     clip = clip_tensors(np.stack([video.resize(im, model_size) for im in keyframes.images]), flows.resized(model_size),
                         np.eye(3), device)
@@ -568,24 +585,36 @@ def run_poses(video_path: Path, out: Path, options: PosesOptions, reporter: Repo
         focal = size[0] / 2 / math.tan(math.radians(30))
         intrinsics = np.array([[focal, 0, size[0] / 2], [0, focal, size[1] / 2], [0, 0, 1]])
         intrinsics_info = {"method": "assumed: 60° horizontal field of view (a static camera cannot tell)"}
-        reporter.warn("static camera: the focal length cannot be estimated; assumed a 60° field of view")
+        input_warnings.append("static camera: the focal length cannot be estimated; assumed a 60° field of view")
+        reporter.warn(input_warnings[-1])
     else:
         with reporter.stage("intrinsics"):
-            model_k, intrinsics_info = estimate_intrinsics(model, clip.subset(slice(0, min(frames, options.window))))
+            model_k, intrinsics_info = estimate_intrinsics(model, clip)  # on the pairs with the most motion
         intrinsics = _scale_to(model_k, model_size, size)
         if options.refine == "ba":
             intrinsics_info["method"] += ", refined by bundle adjustment"
     clip.intrinsics = torch.from_numpy(_scale_to(intrinsics, size, model_size).astype(np.float32)).to(device)
     timings["intrinsics"] = time.perf_counter() - tick
 
-    finetune_info = None
+    finetune_info, extra_files = None, {}
     if options.finetune_steps > 0:
         from .finetune import FinetuneOptions, adapt
+        from .model import save_checkpoint
 
         tick = time.perf_counter()
         model, finetune_info = adapt(model, clip, options=FinetuneOptions(steps=options.finetune_steps),
                                      reporter=reporter)
+        if finetune_info["interrupted"]:
+            raise KeyboardInterrupt
         timings["finetune"] = time.perf_counter() - tick
+        finetune_info["base_model"] = _model_path(options.model)
+        finetune_info["checkpoint"] = FINETUNE_CHECKPOINT
+        # the adapted weights go into the result (render uses them); written to a temporary file first
+        adapted = Path(tempfile.mkdtemp(prefix=".flowcam-ft-", dir=out.parent if out.parent.exists() else None))
+        save_checkpoint(adapted / "checkpoint.pt", model, step=finetune_info["steps"],
+                        metadata={"train_config": checkpoint.metadata.get("train_config"),
+                                  "base_model": finetune_info["base_model"]})
+        extra_files[FINETUNE_CHECKPOINT] = adapted / "checkpoint.pt"
 
     scene = estimate_scene(model, clip, keyframes.images, flows, intrinsics, keyframes.indices,
                            intrinsics_given=given is not None, static=static, options=options, reporter=reporter)
@@ -625,12 +654,16 @@ def run_poses(video_path: Path, out: Path, options: PosesOptions, reporter: Repo
         "intrinsics": intrinsics_info,
         "intrinsics_given": given is not None,
         "finetune": finetune_info,
-        "input_warnings": keyframes.decode.warnings + keyframes.choice.warnings,
+        "input_warnings": keyframes.decode.warnings + keyframes.choice.warnings + input_warnings,
         "timings_s": {k: round(v, 3) for k, v in timings.items()},
     }
-    write_result(out, overwrite=options.overwrite, scene=scene, indices=keyframes.indices, images_out=images_out,
-                 size_out=out_size, flows=flows, keyframe_images=keyframes.images, summary=summary,
-                 text=options.text, dense_depth=options.dense_depth, reporter=reporter)
+    try:
+        write_result(out, overwrite=options.overwrite, scene=scene, indices=keyframes.indices, images_out=images_out,
+                     size_out=out_size, flows=flows, keyframe_images=keyframes.images, summary=summary,
+                     text=options.text, dense_depth=options.dense_depth, reporter=reporter, extra_files=extra_files)
+    finally:
+        for path in extra_files.values():
+            shutil.rmtree(path.parent, ignore_errors=True)
     summary["timings_s"]["total"] = round(time.perf_counter() - started, 3)
     export.write_summary(out, summary)
     return summary
@@ -691,10 +724,13 @@ def load_cached_inputs(folder: Path, summary: dict, video_path: Path | None,
     cache = folder / "cache"
     indices = summary["keyframes"]["indices"]
     if (cache / "keyframes.npz").is_file() and (cache / "flow.npz").is_file():
-        with np.load(cache / "keyframes.npz") as data:
-            images, cached = data["images"], data["indices"].tolist()
-        if cached == indices:
-            return images, PairFlow.load(cache / "flow.npz")
+        try:
+            with np.load(cache / "keyframes.npz") as data:
+                images, cached = data["images"], data["indices"].tolist()
+            if cached == indices:
+                return images, PairFlow.load(cache / "flow.npz")
+        except (OSError, ValueError, KeyError, InputError) as exc:  # a damaged cache: decode again
+            reporter.warn(f"ignoring the damaged cache in {cache} ({exc})")
     source_path = Path(video_path or summary["input"]["path"])
     if not source_path.exists():
         raise InputError(
@@ -738,6 +774,18 @@ class FinetuneCommand:
 FINETUNE_CHECKPOINT = "finetune/checkpoint.pt"
 
 
+def _read_or_fail(path: Path) -> np.ndarray:
+    image = video.read_image(path)
+    if image is None:
+        raise InputError(f"cannot decode {path}", "run 'flowcam poses' again to rewrite the folder")
+    return image
+
+
+def _model_path(value) -> str | None:
+    """A checkpoint path as recorded in a summary; None (or the string 'None') = the shipped model."""
+    return None if value in (None, "None", "") else str(value)
+
+
 def run_finetune(folder: Path, command: FinetuneCommand, reporter: Reporter = Reporter()) -> dict:
     """`flowcam finetune DIR`: adapt the network to the scene, then rewrite every export.
 
@@ -761,9 +809,9 @@ def run_finetune(folder: Path, command: FinetuneCommand, reporter: Reporter = Re
         checkpoint = load_checkpoint(checkpoint_path, device=device)
         state = AdaptState(checkpoint.step, checkpoint.optimizer_state, checkpoint.metadata.get("losses"),
                            checkpoint.metadata.get("seconds", 0.0))
-        base_model = checkpoint.metadata.get("base_model", settings.get("model"))
+        base_model = _model_path(checkpoint.metadata.get("base_model") or settings.get("model"))
     else:  # always from the model `poses` used, so runs with different budgets compare
-        base_model = (previous.get("finetune") or {}).get("base_model") or settings.get("model")
+        base_model = _model_path((previous.get("finetune") or {}).get("base_model") or settings.get("model"))
         checkpoint = load_checkpoint(base_model, device=device)
         state = AdaptState()
     model = checkpoint.model
@@ -783,7 +831,7 @@ def run_finetune(folder: Path, command: FinetuneCommand, reporter: Reporter = Re
     )
     if options.steps is not None and options.steps <= state.step and command.resume:
         raise ConfigError(f"the checkpoint is already at step {state.step}; ask for more --steps to continue")
-    metadata_base = {"train_config": train_size, "base_model": str(base_model)}
+    metadata_base = {"train_config": train_size, "base_model": base_model}
 
     def save(model, state):
         save_checkpoint(checkpoint_path, model, step=state.step, optimizer_state=state.optimizer,
@@ -791,7 +839,7 @@ def run_finetune(folder: Path, command: FinetuneCommand, reporter: Reporter = Re
 
     checkpoint_path.parent.mkdir(exist_ok=True)
     model, info = adapt(model, clip, options=options, state=state, reporter=reporter, save=save)
-    info["base_model"] = str(base_model)
+    info["base_model"] = base_model
     info["checkpoint"] = FINETUNE_CHECKPOINT
     if info["interrupted"]:
         return {"command": "finetune", "interrupted": True, "finetune": info, "folder": str(folder)}
@@ -803,7 +851,11 @@ def run_finetune(folder: Path, command: FinetuneCommand, reporter: Reporter = Re
                            static=previous["keyframes"]["static"], options=poses_options, reporter=reporter)
     indices = previous["keyframes"]["indices"]
     names = [export.image_name(i) for i in indices]
-    images_out = (video.read_image(folder / "images" / name) for name in names)
+    missing = [name for name in names if not (folder / "images" / name).is_file()]
+    if missing:
+        raise InputError(f"{folder}/images lacks {len(missing)} keyframe image(s), e.g. {missing[0]}",
+                         "run 'flowcam poses' again to rewrite the folder")
+    images_out = (_read_or_fail(folder / "images" / name) for name in names)
     summary = {key: value for key, value in previous.items() if key not in ("previous",)}
     summary.update(
         command="finetune",
@@ -897,7 +949,12 @@ def run_render(folder: Path, command: RenderCommand, reporter: Reporter = Report
     frames_rgb, frames_depth = [], []
     tick = time.perf_counter()
     if command.renderer == "points":
-        depth = np.stack([np.load(folder / "depth" / export.image_name(i).replace(".png", ".npy")) for i in indices])
+        paths = [folder / "depth" / export.image_name(i).replace(".png", ".npy") for i in indices]
+        missing = [p.name for p in paths if not p.is_file()]
+        if missing:
+            raise InputError(f"{folder}/depth lacks {missing[0]} (and {len(missing) - 1} more)",
+                             "the point renderer needs the depth maps 'flowcam poses' writes")
+        depth = np.stack([np.load(p) for p in paths])
         # about 400k points in all: plenty for a preview at the render size, quick to sort
         stride = max(1, math.ceil(math.sqrt(depth.size / 400_000)))
         points, colors = render.depth_point_cloud(images, depth, world, intrinsics, stride=stride)
@@ -912,7 +969,7 @@ def run_render(folder: Path, command: RenderCommand, reporter: Reporter = Report
     else:
         device = resolve_device(command.device)
         finetuned = folder / FINETUNE_CHECKPOINT
-        model_path = finetuned if summary.get("command") == "finetune" and finetuned.is_file() else summary["settings"].get("model")
+        model_path = finetuned if summary.get("finetune") and finetuned.is_file() else _model_path(summary["settings"].get("model"))
         checkpoint = load_checkpoint(model_path, device=device)
         model = checkpoint.model
         model_size = video.working_size(size[0], size[1], model_resolution(checkpoint))

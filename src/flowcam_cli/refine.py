@@ -172,15 +172,15 @@ def bridge_broken_pairs(world_from_cam: np.ndarray, intrinsics: np.ndarray, imag
         if not len(xy_a):
             continue
         z = _sample(depth[i].astype(np.float32)[..., None], xy_a * np.array([wd / width, hd / height]))[:, 0]
-        valid = z > 0
-        rays = np.concatenate([xy_a[valid], np.ones((int(valid.sum()), 1))], 1) @ inv_k.T
-        next_from_this, inliers = pose_from_matches(rays * z[valid, None], xy_b[valid], intrinsics)
-        entry["pnp_inliers"] = inliers
+        xy_a, xy_b, z = xy_a[z > 0], xy_b[z > 0], z[z > 0]
+        rays = np.concatenate([xy_a, np.ones((len(xy_a), 1))], 1) @ inv_k.T
+        next_from_this, inliers = pose_from_matches(rays * z[:, None], xy_b, intrinsics)
+        entry["pnp_inliers"] = int(len(inliers))
         if next_from_this is None:
             continue
         moved = world[i] @ np.linalg.inv(next_from_this)
         world[i + 1 :] = (moved @ np.linalg.inv(world[i + 1]))[None] @ world[i + 1 :]
-        links.append((i, i + 1, xy_a, xy_b))
+        links.append((i, i + 1, xy_a[inliers], xy_b[inliers]))
         entry["bridged"] = True
     return world, links, report
 

@@ -149,21 +149,26 @@ def splat_points(points: np.ndarray, colors: np.ndarray, world_from_cam: np.ndar
     front = local[:, 2] > 1e-6
     local, colors = local[front], colors[front]
     pix = local[:, :2] / local[:, 2:3] * np.diag(intrinsics)[:2] + intrinsics[:2, 2]
-    image = np.zeros((height, width, 3), np.uint8)
-    depth = np.full((height, width), np.inf)
     cols, rows = np.floor(pix[:, 0]).astype(int), np.floor(pix[:, 1]).astype(int)
-    order = np.argsort(-local[:, 2])  # far to near: nearer points overwrite
+    # every (pixel, z, colour) a splat covers; per pixel the nearest is kept
+    rr, cc, zz, color = [], [], [], []
     for dy in range(-radius + 1, radius):
         for dx in range(-radius + 1, radius):
-            r, c = rows[order] + dy, cols[order] + dx
+            r, c = rows + dy, cols + dx
             ok = (r >= 0) & (r < height) & (c >= 0) & (c < width)
-            z = local[order, 2][ok]
-            rr, cc = r[ok], c[ok]
-            # keep the nearest per pixel: write far-to-near, so the last write (nearest) wins
-            image[rr, cc] = colors[order][ok]
-            depth[rr, cc] = np.minimum(depth[rr, cc], z)
-    depth[~np.isfinite(depth)] = 0.0
-    return image, depth.astype(np.float32)
+            rr.append(r[ok])
+            cc.append(c[ok])
+            zz.append(local[ok, 2])
+            color.append(colors[ok])
+    rr, cc, zz, color = (np.concatenate(v) for v in (rr, cc, zz, color))
+    flat = rr * width + cc
+    order = np.lexsort((zz, flat))  # by pixel, then nearest first
+    first = order[np.r_[True, flat[order][1:] != flat[order][:-1]]]
+    image = np.zeros((height, width, 3), np.uint8)
+    depth = np.zeros((height, width), np.float32)
+    image[rr[first], cc[first]] = color[first]
+    depth[rr[first], cc[first]] = zz[first]
+    return image, depth
 
 
 def depth_point_cloud(images: np.ndarray, depth: np.ndarray, world_from_cam: np.ndarray,
@@ -196,4 +201,5 @@ def render_nerf(model, features: torch.Tensor, context_images: torch.Tensor, wor
     out = model.render_multi(features, context_images, context_from_target, pixels, intrinsics,
                              context_intrinsics=context_intrinsics, chunk=chunk)
     rgb = (out.rgb.reshape(height, width, 3).clamp(0, 1) * 255 + 0.5).byte().cpu().numpy()
-    return rgb, out.depth.reshape(height, width).float().cpu().numpy()
+    depth = torch.where(out.opacity > 0.5, out.depth, torch.zeros_like(out.depth))  # 0 = nothing hit
+    return rgb, depth.reshape(height, width).float().cpu().numpy()

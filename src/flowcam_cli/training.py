@@ -168,7 +168,10 @@ def _read_intrinsics_txt(folder: Path, size: tuple[int, int]) -> np.ndarray | No
     path = folder / "intrinsics.txt"
     if not path.is_file():
         return None
-    fx, fy, cx, cy, w, h = map(float, path.read_text().split()[:6])
+    try:
+        fx, fy, cx, cy, w, h = map(float, path.read_text().split()[:6])
+    except ValueError:
+        raise InputError(f"{path} is not 'fx fy cx cy width height'") from None
     sx, sy = size[0] / w, size[1] / h
     return np.array([[fx * sx, 0, cx * sx], [0, fy * sy, cy * sy], [0, 0, 1]], np.float64)
 
@@ -181,6 +184,8 @@ class VideoClips:
         self.rng = random.Random(seed)
         self.sources = []
         root = Path(root)
+        if not root.exists():
+            raise InputError(f"training data not found: {root}", "give a folder of videos or image sequences")
         candidates = [root] if root.is_file() else sorted(root.iterdir())
         for path in candidates:
             folder = path / "frames" if (path / "frames").is_dir() else path

@@ -278,8 +278,11 @@ class FrameSource:
             yield Frame(index, None, image, name)
 
     def _video_frames(self, frame_range, only, stats) -> Iterator[Frame]:
-        capture = self._open_capture()
         fps = self.info.fps
+        if fps is None and (frame_range.start_s is not None or frame_range.end_s is not None):
+            raise ConfigError(f"{self.path.name} reports no frame rate, so --start/--end cannot be in seconds",
+                              "give frame numbers instead")
+        capture = self._open_capture()
         try:
             index = -1
             failures = 0
