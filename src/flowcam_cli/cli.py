@@ -159,7 +159,7 @@ def poses(
     image_size: Annotated[
         str, typer.Option(help="Size of the written images and camera: 'original' (input size) or 'working'.")
     ] = "original",
-    depth_size: Annotated[int, typer.Option(min=16, help="Long side of the rendered depth maps before upsampling (the network sees 128 px).")] = 64,
+    depth_size: Annotated[int, typer.Option(min=16, help="Long side of the rendered depth maps before upsampling (the network works at its training resolution, 128 px for the shipped model).")] = 64,
     text: Annotated[bool, typer.Option("--text", help="Also write the COLMAP model as text files.")] = False,
     dense_depth: Annotated[
         bool, typer.Option("--dense-depth", help="Also write COLMAP dense depth maps (stereo/depth_maps/*.geometric.bin).")
