@@ -181,15 +181,16 @@ class PairFlow:
                         masks(self.backward_valid), self.method)
 
     def save(self, path: Path) -> None:
-        """Cache to an .npz (flow as float16, plenty for sub-pixel accuracy below ~500 px)."""
-        np.savez_compressed(
-            path,
-            forward_px=self.forward_px.astype(np.float16),
-            backward_px=self.backward_px.astype(np.float16),
-            forward_valid=self.forward_valid,
-            backward_valid=self.backward_valid,
-            method=np.array(self.method),
-        )
+        """Cache to an .npz (flow as float16, plenty for sub-pixel accuracy below ~500 px).
+        Written one array at a time, so at most one float16 copy is in memory."""
+        arrays = {"forward_px": lambda: self.forward_px.astype(np.float16),
+                  "backward_px": lambda: self.backward_px.astype(np.float16),
+                  "forward_valid": lambda: self.forward_valid, "backward_valid": lambda: self.backward_valid,
+                  "method": lambda: np.array(self.method)}
+        with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, allowZip64=True) as archive:
+            for name, make in arrays.items():
+                with archive.open(f"{name}.npy", "w", force_zip64=True) as member:
+                    np.lib.format.write_array(member, make(), allow_pickle=False)
 
     @staticmethod
     def load(path: Path) -> PairFlow:
@@ -209,20 +210,24 @@ class PairFlow:
 def pair_flows(
     images: Sequence[np.ndarray], estimator, *, on_pair: Callable[[], None] | None = None
 ) -> PairFlow:
-    """Flow both ways between consecutive images (frame, height, width, 3) uint8."""
+    """Flow both ways between consecutive images (frame, height, width, 3) uint8. The output
+    arrays are allocated once (stacking lists would briefly need twice the memory)."""
     if len(images) < 2:
         raise InputError("flow needs at least two frames")
-    forward, backward, fwd_valid, bwd_valid = [], [], [], []
-    for image_a, image_b in zip(images[:-1], images[1:]):
-        flow_ab = estimator(image_a, image_b)
-        flow_ba = estimator(image_b, image_a)
-        forward.append(flow_ab)
-        backward.append(flow_ba)
-        fwd_valid.append(consistency_mask(flow_ab, flow_ba))
-        bwd_valid.append(consistency_mask(flow_ba, flow_ab))
+    pairs = len(images) - 1
+    height, width = images[0].shape[:2]
+    forward = np.empty((pairs, height, width, 2), np.float32)
+    backward = np.empty_like(forward)
+    fwd_valid = np.empty((pairs, height, width), bool)
+    bwd_valid = np.empty_like(fwd_valid)
+    for k in range(pairs):
+        forward[k] = estimator(images[k], images[k + 1])
+        backward[k] = estimator(images[k + 1], images[k])
+        fwd_valid[k] = consistency_mask(forward[k], backward[k])
+        bwd_valid[k] = consistency_mask(backward[k], forward[k])
         if on_pair is not None:
             on_pair()
-    return PairFlow(np.stack(forward), np.stack(backward), np.stack(fwd_valid), np.stack(bwd_valid), estimator.name)
+    return PairFlow(forward, backward, fwd_valid, bwd_valid, estimator.name)
 
 
 def sift_matches(image_a: np.ndarray, image_b: np.ndarray, intrinsics: np.ndarray, *, max_features: int = 4000,
