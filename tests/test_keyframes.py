@@ -77,3 +77,21 @@ def test_decode_keyframes_reports_source_frame_numbers(tmp_path):
     assert keyframes.indices == sorted(keyframes.indices)
     assert keyframes.images.shape[1:] == (48, 64, 3)  # 96x72 scaled to a long side of 64
     assert keyframes.timestamps[0] == pytest.approx(0.4)
+
+
+def test_decode_keyframes_warns_when_memory_will_not_suffice(tmp_path, monkeypatch):
+    path = write_video(tmp_path / "clip.mp4", sliding_frames(20, 2.0), fps=10)
+    options = pipeline.InputOptions(resolution=64)
+    monkeypatch.setattr(pipeline, "available_memory_mb", lambda: 1e6)
+    assert not any("memory" in w for w in pipeline.decode_keyframes(path, options).choice.warnings)
+    monkeypatch.setattr(pipeline, "available_memory_mb", lambda: 100.0)  # below the base estimate
+    warnings = pipeline.decode_keyframes(path, options).choice.warnings
+    assert any("GB of memory" in w and "--max-frames" in w for w in warnings)
+
+
+def test_memory_estimate_matches_the_measured_run():
+    # measured: 150 keyframes of 7scenes at 640x480 peaked at 1.89 GB
+    assert 1700 < pipeline.memory_estimate_mb(150, (640, 480)) < 2100
+    assert pipeline.memory_estimate_mb(300, (640, 480)) > pipeline.memory_estimate_mb(150, (640, 480))
+    available = pipeline.available_memory_mb()
+    assert available is None or available > 0

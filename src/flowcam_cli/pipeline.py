@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
 import shutil
 import tempfile
 import time
@@ -27,6 +28,32 @@ from .model import ClipInputs, FlowCamModel, induced_flow_residual
 DEFAULT_RESOLUTION = 640
 BROKEN_FLOW_FRACTION = 0.2  # a keyframe pair with fewer consistent flow pixels has no usable flow
 MIN_FRAME_OBSERVATIONS = 10  # a keyframe seen by fewer point tracks counts as not registered
+
+
+# peak memory of `poses` ≈ base + bytes per keyframe pixel × keyframes × working pixels (measured
+# on 7scenes, 150 keyframes at 640×480: 1.89 GB; flows both ways dominate)
+MEMORY_BASE_MB = 350
+MEMORY_BYTES_PER_KEYFRAME_PIXEL = 34
+
+
+def memory_estimate_mb(keyframes: int, size: tuple[int, int]) -> float:
+    """About how much memory (MB) `poses` needs for `keyframes` at the working size (width, height)."""
+    return MEMORY_BASE_MB + keyframes * size[0] * size[1] * MEMORY_BYTES_PER_KEYFRAME_PIXEL / 2**20
+
+
+def available_memory_mb() -> float | None:
+    """Memory available to a new allocation (MB) where the system says (Linux, most Unixes), else None."""
+    try:
+        with open("/proc/meminfo") as meminfo:
+            for line in meminfo:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (AttributeError, ValueError, OSError):
+        return None
 
 
 class Reporter:
@@ -110,11 +137,18 @@ def decode_keyframes(path: Path, options: InputOptions, reporter: Reporter = Rep
             thumbnails, target_fraction=options.flow_target, stride=options.stride, max_frames=options.max_frames
         )
     timings["keyframes"] = time.perf_counter() - tick
+    chosen = [indices[p] for p in choice.positions]
+    size = video.working_size(info.width, info.height, options.resolution)
+    needed, available = memory_estimate_mb(len(chosen), size), available_memory_mb()
+    if available is not None and needed > available:
+        choice.warnings.append(
+            f"{len(chosen)} keyframes at {size[0]}x{size[1]} need about {needed / 1024:.1f} GB of memory and "
+            f"{available / 1024:.1f} GB is available: lower --resolution, cap --max-frames, or split the video "
+            "with --start/--end"
+        )
     for message in choice.warnings:
         reporter.warn(message)
 
-    chosen = [indices[p] for p in choice.positions]
-    size = video.working_size(info.width, info.height, options.resolution)
     images, timestamps, names = [], [], []
     tick = time.perf_counter()
     with reporter.stage("load keyframes", total=len(chosen)) as advance:
