@@ -244,3 +244,45 @@ def test_seconds_on_an_image_folder_is_a_config_error(tmp_path):
     result = _poses(folder, "--out", tmp_path / "out", "--start", "1s")
     assert result.exit_code == 2
     assert "seconds" in result.output
+
+
+class _VariableRateCapture:
+    """A capture whose container timestamps are irregular (a phone's variable frame rate)."""
+
+    def __init__(self, capture, times_ms):
+        self.capture, self.times_ms, self.grabbed = capture, times_ms, -1
+
+    def grab(self):
+        ok = self.capture.grab()
+        self.grabbed += ok
+        return ok
+
+    def retrieve(self):
+        return self.capture.retrieve()
+
+    def get(self, prop):
+        return self.times_ms[self.grabbed] if prop == cv2.CAP_PROP_POS_MSEC else self.capture.get(prop)
+
+    def release(self):
+        self.capture.release()
+
+
+def test_timestamps_come_from_the_container_for_variable_frame_rate(tmp_path, monkeypatch):
+    path = write_video(tmp_path / "clip.mp4", sliding_frames(8, 2.0), fps=10)
+    source = video.FrameSource(path)
+    times_ms = [0.0, 100.0, 150.0, 400.0, 410.0, 700.0, 800.0, 1000.0]
+    real_open = source._open_capture
+    monkeypatch.setattr(source, "_open_capture", lambda: _VariableRateCapture(real_open(), times_ms))
+    frames = list(source.frames())
+    assert [f.timestamp_s for f in frames] == pytest.approx([t / 1000 for t in times_ms])  # not index / fps
+    # a range in seconds follows the real times: [0.15 s, 0.75 s) holds frames 2..5
+    window = list(source.frames(video.FrameRange.parse("0.15s", "0.75s")))
+    assert [f.index for f in window] == [2, 3, 4, 5]
+
+
+def test_timestamps_fall_back_to_frame_rate_without_container_times(tmp_path, monkeypatch):
+    path = write_video(tmp_path / "clip.mp4", sliding_frames(5, 2.0), fps=10)
+    source = video.FrameSource(path)
+    real_open = source._open_capture
+    monkeypatch.setattr(source, "_open_capture", lambda: _VariableRateCapture(real_open(), [0.0] * 5))
+    assert [f.timestamp_s for f in source.frames()] == pytest.approx([0.0, 0.1, 0.2, 0.3, 0.4])

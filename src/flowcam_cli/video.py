@@ -286,19 +286,14 @@ class FrameSource:
         try:
             index = -1
             failures = 0
+            previous_s = None
             while True:
                 index += 1
-                wanted = only is None or index in only
-                timestamp = index / fps if fps else None
-                if frame_range.past_end(index, timestamp):
+                if frame_range.past_end(index, None):
                     return
                 if only is not None and index > max(only, default=-1):
                     return
-                needed = wanted and frame_range.contains(index, timestamp)
-                if needed:
-                    ok, image = capture.read()
-                else:
-                    ok, image = capture.grab(), None
+                ok = capture.grab()
                 if not ok:
                     failures += 1
                     # end of stream, or a broken frame mid-stream: keep going while the
@@ -311,18 +306,36 @@ class FrameSource:
                             )
                         return
                     continue
+                timestamp = _frame_time(capture, index, fps, previous_s)
+                previous_s = timestamp
+                if frame_range.past_end(index, timestamp):
+                    return
                 if failures:
                     stats.skipped_unreadable += failures
                     stats.warnings.append(
                         f"skipped {failures} unreadable frame(s) before frame {index} of {self.path.name}"
                     )
                     failures = 0
-                if not needed:
+                if not (only is None or index in only) or not frame_range.contains(index, timestamp):
+                    continue
+                ok, image = capture.retrieve()
+                if not ok or image is None:
+                    stats.skipped_unreadable += 1
+                    stats.warnings.append(f"skipped unreadable frame {index} of {self.path.name}")
                     continue
                 stats.decoded += 1
                 yield Frame(index, timestamp, to_rgb8(image), f"{self.path.stem}#{index}")
         finally:
             capture.release()
+
+
+def _frame_time(capture: cv2.VideoCapture, index: int, fps: float | None, previous_s: float | None) -> float | None:
+    """Presentation time (s) of the frame just grabbed, from the container (right for
+    variable-frame-rate phone video); index / fps where the backend gives none that increases."""
+    ms = capture.get(cv2.CAP_PROP_POS_MSEC)
+    if math.isfinite(ms) and (ms > 0 or index == 0) and (previous_s is None or ms / 1000 > previous_s):
+        return ms / 1000
+    return index / fps if fps else None
 
 
 # -- writing ---------------------------------------------------------------------------------
