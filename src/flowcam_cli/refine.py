@@ -15,10 +15,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 
-from . import colmap
+from . import colmap, video
 from .flow import PairFlow, pose_from_matches
 from .flow import sift_matches as flow_matches
 
@@ -38,13 +37,6 @@ class Tracks:
 
     def lengths(self) -> np.ndarray:
         return np.bincount(self.point, minlength=self.count)
-
-
-def _sample(field: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """Bilinear samples of field (height, width, c) at pixel positions xy (m, 2), centres +0.5."""
-    maps = (xy - 0.5).astype(np.float32).reshape(-1, 1, 2)
-    out = cv2.remap(field, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return out.reshape(len(xy), -1)
 
 
 def build_tracks(flows: PairFlow, *, spacing_px: float, min_length: int = MIN_TRACK_LENGTH) -> Tracks:
@@ -89,7 +81,7 @@ def build_tracks(flows: PairFlow, *, spacing_px: float, min_length: int = MIN_TR
         keep = flows.forward_valid[frame][row, col]
         # (tried and measured worse on kitti06: averaging with the backward flow at the target,
         # 0.19 vs 0.15 % ATE; starting tracks at corners instead of cell centres, 0.28 vs 0.16 %)
-        moved = live_xy + _sample(flows.forward_px[frame], live_xy)
+        moved = live_xy + video.sample_bilinear(flows.forward_px[frame], live_xy)
         inside = (moved[:, 0] > 0) & (moved[:, 0] < width) & (moved[:, 1] > 0) & (moved[:, 1] < height)
         keep &= inside
         live_xy, live_id = moved[keep], live_id[keep]
@@ -118,7 +110,7 @@ def initial_points(tracks: Tracks, world_from_cam: np.ndarray, intrinsics: np.nd
         if not sel.any():
             continue
         xy = tracks.xy[sel]
-        z = _sample(depth[f].astype(np.float32)[..., None], xy * np.array([wd / width, hd / height]))[:, 0]
+        z = video.sample_bilinear(depth[f].astype(np.float32)[..., None], xy * np.array([wd / width, hd / height]))[:, 0]
         rays = np.concatenate([xy, np.ones((len(xy), 1))], 1) @ inv_k.T
         cam = rays * z[:, None]
         world[sel] = cam @ world_from_cam[f, :3, :3].T + world_from_cam[f, :3, 3]
@@ -171,7 +163,7 @@ def bridge_broken_pairs(world_from_cam: np.ndarray, intrinsics: np.ndarray, imag
         report.append(entry)
         if not len(xy_a):
             continue
-        z = _sample(depth[i].astype(np.float32)[..., None], xy_a * np.array([wd / width, hd / height]))[:, 0]
+        z = video.sample_bilinear(depth[i].astype(np.float32)[..., None], xy_a * np.array([wd / width, hd / height]))[:, 0]
         xy_a, xy_b, z = xy_a[z > 0], xy_b[z > 0], z[z > 0]
         rays = np.concatenate([xy_a, np.ones((len(xy_a), 1))], 1) @ inv_k.T
         next_from_this, inliers = pose_from_matches(rays * z[:, None], xy_b, intrinsics)

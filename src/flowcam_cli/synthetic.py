@@ -1041,7 +1041,7 @@ def write_sequence(seq: SyntheticSequence, out_dir: str | Path, *, video: bool =
     Refuses (ExportError) to write into a folder that already holds frames unless `overwrite`,
     which then removes only the stale frames/ and depth/ files this function names; and refuses a
     video of odd width or height (mp4v would silently crop it)."""
-    import cv2  # OpenCV only for writing files
+    from flowcam_cli import video as video_io  # image and video files
 
     n, height, width = seq.images.shape[:3]
     if video and (width % 2 or height % 2):
@@ -1059,8 +1059,10 @@ def write_sequence(seq: SyntheticSequence, out_dir: str | Path, *, video: bool =
 
     for i in range(n):
         name = f"{i:06d}.png"
-        if not cv2.imwrite(str(frames_dir / name), cv2.cvtColor(seq.images[i], cv2.COLOR_RGB2BGR)):
-            raise ExportError(f"could not write {frames_dir / name}", "check the folder is writable")
+        try:
+            video_io.write_image(frames_dir / name, seq.images[i])
+        except OSError as exc:
+            raise ExportError(f"could not write {frames_dir / name} ({exc})", "check the folder is writable") from None
         np.save(depth_dir / f"{i:06d}.npy", seq.depth[i].astype(np.float32))
 
     lines = []
@@ -1087,10 +1089,5 @@ def write_sequence(seq: SyntheticSequence, out_dir: str | Path, *, video: bool =
 
     if video:
         path = out / video_name
-        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(seq.fps), (width, height))
-        if not writer.isOpened():
-            raise ExportError(f"OpenCV cannot open a video writer for {path}", "use a .mp4 name")
-        for frame in seq.images:
-            writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
-        writer.release()
+        video_io.write_video(path, seq.images, seq.fps)
     return out

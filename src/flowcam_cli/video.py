@@ -338,6 +338,14 @@ def _frame_time(capture: cv2.VideoCapture, index: int, fps: float | None, previo
     return index / fps if fps else None
 
 
+def sample_bilinear(field: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Bilinear samples of field (height, width, c) float32 at pixel positions xy (m, 2) in the
+    project convention (pixel centres at +0.5); positions outside take the border. (m, c)."""
+    maps = (xy - 0.5).astype(np.float32).reshape(-1, 1, 2)
+    out = cv2.remap(field, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(len(xy), -1)
+
+
 # -- writing ---------------------------------------------------------------------------------
 
 
