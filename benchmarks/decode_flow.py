@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from flowcam_cli import flow, synthetic, video
-from flowcam_cli.pipeline import DEFAULT_RESOLUTION
+from flowcam_cli.pipeline import working_size_for
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data"
@@ -31,13 +31,13 @@ def encode_sequence(folder: Path, out: Path, fps: float = 10.0) -> Path:
     return out
 
 
-def decode_rate(path: Path, resolution: int | None) -> tuple[float, int, tuple[int, int]]:
+def decode_rate(path: Path, resize: bool) -> tuple[float, int, tuple[int, int]]:
     source = video.FrameSource(path)
-    size = video.working_size(source.info.width, source.info.height, resolution)
+    size = working_size_for(source.info.width, source.info.height, None)
     start = time.perf_counter()
     count = 0
     for frame in source.frames():
-        if resolution is not None:
+        if resize:
             video.resize(frame.image, size)
         count += 1
     return count / (time.perf_counter() - start), count, size
@@ -45,7 +45,7 @@ def decode_rate(path: Path, resolution: int | None) -> tuple[float, int, tuple[i
 
 def flow_rate(path: Path, preset: str, pairs: int = 20) -> float:
     source = video.FrameSource(path)
-    size = video.working_size(source.info.width, source.info.height, DEFAULT_RESOLUTION)
+    size = working_size_for(source.info.width, source.info.height, None)
     images = []
     for frame in source.frames():
         images.append(video.resize(frame.image, size))
@@ -73,12 +73,12 @@ def main(argv: list[str]) -> None:
         if not argv and SHARED.is_dir():
             for name in sorted(p.name for p in SHARED.iterdir() if (p / "frames").is_dir()):
                 videos.append(encode_sequence(SHARED / name, Path(tmp) / f"{name}.mp4"))
-        print(f"working resolution: long side {DEFAULT_RESOLUTION} px")
+        print("working resolution: the default of flowcam poses (about 640x480 pixels)")
         print(f"{'video':<34} {'frames':>6} {'size':>10} {'decode fps':>10} {'+resize':>8}  "
               + "  ".join(f"{p + ' pairs/s':>17}" for p in flow.DIS_PRESETS))
         for path in videos:
-            full, count, _ = decode_rate(path, None)
-            resized, _, size = decode_rate(path, DEFAULT_RESOLUTION)
+            full, count, _ = decode_rate(path, False)
+            resized, _, size = decode_rate(path, True)
             rates = [flow_rate(path, p) for p in flow.DIS_PRESETS]
             print(f"{path.name:<34} {count:>6} {size[0]:>4}x{size[1]:<5} {full:>10.0f} {resized:>8.0f}  "
                   + "  ".join(f"{r:>17.1f}" for r in rates))

@@ -46,7 +46,7 @@ def sequences(seeds: int, shared: bool):
 
 
 def run(model, checkpoint, images, indices, intrinsics, gt, use_confidence):
-    size = video.working_size(images[0].shape[1], images[0].shape[0], pipeline.DEFAULT_RESOLUTION)
+    size = pipeline.working_size_for(images[0].shape[1], images[0].shape[0], None)
     thumbs = [video.to_gray(video.resize(im, video.working_size(size[0], size[1], 160))) for im in images]
     choice = select_keyframes(thumbs)
     keyframes = np.stack([video.resize(images[p], size) for p in choice.positions])

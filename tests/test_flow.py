@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -29,6 +30,18 @@ def test_pair_flows_are_forward_and_backward_with_masks():
     # content leaving the view: forward flow of a's leftmost columns points outside b
     assert pf.forward_valid[:, 20:-20, :2].mean() < 0.2
     assert pf.forward_valid[:, 10:-10, 10:-10].mean() > 0.95
+
+
+def test_pair_flows_in_threads_match_one_thread_exactly():
+    frames = sliding_frames(6, 3.0, width=128, height=96)
+    threads_before = cv2.getNumThreads()
+    calls = []
+    one = flow.pair_flows(frames, flow.DISFlow("medium"), workers=1)
+    many = flow.pair_flows(frames, flow.DISFlow("medium"), workers=3, on_pair=lambda: calls.append(1))
+    assert np.array_equal(one.forward_px, many.forward_px) and np.array_equal(one.backward_px, many.backward_px)
+    assert np.array_equal(one.forward_valid, many.forward_valid)
+    assert len(calls) == 5  # progress once per pair
+    assert cv2.getNumThreads() == threads_before  # OpenCV's threading is restored
 
 
 def test_consistency_mask_flags_inconsistent_flow():

@@ -95,3 +95,15 @@ def test_memory_estimate_matches_the_measured_run():
     assert pipeline.memory_estimate_mb(300, (640, 480)) > pipeline.memory_estimate_mb(150, (640, 480))
     available = pipeline.available_memory_mb()
     assert available is None or available > 0
+
+
+@pytest.mark.parametrize("size,expected", [
+    ((1920, 1080), (739, 416)),  # 16:9: the pixels of 640x480, not a 640 px long side
+    ((1241, 376), (1007, 305)),  # KITTI: a 640 px long side would keep 40 % of those pixels
+    ((1080, 1920), (416, 739)),  # portrait
+    ((640, 480), (640, 480)),
+    ((320, 240), (320, 240)),  # never upscaled
+])
+def test_default_working_size_keeps_about_640x480_pixels(size, expected):
+    assert pipeline.working_size_for(*size, None) == expected
+    assert pipeline.working_size_for(1920, 1080, 640) == (640, 360)  # an explicit long side wins

@@ -14,7 +14,7 @@ import typer
 from . import __version__
 from .errors import ConfigError, FlowcamError
 from .keyframes import DEFAULT_TARGET_FRACTION
-from .pipeline import DEFAULT_RESOLUTION, Reporter
+from .pipeline import Reporter
 
 app = typer.Typer(
     name="flowcam",
@@ -96,7 +96,10 @@ MaxFrames = Annotated[
     Optional[int], typer.Option(min=2, help="At most this many keyframes (the flow target is raised to fit).")
 ]
 Resolution = Annotated[
-    int, typer.Option(min=32, help="Working resolution: long side in pixels (never upscaled).")
+    Optional[int],
+    typer.Option(min=32, show_default=False, help="Working resolution: long side in pixels (never upscaled). "
+                 "Default: about 640x480 pixels whatever the aspect ratio (640x480 for 4:3, 739x416 for 16:9, "
+                 "1000x302 for 3.3:1)."),
 ]
 Stride = Annotated[
     Optional[int], typer.Option(min=1, help="Fixed keyframe stride in frames instead of the dynamic choice.")
@@ -137,7 +140,7 @@ def poses(
     start: Start = None,
     end: End = None,
     max_frames: MaxFrames = None,
-    resolution: Resolution = DEFAULT_RESOLUTION,
+    resolution: Resolution = None,
     stride: Stride = None,
     flow_target: FlowTarget = DEFAULT_TARGET_FRACTION,
     flow: FlowMethod = "dis",

@@ -12,8 +12,11 @@ For a clip of keyframes, pair ``i`` joins keyframe ``i`` and ``i + 1``:
 
 from __future__ import annotations
 
+import os
+import threading
 import zipfile
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,6 +24,7 @@ import cv2
 import numpy as np
 
 from .errors import CheckpointError, ConfigError, InputError
+from .video import write_npz
 
 # name → (OpenCV preset, finest pyramid scale or None for the preset's own). "fine" is MEDIUM
 # solved down to full resolution (MEDIUM stops at half resolution and upsamples): about 3x the
@@ -59,6 +63,10 @@ class DISFlow:
     def __call__(self, image_a: np.ndarray, image_b: np.ndarray) -> np.ndarray:
         """(height, width[, 3]) uint8 images → (height, width, 2) float32 flow a → b."""
         return self._dis.calc(_gray(image_a), _gray(image_b), None)
+
+    def copy(self) -> DISFlow:
+        """An independent estimator with the same settings (one per thread: DIS keeps state)."""
+        return DISFlow(self.preset)
 
 
 class RAFTFlow:
@@ -182,15 +190,16 @@ class PairFlow:
 
     def save(self, path: Path) -> None:
         """Cache to an .npz (flow as float16, plenty for sub-pixel accuracy below ~500 px).
-        Written one array at a time, so at most one float16 copy is in memory."""
-        arrays = {"forward_px": lambda: self.forward_px.astype(np.float16),
-                  "backward_px": lambda: self.backward_px.astype(np.float16),
-                  "forward_valid": lambda: self.forward_valid, "backward_valid": lambda: self.backward_valid,
-                  "method": lambda: np.array(self.method)}
-        with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, allowZip64=True) as archive:
-            for name, make in arrays.items():
-                with archive.open(f"{name}.npy", "w", force_zip64=True) as member:
-                    np.lib.format.write_array(member, make(), allow_pickle=False)
+        Written one array at a time, so at most one float16 copy is in memory. The flow fields
+        are stored uncompressed (deflate saves a third of their size but takes 4x the time of
+        writing them: 2.2 s against 0.5 s for 25 pairs at 1000x302); the masks are deflated."""
+        write_npz(path, {
+            "forward_px": (lambda: self.forward_px.astype(np.float16), False),
+            "backward_px": (lambda: self.backward_px.astype(np.float16), False),
+            "forward_valid": (lambda: self.forward_valid, True),
+            "backward_valid": (lambda: self.backward_valid, True),
+            "method": (lambda: np.array(self.method), False),
+        })
 
     @staticmethod
     def load(path: Path) -> PairFlow:
@@ -208,10 +217,15 @@ class PairFlow:
 
 
 def pair_flows(
-    images: Sequence[np.ndarray], estimator, *, on_pair: Callable[[], None] | None = None
+    images: Sequence[np.ndarray], estimator, *, on_pair: Callable[[], None] | None = None,
+    workers: int | None = None,
 ) -> PairFlow:
     """Flow both ways between consecutive images (frame, height, width, 3) uint8. The output
-    arrays are allocated once (stacking lists would briefly need twice the memory)."""
+    arrays are allocated once (stacking lists would briefly need twice the memory).
+
+    Estimators with a `copy()` (DIS) solve pairs in `workers` threads (default: one per CPU
+    core), each with its own estimator and OpenCV single-threaded meanwhile: on 2 cores about
+    25 % faster than OpenCV's own threading of one solve, and the same flow."""
     if len(images) < 2:
         raise InputError("flow needs at least two frames")
     pairs = len(images) - 1
@@ -220,13 +234,36 @@ def pair_flows(
     backward = np.empty_like(forward)
     fwd_valid = np.empty((pairs, height, width), bool)
     bwd_valid = np.empty_like(fwd_valid)
-    for k in range(pairs):
-        forward[k] = estimator(images[k], images[k + 1])
-        backward[k] = estimator(images[k + 1], images[k])
+
+    def solve(k: int, solver) -> None:
+        forward[k] = solver(images[k], images[k + 1])
+        backward[k] = solver(images[k + 1], images[k])
         fwd_valid[k] = consistency_mask(forward[k], backward[k])
         bwd_valid[k] = consistency_mask(backward[k], forward[k])
-        if on_pair is not None:
-            on_pair()
+
+    workers = min(workers or os.cpu_count() or 1, pairs)
+    if workers < 2 or not hasattr(estimator, "copy"):
+        for k in range(pairs):
+            solve(k, estimator)
+            if on_pair is not None:
+                on_pair()
+    else:
+        local = threading.local()
+
+        def task(k: int) -> None:
+            if not hasattr(local, "solver"):
+                local.solver = estimator.copy()
+            solve(k, local.solver)
+
+        opencv_threads = cv2.getNumThreads()
+        cv2.setNumThreads(1)
+        try:
+            with ThreadPoolExecutor(workers, thread_name_prefix="flow") as pool:
+                for _ in pool.map(task, range(pairs)):
+                    if on_pair is not None:
+                        on_pair()
+        finally:
+            cv2.setNumThreads(opencv_threads)
     return PairFlow(forward, backward, fwd_valid, bwd_valid, estimator.name)
 
 

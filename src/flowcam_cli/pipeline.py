@@ -25,9 +25,19 @@ from .flow import PairFlow, make_flow_estimator, pair_flows
 from .keyframes import DEFAULT_TARGET_FRACTION, THUMBNAIL_LONG_SIDE, KeyframeChoice, select_keyframes
 from .model import ClipInputs, FlowCamModel, induced_flow_residual
 
-DEFAULT_RESOLUTION = 640
+DEFAULT_PIXELS = 640 * 480  # default working size: about this many pixels, whatever the aspect ratio
 BROKEN_FLOW_FRACTION = 0.2  # a keyframe pair with fewer consistent flow pixels has no usable flow
 MIN_FRAME_OBSERVATIONS = 10  # a keyframe seen by fewer point tracks counts as not registered
+
+
+def working_size_for(width: int, height: int, resolution: int | None) -> tuple[int, int]:
+    """The working (width, height) of an input: long side `resolution`, or by default about
+    DEFAULT_PIXELS pixels whatever the aspect ratio (640x480 for 4:3, 739x416 for 16:9, about
+    1000x302 for KITTI's 3.3:1, where a 640 px long side would leave 40 % of the pixels and
+    double the drift). Never upscaled."""
+    if resolution is None:
+        resolution = round(max(width, height) * math.sqrt(DEFAULT_PIXELS / (width * height)))
+    return video.working_size(width, height, resolution)
 
 
 # peak memory of `poses` ≈ base + bytes per keyframe pixel × keyframes × working pixels (measured
@@ -74,7 +84,7 @@ class InputOptions:
     start: str | None = None  # first frame: a frame number, or seconds with an 's' (videos)
     end: str | None = None  # end (exclusive), same forms
     max_frames: int | None = None  # at most this many keyframes
-    resolution: int = DEFAULT_RESOLUTION  # working resolution: long side in pixels (never upscaled)
+    resolution: int | None = None  # working long side in pixels; None = about DEFAULT_PIXELS (never upscaled)
     stride: int | None = None  # fixed keyframe stride instead of the dynamic choice
     flow_target: float = DEFAULT_TARGET_FRACTION  # mean flow between keyframes, fraction of diagonal
     flow: str = "dis"  # "dis" (OpenCV, CPU) or "raft" (torchvision + local weights)
@@ -138,7 +148,7 @@ def decode_keyframes(path: Path, options: InputOptions, reporter: Reporter = Rep
         )
     timings["keyframes"] = time.perf_counter() - tick
     chosen = [indices[p] for p in choice.positions]
-    size = video.working_size(info.width, info.height, options.resolution)
+    size = working_size_for(info.width, info.height, options.resolution)
     needed, available = memory_estimate_mb(len(chosen), size), available_memory_mb()
     if available is not None and needed > available:
         choice.warnings.append(
@@ -558,7 +568,8 @@ def write_result(out: Path, *, overwrite: bool, scene: Scene, indices: list[int]
         cache = folder.path / "cache"
         cache.mkdir()
         flows.save(cache / "flow.npz")
-        np.savez_compressed(cache / "keyframes.npz", images=keyframe_images, indices=np.array(indices))
+        video.write_npz(cache / "keyframes.npz", {"images": (lambda: keyframe_images, True),
+                                                  "indices": (lambda: np.array(indices), True)})
         for name, source in (extra_files or {}).items():
             (folder.path / name).parent.mkdir(parents=True, exist_ok=True)
             if Path(source).is_dir():

@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Iterator
+import zipfile
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -375,6 +376,21 @@ def write_video(path: Path, images, fps: float) -> int:
         if writer is not None:
             writer.release()
     return count
+
+
+def write_npz(path: Path, members: dict[str, tuple[Callable[[], np.ndarray], bool]]) -> None:
+    """An .npz that `np.load` reads, written one array at a time (each made by its callable just
+    before it is written, so at most one temporary copy is in memory), each either deflated at
+    the fast level 1 (about 4x quicker than numpy's savez_compressed on images, almost as small)
+    or stored as it is (for data that hardly compresses, such as float flow fields)."""
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1, allowZip64=True) as archive:
+        for name, (make, compress) in members.items():
+            target = f"{name}.npy"
+            if not compress:
+                target = zipfile.ZipInfo(target)
+                target.compress_type = zipfile.ZIP_STORED
+            with archive.open(target, "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, make(), allow_pickle=False)
 
 
 def colorize_depth(depth: np.ndarray, near: float | None = None, far: float | None = None) -> np.ndarray:
