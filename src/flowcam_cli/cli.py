@@ -99,7 +99,7 @@ Resolution = Annotated[
     Optional[int],
     typer.Option(min=32, show_default=False, help="Working resolution: long side in pixels (never upscaled). "
                  "Default: about 640x480 pixels whatever the aspect ratio (640x480 for 4:3, 739x416 for 16:9, "
-                 "1000x302 for 3.3:1)."),
+                 "1007x305 for KITTI)."),
 ]
 Stride = Annotated[
     Optional[int], typer.Option(min=1, help="Fixed keyframe stride in frames instead of the dynamic choice.")

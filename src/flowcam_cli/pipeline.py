@@ -33,7 +33,7 @@ MIN_FRAME_OBSERVATIONS = 10  # a keyframe seen by fewer point tracks counts as n
 def working_size_for(width: int, height: int, resolution: int | None) -> tuple[int, int]:
     """The working (width, height) of an input: long side `resolution`, or by default about
     DEFAULT_PIXELS pixels whatever the aspect ratio (640x480 for 4:3, 739x416 for 16:9, about
-    1000x302 for KITTI's 3.3:1, where a 640 px long side would leave 40 % of the pixels and
+    1007x305 for KITTI, where a 640 px long side would leave 40 % of the pixels and
     double the drift). Never upscaled."""
     if resolution is None:
         resolution = round(max(width, height) * math.sqrt(DEFAULT_PIXELS / (width * height)))
