@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import cv2
 import numpy as np
 import pytest
@@ -42,6 +44,33 @@ def test_pair_flows_in_threads_match_one_thread_exactly():
     assert np.array_equal(one.forward_valid, many.forward_valid)
     assert len(calls) == 5  # progress once per pair
     assert cv2.getNumThreads() == threads_before  # OpenCV's threading is restored
+
+
+class _FailingFlow:
+    """Zero flow that fails on its third solve; copies share the call count."""
+
+    name = "failing"
+
+    def __init__(self, calls):
+        self.calls = calls
+
+    def copy(self):
+        return _FailingFlow(self.calls)
+
+    def __call__(self, image_a, image_b):
+        self.calls.append(1)
+        time.sleep(0.01)
+        if len(self.calls) == 3:
+            raise KeyboardInterrupt  # as Ctrl-C would arrive
+        return np.zeros((*image_a.shape[:2], 2), np.float32)
+
+
+def test_pair_flows_stop_soon_after_an_interrupt():
+    frames = sliding_frames(41, 1.0, width=32, height=24)
+    calls = []
+    with pytest.raises(KeyboardInterrupt):
+        flow.pair_flows(frames, _FailingFlow(calls), workers=2)
+    assert len(calls) < 10  # the 40 queued pairs (80 solves) were dropped, not all solved first
 
 
 def test_consistency_mask_flags_inconsistent_flow():

@@ -224,8 +224,8 @@ def pair_flows(
     arrays are allocated once (stacking lists would briefly need twice the memory).
 
     Estimators with a `copy()` (DIS) solve pairs in `workers` threads (default: one per CPU
-    core), each with its own estimator and OpenCV single-threaded meanwhile: on 2 cores about
-    25 % faster than OpenCV's own threading of one solve, and the same flow."""
+    core), each with its own estimator and OpenCV single-threaded meanwhile: on 2 cores a
+    quarter less time than OpenCV's own threading of one solve, and the same flow."""
     if len(images) < 2:
         raise InputError("flow needs at least two frames")
     pairs = len(images) - 1
@@ -257,12 +257,13 @@ def pair_flows(
 
         opencv_threads = cv2.getNumThreads()
         cv2.setNumThreads(1)
+        pool = ThreadPoolExecutor(workers, thread_name_prefix="flow")
         try:
-            with ThreadPoolExecutor(workers, thread_name_prefix="flow") as pool:
-                for _ in pool.map(task, range(pairs)):
-                    if on_pair is not None:
-                        on_pair()
-        finally:
+            for _ in pool.map(task, range(pairs)):
+                if on_pair is not None:
+                    on_pair()
+        finally:  # on Ctrl-C or an error, drop the queued pairs instead of solving them all first
+            pool.shutdown(wait=True, cancel_futures=True)
             cv2.setNumThreads(opencv_threads)
     return PairFlow(forward, backward, fwd_valid, bwd_valid, estimator.name)
 

@@ -288,11 +288,12 @@ class FrameSource:
             index = -1
             failures = 0
             previous_s = None
+            last_wanted = max(only, default=-1) if only is not None else None
             while True:
                 index += 1
                 if frame_range.past_end(index, None):
                     return
-                if only is not None and index > max(only, default=-1):
+                if only is not None and index > last_wanted:
                     return
                 ok = capture.grab()
                 if not ok:
