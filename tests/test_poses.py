@@ -277,3 +277,13 @@ def test_original_size_export_scales_the_camera_and_the_points(sequence, tmp_pat
     assert np.median(errors) < 2.0  # 2D points scaled with the camera (else ~ half the image off)
     dense = read_colmap_depth(out / "stereo" / "depth_maps" / f"{image.name}.geometric.bin")
     assert dense.shape == (144, 192)
+
+
+def test_help_does_not_import_torch():
+    # `flowcam --help` stays quick: torch (over a second to import) loads only when a command runs
+    import subprocess
+    import sys
+
+    code = "import sys, flowcam_cli.cli; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

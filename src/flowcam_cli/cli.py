@@ -14,7 +14,6 @@ import typer
 from . import __version__
 from .errors import ConfigError, FlowcamError
 from .keyframes import DEFAULT_TARGET_FRACTION
-from .pipeline import Reporter
 
 app = typer.Typer(
     name="flowcam",
@@ -26,8 +25,9 @@ app = typer.Typer(
 )
 
 
-class TqdmReporter(Reporter):
-    """Progress bars and warnings on stderr."""
+class TqdmReporter:
+    """Progress bars and warnings on stderr (a `pipeline.Reporter`; not derived from it, so that
+    `flowcam --help` does not import torch)."""
 
     def __init__(self, quiet: bool = False):
         self.quiet = quiet
