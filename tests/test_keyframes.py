@@ -102,8 +102,10 @@ def test_memory_estimate_matches_the_measured_run():
     ((1241, 376), (1007, 305)),  # KITTI: a 640 px long side would keep 40 % of those pixels
     ((1080, 1920), (416, 739)),  # portrait
     ((640, 480), (640, 480)),
-    ((320, 240), (320, 240)),  # never upscaled
+    ((320, 240), (640, 480)),  # small inputs are enlarged: DIS tracks better on them
+    ((96, 72), (192, 144)),  # ... at most 2x
 ])
 def test_default_working_size_keeps_about_640x480_pixels(size, expected):
     assert pipeline.working_size_for(*size, None) == expected
     assert pipeline.working_size_for(1920, 1080, 640) == (640, 360)  # an explicit long side wins
+    assert pipeline.working_size_for(320, 240, 640) == (320, 240)  # ... and never upscales

@@ -160,9 +160,11 @@ def test_dense_depth_maps_are_in_colmap_layout(result):
     out, summary = result
     name = f"frame_{summary['keyframes']['indices'][0]:06d}.png"
     dense = read_colmap_depth(out / "stereo" / "depth_maps" / f"{name}.geometric.bin")
-    assert dense.shape == (144, 192)  # at the written image size (here the working size too)
+    assert dense.shape == (144, 192)  # at the written image size
     npy = np.load(out / "depth" / name.replace(".png", ".npy"))
-    assert np.array_equal(dense, npy)  # element for element: not transposed or scrambled
+    assert npy.shape == (288, 384) == tuple(summary["working_size"][::-1])  # the 192x144 input, enlarged 2x
+    # element for element (not transposed or scrambled): the working-size map, nearest-resized
+    assert np.array_equal(dense, video.resize_nearest(npy, (192, 144)))
 
 
 def test_colmap_depth_writer_layout_on_a_non_square_map(tmp_path):

@@ -99,7 +99,7 @@ Resolution = Annotated[
     Optional[int],
     typer.Option(min=32, show_default=False, help="Working resolution: long side in pixels (never upscaled). "
                  "Default: about 640x480 pixels whatever the aspect ratio (640x480 for 4:3, 739x416 for 16:9, "
-                 "1007x305 for KITTI)."),
+                 "1007x305 for KITTI); smaller videos are enlarged up to 2x, which makes DIS flow track better."),
 ]
 Stride = Annotated[
     Optional[int], typer.Option(min=1, help="Fixed keyframe stride in frames instead of the dynamic choice.")

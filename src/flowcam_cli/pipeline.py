@@ -26,18 +26,24 @@ from .keyframes import DEFAULT_TARGET_FRACTION, THUMBNAIL_LONG_SIDE, KeyframeCho
 from .model import ClipInputs, FlowCamModel, induced_flow_residual
 
 DEFAULT_PIXELS = 640 * 480  # default working size: about this many pixels, whatever the aspect ratio
+MAX_UPSCALE = 2.0  # the default working size enlarges small inputs at most this much
 BROKEN_FLOW_FRACTION = 0.2  # a keyframe pair with fewer consistent flow pixels has no usable flow
 MIN_FRAME_OBSERVATIONS = 10  # a keyframe seen by fewer point tracks counts as not registered
 
 
 def working_size_for(width: int, height: int, resolution: int | None) -> tuple[int, int]:
-    """The working (width, height) of an input: long side `resolution`, or by default about
-    DEFAULT_PIXELS pixels whatever the aspect ratio (640x480 for 4:3, 739x416 for 16:9, about
-    1007x305 for KITTI, where a 640 px long side would leave 40 % of the pixels and
-    double the drift). Never upscaled."""
-    if resolution is None:
-        resolution = round(max(width, height) * math.sqrt(DEFAULT_PIXELS / (width * height)))
-    return video.working_size(width, height, resolution)
+    """The working (width, height) of an input: long side `resolution` (never upscaled), or by
+    default about DEFAULT_PIXELS pixels whatever the aspect ratio: 640x480 for 4:3, 739x416 for
+    16:9, 1007x305 for KITTI (where a 640 px long side would leave 40 % of the pixels and double
+    the drift). By default smaller inputs are upscaled, at most MAX_UPSCALE times: DIS flow on
+    them tracks better (the 320x240 synthetic mp4s at 640x480: ATE 0.052 -> 0.027 % orbit,
+    0.10 -> 0.076 % forward, 0.26 -> 0.25 % shake, 4.7 -> 4.0 % pan)."""
+    if resolution is not None:
+        return video.working_size(width, height, resolution)
+    scale = min(MAX_UPSCALE, math.sqrt(DEFAULT_PIXELS / (width * height)))
+    if scale <= 1:
+        return video.working_size(width, height, round(max(width, height) * scale))
+    return round(width * scale), round(height * scale)
 
 
 # peak memory of `poses` ≈ base + bytes per keyframe pixel × keyframes × working pixels (measured
@@ -84,7 +90,7 @@ class InputOptions:
     start: str | None = None  # first frame: a frame number, or seconds with an 's' (videos)
     end: str | None = None  # end (exclusive), same forms
     max_frames: int | None = None  # at most this many keyframes
-    resolution: int | None = None  # working long side in pixels; None = about DEFAULT_PIXELS (never upscaled)
+    resolution: int | None = None  # working long side in pixels (never upscaled); None = about DEFAULT_PIXELS
     stride: int | None = None  # fixed keyframe stride instead of the dynamic choice
     flow_target: float = DEFAULT_TARGET_FRACTION  # mean flow between keyframes, fraction of diagonal
     flow: str = "dis"  # "dis" (OpenCV, CPU) or "raft" (torchvision + local weights)
