@@ -51,10 +51,8 @@ def run(model, checkpoint, images, indices, intrinsics, gt, use_confidence):
     choice = select_keyframes(thumbs)
     keyframes = np.stack([video.resize(images[p], size) for p in choice.positions])
     flows = pipeline.pair_flows(list(keyframes), pipeline.make_flow_estimator("dis", preset="fine"))
-    model_size = video.working_size(size[0], size[1], pipeline.model_resolution(checkpoint))
-    k_model = pipeline._scale_to(intrinsics, (images[0].shape[1], images[0].shape[0]), model_size)
-    clip = pipeline.clip_tensors(np.stack([video.resize(im, model_size) for im in keyframes]),
-                                 flows.resized(model_size), k_model, "cpu")
+    k_working = pipeline._scale_to(intrinsics, (images[0].shape[1], images[0].shape[0]), size)
+    clip, _ = pipeline.network_clip(keyframes, flows, k_working, checkpoint, "cpu")
     tick = time.perf_counter()
     world, _, _ = pipeline.infer_windows(model, clip, window=15, overlap=3, depth_size=64,
                                          use_confidence=use_confidence)

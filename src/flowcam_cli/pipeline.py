@@ -118,9 +118,11 @@ class Keyframes:
         return self.images.shape[2], self.images.shape[1]
 
 
-def decode_keyframes(path: Path, options: InputOptions, reporter: Reporter = Reporter()) -> Keyframes:
-    """Stream the input once for thumbnails, choose keyframes, decode those at working size."""
-    source = video.FrameSource(path)
+def decode_keyframes(path: Path | video.FrameSource, options: InputOptions, reporter: Reporter = Reporter()) -> Keyframes:
+    """Stream the input (a path, or a source already opened) once for thumbnails, choose
+    keyframes, decode those at working size."""
+    source = path if isinstance(path, video.FrameSource) else video.FrameSource(path)
+    path = source.path
     info = source.info
     frame_range = video.FrameRange.parse(options.start, options.end)
     stats = video.DecodeStats()
@@ -189,15 +191,10 @@ def decode_keyframes(path: Path, options: InputOptions, reporter: Reporter = Rep
     )
 
 
-def compute_flow(keyframes: Keyframes, options: InputOptions, reporter: Reporter = Reporter(), device="cpu") -> PairFlow:
-    estimator = make_flow_estimator(
-        options.flow, preset=options.flow_preset, weights=options.flow_weights, device=device
-    )
-    tick = time.perf_counter()
-    with reporter.stage(f"flow ({options.flow})", total=len(keyframes.images) - 1) as advance:
-        flows = pair_flows(keyframes.images, estimator, on_pair=lambda: advance(1))
-    keyframes.timings["flow"] = time.perf_counter() - tick
-    return flows
+def compute_flow(images: np.ndarray, estimator, reporter: Reporter = Reporter()) -> PairFlow:
+    """Flow between consecutive keyframes, with progress."""
+    with reporter.stage(f"flow ({estimator.name})", total=len(images) - 1) as advance:
+        return pair_flows(images, estimator, on_pair=lambda: advance(1))
 
 
 # -- poses ------------------------------------------------------------------------------------
@@ -245,12 +242,15 @@ def _input_intrinsics(options: PosesOptions, info: video.SourceInfo) -> np.ndarr
 
 
 def _scale_to(intrinsics: np.ndarray, from_size: tuple[int, int], to_size: tuple[int, int]) -> np.ndarray:
-    """Intrinsics for an image resized from (width, height) to (width, height)."""
-    sx, sy = to_size[0] / from_size[0], to_size[1] / from_size[1]
-    out = intrinsics.copy()
-    out[0] *= sx
-    out[1] *= sy
-    return out
+    """Intrinsics (numpy) for an image resized from (width, height) to (width, height)."""
+    k = torch.from_numpy(np.asarray(intrinsics, np.float64))
+    return geometry.scale_intrinsics(k, tuple(from_size)[::-1], tuple(to_size)[::-1]).numpy()
+
+
+def working_intrinsics(summary: dict) -> np.ndarray:
+    """K (3, 3) at the working size, as a result's summary.json records it."""
+    k = summary["intrinsics_working"]
+    return np.array([[k["fx"], 0, k["cx"]], [0, k["fy"], k["cy"]], [0, 0, 1]], np.float64)
 
 
 def model_resolution(checkpoint) -> int:
@@ -269,6 +269,18 @@ def clip_tensors(images: np.ndarray, flows: PairFlow, intrinsics: np.ndarray, de
         backward_valid=torch.from_numpy(flows.backward_valid).to(device),
         intrinsics=torch.from_numpy(np.asarray(intrinsics, np.float32)).to(device),
     )
+
+
+def network_clip(images: np.ndarray, flows: PairFlow, intrinsics: np.ndarray | None, checkpoint,
+                 device) -> tuple[ClipInputs, tuple[int, int]]:
+    """Keyframes (frame, height, width, 3) and flows at the working size, resized to the
+    checkpoint's training resolution, as the network's clip, and that (width, height). The
+    working-size `intrinsics` are scaled along (None: an identity placeholder, set later)."""
+    size = (images.shape[2], images.shape[1])
+    model_size = video.working_size(size[0], size[1], model_resolution(checkpoint))
+    k = np.eye(3) if intrinsics is None else _scale_to(intrinsics, size, model_size)
+    clip = clip_tensors(np.stack([video.resize(im, model_size) for im in images]), flows.resized(model_size), k, device)
+    return clip, model_size
 
 
 def window_starts(frames: int, window: int, overlap: int) -> list[int]:
@@ -607,13 +619,15 @@ def run_poses(video_path: Path, out: Path, options: PosesOptions, reporter: Repo
     window_starts(options.window * 2, options.window, options.overlap)  # validate early
     if not 0 < options.flow_target < 0.5:
         raise ConfigError(f"--flow-target {options.flow_target} must be a fraction of the diagonal in (0, 0.5)")
-    given = _input_intrinsics(options, video.FrameSource(video_path).info)
+    source = video.FrameSource(video_path)
+    given = _input_intrinsics(options, source.info)
     device = resolve_device(options.device)
-    make_flow_estimator(options.flow, preset=options.flow_preset, weights=options.flow_weights, device=str(device))
+    estimator = make_flow_estimator(options.flow, preset=options.flow_preset, weights=options.flow_weights,
+                                    device=str(device))
     checkpoint = load_checkpoint(options.model, device=device)
     model = checkpoint.model
 
-    keyframes = decode_keyframes(video_path, options, reporter)
+    keyframes = decode_keyframes(source, options, reporter)
     info, size, frames = keyframes.source, keyframes.working_size, len(keyframes.indices)
     static = keyframes.choice.static
     if frames < 3 and not static:
@@ -621,14 +635,14 @@ def run_poses(video_path: Path, out: Path, options: PosesOptions, reporter: Repo
             f"only {frames} keyframes could be chosen from {keyframes.frames_in_range} frames; poses need at least 3",
             "use a longer clip, or lower --flow-target (or --stride 1) to take more frames",
         )
-    flows = compute_flow(keyframes, options, reporter, device=str(device))
+    tick = time.perf_counter()
+    flows = compute_flow(keyframes.images, estimator, reporter)
     timings = keyframes.timings
+    timings["flow"] = time.perf_counter() - tick
 
     tick = time.perf_counter()
     input_warnings: list[str] = []
-    model_size = video.working_size(size[0], size[1], model_resolution(checkpoint))
-    clip = clip_tensors(np.stack([video.resize(im, model_size) for im in keyframes.images]), flows.resized(model_size),
-                        np.eye(3), device)
+    clip, model_size = network_clip(keyframes.images, flows, None, checkpoint, device)
     if given is not None:
         intrinsics = _scale_to(given, (info.width, info.height), size)
         intrinsics_info = {"method": "given", "input_pixels": given[[0, 1, 0, 1], [0, 1, 2, 2]].tolist()}
@@ -801,11 +815,9 @@ def load_cached_inputs(folder: Path, summary: dict, video_path: Path | None,
         raise InputError(f"{source_path} does not hold the keyframes {folder} was made from",
                          "was the video replaced? pass --video PATH to the original")
     images = np.stack(images)
-    keyframes = Keyframes(source.info, indices, [None] * len(indices), [""] * len(indices), images, None,
-                          video.DecodeStats(), len(indices))
-    options = InputOptions(flow=settings.get("flow", "dis"), flow_preset=settings.get("flow_preset", "fine"),
-                           flow_weights=settings.get("flow_weights"))
-    return images, compute_flow(keyframes, options, reporter)
+    estimator = make_flow_estimator(settings.get("flow", "dis"), preset=settings.get("flow_preset", "fine"),
+                                    weights=settings.get("flow_weights"))
+    return images, compute_flow(images, estimator, reporter)
 
 
 @dataclass
@@ -869,12 +881,8 @@ def run_finetune(folder: Path, command: FinetuneCommand, reporter: Reporter = Re
     train_size = checkpoint.metadata.get("train_config")
 
     images, flows = load_cached_inputs(folder, previous, command.video, reporter)
-    size = (images.shape[2], images.shape[1])
-    k = previous["intrinsics_working"]
-    intrinsics = np.array([[k["fx"], 0, k["cx"]], [0, k["fy"], k["cy"]], [0, 0, 1]], np.float64)
-    model_size = video.working_size(size[0], size[1], model_resolution(checkpoint))
-    clip = clip_tensors(np.stack([video.resize(im, model_size) for im in images]), flows.resized(model_size),
-                        _scale_to(intrinsics, size, model_size), device)
+    intrinsics = working_intrinsics(previous)
+    clip, _ = network_clip(images, flows, intrinsics, checkpoint, device)
 
     options = FinetuneOptions(
         steps=command.steps, time_s=parse_duration(command.time), lr=command.lr, clip_frames=command.clip_frames,
@@ -991,8 +999,7 @@ def run_render(folder: Path, command: RenderCommand, reporter: Reporter = Report
 
     images, flows = load_cached_inputs(folder, summary, None, reporter)
     size = (images.shape[2], images.shape[1])
-    k = summary["intrinsics_working"]
-    intrinsics = np.array([[k["fx"], 0, k["cx"]], [0, k["fy"], k["cy"]], [0, 0, 1]], np.float64)
+    intrinsics = working_intrinsics(summary)
     render_size = video.working_size(size[0], size[1], command.resolution)
     render_k = _scale_to(intrinsics, size, render_size)
     indices = summary["keyframes"]["indices"]
@@ -1023,9 +1030,7 @@ def run_render(folder: Path, command: RenderCommand, reporter: Reporter = Report
         model_path = finetuned if summary.get("finetune") and finetuned.is_file() else _model_path(summary["settings"].get("model"))
         checkpoint = load_checkpoint(model_path, device=device)
         model = checkpoint.model
-        model_size = video.working_size(size[0], size[1], model_resolution(checkpoint))
-        clip = clip_tensors(np.stack([video.resize(im, model_size) for im in images]), flows.resized(model_size),
-                            _scale_to(intrinsics, size, model_size), device)
+        clip, _ = network_clip(images, flows, intrinsics, checkpoint, device)
         contexts = _context_positions(command.context, indices)
         # the radiance field works in the network's depth units; bundle adjustment may have
         # rescaled the world slightly (recorded per frame): undo the median factor
