@@ -18,8 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import colmap, video
-from .flow import PairFlow, pose_from_matches
-from .flow import sift_matches as flow_matches
+from .flow import PairFlow, pose_from_matches, sift_matches
 
 MIN_TRACK_LENGTH = 2
 OUTLIER_PX = 4.0  # observations reprojecting worse than this after the first pass are dropped
@@ -95,24 +94,28 @@ def build_tracks(flows: PairFlow, *, spacing_px: float, min_length: int = MIN_TR
     return Tracks(remap[point[keep]], frame[keep], xy[keep], int((lengths >= min_length).sum()))
 
 
+def lift(xy: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Camera points (m, 3) of pixels xy (m, 2) of an image of `size` (width, height), with the
+    z-depth map `depth` (hd, wd) sampled bilinearly (any resolution covering the image), and
+    those depths (m,) (<= 0 where the map is invalid)."""
+    hd, wd = depth.shape
+    z = video.sample_bilinear(depth.astype(np.float32)[..., None], xy * np.array([wd / size[0], hd / size[1]]))[:, 0]
+    rays = np.concatenate([xy, np.ones((len(xy), 1))], 1) @ np.linalg.inv(intrinsics).T
+    return rays * z[:, None], z
+
+
 def initial_points(tracks: Tracks, world_from_cam: np.ndarray, intrinsics: np.ndarray,
                    depth: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """Each track's 3D point: the median of its observations unprojected with their frame's
     depth (frame, hd, wd) (any resolution covering the image of `size`) and pose.
     Returns points (point, 3) and whether the depth was valid (> 0) for any observation."""
-    width, height = size
-    frames, hd, wd = depth.shape
     world = np.zeros((len(tracks.point), 3))
     valid = np.zeros(len(tracks.point), bool)
-    inv_k = np.linalg.inv(intrinsics)
-    for f in range(frames):
+    for f in range(len(depth)):
         sel = tracks.frame == f
         if not sel.any():
             continue
-        xy = tracks.xy[sel]
-        z = video.sample_bilinear(depth[f].astype(np.float32)[..., None], xy * np.array([wd / width, hd / height]))[:, 0]
-        rays = np.concatenate([xy, np.ones((len(xy), 1))], 1) @ inv_k.T
-        cam = rays * z[:, None]
+        cam, z = lift(tracks.xy[sel], depth[f], intrinsics, size)
         world[sel] = cam @ world_from_cam[f, :3, :3].T + world_from_cam[f, :3, 3]
         valid[sel] = z > 0
     points = np.zeros((tracks.count, 3))
@@ -153,20 +156,17 @@ def bridge_broken_pairs(world_from_cam: np.ndarray, intrinsics: np.ndarray, imag
     matches are returned as two-view tracks (i, i+1, xy_i, xy_{i+1}) for bundle adjustment.
     images (frame, height, width, 3) and intrinsics at the working size; depth (frame, hd, wd)."""
     world = world_from_cam.copy()
-    height, width = images.shape[1:3]
-    hd, wd = depth.shape[1:]
-    inv_k = np.linalg.inv(intrinsics)
+    size = (images.shape[2], images.shape[1])
     links, report = [], []
     for i in pairs:
-        xy_a, xy_b = flow_matches(images[i], images[i + 1], intrinsics)
+        xy_a, xy_b = sift_matches(images[i], images[i + 1], intrinsics)
         entry = {"pair": [i, i + 1], "matches": int(len(xy_a)), "bridged": False}
         report.append(entry)
         if not len(xy_a):
             continue
-        z = video.sample_bilinear(depth[i].astype(np.float32)[..., None], xy_a * np.array([wd / width, hd / height]))[:, 0]
-        xy_a, xy_b, z = xy_a[z > 0], xy_b[z > 0], z[z > 0]
-        rays = np.concatenate([xy_a, np.ones((len(xy_a), 1))], 1) @ inv_k.T
-        next_from_this, inliers = pose_from_matches(rays * z[:, None], xy_b, intrinsics)
+        cam, z = lift(xy_a, depth[i], intrinsics, size)
+        xy_a, xy_b, cam = xy_a[z > 0], xy_b[z > 0], cam[z > 0]
+        next_from_this, inliers = pose_from_matches(cam, xy_b, intrinsics)
         entry["pnp_inliers"] = int(len(inliers))
         if next_from_this is None:
             continue

@@ -174,16 +174,13 @@ def splat_points(points: np.ndarray, colors: np.ndarray, world_from_cam: np.ndar
 def depth_point_cloud(images: np.ndarray, depth: np.ndarray, world_from_cam: np.ndarray,
                       intrinsics: np.ndarray, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Every (stride-th) valid depth pixel of every keyframe as a coloured world point."""
-    frames, height, width = depth.shape
-    grid = geometry.pixel_grid(height, width, dtype=torch.float64).numpy()[::stride, ::stride]
-    inv_k = np.linalg.inv(intrinsics)
+    k = torch.from_numpy(np.asarray(intrinsics, np.float64))
     points, colors = [], []
-    for f in range(frames):
-        d = depth[f, ::stride, ::stride]
-        valid = d > 0
-        rays = np.concatenate([grid[valid], np.ones((int(valid.sum()), 1))], 1) @ inv_k.T
-        local = rays * d[valid][:, None]
-        points.append(local @ world_from_cam[f, :3, :3].T + world_from_cam[f, :3, 3])
+    for f in range(len(depth)):
+        local = geometry.unproject_depth(torch.from_numpy(depth[f].astype(np.float64)), k)[::stride, ::stride]
+        valid = depth[f, ::stride, ::stride] > 0
+        world = geometry.transform_points(torch.from_numpy(world_from_cam[f]), local[torch.from_numpy(valid)])
+        points.append(world.numpy())
         colors.append(images[f, ::stride, ::stride][valid])
     return np.concatenate(points), np.concatenate(colors)
 
