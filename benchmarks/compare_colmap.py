@@ -115,29 +115,21 @@ def gt_indices(seq_dir: Path) -> set[int]:
 def encode_video(frames: list[Path], path: Path, fps: float) -> Path:
     """frames in order → mp4v at fps; an odd width or height is cropped by one pixel at the
     right / bottom (mp4v needs even sizes; that crop leaves fx, fy, cx, cy unchanged)."""
-    import cv2
+    from flowcam_cli import video
 
     if path.exists() and path.stat().st_mtime > max(f.stat().st_mtime for f in frames):
         return path
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".part.mp4")
-    writer = None
-    try:
-        for f in frames:
-            image = cv2.imread(str(f), cv2.IMREAD_COLOR)
-            if image is None:
-                raise SystemExit(f"cannot read {f}")
-            h, w = image.shape[:2]
-            image = image[: h - h % 2, : w - w % 2]
-            if writer is None:
-                writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), float(fps),
-                                         (image.shape[1], image.shape[0]))
-                if not writer.isOpened():
-                    raise SystemExit(f"OpenCV cannot write {tmp}")
-            writer.write(image)
-    finally:
-        if writer is not None:
-            writer.release()
+
+    def even(f: Path):
+        image = video.read_image(f)
+        if image is None:
+            raise SystemExit(f"cannot read {f}")
+        h, w = image.shape[:2]
+        return image[: h - h % 2, : w - w % 2]
+
+    video.write_video(tmp, (even(f) for f in frames), fps)
     tmp.replace(path)
     return path
 
