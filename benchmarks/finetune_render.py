@@ -31,7 +31,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from flowcam_cli import pipeline, synthetic, video
+from flowcam_cli import export, pipeline, synthetic, video
 from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
 
 REPO = Path(__file__).resolve().parents[1]
@@ -45,8 +45,8 @@ def psnr(a: np.ndarray, b: np.ndarray) -> float:
 
 def ssim(a: np.ndarray, b: np.ndarray) -> float:
     """Mean SSIM over the grey images (Gaussian window, sigma 1.5; Wang et al. 2004 constants)."""
-    x = cv2.cvtColor(a, cv2.COLOR_RGB2GRAY).astype(np.float64)
-    y = cv2.cvtColor(b, cv2.COLOR_RGB2GRAY).astype(np.float64)
+    x = video.to_gray(a).astype(np.float64)
+    y = video.to_gray(b).astype(np.float64)
     c1, c2 = (0.01 * 255) ** 2, (0.03 * 255) ** 2
     blur = lambda z: cv2.GaussianBlur(z, (11, 11), 1.5)  # noqa: E731
     mx, my = blur(x), blur(y)
@@ -82,9 +82,9 @@ def depth_error(out: Path, gt_folder: Path) -> float | None:
     summary = pipeline.read_result(out)
     ratios, pairs = [], []
     for index in summary["keyframes"]["indices"]:
-        estimate = np.load(out / "depth" / f"frame_{index:06d}.npy")
+        estimate = np.load(out / "depth" / export.image_name(index).replace(".png", ".npy"))
         truth = np.load(gt_folder / "depth" / f"{index:06d}.npy")
-        truth = cv2.resize(truth, estimate.shape[::-1], interpolation=cv2.INTER_NEAREST)
+        truth = video.resize_nearest(truth, estimate.shape[::-1])
         valid = (estimate > 0) & (truth > 0)
         pairs.append((estimate[valid], truth[valid]))
         ratios.append(truth[valid] / estimate[valid])
@@ -108,7 +108,7 @@ def render_quality(out: Path, resolution: int) -> tuple[float, float, float, flo
     for i, index in enumerate(indices):
         if i in contexts:
             continue
-        truth = video.resize(video.read_image(out / "images" / f"frame_{index:06d}.png"), size)
+        truth = video.resize(video.read_image(out / "images" / export.image_name(index)), size)
         rendered = video.read_image(out / "render" / "bench_nerf" / "frames" / f"{i:06d}.png")
         scores.append((psnr(rendered, truth), ssim(rendered, truth)))
     mean = np.mean(np.array(scores), axis=0) if scores else (float("nan"), float("nan"))
