@@ -90,8 +90,11 @@ def test_interrupted_finetune_leaves_the_results_unchanged(scene, monkeypatch):
     assert summary["interrupted"] and summary["finetune"]["steps"] == 2
     after = files_of(scene)
     checkpoint = pipeline.FINETUNE_CHECKPOINT
-    assert {k: v for k, v in after.items() if str(k) != checkpoint} == before
+    assert {k: v for k, v in after.items() if str(k) not in (checkpoint, ".flowcam.json")} == \
+        {k: v for k, v in before.items() if str(k) != ".flowcam.json"}
     assert load_checkpoint(scene / checkpoint).step == 2  # saved on the way out: resumable
+    assert "finetune" in json.loads((scene / ".flowcam.json").read_text())["entries"]  # and known as flowcam's
+    assert not (scene / ".flowcam-partial").exists()
 
 
 def test_not_a_poses_folder(tmp_path):
@@ -100,17 +103,10 @@ def test_not_a_poses_folder(tmp_path):
     assert result.exit_code == 1 and "not written by 'flowcam poses'" in result.output
 
 
-def test_moved_video_without_cache_names_the_expected_path(scene, small_scene, tmp_path):
-    shutil.rmtree(scene / "cache")
-    summary = json.loads((scene / "summary.json").read_text())
-    moved = tmp_path / "moved.mp4"
-    shutil.copy(summary["input"]["path"], moved)
-    summary["input"]["path"] = str(tmp_path / "gone.mp4")
-    (scene / "summary.json").write_text(json.dumps(summary))
-    with pytest.raises(InputError, match="gone.mp4"):
+def test_a_result_without_its_work_area_is_refused_clearly(scene):
+    shutil.rmtree(scene / "work")
+    with pytest.raises(InputError, match="work is missing"):
         pipeline.run_finetune(scene, pipeline.FinetuneCommand(steps=1))
-    out = pipeline.run_finetune(scene, pipeline.FinetuneCommand(steps=1, video=moved))
-    assert out["finetune"]["steps"] == 1
 
 
 def test_duration_parsing():

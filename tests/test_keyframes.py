@@ -6,9 +6,12 @@ import numpy as np
 import pytest
 
 from conftest import sliding_frames, texture, write_video
-from flowcam_cli import pipeline, video
-from flowcam_cli.errors import ConfigError
-from flowcam_cli.keyframes import select_keyframes
+from flowcam_cli import video
+from flowcam_cli.errors import ConfigError, InputError
+from flowcam_cli.keyframes import (KeyframeOptions, KeyframeSet, choose_keyframes, decode_keyframes, select_keyframes,
+                                   working_size_for)
+from flowcam_cli.pipeline import Reporter
+from flowcam_cli.workspace import DiskArray
 
 
 def grays(frames):
@@ -70,31 +73,41 @@ def test_bad_options():
 
 def test_decode_keyframes_reports_source_frame_numbers(tmp_path):
     path = write_video(tmp_path / "clip.mp4", sliding_frames(30, 2.0), fps=10)
-    options = pipeline.InputOptions(start="4", end="26", resolution=64)
-    keyframes = pipeline.decode_keyframes(path, options)
+    options = KeyframeOptions(start="4", end="26", resolution=64)
+    keyframes = decode_keyframes(video.FrameSource(path), options, tmp_path, Reporter())
     assert keyframes.frames_in_range == 22
     assert keyframes.indices[0] == 4 and keyframes.indices[-1] == 25
     assert keyframes.indices == sorted(keyframes.indices)
     assert keyframes.images.shape[1:] == (48, 64, 3)  # 96x72 scaled to a long side of 64
     assert keyframes.timestamps[0] == pytest.approx(0.4)
+    again = KeyframeSet.load(tmp_path)  # the stage's result reads back as it was
+    assert again.indices == keyframes.indices and np.array_equal(again.images[:], keyframes.images[:])
 
 
-def test_decode_keyframes_warns_when_memory_will_not_suffice(tmp_path, monkeypatch):
-    path = write_video(tmp_path / "clip.mp4", sliding_frames(20, 2.0), fps=10)
-    options = pipeline.InputOptions(resolution=64)
-    monkeypatch.setattr(pipeline, "available_memory_mb", lambda: 1e6)
-    assert not any("memory" in w for w in pipeline.decode_keyframes(path, options).choice.warnings)
-    monkeypatch.setattr(pipeline, "available_memory_mb", lambda: 100.0)  # below the base estimate
-    warnings = pipeline.decode_keyframes(path, options).choice.warnings
-    assert any("GB of memory" in w and "--max-frames" in w for w in warnings)
+def test_streaming_choice_matches_the_choice_over_all_thumbnails(tmp_path):
+    """The dynamic skip sees one thumbnail at a time: feeding it from disk (as the stage does)
+    or from a list gives the same keyframes."""
+    frames = grays(sliding_frames(40, 1.3, seed=2))
+    in_memory = select_keyframes(frames, target_fraction=0.03)
+    thumbs = DiskArray.create(tmp_path / "t.npy", (0, *frames[0].shape), np.uint8, growable=True)
+    for f in frames:
+        thumbs.append(f)
+    streamed = choose_keyframes(lambda: (thumbs[i] for i in range(len(thumbs))), len(frames),
+                                float(np.hypot(96, 72)), target_fraction=0.03)
+    assert streamed.positions == in_memory.positions
 
 
-def test_memory_estimate_matches_the_measured_run():
-    # measured: 150 keyframes of 7scenes at 640x480 peaked at 1.89 GB
-    assert 1700 < pipeline.memory_estimate_mb(150, (640, 480)) < 2100
-    assert pipeline.memory_estimate_mb(300, (640, 480)) > pipeline.memory_estimate_mb(150, (640, 480))
-    available = pipeline.available_memory_mb()
-    assert available is None or available > 0
+def test_blank_frames_are_left_out_and_a_blank_video_is_refused(tmp_path):
+    moving = sliding_frames(20, 2.0)
+    black = np.zeros_like(moving[0])
+    path = write_video(tmp_path / "fade.mp4", moving[:10] + [black] * 4 + moving[10:], fps=10)
+    keyframes = decode_keyframes(video.FrameSource(path), KeyframeOptions(resolution=64), tmp_path / "a", Reporter())
+    assert keyframes.blank_frames == [10, 11, 12, 13]
+    assert not set(keyframes.indices) & {10, 11, 12, 13}
+    assert any("blank" in w for w in keyframes.warnings)
+    blank = write_video(tmp_path / "black.mp4", [black] * 12, fps=10)
+    with pytest.raises(InputError, match="blank"):
+        decode_keyframes(video.FrameSource(blank), KeyframeOptions(), tmp_path / "b", Reporter())
 
 
 @pytest.mark.parametrize("size,expected", [
@@ -106,6 +119,6 @@ def test_memory_estimate_matches_the_measured_run():
     ((96, 72), (192, 144)),  # ... at most 2x
 ])
 def test_default_working_size_keeps_about_640x480_pixels(size, expected):
-    assert pipeline.working_size_for(*size, None) == expected
-    assert pipeline.working_size_for(1920, 1080, 640) == (640, 360)  # an explicit long side wins
-    assert pipeline.working_size_for(320, 240, 640) == (320, 240)  # ... and never upscales
+    assert working_size_for(*size, None) == expected
+    assert working_size_for(1920, 1080, 640) == (640, 360)  # an explicit long side wins
+    assert working_size_for(320, 240, 640) == (320, 240)  # ... and never upscales

@@ -13,9 +13,10 @@ from typer.testing import CliRunner
 from conftest import write_video
 from flowcam_cli import export, geometry, pipeline, synthetic, video
 from flowcam_cli.cli import app
-from flowcam_cli.errors import ConfigError, ExportError, InputError
+from flowcam_cli.errors import ConfigError, InputError
 from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
-from flowcam_cli.flow import PairFlow
+from flowcam_cli.flow import FlowSet
+from flowcam_cli.keyframes import window_starts
 
 runner = CliRunner()
 
@@ -43,15 +44,16 @@ def load_model(out):
 def test_layout_and_summary(result, sequence):
     out, summary = result
     for name in ("images", "sparse/0/cameras.bin", "sparse/0/images.bin", "sparse/0/points3D.bin",
-                 "sparse/0/images.txt", "depth", "transforms.json", "trajectory.tum", "trajectory.png",
-                 "summary.json", "sparse_pc.ply", "cache/flow.npz", "cache/keyframes.npz", "stereo/depth_maps"):
+                 "sparse/0/images.txt", "depth", "transforms.json", "trajectory.tum", "trajectory_frames.tum",
+                 "trajectory.png", "summary.json", "sparse_pc.ply", "work/flow/flow.json",
+                 "work/keyframes/images.npy", "work/reconstruction/model", "stereo/depth_maps", ".flowcam.json"):
         assert (out / name).exists(), name
     on_disk = json.loads((out / "summary.json").read_text())
     assert on_disk["frames_registered"] == len(on_disk["keyframes"]["indices"]) >= 3
     assert on_disk["timings_s"]["total"] > 0
     indices = on_disk["keyframes"]["indices"]
     assert sorted(p.name for p in (out / "images").iterdir()) == [f"frame_{i:06d}.png" for i in indices]
-    assert not list(out.parent.glob(".out.tmp-*"))  # no temporary folder left behind
+    assert not (out / ".flowcam-partial").exists() and not (out / ".flowcam.lock").exists()  # nothing left over
 
 
 def test_model_reads_back_with_pinhole_camera_at_image_size(result):
@@ -114,7 +116,7 @@ def test_tum_file_matches_the_model(result):
     out, _ = result
     from flowcam_cli.evaluation import read_tum
 
-    tum = read_tum(out / "trajectory.tum")
+    tum = read_tum(out / "trajectory_frames.tum")
     colmap_poses = read_trajectory(out / "sparse" / "0")
     assert tum.keys() == colmap_poses.keys()
     for key in tum:
@@ -126,7 +128,7 @@ def test_depth_maps_agree_with_cameras_and_flow(result):
     project: the displacement must match the optical flow (the depth and poses are one model)."""
     out, summary = result
     rec = load_model(out)
-    flows = PairFlow.load(out / "cache" / "flow.npz")
+    flows = FlowSet.load(out / "work" / "flow").window(0, len(summary["keyframes"]["indices"]))
     width, height = summary["working_size"]
     k = summary["intrinsics_working"]
     intrinsics = torch.tensor([[k["fx"], 0, k["cx"]], [0, k["fy"], k["cy"]], [0, 0, 1]], dtype=torch.float64)
@@ -192,7 +194,7 @@ def test_existing_output_is_refused_then_replaced_with_overwrite(sequence, tmp_p
     out.mkdir()
     (out / "mine.txt").write_text("user data")
     result = runner.invoke(app, ["poses", str(folder / "video.mp4"), "--out", str(out)])
-    assert result.exit_code == 1 and "not empty" in result.output
+    assert result.exit_code == 1 and "not written by flowcam" in result.output
     result = runner.invoke(app, ["poses", str(folder / "video.mp4"), "--out", str(out), "--overwrite"])
     assert result.exit_code == 1 and "not written by flowcam" in result.output
     assert (out / "mine.txt").read_text() == "user data"  # never deleted
@@ -215,7 +217,7 @@ def test_interrupted_run_leaves_the_previous_result_untouched(result, sequence, 
                                                                              resolution=96))
     after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
     assert after == before
-    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".out.")]
+    assert not [p for p in out.iterdir() if p.name.startswith(".flowcam-")]  # the partial run is gone
 
 
 def test_static_camera_gives_one_pose_and_a_warning(tmp_path):
@@ -240,7 +242,7 @@ def test_too_few_keyframes_is_an_error(tmp_path):
 
 def test_window_starts_cover_every_keyframe_with_overlap():
     for frames in (3, 15, 16, 27, 40, 100):
-        starts = pipeline.window_starts(frames, 15, 3)
+        starts = window_starts(frames, 15, 3)
         covered = set()
         for a, b in zip(starts, starts[1:]):
             assert a + 15 - b >= 3  # shared keyframes
@@ -248,16 +250,7 @@ def test_window_starts_cover_every_keyframe_with_overlap():
             covered |= set(range(s, min(s + 15, frames)))
         assert covered == set(range(frames))
     with pytest.raises(ConfigError):
-        pipeline.window_starts(20, 5, 1)
-
-
-def test_check_output_rules(tmp_path):
-    export.check_output(tmp_path / "new", overwrite=False)  # absent: fine
-    (tmp_path / "empty").mkdir()
-    export.check_output(tmp_path / "empty", overwrite=False)  # empty: fine
-    (tmp_path / "file").write_text("x")
-    with pytest.raises(ExportError):
-        export.check_output(tmp_path / "file", overwrite=True)
+        window_starts(20, 5, 1)
 
 
 def test_original_size_export_scales_the_camera_and_the_points(sequence, tmp_path):

@@ -107,7 +107,7 @@ def test_render_cli_and_errors(small_scene, tmp_path):
         pipeline.run_render(scene, pipeline.RenderCommand(trajectory=str(empty), out=tmp_path / "e"))
     (tmp_path / "bare").mkdir()
     result = runner.invoke(app, ["render", str(tmp_path / "bare")])
-    assert result.exit_code == 1 and "summary.json" in result.output
+    assert result.exit_code == 1 and "not written by 'flowcam poses'" in result.output
     result = runner.invoke(app, ["render", str(scene), "--renderer", "points", "--frames", "3", "--resolution", "48",
                                  "--out", str(tmp_path / "cli")])
     assert result.exit_code == 0, result.output

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
+import signal
 import sys
 import traceback
 from pathlib import Path
@@ -11,18 +13,40 @@ from typing import Annotated, Optional
 
 import typer
 
+try:  # typer 0.23 and later carry their own copy of click
+    from typer._click import exceptions as click_errors
+except ImportError:  # older typer runs on click itself
+    from click import exceptions as click_errors
+
 from . import __version__
-from .errors import ConfigError, FlowcamError
-from .keyframes import DEFAULT_TARGET_FRACTION
+from .errors import ConfigError, FlowcamError, Interrupted
+
+DEFAULT_TARGET_FRACTION = 0.03  # keyframes.DEFAULT_TARGET_FRACTION (not imported: it pulls in OpenCV)
 
 app = typer.Typer(
     name="flowcam",
     help="Camera poses, intrinsics and depth from ordinary video (FlowCam), written for COLMAP, "
-    "NeRF and Gaussian-splatting tools.",
+    "NeRF and Gaussian-splatting tools. Run 'flowcam COMMAND --help' for a command's options.",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    rich_markup_mode=None,  # plain help: brackets stay brackets, lines wrap at the terminal's width
 )
+SIGNALS = {"count": 0, "last": None}
+
+
+def _on_signal(signum, frame):
+    """SIGTERM (timeout, docker stop, Slurm) and SIGHUP stop a run like Ctrl-C does."""
+    SIGNALS["count"] += 1
+    SIGNALS["last"] = signum
+    raise Interrupted(signum)
+
+
+def install_signal_handlers() -> None:
+    for name in ("SIGTERM", "SIGHUP"):
+        number = getattr(signal, name, None)
+        if number is not None:
+            signal.signal(number, _on_signal)
 
 
 class TqdmReporter:
@@ -58,16 +82,26 @@ def _fail(exc: BaseException, verbose: bool) -> None:
     raise typer.Exit(code)
 
 
+INTERRUPTED = "interrupted ({}): nothing was written; results are written whole or not at all"
+
+
+def _signal_name(signum: int) -> str:
+    try:
+        return signal.Signals(signum).name
+    except ValueError:
+        return f"signal {signum}"
+
+
 @contextlib.contextmanager
 def _errors(verbose: bool):
     try:
         yield
     except typer.Exit:
         raise
-    except KeyboardInterrupt:
-        typer.secho("interrupted: outputs are written whole or not at all, nothing half-done was left",
-                    fg="red", err=True)
-        raise typer.Exit(130) from None
+    except KeyboardInterrupt as exc:
+        signum = exc.signum if isinstance(exc, Interrupted) else signal.SIGINT
+        typer.secho(f"error: {INTERRUPTED.format(_signal_name(signum))}", fg="red", err=True)
+        raise typer.Exit(128 + signum) from None
     except Exception as exc:  # FlowcamError: one red line; anything else is a bug, said as such
         _fail(exc, verbose)
 
@@ -116,9 +150,25 @@ FlowPreset = Annotated[
 FlowWeights = Annotated[
     Optional[Path], typer.Option(help="Local torchvision RAFT weights file for --flow raft (never downloaded).")
 ]
+Threads = Annotated[
+    Optional[int], typer.Option(min=1, show_default=False,
+                                help="CPU threads for flow, the network and bundle adjustment. Default: the cores "
+                                     "this process may use (its CPU affinity).")
+]
+MaxMemory = Annotated[
+    Optional[str], typer.Option(help="Memory bound, e.g. 4G or 1500M: the bundle adjustment is sized to stay "
+                                     "within it (other stages stream). Default: about 2 GB at most.")
+]
 Verbose = Annotated[bool, typer.Option("--verbose", "-v", help="Show tracebacks and more detail.")]
 Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars or warnings on stderr.")]
 JsonOut = Annotated[bool, typer.Option("--json", help="Print the result as JSON on stdout.")]
+Device = Annotated[str, typer.Option(help="'auto' (CUDA when available), 'cpu' or 'cuda'.")]
+
+
+def _number(name: str, value: float | None) -> float | None:
+    if value is not None and not math.isfinite(value):
+        raise ConfigError(f"--{name} {value}: not a finite number")
+    return value
 
 
 def _parse_intrinsics(text: str | None):
@@ -128,9 +178,19 @@ def _parse_intrinsics(text: str | None):
         values = tuple(float(v) for v in text.replace(" ", "").split(","))
     except ValueError:
         values = ()
-    if len(values) != 4:
-        raise ConfigError(f"--intrinsics {text!r}: expected four numbers fx,fy,cx,cy in pixels of the input")
+    if len(values) != 4 or not all(math.isfinite(v) for v in values):
+        raise ConfigError(f"--intrinsics {text!r}: expected four finite numbers fx,fy,cx,cy in pixels of the input")
     return values
+
+
+def poses_options(**values):
+    """The `poses` options as the pipeline takes them (shared with `batch`)."""
+    from .pipeline import PosesOptions
+
+    values["intrinsics"] = _parse_intrinsics(values.get("intrinsics"))
+    for name in ("focal", "fov", "flow_target"):
+        _number(name.replace("_", "-"), values.get(name))
+    return PosesOptions(**values)
 
 
 @app.command()
@@ -152,7 +212,7 @@ def poses(
         Optional[str], typer.Option(help="Known intrinsics 'fx,fy,cx,cy' in pixels of the input video.")
     ] = None,
     model: Annotated[Optional[Path], typer.Option(help="Model checkpoint (default: the one shipped with flowcam).")] = None,
-    device: Annotated[str, typer.Option(help="'auto' (CUDA when available), 'cpu' or 'cuda'.")] = "auto",
+    device: Device = "auto",
     window: Annotated[int, typer.Option(min=3, help="Keyframes per feed-forward window.")] = 15,
     overlap: Annotated[int, typer.Option(min=2, help="Keyframes shared by consecutive windows (Sim(3)-chained).")] = 3,
     refine: Annotated[
@@ -162,46 +222,64 @@ def poses(
     image_size: Annotated[
         str, typer.Option(help="Size of the written images and camera: 'original' (input size) or 'working'.")
     ] = "original",
-    depth_size: Annotated[int, typer.Option(min=16, help="Long side of the rendered depth maps before upsampling (the network works at its training resolution, 128 px for the shipped model).")] = 64,
+    image_names: Annotated[
+        str, typer.Option(help="Names of the written images: 'source' (an image folder's own file names, bytes and "
+                               "EXIF kept where possible), 'frame' (frame_000123.png by source frame number), or "
+                               "'auto' (source for image folders, frame for videos).")
+    ] = "auto",
+    depth_size: Annotated[int, typer.Option(min=16, help="Long side of the network's depth maps before upsampling "
+                                                         "(the network works at its training resolution, 128 px for "
+                                                         "the shipped model).")] = 64,
     text: Annotated[bool, typer.Option("--text", help="Also write the COLMAP model as text files.")] = False,
     dense_depth: Annotated[
         bool, typer.Option("--dense-depth", help="Also write COLMAP dense depth maps (stereo/depth_maps/*.geometric.bin).")
     ] = False,
-    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output folder written by flowcam.")] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing result that flowcam wrote "
+                                                                "(files flowcam did not write are never touched).")] = False,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue a run that was killed, from its last complete "
+                                                          "stage (same settings), instead of starting again.")] = False,
+    threads: Threads = None,
+    max_memory: MaxMemory = None,
     json_out: JsonOut = False,
     quiet: Quiet = False,
     verbose: Verbose = False,
 ) -> None:
-    """Estimate camera poses, intrinsics and depth for VIDEO and write them to --out
-    (COLMAP model in sparse/0, images, depth maps, transforms.json, trajectory.tum, summary.json)."""
-    from .pipeline import PosesOptions, run_poses
+    """Estimate camera poses, intrinsics and depth for VIDEO and write them to --out: the COLMAP
+    model in sparse/0, images, depth maps, transforms.json, trajectory.tum and summary.json.
+
+    Stages: decode and keyframes, optical flow, the network (intrinsics, feed-forward poses and
+    depth), flow tracks, bundle adjustment, depth maps, export. Each stage's result is kept in
+    the output's work area; after a kill, --resume continues from the last complete stage.
+    """
+    from .pipeline import run_poses
 
     reporter = TqdmReporter(quiet)
     with _errors(verbose):
-        options = PosesOptions(
+        options = poses_options(
             start=start, end=end, max_frames=max_frames, resolution=resolution, stride=stride,
             flow_target=flow_target, flow=flow, flow_preset=flow_preset, flow_weights=flow_weights, focal=focal, fov=fov,
-            intrinsics=_parse_intrinsics(intrinsics), model=model, device=device, window=window, overlap=overlap,
-            refine=refine, finetune_steps=finetune_steps, image_size=image_size, depth_size=depth_size,
-            text=text, dense_depth=dense_depth, overwrite=overwrite,
+            intrinsics=intrinsics, model=model, device=device, window=window, overlap=overlap,
+            refine=refine, finetune_steps=finetune_steps, image_size=image_size, image_names=image_names,
+            depth_size=depth_size, text=text, dense_depth=dense_depth, overwrite=overwrite, resume=resume,
+            threads=threads, max_memory=max_memory,
         )
         summary = run_poses(video_path, out, options, reporter)
         if json_out:
             typer.echo(json.dumps(summary, default=str))
         elif not quiet:
-            typer.echo(_poses_report(out, summary))
+            typer.echo(poses_report(out, summary))
 
 
-def _poses_report(out: Path, summary: dict) -> str:
+def poses_report(out: Path, summary: dict) -> str:
     k = summary["keyframes"]
-    intr = {**summary["intrinsics"], "written": summary["intrinsics_written"], "fov_deg": summary["fov_deg"]}
+    written = summary["intrinsics_written"]
     ref = summary["refinement"]
     lines = [
         f"wrote {out}/",
         f"  keyframes      {len(k['indices'])} of {summary['input']['frames_in_range']} frames ({k['method']}), "
         f"{summary['frames_registered']} registered",
-        f"  intrinsics     fx {intr['written']['fx']:.1f}  fy {intr['written']['fy']:.1f}  "
-        f"({intr['fov_deg']:.1f}° horizontal; {intr['method'].split(':')[0]})",
+        f"  intrinsics     fx {written['fx']:.1f}  fy {written['fy']:.1f}  "
+        f"({summary['fov_deg']:.1f}° horizontal; {summary['intrinsics']['method'].split(':')[0]})",
         f"  sparse model   {ref['points3D']} points from {ref['tracks']} flow tracks; reprojection error "
         f"{ref['reprojection_error_px_before']:.2f} px → {ref['reprojection_error_px_after']:.2f} px"
         + (" (bundle adjusted)" if ref["mode"] == "ba" else ""),
@@ -211,6 +289,8 @@ def _poses_report(out: Path, summary: dict) -> str:
         + ", ".join(f"{name} {value:.1f}" for name, value in summary["timings_s"].items() if name != "total")
         + ")",
     ]
+    if summary.get("resumed_stages"):
+        lines.append(f"  resumed        {', '.join(summary['resumed_stages'])} from the interrupted run")
     if summary["warnings"]:
         lines.append(f"  warnings       {len(summary['warnings'])} (see summary.json)")
     return "\n".join(lines)
@@ -223,10 +303,11 @@ def train(
         typer.Argument(help="A folder of videos and/or image-sequence folders (optional with --synthetic)."),
     ] = None,
     out: Annotated[Path, typer.Option("--out", "-o", help="Checkpoint to write (.pt); also the --resume point.")] = Path("flowcam.pt"),
-    steps: Annotated[int, typer.Option(min=1, help="Total optimisation steps (counting resumed ones).")] = 2000,
-    resume: Annotated[bool, typer.Option(help="Continue from the checkpoint at --out.")] = False,
+    steps: Annotated[int, typer.Option(min=1, help="Total optimisation steps, counting resumed ones.")] = 2000,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue from the checkpoint at --out.")] = False,
     init: Annotated[Optional[Path], typer.Option(help="Start from this checkpoint's weights (e.g. the shipped model).")] = None,
-    synthetic: Annotated[bool, typer.Option(help="Also draw clips from synthetic scenes generated on the fly.")] = True,
+    synthetic: Annotated[bool, typer.Option("--synthetic/--no-synthetic",
+                                            help="Also draw clips from synthetic scenes generated on the fly.")] = True,
     lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 3e-4,
     clip_frames: Annotated[int, typer.Option(min=3, help="Keyframes per training clip.")] = 6,
     width: Annotated[int, typer.Option(min=32, help="Training image width in pixels (the network later runs at this size).")] = 128,
@@ -241,7 +322,7 @@ def train(
     checkpoint_every: Annotated[int, typer.Option(min=1, help="Save a checkpoint every N steps.")] = 100,
     validate_every: Annotated[int, typer.Option(min=0, help="Pose error on held-out synthetic clips every N steps (0 = never).")] = 250,
     seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
-    device: Annotated[str, typer.Option(help="'auto', 'cpu' or 'cuda'.")] = "auto",
+    device: Device = "auto",
     quiet: Quiet = False,
     verbose: Verbose = False,
 ) -> None:
@@ -251,7 +332,7 @@ def train(
     flowcam_cli train ...); each process draws its own clips and rank 0 writes checkpoints.
     Ctrl-C saves a checkpoint and exits; --resume continues."""
     from . import training
-    from .model import ModelConfig, ResNet34Encoder, resolve_device
+    from .model import ModelConfig, resolve_device
 
     with _errors(verbose):
         config = training.TrainConfig(
@@ -323,16 +404,17 @@ def eval_command(
 ) -> None:
     """Score a trajectory against ground truth: Sim(3)-aligned ATE (GT units and % of path),
     rotation and relative-pose errors, and the FlowCam paper's normalised ATE. Frames are
-    matched by source frame number (the last number of an image name)."""
+    matched by source frame number (for a flowcam folder from its summary; otherwise the last
+    number of an image name)."""
     from . import evaluation
 
     with _errors(verbose):
         estimate = evaluation.read_trajectory(pred)
         truth = evaluation.read_trajectory(gt)
-        frames_dir = gt / "frames" if gt.is_dir() else None
-        n_frames = len(list(frames_dir.iterdir())) if frames_dir is not None and frames_dir.is_dir() else None
-        result = evaluation.evaluate_trajectory(estimate, truth, n_frames=n_frames)
+        estimated = evaluation.estimated_frame_count(pred)
+        result = evaluation.evaluate_trajectory(estimate, truth)
         metrics = {k: result[k] for k in evaluation.METRIC_KEYS}
+        metrics["estimated"] = estimated
         if not no_plot:
             plot = plot or (pred / "eval.png" if pred.is_dir() else pred.with_name(pred.stem + "_eval.png"))
             evaluation.plot_trajectories(
@@ -342,8 +424,10 @@ def eval_command(
         if json_out:
             typer.echo(json.dumps(metrics))
             return
+        registered = (f"{metrics['registered']} of {estimated} estimated frames have a pose and ground truth"
+                      if estimated is not None else f"{metrics['registered']} frames with a pose and ground truth")
         rows = [
-            ("frames registered", f"{metrics['registered']} / {metrics['frames']}"),
+            ("frames scored", f"{registered} (the ground truth has {len(truth)} frames)"),
             ("ATE RMSE (GT units)", f"{metrics['ate_rmse']:.4f}"),
             ("ATE (% of path)", _fmt(metrics["ate_pct_path"], "{:.3f} %")),
             ("GT path length", f"{metrics['gt_path_length']:.3f}"),
@@ -369,7 +453,8 @@ def _fmt(value, pattern: str) -> str:
 def finetune(
     folder: Annotated[Path, typer.Argument(metavar="DIR", help="A folder written by 'flowcam poses'.")],
     steps: Annotated[
-        Optional[int], typer.Option(min=1, help="Optimisation steps, counting resumed ones [default: 200 when --time is not given].")
+        Optional[int], typer.Option(min=1, show_default=False,
+                                    help="Optimisation steps, counting resumed ones. Default: 200 when --time is not given.")
     ] = None,
     time_budget: Annotated[
         Optional[str], typer.Option("--time", help="Wall-clock budget, e.g. 90s, 10m, 1h30m (stops at whichever of --steps/--time comes first).")
@@ -377,41 +462,45 @@ def finetune(
     lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 5e-5,
     clip_frames: Annotated[int, typer.Option(min=3, help="Keyframes per fine-tuning sub-clip.")] = 6,
     checkpoint_every: Annotated[int, typer.Option(min=1, help="Save DIR/finetune/checkpoint.pt every N steps.")] = 50,
-    resume: Annotated[bool, typer.Option(help="Continue from DIR/finetune/checkpoint.pt.")] = False,
-    video_path: Annotated[
-        Optional[Path], typer.Option("--video", help="Where the source video is now (only needed when DIR/cache is gone).")
-    ] = None,
-    device: Annotated[str, typer.Option(help="'auto', 'cpu' or 'cuda'.")] = "auto",
+    resume: Annotated[bool, typer.Option("--resume", help="Continue from DIR/finetune/checkpoint.pt.")] = False,
+    device: Device = "auto",
+    threads: Threads = None,
     json_out: JsonOut = False,
     quiet: Quiet = False,
     verbose: Verbose = False,
 ) -> None:
     """Fine-tune the network on the scene in DIR (test-time adaptation, FlowCam §3.5), then
     re-estimate and rewrite poses, depth and every export. The previous result stays in place
-    until the new one is complete; summary.json records both and the losses. Ctrl-C saves the
-    checkpoint and leaves DIR as it was (continue with --resume)."""
+    until the new one is complete; summary.json records both and the losses. Ctrl-C (or
+    SIGTERM) saves the checkpoint and leaves DIR as it was (continue with --resume)."""
     from .pipeline import FinetuneCommand, run_finetune
 
     reporter = TqdmReporter(quiet)
     with _errors(verbose):
         if steps is None and time_budget is None:
             steps = 200
-        command = FinetuneCommand(steps=steps, time=time_budget,
-                                  lr=lr, clip_frames=clip_frames, checkpoint_every=checkpoint_every, resume=resume,
-                                  video=video_path, device=device)
+        command = FinetuneCommand(steps=steps, time=time_budget, lr=lr, clip_frames=clip_frames,
+                                  checkpoint_every=checkpoint_every, resume=resume, device=device, threads=threads)
         summary = run_finetune(folder, command, reporter)
         info = summary["finetune"]
         if summary.get("interrupted"):
-            typer.secho(f"interrupted at step {info['steps']}: checkpoint saved to {folder / info['checkpoint']}; "
-                        f"{folder} is unchanged (continue with --resume)", fg="yellow", err=True)
-            raise typer.Exit(130)
+            signum = info.get("interrupted_by") or signal.SIGINT
+            typer.secho(f"interrupted ({_signal_name(signum)}) at step {info['steps']}: checkpoint saved to "
+                        f"{folder / info['checkpoint']}; the results in {folder} are unchanged (continue with --resume)",
+                        fg="yellow", err=True)
+            raise typer.Exit(128 + signum)
         if json_out:
             typer.echo(json.dumps(summary, default=str))
         elif not quiet:
             before = summary["previous"]["refinement"]
             after = summary["refinement"]
-            losses = (f"loss {info['loss_first']:.4f} → {info['loss_last']:.4f}" if info["loss_first"] is not None
-                      else "no steps taken")
+            if info["loss_first"] is None:
+                losses = "no steps taken"
+            elif info["loss_last"] is None:
+                losses = f"loss {info['loss_first']:.4f} (one step)"
+            else:
+                losses = (f"loss {info['loss_first']:.4f} → {info['loss_last']:.4f}, means of the first and last "
+                          f"{info['loss_window']} steps")
             typer.echo(
                 f"fine-tuned {info['steps_this_run']} steps in {info['seconds']:.0f} s ({losses}); rewrote {folder}/\n"
                 f"  reprojection error before bundle adjustment {before['reprojection_error_px_before']:.2f} px → "
@@ -428,21 +517,26 @@ def render(
                           "input (the keyframe cameras), or a TUM file of camera-to-world poses."),
     ] = "orbit",
     frames: Annotated[int, typer.Option(min=1, help="Frames on generated paths.")] = 120,
-    degrees: Annotated[float, typer.Option(help="Orbit: the arc in degrees (360 = a full circle).")] = 360.0,
+    degrees: Annotated[Optional[float], typer.Option(show_default=False, help="Orbit: the arc in degrees. Default: "
+                                                     "the arc the cameras cover (360 for a full circle).")] = None,
     radius_scale: Annotated[float, typer.Option(help="Orbit/spiral: scale of the radius taken from the cameras.")] = 1.0,
     elevation: Annotated[
-        Optional[float], typer.Option(help="Orbit: elevation in degrees above the focus point [default: the cameras' mean].")
+        Optional[float], typer.Option(show_default=False, help="Orbit: elevation in degrees above the focus point. "
+                                                               "Default: the cameras' mean.")
     ] = None,
     resolution: Annotated[int, typer.Option(min=16, help="Long side of the rendered frames in pixels.")] = 128,
     fps: Annotated[float, typer.Option(help="Frame rate of the written videos.")] = 24.0,
     context: Annotated[
-        Optional[str], typer.Option(help="Context keyframes for --renderer nerf: source frame numbers, e.g. 0,40,80 [default: first, middle, last].")
+        Optional[str], typer.Option(show_default=False, help="Context keyframes for --renderer nerf: source frame "
+                                                             "numbers, e.g. 0,40,80. Default: first, middle, last.")
     ] = None,
     renderer: Annotated[
         str, typer.Option(help="'nerf': the multi-context radiance field; 'points': depth maps splatted as points (fast preview).")
     ] = "nerf",
-    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Output folder [default: DIR/render/TRAJECTORY, or TRAJECTORY_points with --renderer points].")] = None,
-    device: Annotated[str, typer.Option(help="'auto', 'cpu' or 'cuda'.")] = "auto",
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", show_default=False,
+                                                help="Output folder. Default: DIR/render/TRAJECTORY, or "
+                                                     "TRAJECTORY_points with --renderer points.")] = None,
+    device: Device = "auto",
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing render folder.")] = False,
     json_out: JsonOut = False,
     quiet: Quiet = False,
@@ -455,9 +549,9 @@ def render(
     reporter = TqdmReporter(quiet)
     with _errors(verbose):
         command = RenderCommand(
-            trajectory=trajectory, frames=frames, degrees=degrees, radius_scale=radius_scale, elevation=elevation,
-            resolution=resolution, fps=fps, context=context, renderer=renderer, out=out, device=device,
-            overwrite=overwrite,
+            trajectory=trajectory, frames=frames, degrees=_number("degrees", degrees), radius_scale=radius_scale,
+            elevation=elevation, resolution=resolution, fps=fps, context=context, renderer=renderer, out=out,
+            device=device, overwrite=overwrite,
         )
         record = run_render(folder, command, reporter)
         if json_out:
@@ -467,5 +561,26 @@ def render(
                        f"({record['renderer']}, {record['seconds_per_frame']:.2f} s per frame) to {record['out']}/")
 
 
-def main() -> None:
-    app()
+def main(argv: list[str] | None = None) -> None:
+    """The `flowcam` entry point: one red line per error (option errors included), and exit
+    codes 1 (bad input, failed estimate), 2 (bad options), 128 + N after signal N."""
+    install_signal_handlers()
+    try:
+        code = app(args=argv, standalone_mode=False, prog_name="flowcam")
+    except click_errors.NoArgsIsHelpError as exc:
+        typer.echo(exc.ctx.get_help())
+        code = 0
+    except click_errors.UsageError as exc:
+        where = f"flowcam {exc.ctx.info_name}: " if exc.ctx is not None and exc.ctx.parent is not None else ""
+        hint = f" (see 'flowcam {exc.ctx.info_name} --help')" if exc.ctx is not None and exc.ctx.parent is not None \
+            else " (see 'flowcam --help')"
+        typer.secho(f"error: {where}{exc.format_message()}{hint}", fg="red", err=True)
+        code = exc.exit_code
+    except click_errors.Abort:  # Ctrl-C or a signal outside a command's own handling
+        signum = SIGNALS["last"] or signal.SIGINT
+        typer.secho(f"error: {INTERRUPTED.format(_signal_name(signum))}", fg="red", err=True)
+        code = 128 + signum
+    except click_errors.ClickException as exc:
+        typer.secho(f"error: {exc.format_message()}", fg="red", err=True)
+        code = exc.exit_code
+    sys.exit(code or 0)

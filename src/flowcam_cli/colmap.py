@@ -8,12 +8,40 @@ source frame number, the last run of digits in the file stem (``frame_000123.png
 from __future__ import annotations
 
 import re
+import signal
 from pathlib import Path
 
 import numpy as np
-import pycolmap
 
-from flowcam_cli.errors import InputError
+
+def _import_pycolmap():
+    """pycolmap installs glog's failure handler for SIGTERM (a native stack dump instead of a clean
+    stop): keep the handlers Python had for the signals we handle."""
+    saved = {}
+    for name in ("SIGTERM", "SIGHUP", "SIGINT"):
+        number = getattr(signal, name, None)
+        if number is not None:
+            saved[number] = signal.getsignal(number)
+    import pycolmap as module
+
+    for number, handler in saved.items():
+        try:
+            signal.signal(number, handler if handler is not None else signal.SIG_DFL)
+        except (ValueError, OSError):  # not the main thread: nothing to restore from here
+            pass
+    return module
+
+
+pycolmap = _import_pycolmap()
+
+from flowcam_cli.errors import InputError  # noqa: E402
+
+THREADS = {"ceres": -1}  # Ceres threads (-1: all cores); `set_threads` from --threads
+ITERATION_CHUNK = 10  # bundle adjustment runs in chunks of this many iterations, for progress
+
+
+def set_threads(count: int | None) -> None:
+    THREADS["ceres"] = -1 if not count else int(count)
 
 
 def frame_index_from_name(name: str) -> int:
@@ -25,8 +53,17 @@ def frame_index_from_name(name: str) -> int:
     return int(runs[-1])
 
 
-def read_world_from_cam(model_dir: str | Path) -> dict[int, np.ndarray]:
-    """Registered images of a COLMAP model folder -> {frame number: world_from_cam (4, 4)}."""
+def count_images(model_dir: str | Path) -> int:
+    """Images in a COLMAP model folder, registered or not."""
+    try:
+        return pycolmap.Reconstruction(str(model_dir)).num_images()
+    except (ValueError, RuntimeError) as err:
+        raise InputError(f"cannot read a COLMAP model from {model_dir}: {err}") from err
+
+
+def read_world_from_cam(model_dir: str | Path, numbers: dict[str, int] | None = None) -> dict[int, np.ndarray]:
+    """Registered images of a COLMAP model folder -> {frame number: world_from_cam (4, 4)}; the
+    number from `numbers` (image name → frame number) where given, else from the name."""
     try:
         rec = pycolmap.Reconstruction(str(model_dir))
     except (ValueError, RuntimeError) as err:
@@ -36,7 +73,7 @@ def read_world_from_cam(model_dir: str | Path) -> dict[int, np.ndarray]:
     for image in rec.images.values():
         if not image.has_pose:
             continue
-        frame = frame_index_from_name(image.name)
+        frame = numbers[image.name] if numbers and image.name in numbers else frame_index_from_name(image.name)
         if frame in world_from_cam:
             raise InputError(f"two images in {model_dir} carry frame number {frame}",
                              hint="image names must be unique by their last number")
@@ -102,32 +139,46 @@ def build_reconstruction(
 
 
 def bundle_adjust(rec: pycolmap.Reconstruction, *, refine_focal: bool, loss_scale_px: float = 2.0,
-                  max_iterations: int = 50) -> dict:
+                  max_iterations: int = 50, on_iterations=None) -> dict:
     """Refine poses and points (and the focal length when asked) with a robust (Cauchy) loss.
-    The first two cameras fix the gauge (the first pose, and the scale by the second's position)."""
+    The first two cameras fix the gauge (the first pose, and the scale by the second's position).
+    Solved in chunks of ITERATION_CHUNK iterations until converged or `max_iterations` ran, so
+    that `on_iterations(n)` reports progress."""
     options = pycolmap.BundleAdjustmentOptions(
         refine_focal_length=refine_focal, refine_principal_point=False, refine_extra_params=False,
         print_summary=False,
     )
     options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     options.ceres.loss_function_scale = loss_scale_px
-    options.ceres.solver_options.max_num_iterations = max_iterations
     options.ceres.solver_options.function_tolerance = 1e-6  # relative cost change: converged
+    options.ceres.solver_options.num_threads = THREADS["ceres"]
     config = pycolmap.BundleAdjustmentConfig()
     for image_id in rec.reg_image_ids():
         config.add_image(image_id)
     config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
     # Ceres logs recoverable step failures as warnings on stderr: keep them out of the output
     level, pycolmap.logging.minloglevel = pycolmap.logging.minloglevel, 2
+    iterations, reports, usable, termination = 0, [], True, "NO_CONVERGENCE"
     try:
-        summary = pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
+        while iterations < max_iterations:
+            chunk = min(ITERATION_CHUNK, max_iterations - iterations)
+            options.ceres.solver_options.max_num_iterations = chunk
+            summary = pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
+            report = summary.brief_report().strip()
+            match = re.search(r"Iterations: (\d+)", report)
+            done = int(match.group(1)) if match else chunk
+            iterations += max(1, done)
+            if on_iterations is not None:
+                on_iterations(max(1, done))
+            usable = usable and bool(summary.is_solution_usable())
+            termination = str(summary.termination_type).split(".")[-1]
+            reports.append(report)
+            if termination != "NO_CONVERGENCE" or not usable:
+                break
     finally:
         pycolmap.logging.minloglevel = level
-    return {
-        "usable": bool(summary.is_solution_usable()),
-        "termination": str(summary.termination_type).split(".")[-1],
-        "report": summary.brief_report().strip(),
-    }
+    return {"usable": usable, "termination": termination, "converged": termination == "CONVERGENCE",
+            "iterations": iterations, "report": reports[-1] if reports else ""}
 
 
 def point_observations(rec: pycolmap.Reconstruction, frame_count: int) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -144,6 +195,18 @@ def point_observations(rec: pycolmap.Reconstruction, frame_count: int) -> list[t
                 z.append((cam_from_world * rec.points3D[point2d.point3D_id].xyz)[2])
         out.append((np.array(xy, np.float64).reshape(-1, 2), np.array(z, np.float64)))
     return out
+
+
+def observation_counts(rec: pycolmap.Reconstruction, frame_count: int) -> np.ndarray:
+    """Observations of 3D points per image (id = frame + 1)."""
+    return np.array([rec.images[frame + 1].num_points3D for frame in range(frame_count)])
+
+
+def read_reconstruction(folder: Path) -> pycolmap.Reconstruction:
+    try:
+        return pycolmap.Reconstruction(str(folder))
+    except (ValueError, RuntimeError) as err:
+        raise InputError(f"cannot read the COLMAP model in {folder}: {err}", "rerun 'flowcam poses'") from None
 
 
 def write_ply(rec: pycolmap.Reconstruction, path: Path) -> None:
@@ -218,6 +281,14 @@ def rescaled(rec: pycolmap.Reconstruction, size: tuple[int, int]) -> pycolmap.Re
     for image in out.images.values():
         for point in image.points2D:
             point.xy = np.array([point.xy[0] * sx, point.xy[1] * sy])
+    out.update_point_3d_errors()  # the points' errors in pixels of the new size
+    return out
+
+
+def scaled(rec: pycolmap.Reconstruction, scale: float) -> pycolmap.Reconstruction:
+    """A copy with every camera position and point multiplied by `scale` (about the origin)."""
+    out = pycolmap.Reconstruction(rec)
+    out.transform(pycolmap.Sim3d(float(scale), pycolmap.Rotation3d(), np.zeros(3)))
     return out
 
 

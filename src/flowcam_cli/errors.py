@@ -41,3 +41,16 @@ class GeometryError(FlowcamError):
 
 class ExportError(FlowcamError):
     """Writing the output failed or would overwrite the user's data."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C (SIGINT), SIGTERM (what `timeout`, `docker stop` and Slurm send) or SIGHUP: the run
+    stops, its temporary files are removed, and the CLI exits with 128 + the signal number."""
+
+    def __init__(self, signum: int = 2):
+        super().__init__(signum)
+        self.signum = signum
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + self.signum

@@ -38,7 +38,7 @@ METRIC_KEYS = ("frames", "registered", "ate_rmse", "ate_pct_path", "gt_path_leng
                "paper_ate_20", "sim3_scale")
 
 _FORMATS = ("accepted: a sequence folder (gt_poses.txt), a flowcam output folder (sparse/0 or "
-            "trajectory.tum), a COLMAP model folder (cameras and images as .bin or .txt, also "
+            "trajectory_frames.tum), a COLMAP model folder (cameras and images as .bin or .txt, also "
             "under sparse/0 or sparse), a TUM file (index tx ty tz qx qy qz qw) or a KITTI file "
             "(12 numbers of a 3x4 camera-to-world matrix per line)")
 
@@ -128,12 +128,47 @@ def _colmap_model_dir(folder: Path) -> Path | None:
     return None
 
 
+def _flowcam_frame_numbers(folder: Path) -> dict[str, int] | None:
+    """Image name → source frame number, from a flowcam result's summary.json (image-folder
+    results keep their source file names, whose digits need not be frame numbers)."""
+    import json
+
+    try:
+        summary = json.loads((folder / "summary.json").read_text())
+        return dict(zip(summary["images"], summary["keyframes"]["indices"]))
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def estimated_frame_count(path: str | Path) -> int | None:
+    """How many frames an estimate holds, registered or not (None when it cannot tell)."""
+    import json
+
+    path = Path(path)
+    if path.is_dir():
+        try:
+            return int(json.loads((path / "summary.json").read_text())["frames_total"])
+        except (OSError, ValueError, KeyError, TypeError):
+            pass
+        model_dir = _colmap_model_dir(path)
+        if model_dir is not None:
+            from flowcam_cli.colmap import count_images
+
+            return count_images(model_dir)
+        return None
+    try:
+        return len(_numeric_rows(path))
+    except InputError:
+        return None
+
+
 def read_trajectory(path: str | Path) -> dict[int, np.ndarray]:
     """Any accepted trajectory source -> {source frame number: world_from_cam (4, 4)}.
 
     Folders: a sequence folder (``gt_poses.txt``), then a COLMAP model found in the folder,
-    ``sparse/0`` or ``sparse`` (so our output folder prefers ``sparse/0``), then
-    ``trajectory.tum``. Files: TUM (8 columns) or KITTI (12 columns), told apart by content.
+    ``sparse/0`` or ``sparse`` (so our output folder prefers ``sparse/0``; a flowcam result's
+    images are numbered by its summary), then ``trajectory_frames.tum``. Files: TUM (8 columns)
+    or KITTI (12 columns), told apart by content.
     """
     path = Path(path)
     if path.is_dir():
@@ -141,9 +176,10 @@ def read_trajectory(path: str | Path) -> dict[int, np.ndarray]:
             return read_tum(path / "gt_poses.txt")
         model_dir = _colmap_model_dir(path)
         if model_dir is not None:
-            return read_world_from_cam(model_dir)
-        if (path / "trajectory.tum").is_file():
-            return read_tum(path / "trajectory.tum")
+            return read_world_from_cam(model_dir, _flowcam_frame_numbers(path))
+        for name in ("trajectory_frames.tum", "trajectory.tum"):  # the second: older flowcam results
+            if (path / name).is_file():
+                return read_tum(path / name)
         raise InputError(f"{path} holds no trajectory I can read", hint=_FORMATS)
     if not path.is_file():
         raise InputError(f"trajectory {path} does not exist", hint=_FORMATS)

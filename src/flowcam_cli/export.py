@@ -1,27 +1,26 @@
-"""Writing an output folder (DESIGN §4), atomically.
+"""Stage 7, the export: the files NeRF, Gaussian-splatting and photogrammetry tools read (DESIGN §4).
 
-    DIR/images/frame_000123.png             keyframes, named by source frame number
-    DIR/sparse/0/{cameras,images,points3D}.bin  COLMAP model (+ .txt with --text)
-    DIR/depth/frame_000123.npy              float32 z-depth, model units, 0 = invalid
-    DIR/depth/frame_000123.png              colour preview (not data)
-    DIR/stereo/depth_maps/*.geometric.bin   COLMAP dense depth (with --dense-depth)
-    DIR/sparse_pc.ply                       the sparse points (nerfstudio's ply_file_path)
-    DIR/transforms.json                     nerfstudio: OpenGL camera-to-world
-    DIR/trajectory.tum                      camera-to-world, index = source frame number
-    DIR/trajectory.png                      the path, for a person
-    DIR/summary.json                        settings, frames, intrinsics, timings, warnings
-    DIR/cache/                              what `finetune` and `render` reuse (flow, keyframes)
+    DIR/images/NAME                          keyframes (frame_000123.png, or the source file names
+                                             of an image folder, bytes and EXIF kept where possible)
+    DIR/sparse/0/{cameras,images,points3D}.bin  COLMAP model (+ .txt with --text), written pixels
+    DIR/sparse_pc.ply                        the sparse points (nerfstudio's ply_file_path)
+    DIR/depth/STEM.npy, STEM.png, preview/   z-depth (float32; 16-bit PNG in thousandths of a unit)
+    DIR/stereo/depth_maps/*.geometric.bin    COLMAP dense depth (with --dense-depth)
+    DIR/transforms.json                      nerfstudio / instant-ngp: OpenGL camera-to-world
+    DIR/trajectory.tum                       camera-to-world, TUM, time in seconds
+    DIR/trajectory_frames.tum                the same, indexed by source frame number
+    DIR/trajectory.png                       the path, for a person
+    DIR/summary.json                         settings, frames, intrinsics, timings, warnings
+    DIR/work/                                the stages' results (reused by finetune and render)
 
-Everything is written into a temporary folder beside DIR and renamed at the end, so an
-interrupted run never leaves a half-written folder that looks complete, and an existing DIR is
-only replaced (with --overwrite) once the new result is whole.
+Everything is written into the output folder's partial area and moved into place at the end
+(`workspace.OutputFolder`).
 """
 
 from __future__ import annotations
 
 import json
-import shutil
-import tempfile
+import math
 from pathlib import Path
 
 import numpy as np
@@ -30,61 +29,31 @@ import torch
 from . import colmap, geometry, video
 from .errors import ExportError
 from .evaluation import plot_trajectories
+from .workspace import write_json_atomic
 
 SUMMARY = "summary.json"
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 
 def image_name(index: int) -> str:
     return f"frame_{index:06d}.png"
 
 
-def check_output(out: Path, overwrite: bool, marker: str = SUMMARY) -> None:
-    """Refuse a non-empty DIR unless --overwrite, and never replace a folder flowcam did not
-    write (one without its `marker` file)."""
-    if out.exists() and not out.is_dir():
-        raise ExportError(f"output {out} exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()):
-        if not overwrite:
-            raise ExportError(f"output folder {out} is not empty", "choose another --out or pass --overwrite")
-        if not (out / marker).is_file():
-            raise ExportError(
-                f"{out} was not written by flowcam (no {marker}); refusing to replace it even with --overwrite",
-                "choose another --out",
-            )
-
-
-class AtomicFolder:
-    """A temporary folder beside `out` that becomes `out` on `commit()`; removed on failure."""
-
-    def __init__(self, out: Path, overwrite: bool, marker: str = SUMMARY):
-        check_output(out, overwrite, marker)
-        self.out = out
-        out.parent.mkdir(parents=True, exist_ok=True)
-        self.path = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-
-    def commit(self) -> None:
-        backup = None
-        if self.out.exists():
-            backup = self.out.with_name(f".{self.out.name}.old-{self.path.name.rsplit('-', 1)[-1]}")
-            self.out.rename(backup)
-        try:
-            self.path.rename(self.out)
-        except OSError:
-            if backup is not None:
-                backup.rename(self.out)
-            raise
-        if backup is not None:
-            shutil.rmtree(backup, ignore_errors=True)
-
-    def discard(self) -> None:
-        shutil.rmtree(self.path, ignore_errors=True)
-
-    def __enter__(self) -> AtomicFolder:
-        return self
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is not None:
-            self.discard()
+def image_names(indices: list[int], names: list[str], kind: str, mode: str = "auto") -> list[str]:
+    """The written keyframe names: `frame` → frame_000123.png (the source frame number), `source`
+    → the image file's own name (image folders; others stay png: frame_000123.tif → .png).
+    `auto`: source names for image folders, frame numbers for videos."""
+    if mode not in ("auto", "source", "frame"):
+        raise ExportError(f"--image-names {mode!r}: choose auto, source or frame")
+    if mode == "frame" or kind != "images":
+        return [image_name(i) for i in indices]
+    out = []
+    for name in names:
+        path = Path(name)
+        out.append(path.name if path.suffix.lower() in IMAGE_SUFFIXES else f"{path.stem}.png")
+    if len(set(n.lower() for n in out)) != len(out):  # e.g. a.tif and a.png both became a.png
+        return [image_name(i) for i in indices]
+    return out
 
 
 def write_colmap_depth(path: Path, depth: np.ndarray) -> None:
@@ -96,106 +65,123 @@ def write_colmap_depth(path: Path, depth: np.ndarray) -> None:
         f.write(np.ascontiguousarray(depth, np.float32).tobytes())
 
 
-def tum_lines(indices: list[int], world_from_cam: np.ndarray) -> str:
-    """TUM rows 'index tx ty tz qx qy qz qw' (camera-to-world)."""
+def tum_lines(stamps: list[float], world_from_cam: np.ndarray, header: str) -> str:
+    """TUM rows 'time tx ty tz qx qy qz qw' (camera-to-world)."""
     quats = geometry.quat_xyzw_from_rotation(torch.from_numpy(world_from_cam[:, :3, :3])).numpy()
-    rows = ["# index tx ty tz qx qy qz qw (camera-to-world, OpenCV axes; index = source frame number)"]
-    for index, matrix, q in zip(indices, world_from_cam, quats):
+    rows = [f"# {header}", "# time tx ty tz qx qy qz qw (camera-to-world, OpenCV axes)"]
+    for stamp, matrix, q in zip(stamps, world_from_cam, quats):
         t = matrix[:3, 3]
-        rows.append(f"{index} {t[0]:.9f} {t[1]:.9f} {t[2]:.9f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}")
+        time_text = f"{stamp:.6f}" if isinstance(stamp, float) else f"{stamp}"
+        rows.append(f"{time_text} {t[0]:.9f} {t[1]:.9f} {t[2]:.9f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}")
     return "\n".join(rows) + "\n"
 
 
-def transforms_json(names: list[str], world_from_cam: np.ndarray, intrinsics: np.ndarray, size: tuple[int, int],
-                    depth_names: list[str] | None) -> dict:
-    """nerfstudio's transforms.json: OpenGL camera-to-world per frame; our world frame is the
-    COLMAP model's, so applied_transform is the identity."""
+def trajectory_times(indices: list[int], timestamps: list[float | None], fps: float | None) -> tuple[list[float], str]:
+    """Seconds for the TUM file: the container's presentation times, else index / fps; for image
+    folders (no times) the frame number, said so in the header."""
+    if all(t is not None for t in timestamps):
+        return [float(t) for t in timestamps], "time = presentation time of the source frame, in seconds"
+    if fps:
+        return [i / fps for i in indices], f"time = source frame number / {fps:g} fps, in seconds"
+    return [float(i) for i in indices], "time = source frame number (the input has no timestamps)"
+
+
+def instant_ngp_frame(world_from_cam: np.ndarray, points: np.ndarray) -> dict:
+    """instant-ngp's scene box for this scene: a point p of ours lies at p * scale + offset in
+    its unit cube, whose box spans 0.5 ± aabb_scale / 2. The points' middle goes to the cube's
+    centre, the bulk of them (90 %) inside the unit cube, and aabb_scale (a power of two) is big
+    enough for 98 % of the points and every camera."""
+    centres = world_from_cam[:, :3, 3]
+    if len(points) < 10:
+        points = centres
+    middle = np.median(points, axis=0)
+    spread = np.abs(points - middle).max(1)
+    bulk = float(np.percentile(spread, 90)) or 1.0
+    scale = 0.5 / bulk
+    reach = max(float(np.percentile(spread, 98)), float(np.abs(centres - middle).max()))
+    aabb = 2 ** math.ceil(math.log2(max(1.0, 2 * reach * scale * 1.05)))
+    return {"aabb_scale": int(min(aabb, 128)), "scale": scale, "offset": (0.5 - scale * middle).tolist()}
+
+
+def transforms_json(names: list[str], world_from_cam: np.ndarray, camera: dict, size: tuple[int, int],
+                    depth_files: list[str] | None, points: np.ndarray) -> dict:
+    """nerfstudio's transforms.json (also read by instant-ngp): OpenGL camera-to-world per frame;
+    our world frame is the COLMAP model's, so applied_transform is the identity. depth_file_path
+    points at 16-bit PNGs in thousandths of a scene unit (nerfstudio's default depth_unit_scale_factor)."""
     opengl = geometry.opengl_from_opencv(torch.from_numpy(world_from_cam)).numpy()
     frames = []
     for i, (name, matrix) in enumerate(zip(names, opengl)):
         frame = {"file_path": f"images/{name}", "transform_matrix": matrix.tolist(), "colmap_im_id": i + 1}
-        if depth_names is not None:
-            frame["depth_file_path"] = f"depth/{depth_names[i]}"
+        if depth_files is not None:
+            frame["depth_file_path"] = f"depth/{depth_files[i]}"
         frames.append(frame)
     return {
         "camera_model": "OPENCV",
-        "fl_x": float(intrinsics[0, 0]),
-        "fl_y": float(intrinsics[1, 1]),
-        "cx": float(intrinsics[0, 2]),
-        "cy": float(intrinsics[1, 2]),
-        "w": int(size[0]),
-        "h": int(size[1]),
-        "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0,
+        "fl_x": camera["fx"], "fl_y": camera["fy"], "cx": camera["cx"], "cy": camera["cy"],
+        "w": int(size[0]), "h": int(size[1]),
+        "k1": camera.get("k1", 0.0), "k2": camera.get("k2", 0.0), "p1": camera.get("p1", 0.0),
+        "p2": camera.get("p2", 0.0),
         "applied_transform": np.eye(4)[:3].tolist(),
         "ply_file_path": "sparse_pc.ply",
+        **instant_ngp_frame(world_from_cam, points),
         "frames": frames,
     }
 
 
-def write_scene(folder: Path, *, indices: list[int], images_out, size_out: tuple[int, int], working_size: tuple[int, int],
-                world_from_cam: np.ndarray, reconstruction, depth: np.ndarray, text: bool, dense_depth: bool,
-                on_image=None) -> dict:
-    """Write images, COLMAP model, depth, transforms.json, trajectory files into `folder`.
-
-    images_out: an iterable of (height, width, 3) uint8 images at size_out, in keyframe order;
-    reconstruction at working size (rescaled here to size_out); depth (frame, h, w) at working
-    size. Returns the file counts for the summary."""
-    names = [image_name(i) for i in indices]
+def write_images(folder: Path, names: list[str], images, source_files: list[Path | None] | None, size_out,
+                 on_image=None) -> dict:
+    """Keyframe images (an iterable of RGB uint8 in keyframe order) into folder/images."""
     (folder / "images").mkdir(parents=True, exist_ok=True)
-    written = 0
-    for name, image in zip(names, images_out):
+    written, how = 0, {}
+    for k, (name, image) in enumerate(zip(names, images)):
         if (image.shape[1], image.shape[0]) != tuple(size_out):
             image = video.resize(image, size_out)
-        video.write_image(folder / "images" / name, image)
+        source = source_files[k] if source_files else None
+        kind = video.write_keyframe_image(folder / "images" / name, image, source)
+        how[kind] = how.get(kind, 0) + 1
         written += 1
         if on_image is not None:
             on_image()
     if written != len(names):
         raise ExportError(f"wrote {written} of {len(names)} images: the input changed while reading it")
+    return how
 
-    model = reconstruction if tuple(size_out) == tuple(working_size) else colmap.rescaled(reconstruction, size_out)
+
+def write_scene(folder: Path, *, names: list[str], indices: list[int], times: tuple[list[float], str],
+                model_working, size_out: tuple[int, int], world_from_cam: np.ndarray, depth_files: list[str],
+                depth_folder: Path | None, text: bool, dense_depth: bool) -> dict:
+    """The COLMAP model (rescaled to the written size), PLY, transforms.json, trajectories and
+    plot into `folder` (the images and depth maps are written by their own stages).
+    Returns the written camera's parameters."""
+    width, height = size_out
+    model = model_working
+    camera = model.cameras[1]
+    if (camera.width, camera.height) != (width, height):
+        model = colmap.rescaled(model, size_out)
     colmap.write_model(model, folder / "sparse" / "0", text=text)
     colmap.write_ply(model, folder / "sparse_pc.ply")
-    _, intrinsics_out, _, _ = colmap.read_model(model, len(names))
-
-    (folder / "depth").mkdir()
-    depth_names = [n.replace(".png", ".npy") for n in names]
-    for name, npy, d in zip(names, depth_names, depth):
-        np.save(folder / "depth" / npy, d.astype(np.float32))
-        video.write_image(folder / "depth" / name, video.colorize_depth(d))
-    if dense_depth:
+    _, intrinsics_out, points, _ = colmap.read_model(model, len(names))
+    written = {"fx": float(intrinsics_out[0, 0]), "fy": float(intrinsics_out[1, 1]), "cx": float(intrinsics_out[0, 2]),
+               "cy": float(intrinsics_out[1, 2]), "model": model.cameras[1].model.name}
+    if dense_depth and depth_folder is not None:
         dense = folder / "stereo" / "depth_maps"
         dense.mkdir(parents=True)
-        for name, d in zip(names, depth):
-            resized = d if tuple(size_out) == tuple(working_size) else video.resize_nearest(d, size_out)
+        for name, file in zip(names, depth_files):
+            d = np.load(depth_folder / file.replace(".png", ".npy"))
+            resized = d if (d.shape[1], d.shape[0]) == (width, height) else video.resize_nearest(d, size_out)
             write_colmap_depth(dense / f"{name}.geometric.bin", resized)
-
-    (folder / "transforms.json").write_text(
-        json.dumps(transforms_json(names, world_from_cam, intrinsics_out, size_out, depth_names), indent=2)
-    )
-    (folder / "trajectory.tum").write_text(tum_lines(indices, world_from_cam))
-    centres = world_from_cam[:, :3, 3]
-    plot_trajectories(centres, None, folder / "trajectory.png", title=f"camera path ({len(names)} keyframes)",
-                      unit="model units", labels=("estimated camera centres", ""))
-    return {"images": written, "intrinsics_written": intrinsics_out}
+    write_json_atomic(folder / "transforms.json",
+                      transforms_json(names, world_from_cam, written, size_out, depth_files, points))
+    stamps, header = times
+    (folder / "trajectory.tum").write_text(tum_lines(stamps, world_from_cam, header))
+    (folder / "trajectory_frames.tum").write_text(
+        tum_lines(indices, world_from_cam, "time = source frame number (not seconds: see trajectory.tum)"))
+    plot_trajectories(world_from_cam[:, :3, 3], None, folder / "trajectory.png",
+                      title=f"camera path ({len(names)} keyframes)", unit="scene units",
+                      labels=("estimated camera centres", ""))
+    return written
 
 
 def write_summary(folder: Path, summary: dict) -> None:
     """summary.json, written to a temporary file and renamed (never half-written)."""
-    write_summary_as(folder, SUMMARY, summary)
-
-
-def write_summary_as(folder: Path, name: str, summary: dict) -> None:
-    tmp = folder / f".{name}.tmp"
-    tmp.write_text(json.dumps(summary, indent=2, default=_json_default))
-    tmp.replace(folder / name)
-
-
-def _json_default(value):
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, (np.floating, np.integer)):
-        return value.item()
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(f"not JSON serialisable: {type(value)}")
+    write_json_atomic(folder / SUMMARY, summary)

@@ -42,22 +42,39 @@ class AdaptState:
     seconds: float = 0.0
 
 
+class ClipSource:
+    """Sub-clips of a whole clip held in memory (what `adapt` draws from; the pipeline passes
+    `inference.NetworkClips`, which reads them from disk)."""
+
+    def __init__(self, clip: ClipInputs):
+        self.whole = clip
+        self.frames = clip.images.shape[0]
+
+    def sub_clip(self, start: int, end: int) -> ClipInputs:
+        return self.whole.subset(slice(start, end))
+
+
+STOP_SIGNALS = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, name))
+
+
 def adapt(
     model: FlowCamModel,
-    clip: ClipInputs,
+    clip,
     *,
     options: FinetuneOptions = FinetuneOptions(),
     state: AdaptState | None = None,
     reporter=None,
     save: Callable[[FlowCamModel, AdaptState], None] | None = None,
 ) -> tuple[FlowCamModel, dict]:
-    """Fine-tune `model` in place on sub-clips of `clip` (all keyframes, intrinsics set).
+    """Fine-tune `model` in place on sub-clips of `clip` (a ClipInputs of all keyframes with the
+    intrinsics set, or anything with `frames` and `sub_clip(start, end)`).
 
     `state` resumes an earlier run (step count, optimizer, loss history); `save(model, state)` is
-    called every `checkpoint_every` steps and at the end (also after Ctrl-C, which stops the
-    loop cleanly and is reported as ``interrupted``). Returns the model in eval mode and a
-    record of the run."""
-    frames = clip.images.shape[0]
+    called every `checkpoint_every` steps and at the end (also after Ctrl-C, SIGTERM or SIGHUP,
+    which stop the loop cleanly: ``interrupted`` is then the signal's number). Returns the
+    model in eval mode and a record of the run."""
+    source = ClipSource(clip) if isinstance(clip, ClipInputs) else clip
+    frames = source.frames
     if frames < 3:
         raise ConfigError("fine-tuning needs at least 3 keyframes")
     if options.steps is None and options.time_s is None:
@@ -72,12 +89,18 @@ def adapt(
     if state.optimizer is not None:
         optimizer.load_state_dict(state.optimizer)
 
-    interrupted = {"flag": False}
+    interrupted = {"flag": False, "signal": None}
 
-    def on_sigint(signum, frame):
+    def on_signal(signum, frame):
         interrupted["flag"] = True
+        interrupted["signal"] = signum
 
-    previous = signal.signal(signal.SIGINT, on_sigint)
+    previous = {}
+    for number in STOP_SIGNALS:
+        try:
+            previous[number] = signal.signal(number, on_signal)
+        except ValueError:  # not the main thread (a worker of some engine): no graceful stop
+            pass
     started = time.perf_counter()  # for the running total in `state.seconds` (reset at each save)
     budget_start = started  # for --time: never reset
     target = None if options.steps is None else options.steps
@@ -93,7 +116,7 @@ def adapt(
             if options.time_s is not None and time.perf_counter() - budget_start >= options.time_s:
                 break
             start = rng.randrange(0, frames - length + 1)
-            sub = TrainingClip(clip.subset(slice(start, start + length)))
+            sub = TrainingClip(source.sub_clip(start, start + length))
             loss, parts = clip_losses(model, sub, config, generator=generator)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -110,7 +133,8 @@ def adapt(
                 started = time.perf_counter()
                 save(model, state)
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for number, handler in previous.items():
+            signal.signal(number, handler)
         if stage is not None:
             stage.__exit__(None, None, None)
         state.optimizer = optimizer.state_dict()
@@ -119,15 +143,17 @@ def adapt(
         if save is not None:
             save(model, state)
     this_run = state.losses[first_step:]
-    window = max(1, min(10, len(this_run)))
+    window = max(1, min(10, len(this_run) // 2))  # the first and last steps, never the same ones
     info = {
         "steps": state.step,
         "steps_this_run": state.step - first_step,
         "seconds": round(state.seconds - earlier_seconds, 2),  # this run
         "seconds_total": round(state.seconds, 2),
         "interrupted": interrupted["flag"],
+        "interrupted_by": interrupted["signal"],
         "loss_first": sum(p["loss"] for p in this_run[:window]) / window if this_run else None,
-        "loss_last": sum(p["loss"] for p in this_run[-window:]) / window if this_run else None,
+        "loss_last": sum(p["loss"] for p in this_run[-window:]) / window if len(this_run) >= 2 else None,
+        "loss_window": window,
         "options": asdict(options),
     }
     return model, info

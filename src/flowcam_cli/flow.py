@@ -1,4 +1,5 @@
-"""Optical flow between frames (the home of OpenCV DIS and of the optional RAFT).
+"""Stage 2, optical flow between consecutive keyframes (the home of OpenCV DIS and of the
+optional RAFT).
 
 Conventions: flow is in pixels, ``flow_px[..., 0]`` along x (columns), ``[..., 1]`` along y
 (rows). A flow ``a_to_b`` maps the pixel centre ``p`` of image a to ``p + flow(p)`` in image b.
@@ -8,6 +9,10 @@ For a clip of keyframes, pair ``i`` joins keyframe ``i`` and ``i + 1``:
 - ``backward_px[i]`` (pair, height, width, 2): keyframe i + 1 → i (FlowCam's backward flow V_t),
 - ``forward_valid`` / ``backward_valid`` (pair, height, width) bool: forward-backward consistent
   and landing inside the other image (Sundaram et al. 2010 test).
+
+The stage's result (`FlowSet`, in work/flow/) keeps the fields on disk as float16 (measured: the
+same poses as float32 to 1 % of the ATE on the example and kitti06) and the masks as bool, written
+pair by pair from the solver threads and read back a pair or a window at a time.
 """
 
 from __future__ import annotations
@@ -25,6 +30,9 @@ import numpy as np
 
 from .errors import CheckpointError, ConfigError, InputError
 from .video import write_npz
+from .workspace import DiskArray, array_path
+
+VERSION = 1  # of the stage's result
 
 # name → (OpenCV preset, finest pyramid scale or None for the preset's own). "fine" is MEDIUM
 # solved down to full resolution (MEDIUM stops at half resolution and upsamples): about 3x the
@@ -319,3 +327,120 @@ def pose_from_matches(points_a: np.ndarray, xy_b: np.ndarray, intrinsics: np.nda
     out[:3, :3] = cv2.Rodrigues(rvec)[0]
     out[:3, 3] = tvec.ravel()
     return out, idx
+
+
+# -- the stage --------------------------------------------------------------------------------
+
+
+def default_workers() -> int:
+    """CPU cores this process may use (its affinity mask, not the machine's count)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+@dataclass
+class FlowSet:
+    """Flow both ways between consecutive keyframes, on disk (see the module docstring)."""
+
+    folder: Path
+    method: str
+    size: tuple[int, int]  # (width, height)
+    pairs: int
+    consistent_fraction: list[float]  # per pair: share of forward pixels that are consistent
+    mean_motion_px: list[float]  # per pair: mean forward flow length over consistent pixels
+
+    def _array(self, name: str) -> DiskArray:
+        return DiskArray(array_path(self.folder, name))
+
+    def window(self, start: int, end: int) -> PairFlow:
+        """The flows of keyframes start … end - 1 (pairs start … end - 2), float32 in memory."""
+        pairs = slice(start, end - 1)
+        return PairFlow(self._array("forward_px")[pairs].astype(np.float32),
+                        self._array("backward_px")[pairs].astype(np.float32),
+                        self._array("forward_valid")[pairs], self._array("backward_valid")[pairs], self.method)
+
+    def pair(self, i: int) -> PairFlow:
+        return self.window(i, i + 2)
+
+    def save(self) -> None:
+        import json
+
+        (self.folder / "flow.json").write_text(json.dumps({
+            "version": VERSION, "method": self.method, "size": list(self.size), "pairs": self.pairs,
+            "consistent_fraction": self.consistent_fraction, "mean_motion_px": self.mean_motion_px}, indent=1))
+
+    @staticmethod
+    def load(folder: Path) -> FlowSet:
+        import json
+
+        try:
+            record = json.loads((Path(folder) / "flow.json").read_text())
+        except (OSError, ValueError) as exc:
+            raise InputError(f"the flow in {folder} is unreadable ({exc})", "rerun 'flowcam poses'") from None
+        if record.get("version") != VERSION:
+            raise InputError(f"the flow in {folder} was written by another flowcam version", "rerun 'flowcam poses'")
+        return FlowSet(Path(folder), record["method"], tuple(record["size"]), record["pairs"],
+                       record["consistent_fraction"], record["mean_motion_px"])
+
+
+def compute_flow_set(images: DiskArray, estimator, folder: Path, *, workers: int | None = None,
+                     on_pair: Callable[[], None] | None = None) -> FlowSet:
+    """Flow both ways between consecutive keyframes of `images` (frame, height, width, 3) uint8
+    on disk, written into `folder` pair by pair. Estimators with a `copy()` (DIS) solve pairs in
+    `workers` threads (default: the cores this process may use), each with its own estimator
+    and OpenCV single-threaded meanwhile (the same flow, a quarter less time on 2 cores)."""
+    frames = len(images)
+    if frames < 2:
+        raise InputError("flow needs at least two frames")
+    pairs = frames - 1
+    height, width = images.frame_shape[:2]
+    arrays = {
+        "forward_px": DiskArray.create(array_path(folder, "forward_px"), (pairs, height, width, 2), np.float16),
+        "backward_px": DiskArray.create(array_path(folder, "backward_px"), (pairs, height, width, 2), np.float16),
+        "forward_valid": DiskArray.create(array_path(folder, "forward_valid"), (pairs, height, width), bool),
+        "backward_valid": DiskArray.create(array_path(folder, "backward_valid"), (pairs, height, width), bool),
+    }
+    consistent = [0.0] * pairs
+    motion = [0.0] * pairs
+
+    def solve(k: int, solver) -> None:
+        a, b = images[k : k + 2]
+        forward, backward = solver(a, b), solver(b, a)
+        forward_valid = consistency_mask(forward, backward)
+        arrays["forward_px"].write(k, forward.astype(np.float16))
+        arrays["backward_px"].write(k, backward.astype(np.float16))
+        arrays["forward_valid"].write(k, forward_valid)
+        arrays["backward_valid"].write(k, consistency_mask(backward, forward))
+        consistent[k] = float(forward_valid.mean())
+        lengths = np.sqrt((forward**2).sum(-1))
+        motion[k] = float(lengths[forward_valid].mean()) if forward_valid.any() else float(lengths.mean())
+
+    workers = min(workers or default_workers(), pairs)
+    if workers < 2 or not hasattr(estimator, "copy"):
+        for k in range(pairs):
+            solve(k, estimator)
+            if on_pair is not None:
+                on_pair()
+    else:
+        local = threading.local()
+
+        def task(k: int) -> None:
+            if not hasattr(local, "solver"):
+                local.solver = estimator.copy()
+            solve(k, local.solver)
+
+        opencv_threads = cv2.getNumThreads()
+        cv2.setNumThreads(1)
+        pool = ThreadPoolExecutor(workers, thread_name_prefix="flow")
+        try:
+            for _ in pool.map(task, range(pairs)):
+                if on_pair is not None:
+                    on_pair()
+        finally:  # on Ctrl-C or an error, drop the queued pairs instead of solving them all first
+            pool.shutdown(wait=True, cancel_futures=True)
+            cv2.setNumThreads(opencv_threads)
+    result = FlowSet(Path(folder), estimator.name, (width, height), pairs, consistent, motion)
+    result.save()
+    return result

@@ -1,4 +1,5 @@
-"""Keyframe choice: the dynamic frame skip of FlowCam (supplement §2.4), made deterministic.
+"""Stage 1, keyframes: decode the input once, choose keyframes by the dynamic frame skip of
+FlowCam (supplement §2.4, made deterministic), decode those at the working size.
 
 Frames are chosen so that the mean optical-flow magnitude between consecutive keyframes is close
 to a target, given as a fraction of the image diagonal (resolution independent). The motion
@@ -6,32 +7,72 @@ from the last keyframe to each following frame is the displacement field accumul
 consecutive-frame flow on small grayscale thumbnails, so slow and fast stretches of the same
 video get different strides, large strides stay measurable, and jitter does not add up.
 The last frame is kept when it moved enough (the tail is never silently dropped).
+
+The choice streams: it holds one accumulated field and one thumbnail, whatever the length of
+the video. Thumbnails go to disk (about 19 kB a frame) so that `--max-frames` can re-run the
+choice with a raised target without decoding again. Blank frames (a uniform colour: lens cap,
+fades, dropped signal) are left out and counted; a mostly blank input is refused.
+
+The result (`KeyframeSet`) lives in the work area, `work/keyframes/`: keyframes.json and the
+keyframes at working size in images.npy (read in slices, never all at once).
 """
 
 from __future__ import annotations
 
+import json
 import math
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import numpy as np
 
-from .errors import ConfigError
+from . import video
+from .errors import ConfigError, InputError
 from .flow import DISFlow, warp
+from .workspace import DiskArray, array_path
 
+VERSION = 1  # of the stage's result; a change invalidates resumed runs
 DEFAULT_TARGET_FRACTION = 0.03  # 3 % of the diagonal: ~10 px at 256×192, ~14 px at 384×288
 STATIC_FRACTION = 0.004  # below 0.4 % of the diagonal (~0.8 px at 160 px thumbnails) nothing moved
 TAIL_FRACTION = 0.25  # keep the last frame when it moved at least this share of the target
 THUMBNAIL_LONG_SIDE = 160
 STATIC_KEYFRAMES = 10  # a static video is still reported with this many evenly spaced frames
+BLANK_STD = 2.0  # a thumbnail whose grey levels vary less than this (standard deviation) is blank
+MAX_BLANK_SHARE = 0.5  # more blank frames than this share of the range: the input is refused
+DEFAULT_PIXELS = 640 * 480  # default working size: about this many pixels, whatever the aspect ratio
+MAX_UPSCALE = 2.0  # the default working size enlarges small inputs at most this much
+
+
+def working_size_for(width: int, height: int, resolution: int | None) -> tuple[int, int]:
+    """The working (width, height) of an input: long side `resolution` (never upscaled), or by
+    default about DEFAULT_PIXELS pixels whatever the aspect ratio: 640x480 for 4:3, 739x416 for
+    16:9, 1007x305 for KITTI (where a 640 px long side would leave 40 % of the pixels and double
+    the drift). By default smaller inputs are upscaled, at most MAX_UPSCALE times: DIS flow on
+    them tracks better (the 320x240 synthetic mp4s at 640x480: ATE 0.052 -> 0.027 % orbit,
+    0.10 -> 0.076 % forward, 0.26 -> 0.25 % shake, 4.7 -> 4.0 % pan)."""
+    if resolution is not None:
+        return video.working_size(width, height, resolution)
+    scale = min(MAX_UPSCALE, math.sqrt(DEFAULT_PIXELS / (width * height)))
+    if scale <= 1:
+        return video.working_size(width, height, round(max(width, height) * scale))
+    return round(width * scale), round(height * scale)
+
+
+def is_blank(thumbnail: np.ndarray) -> bool:
+    """A frame of one colour (up to noise): nothing to track in it."""
+    return float(thumbnail.std()) < BLANK_STD
+
+
+# -- the choice -------------------------------------------------------------------------------
 
 
 @dataclass
 class KeyframeChoice:
-    """Chosen keyframes as positions into the decoded frame list."""
+    """Chosen keyframes as positions into the sequence of usable (decodable, not blank) frames."""
 
     positions: list[int]
-    motion_fraction: list[float]  # mean flow between consecutive keyframes / diagonal
+    motion_fraction: list[float | None]  # mean flow between consecutive keyframes / diagonal (None: not measured)
     method: str  # "dynamic", "stride" or "even"
     target_fraction: float | None
     static: bool = False
@@ -39,85 +80,128 @@ class KeyframeChoice:
     warnings: list[str] = field(default_factory=list)
 
 
-class _MotionMeter:
-    """Mean displacement between any two frames, from flow accumulated over consecutive frames.
+class _Displacement:
+    """Mean displacement from some frame to the current one, from consecutive-frame flow:
+    A_{a→j} = A_{a→j-1} + F_{j-1→j}(p + A_{a→j-1}). Flow measured directly between distant
+    frames fails once the displacement outgrows the flow's search range (DIS on small
+    thumbnails: ~5 px); back-and-forth jitter cancels, as it should."""
 
-    Flow measured directly between distant frames fails once the displacement outgrows the
-    flow's search range (DIS on small thumbnails: ~5 px), so each consecutive pair is measured
-    once and the displacement fields are composed: A_{a→j} = A_{a→j-1} + F_{j-1→j}(p + A_{a→j-1}).
-    Back-and-forth jitter cancels, as it should. The mean runs over pixels still inside the view."""
+    def __init__(self):
+        self.field: np.ndarray | None = None
+        self._grid = None
 
-    def __init__(self, thumbnails: Sequence[np.ndarray], flow_fn):
-        self.thumbnails = thumbnails
-        self.flow_fn = flow_fn
-        self._steps: dict[int, np.ndarray] = {}
-        height, width = thumbnails[0].shape[:2]
-        self.grid_x, self.grid_y = np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
+    def reset(self) -> None:
+        self.field = None
 
-    def step(self, j: int) -> np.ndarray:
-        if j not in self._steps:
-            self._steps[j] = self.flow_fn(self.thumbnails[j - 1], self.thumbnails[j])
-        return self._steps[j]
+    def advance(self, step: np.ndarray) -> float:
+        self.field = step.copy() if self.field is None else self.field + warp(step, self.field)
+        return self.magnitude()
 
-    def advance(self, accumulated: np.ndarray | None, j: int) -> np.ndarray:
-        """The displacement from some frame a to frame j, given the one from a to j-1."""
-        step = self.step(j)
-        if accumulated is None:
-            return step.copy()
-        return accumulated + warp(step, accumulated)
-
-    def magnitude(self, accumulated: np.ndarray) -> float:
-        height, width = accumulated.shape[:2]
-        x = self.grid_x + accumulated[..., 0]
-        y = self.grid_y + accumulated[..., 1]
+    def magnitude(self) -> float:
+        """The mean length over pixels still inside the view."""
+        if self.field is None:
+            return 0.0
+        height, width = self.field.shape[:2]
+        if self._grid is None or self._grid[0].shape != (height, width):
+            self._grid = np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
+        x = self._grid[0] + self.field[..., 0]
+        y = self._grid[1] + self.field[..., 1]
         inside = (x >= 0) & (x <= width - 1) & (y >= 0) & (y <= height - 1)
-        lengths = np.sqrt((accumulated**2).sum(-1))
+        lengths = np.sqrt((self.field**2).sum(-1))
         return float(lengths[inside].mean()) if inside.any() else float(lengths.mean())
 
-    def peak_from_first(self, n: int) -> float:
-        """The largest displacement of any frame from frame 0 (the static test)."""
-        peak, accumulated = 0.0, None
-        for j in range(1, n):
-            accumulated = self.advance(accumulated, j)
-            peak = max(peak, self.magnitude(accumulated))
-        return peak
 
-    def between(self, a: int, b: int) -> float:
-        accumulated = None
-        for j in range(a + 1, b + 1):
-            accumulated = self.advance(accumulated, j)
-        return 0.0 if accumulated is None else self.magnitude(accumulated)
+class DynamicSkip:
+    """The dynamic frame skip, one thumbnail at a time (`push`, then `finish`): a new keyframe
+    where the accumulated motion from the last one reaches `target_px`, at whichever of that
+    frame and the one before lies closer to the target."""
+
+    def __init__(self, target_px: float, flow_fn: Callable[[np.ndarray, np.ndarray], np.ndarray]):
+        self.target = target_px
+        self.flow_fn = flow_fn
+        self.selected: list[int] = [0]
+        self.motions: list[float | None] = []
+        self.peak = 0.0  # largest motion from frame 0 while it is the keyframe (the static test)
+        self.count = 0
+        self._key = 0
+        self._last_motion = 0.0
+        self._moved = _Displacement()
+        self._previous: np.ndarray | None = None
+
+    def push(self, thumbnail: np.ndarray) -> None:
+        j = self.count
+        self.count += 1
+        if j > 0:
+            self._consume(j, self.flow_fn(self._previous, thumbnail))
+        self._previous = thumbnail
+
+    def _consume(self, j: int, step: np.ndarray) -> None:
+        motion = self._moved.advance(step)
+        if self._key == 0:
+            self.peak = max(self.peak, motion)
+        if motion < self.target:
+            self._last_motion = motion
+            return
+        if j - 1 > self._key and self.target - self._last_motion < motion - self.target:
+            self._select(j - 1, self._last_motion)
+            self._consume(j, step)  # frame j again, from the new keyframe
+            return
+        self._select(j, motion)
+
+    def _select(self, position: int, motion: float) -> None:
+        self.selected.append(position)
+        self.motions.append(motion)
+        self._key = position
+        self._last_motion = 0.0
+        self._moved.reset()
+
+    def finish(self) -> tuple[list[int], list[float | None], float]:
+        last = self.count - 1
+        if last > 0 and self.selected[-1] != last and self._last_motion >= TAIL_FRACTION * self.target:
+            self.selected.append(last)
+            self.motions.append(self._last_motion)
+        return self.selected, self.motions, self.peak
 
 
-def _dynamic(meter: _MotionMeter, n: int, target_px: float) -> tuple[list[int], list[float], float]:
-    selected, motions = [0], []
-    peak = 0.0
-    key, j, last_motion, accumulated = 0, 1, 0.0, None
-    while j < n:
-        accumulated = meter.advance(accumulated, j)
-        motion = meter.magnitude(accumulated)
-        if key == 0:
-            peak = max(peak, motion)
-        if motion >= target_px:
-            # the frame whose motion is closest to the target, never the keyframe itself
-            if j - 1 > key and target_px - last_motion < motion - target_px:
-                choice, motion = j - 1, last_motion
-            else:
-                choice = j
-            selected.append(choice)
-            motions.append(motion)
-            key, j, last_motion, accumulated = choice, choice + 1, 0.0, None
-            continue
-        last_motion = motion
-        j += 1
-    if selected[-1] != n - 1 and last_motion >= TAIL_FRACTION * target_px:
-        selected.append(n - 1)
-        motions.append(last_motion)
-    return selected, motions, peak
+class StrideSkip:
+    """Every `stride`-th frame and the last one, with the motion between them measured."""
+
+    def __init__(self, stride: int, flow_fn):
+        self.stride = stride
+        self.flow_fn = flow_fn
+        self.selected: list[int] = [0]
+        self.motions: list[float | None] = []
+        self.peak = 0.0
+        self.count = 0
+        self._since_key = _Displacement()
+        self._since_first = _Displacement()
+        self._previous = None
+
+    def push(self, thumbnail: np.ndarray) -> None:
+        j = self.count
+        self.count += 1
+        if j > 0:
+            step = self.flow_fn(self._previous, thumbnail)
+            self.peak = max(self.peak, self._since_first.advance(step))
+            motion = self._since_key.advance(step)
+            if j % self.stride == 0:
+                self.selected.append(j)
+                self.motions.append(motion)
+                self._since_key.reset()
+        self._previous = thumbnail
+
+    def finish(self) -> tuple[list[int], list[float | None], float]:
+        last = self.count - 1
+        if last > 0 and self.selected[-1] != last:
+            self.selected.append(last)
+            self.motions.append(self._since_key.magnitude())
+        return self.selected, self.motions, self.peak
 
 
-def select_keyframes(
-    thumbnails: Sequence[np.ndarray],
+def choose_keyframes(
+    thumbnails: Callable[[], Iterable[np.ndarray]],
+    count: int,
+    diagonal: float,
     *,
     target_fraction: float = DEFAULT_TARGET_FRACTION,
     stride: int | None = None,
@@ -125,14 +209,10 @@ def select_keyframes(
     min_keyframes: int = 3,
     flow_fn: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
 ) -> KeyframeChoice:
-    """Choose keyframes from (frame, height, width) uint8 grayscale thumbnails.
-
-    `stride`: every stride-th frame (plus the last) instead of the dynamic choice.
-    `max_frames`: at most this many keyframes — the target is raised until they fit, then the
-    choice is thinned evenly. `flow_fn(a, b)` gives the flow a → b in pixels (DIS by default).
-    """
-    n = len(thumbnails)
-    if n < 2:
+    """Choose keyframes among `count` frames whose thumbnails `thumbnails()` yields in order (it
+    may be called again: `max_frames` re-runs the choice with a raised target, at most 6 times,
+    then thins it evenly). `diagonal`: of the thumbnails, in pixels."""
+    if count < 2:
         raise ConfigError("keyframe selection needs at least two frames")
     if max_frames is not None and max_frames < 2:
         raise ConfigError(f"--max-frames {max_frames} is too small", "at least 2 (3 or more for poses)")
@@ -140,26 +220,25 @@ def select_keyframes(
         raise ConfigError(f"--stride {stride} must be a positive number of frames")
     if not 0 < target_fraction < 0.5:
         raise ConfigError(f"flow target {target_fraction} must be a fraction of the diagonal in (0, 0.5)")
-    meter = _MotionMeter(thumbnails, flow_fn or DISFlow("medium"))
-    height, width = thumbnails[0].shape[:2]
-    diagonal = math.hypot(width, height)
+    flow_fn = flow_fn or DISFlow("medium")
     warnings: list[str] = []
 
+    def run(skip):
+        for thumbnail in thumbnails():
+            skip.push(thumbnail)
+        return skip.finish()
+
     if stride is not None:
-        positions = list(range(0, n, stride))
-        if positions[-1] != n - 1:
-            positions.append(n - 1)
-        motions = [meter.between(a, b) for a, b in zip(positions[:-1], positions[1:])]
-        peak = meter.peak_from_first(n)
+        positions, motions, peak = run(StrideSkip(stride, flow_fn))
         method, target = "stride", None
     else:
         target = target_fraction
-        positions, motions, peak = _dynamic(meter, n, target * diagonal)
+        positions, motions, peak = run(DynamicSkip(target * diagonal, flow_fn))
         for _ in range(6):
             if max_frames is None or len(positions) <= max_frames:
                 break
-            target *= len(positions) / max_frames
-            positions, motions, _ = _dynamic(meter, n, target * diagonal)
+            target = min(0.49, target * len(positions) / max_frames)
+            positions, motions, _ = run(DynamicSkip(target * diagonal, flow_fn))
         method = "dynamic"
 
     static = peak < STATIC_FRACTION * diagonal
@@ -169,18 +248,17 @@ def select_keyframes(
             f"({100 * peak / diagonal:.2f} % of the diagonal)"
         )
         if stride is None:  # the dynamic choice has nothing to go by: evenly spaced frames
-            count = min(n, STATIC_KEYFRAMES, max_frames or STATIC_KEYFRAMES)
-            positions = np.unique(np.round(np.linspace(0, n - 1, count)).astype(int)).tolist()
-            motions = [meter.between(a, b) for a, b in zip(positions[:-1], positions[1:])]
+            positions = _even(count, min(count, STATIC_KEYFRAMES, max_frames or STATIC_KEYFRAMES))
+            motions = [None] * (len(positions) - 1)
             method = "even"
     if max_frames is not None and len(positions) > max_frames:
         keep = np.unique(np.round(np.linspace(0, len(positions) - 1, max_frames)).astype(int))
         positions = [positions[k] for k in keep]
-        motions = [meter.between(a, b) for a, b in zip(positions[:-1], positions[1:])]
+        motions = [None] * (len(positions) - 1)
         warnings.append(f"thinned to --max-frames {max_frames} keyframes evenly")
     if len(positions) < min_keyframes and not static:
-        positions = np.unique(np.round(np.linspace(0, n - 1, min(n, min_keyframes))).astype(int)).tolist()
-        motions = [meter.between(a, b) for a, b in zip(positions[:-1], positions[1:])]
+        positions = _even(count, min(count, min_keyframes))
+        motions = [None] * (len(positions) - 1)
         method = "even"
         warnings.append(
             f"little camera motion ({100 * peak / diagonal:.1f} % of the diagonal at most): "
@@ -188,10 +266,181 @@ def select_keyframes(
         )
     return KeyframeChoice(
         positions=positions,
-        motion_fraction=[m / diagonal for m in motions],
+        motion_fraction=[None if m is None else m / diagonal for m in motions],
         method=method,
         target_fraction=target,
         static=static,
         peak_motion_fraction=peak / diagonal,
         warnings=warnings,
     )
+
+
+def _even(count: int, number: int) -> list[int]:
+    return np.unique(np.round(np.linspace(0, count - 1, number)).astype(int)).tolist()
+
+
+def select_keyframes(thumbnails: Sequence[np.ndarray], **options) -> KeyframeChoice:
+    """`choose_keyframes` on (frame, height, width) uint8 grayscale thumbnails in memory."""
+    if len(thumbnails) < 2:
+        raise ConfigError("keyframe selection needs at least two frames")
+    height, width = thumbnails[0].shape[:2]
+    return choose_keyframes(lambda: iter(thumbnails), len(thumbnails), math.hypot(width, height), **options)
+
+
+def window_starts(frames: int, window: int, overlap: int) -> list[int]:
+    """Start keyframe of each window: consecutive windows share `overlap` keyframes, every
+    keyframe is covered, the last window ends at the last keyframe (deterministic)."""
+    if window < 3 or not 2 <= overlap < window:
+        raise ConfigError(f"--window {window} / --overlap {overlap}: need window >= 3 and 2 <= overlap < window")
+    if frames <= window:
+        return [0]
+    starts = list(range(0, frames - window + 1, window - overlap))
+    if starts[-1] + window < frames:
+        starts.append(frames - window)
+    return starts
+
+
+# -- the stage --------------------------------------------------------------------------------
+
+
+@dataclass
+class KeyframeOptions:
+    """Which frames to read, how to choose keyframes, and at what size."""
+
+    start: str | None = None  # first frame: a frame number, or seconds with an 's' (videos)
+    end: str | None = None  # end (exclusive), same forms
+    max_frames: int | None = None  # at most this many keyframes
+    resolution: int | None = None  # working long side in pixels (never upscaled); None = about DEFAULT_PIXELS
+    stride: int | None = None  # fixed keyframe stride instead of the dynamic choice
+    flow_target: float = DEFAULT_TARGET_FRACTION  # mean flow between keyframes, fraction of diagonal
+
+
+@dataclass
+class KeyframeSet:
+    """The keyframes of an input (the stage's result, in work/keyframes/)."""
+
+    indices: list[int]  # source frame numbers
+    timestamps: list[float | None]  # seconds (videos; None for image folders)
+    names: list[str]  # source names: image file names, or VIDEO#N
+    working_size: tuple[int, int]  # (width, height) of `images`
+    source: dict  # path, kind, width, height, fps, frame_count
+    choice: dict  # method, target_fraction, motion_fraction, static, peak_motion_fraction
+    frames_in_range: int  # frames decoded from the range (blank ones included)
+    frames_unreadable: int
+    blank_frames: list[int]  # source numbers of the frames left out as blank
+    warnings: list[str]
+    folder: Path | None = None  # where images.npy lies
+
+    @property
+    def images(self) -> DiskArray:
+        """(frame, height, width, 3) uint8 RGB at the working size, read in slices."""
+        return DiskArray(array_path(self.folder, "images"))
+
+    @property
+    def static(self) -> bool:
+        return bool(self.choice["static"])
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def save(self) -> None:
+        record = {k: v for k, v in asdict(self).items() if k != "folder"}
+        (self.folder / "keyframes.json").write_text(json.dumps({"version": VERSION, **record}, indent=1))
+
+    @staticmethod
+    def load(folder: Path) -> KeyframeSet:
+        try:
+            record = json.loads((Path(folder) / "keyframes.json").read_text())
+        except (OSError, ValueError) as exc:
+            raise InputError(f"the keyframes in {folder} are unreadable ({exc})", "rerun 'flowcam poses'") from None
+        if record.pop("version", None) != VERSION:
+            raise InputError(f"the keyframes in {folder} were written by another flowcam version",
+                             "rerun 'flowcam poses'")
+        record["working_size"] = tuple(record["working_size"])
+        return KeyframeSet(**record, folder=Path(folder))
+
+
+def decode_keyframes(source: video.FrameSource, options: KeyframeOptions, folder: Path, reporter) -> KeyframeSet:
+    """Stream the input once for thumbnails, choose keyframes, decode those at the working size
+    into `folder` (images.npy) and return the set (also saved as folder/keyframes.json)."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    info = source.info
+    frame_range = video.FrameRange.parse(options.start, options.end)
+    stats = video.DecodeStats()
+    thumb_size = video.working_size(info.width, info.height, THUMBNAIL_LONG_SIDE)
+    thumbs = DiskArray.create(array_path(folder, "thumbnails"), (0, thumb_size[1], thumb_size[0]), np.uint8,
+                              growable=True)
+    usable: list[int] = []  # source numbers of the usable frames, in order
+    blank: list[int] = []
+    decoded = 0
+    with reporter.stage("decode", total=info.frame_count) as advance:
+        for frame in source.frames(frame_range, stats=stats):
+            decoded += 1
+            thumbnail = video.to_gray(video.resize(frame.image, thumb_size))
+            advance(1)
+            if is_blank(thumbnail):
+                blank.append(frame.index)
+                continue
+            thumbs.append(thumbnail)
+            usable.append(frame.index)
+    for message in stats.warnings:
+        reporter.warn(message)
+    ranged = frame_range != video.FrameRange()
+    if decoded == 0:
+        raise InputError(f"no decodable frames in {source.path}" + (" in the requested range" if ranged else ""),
+                         "check --start/--end against the video's length" if ranged else None)
+    if decoded == 1:
+        raise InputError(f"{source.path} gives a single frame; camera poses need a video or at least 3 images "
+                         "with camera motion")
+    if len(blank) > MAX_BLANK_SHARE * decoded or len(usable) < 2:
+        raise InputError(
+            f"{source.path} is blank: {len(blank)} of {decoded} frames" + (" in the range" if ranged else "")
+            + " are a single uniform colour", "check the video (lens cap, black screen, wrong stream?)")
+    warnings = []
+    if blank:
+        warnings.append(f"left out {len(blank)} blank frame(s) (a uniform colour): {_ranges(blank)}")
+
+    with reporter.stage("keyframes", total=None):
+        choice = choose_keyframes(
+            lambda: (thumbs[i] for i in range(len(thumbs))), len(usable), math.hypot(*thumb_size),
+            target_fraction=options.flow_target, stride=options.stride, max_frames=options.max_frames,
+        )
+    chosen = [usable[p] for p in choice.positions]
+    size = working_size_for(info.width, info.height, options.resolution)
+    images = DiskArray.create(array_path(folder, "images"), (len(chosen), size[1], size[0], 3), np.uint8)
+    timestamps, names = [], []
+    with reporter.stage("load keyframes", total=len(chosen)) as advance:
+        for k, frame in enumerate(source.frames(frame_range, only=set(chosen))):
+            if frame.index != chosen[k]:
+                break
+            images.write(k, video.resize(frame.image, size))
+            timestamps.append(frame.timestamp_s)
+            names.append(frame.name)
+            advance(1)
+    if len(names) != len(chosen):
+        raise InputError(f"{source.path} changed while reading: {len(chosen)} keyframes chosen, {len(names)} decoded")
+    result = KeyframeSet(
+        indices=chosen, timestamps=timestamps, names=names, working_size=size,
+        source={"path": str(Path(source.path).resolve()), "kind": info.kind, "width": info.width,
+                "height": info.height, "fps": info.fps, "frame_count": info.frame_count},
+        choice={"method": choice.method, "target_fraction": choice.target_fraction,
+                "motion_fraction": choice.motion_fraction, "static": choice.static,
+                "peak_motion_fraction": choice.peak_motion_fraction},
+        frames_in_range=decoded, frames_unreadable=stats.skipped_unreadable, blank_frames=blank,
+        warnings=stats.warnings + warnings + choice.warnings, folder=folder,
+    )
+    for message in warnings + choice.warnings:
+        reporter.warn(message)
+    result.save()
+    return result
+
+
+def _ranges(numbers: list[int], shown: int = 4) -> str:
+    """'3-7, 12, 40-41' for sorted frame numbers."""
+    spans, start = [], numbers[0]
+    for a, b in zip(numbers, numbers[1:] + [None]):
+        if b != a + 1:
+            spans.append(f"{start}" if start == a else f"{start}-{a}")
+            start = b
+    return ", ".join(spans[:shown]) + ("…" if len(spans) > shown else "")

@@ -30,12 +30,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from . import geometry
+from . import DEFAULT_CHECKPOINT, geometry
 from .errors import CheckpointError, ConfigError
 
 CHECKPOINT_FORMAT = "flowcam-cli/checkpoint"
 CHECKPOINT_VERSION = 1
-DEFAULT_CHECKPOINT = Path(__file__).parent / "weights" / "default.pt"
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 

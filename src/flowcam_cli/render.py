@@ -66,6 +66,23 @@ def mean_up(world_from_cam: np.ndarray) -> np.ndarray:
     return up / np.linalg.norm(up)
 
 
+def camera_arc_deg(world_from_cam: np.ndarray) -> float:
+    """How far around the focus point the cameras reach (degrees of azimuth about the mean up):
+    360 minus the largest empty gap between their directions."""
+    centre = focus_point(world_from_cam)
+    up = mean_up(world_from_cam)
+    offsets = world_from_cam[:, :3, 3] - centre
+    planar = offsets - (offsets @ up)[:, None] * up
+    keep = np.linalg.norm(planar, axis=1) > 1e-9
+    if keep.sum() < 2:
+        return 0.0
+    e1 = planar[keep][0] / np.linalg.norm(planar[keep][0])
+    e2 = np.cross(up, e1)
+    angles = np.sort(np.degrees(np.arctan2(planar[keep] @ e2, planar[keep] @ e1)) % 360)
+    gaps = np.diff(np.concatenate([angles, angles[:1] + 360]))
+    return float(360 - gaps.max())
+
+
 def orbit_path(world_from_cam: np.ndarray, frames: int = 120, *, degrees: float = 360.0, radius_scale: float = 1.0,
                elevation_deg: float | None = None) -> np.ndarray:
     """(frames, 4, 4) cameras on a circle about the focus point, looking at it, starting at the
@@ -171,17 +188,18 @@ def splat_points(points: np.ndarray, colors: np.ndarray, world_from_cam: np.ndar
     return image, depth
 
 
-def depth_point_cloud(images: np.ndarray, depth: np.ndarray, world_from_cam: np.ndarray,
-                      intrinsics: np.ndarray, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """Every (stride-th) valid depth pixel of every keyframe as a coloured world point."""
+def depth_point_cloud(images, depth, world_from_cam: np.ndarray, intrinsics: np.ndarray,
+                      stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Every (stride-th) valid depth pixel of every keyframe as a coloured world point; images
+    and depth maps are iterables (one keyframe in memory at a time)."""
     k = torch.from_numpy(np.asarray(intrinsics, np.float64))
     points, colors = [], []
-    for f in range(len(depth)):
-        local = geometry.unproject_depth(torch.from_numpy(depth[f].astype(np.float64)), k)[::stride, ::stride]
-        valid = depth[f, ::stride, ::stride] > 0
+    for f, (image, z) in enumerate(zip(images, depth)):
+        local = geometry.unproject_depth(torch.from_numpy(z.astype(np.float64)), k)[::stride, ::stride]
+        valid = z[::stride, ::stride] > 0
         world = geometry.transform_points(torch.from_numpy(world_from_cam[f]), local[torch.from_numpy(valid)])
         points.append(world.numpy())
-        colors.append(images[f, ::stride, ::stride][valid])
+        colors.append(image[::stride, ::stride][valid])
     return np.concatenate(points), np.concatenate(colors)
 
 

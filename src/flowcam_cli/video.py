@@ -209,6 +209,7 @@ class FrameSource:
         for name in names:
             first = read_image(self.path / name)
             if first is not None:
+                self._reference_name = name
                 break
         if first is None:
             raise InputError(f"none of the {len(names)} images in {self.path} can be decoded")
@@ -275,6 +276,12 @@ class FrameSource:
                 stats.skipped_unreadable += 1
                 stats.warnings.append(f"skipped unreadable image {name} (frame {index})")
                 continue
+            if image.shape[:2] != (self.info.height, self.info.width):
+                raise InputError(
+                    f"{self.path / name} is {_describe_size(image.shape[1], image.shape[0])}, but "
+                    f"{self._reference_name} is {_describe_size(self.info.width, self.info.height)} (upright, after "
+                    "EXIF orientation): one folder must hold the frames of one camera at one size",
+                    "put images of other sizes or orientations in their own folder")
             stats.decoded += 1
             yield Frame(index, None, image, name)
 
@@ -409,3 +416,86 @@ def colorize_depth(depth: np.ndarray, near: float | None = None, far: float | No
     colored = cv2.applyColorMap((norm * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
     out[valid] = cv2.cvtColor(colored, cv2.COLOR_BGR2RGB)[valid]
     return out
+
+
+def _describe_size(width: int, height: int) -> str:
+    shape = "portrait" if height > width else "landscape" if width > height else "square"
+    return f"{width}x{height} ({shape})"
+
+
+# -- keeping an image file's bytes and EXIF ---------------------------------------------------
+
+
+def jpeg_exif_segment(data: bytes) -> bytes | None:
+    """The APP1 'Exif' segment (marker included) of a JPEG file's bytes, or None."""
+    if data[:2] != b"\xff\xd8":
+        return None
+    at = 2
+    while at + 4 <= len(data) and data[at] == 0xFF:
+        marker = data[at + 1]
+        if marker in (0xD9, 0xDA):  # end of image, start of scan: no more metadata
+            return None
+        length = int.from_bytes(data[at + 2 : at + 4], "big")
+        if marker == 0xE1 and data[at + 4 : at + 10] == b"Exif\x00\x00":
+            return data[at : at + 2 + length]
+        at += 2 + length
+    return None
+
+
+def exif_with_upright_orientation(segment: bytes) -> bytes:
+    """The APP1 Exif segment with its Orientation tag (0x0112) set to 1 (the pixels are upright)."""
+    out = bytearray(segment)
+    tiff = 10  # FF E1, 2 length bytes, 'Exif\0\0'
+    order = "little" if out[tiff : tiff + 2] == b"II" else "big"
+    try:
+        ifd = tiff + int.from_bytes(out[tiff + 4 : tiff + 8], order)
+        count = int.from_bytes(out[ifd : ifd + 2], order)
+        for k in range(count):
+            entry = ifd + 2 + 12 * k
+            if int.from_bytes(out[entry : entry + 2], order) == 0x0112:
+                out[entry + 8 : entry + 10] = (1).to_bytes(2, order)
+    except (IndexError, ValueError):
+        pass
+    return bytes(out)
+
+
+def _insert_segment(jpeg: bytes, segment: bytes) -> bytes:
+    """Insert an APP segment after SOI (and after a JFIF APP0, if there is one)."""
+    at = 2
+    if jpeg[2:4] == b"\xff\xe0":
+        at = 4 + int.from_bytes(jpeg[4:6], "big")
+    return jpeg[:at] + segment + jpeg[at:]
+
+
+def write_keyframe_image(dest: Path, image: np.ndarray, source_file: Path | None = None) -> str:
+    """Write a keyframe image (RGB uint8, upright). From an image file (`source_file`) whose
+    pixels are these as stored, the file's bytes are copied (exact, EXIF kept); a JPEG that
+    needed rotating or resizing is re-encoded with its EXIF (orientation reset to upright).
+    Returns "copied", "encoded with EXIF" or "encoded"."""
+    suffix = dest.suffix.lower()
+    if source_file is not None and source_file.suffix.lower() == suffix:
+        data = Path(source_file).read_bytes()
+        raw = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR
+                           | cv2.IMREAD_IGNORE_ORIENTATION)
+        if raw is not None and raw.dtype == np.uint8 and raw.shape[:2] == image.shape[:2] \
+                and np.array_equal(to_rgb8(raw), image):
+            dest.write_bytes(data)
+            return "copied"
+        if suffix in (".jpg", ".jpeg"):
+            segment = jpeg_exif_segment(data)
+            ok, encoded = cv2.imencode(suffix, cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])
+            if not ok:
+                raise ExportError(f"could not encode image {dest}")
+            payload = encoded.tobytes()
+            if segment is not None:
+                payload = _insert_segment(payload, exif_with_upright_orientation(segment))
+            dest.write_bytes(payload)
+            return "encoded with EXIF" if segment is not None else "encoded"
+    if suffix in (".jpg", ".jpeg"):
+        ok, encoded = cv2.imencode(suffix, cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])
+        if not ok:
+            raise ExportError(f"could not encode image {dest}")
+        encoded.tofile(str(dest))
+    else:
+        write_image(dest, image)
+    return "encoded"

@@ -1,0 +1,218 @@
+"""Stage 4, tracks and matches: point tracks from chained optical flow, and verified feature
+matches between keyframes where the flow breaks.
+
+Pixels are followed through the keyframes by chaining forward-backward-consistent flow: a track
+ends where the flow fails the consistency test or leaves the image, new tracks start on a grid
+where the image is not covered. Where flow fails between two consecutive keyframes (a jump or a
+cut), SIFT matches verified by an essential matrix join them instead (`matches`); the
+reconstruction places the later keyframes with them.
+
+Nothing here depends on the network: `finetune` reuses this stage as it is. The result (`Tracks`
+and the matches, in work/tracks/) is compact: 16 bytes per observation.
+
+Pixel positions use the project convention (centres at +0.5), which is also COLMAP's.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import video
+from .errors import InputError
+from .flow import FlowSet, sift_matches
+from .workspace import DiskArray
+
+VERSION = 1
+MIN_TRACK_LENGTH = 2
+TRACK_CELLS = 1024  # new tracks start on a grid of about this many square cells per image
+BROKEN_FLOW_FRACTION = 0.2  # a keyframe pair with fewer consistent flow pixels has no usable flow
+
+
+@dataclass
+class Tracks:
+    """Observations of point tracks: point (obs,), frame (obs,), xy (obs, 2) pixels."""
+
+    point: np.ndarray
+    frame: np.ndarray
+    xy: np.ndarray
+    count: int
+
+    def lengths(self) -> np.ndarray:
+        return np.bincount(self.point, minlength=self.count)
+
+    def keep(self, ok: np.ndarray) -> Tracks:
+        """The tracks where `ok` (count,) holds, renumbered."""
+        keep_obs = ok[self.point]
+        remap = np.cumsum(ok) - 1
+        return Tracks(remap[self.point[keep_obs]], self.frame[keep_obs], self.xy[keep_obs], int(ok.sum()))
+
+    def save(self, path: Path) -> None:
+        np.savez(path, point=self.point.astype(np.int32), frame=self.frame.astype(np.int32),
+                 xy=self.xy.astype(np.float32), count=np.int64(self.count))
+
+    @staticmethod
+    def load(path: Path) -> Tracks:
+        with np.load(path) as data:
+            return Tracks(data["point"].astype(np.int64), data["frame"].astype(np.int64),
+                          data["xy"].astype(np.float64), int(data["count"]))
+
+
+def build_tracks(flows: FlowSet, *, spacing_px: float, min_length: int = MIN_TRACK_LENGTH,
+                 on_frame=None) -> Tracks:
+    """Follow pixels through all keyframes with the forward flow (see the module docstring),
+    reading one pair at a time. New tracks start on a grid of `spacing_px` in every cell that
+    no live track occupies, at pixels whose forward flow is consistent. Deterministic."""
+    frames = flows.pairs + 1
+    width, height = flows.size
+    cols, rows = max(1, int(width // spacing_px)), max(1, int(height // spacing_px))
+    cell_w, cell_h = width / cols, height / rows
+    grid_x, grid_y = np.meshgrid((np.arange(cols) + 0.5) * cell_w, (np.arange(rows) + 0.5) * cell_h)
+    grid = np.stack([grid_x.ravel(), grid_y.ravel()], -1)
+    forward_px = DiskArray(flows.folder / "forward_px.npy")
+    forward_valid = DiskArray(flows.folder / "forward_valid.npy")
+
+    point_obs, frame_obs, xy_obs = [], [], []
+    live_xy = np.zeros((0, 2))
+    live_id = np.zeros(0, dtype=np.int64)
+    next_id = 0
+    for frame in range(frames):
+        last = frame == frames - 1
+        valid = None if last else forward_valid[frame]
+        # 1. start tracks in empty cells (not in the last frame: they could not continue)
+        if not last:
+            occupied = np.zeros(rows * cols, bool)
+            if len(live_xy):
+                cell = (np.clip((live_xy[:, 1] // cell_h).astype(int), 0, rows - 1) * cols
+                        + np.clip((live_xy[:, 0] // cell_w).astype(int), 0, cols - 1))
+                occupied[cell] = True
+            seeds = grid[~occupied]
+            seeds = seeds[valid[seeds[:, 1].astype(int), seeds[:, 0].astype(int)]]
+            live_xy = np.concatenate([live_xy, seeds])
+            live_id = np.concatenate([live_id, np.arange(next_id, next_id + len(seeds))])
+            next_id += len(seeds)
+        # 2. record the observations of this frame
+        point_obs.append(live_id.astype(np.int32))
+        frame_obs.append(np.full(len(live_id), frame, np.int32))
+        xy_obs.append(live_xy.astype(np.float32))
+        if on_frame is not None:
+            on_frame()
+        if last or not len(live_xy):
+            continue
+        # 3. move the live tracks to the next frame where the flow is consistent
+        col = np.clip(live_xy[:, 0].astype(int), 0, width - 1)
+        row = np.clip(live_xy[:, 1].astype(int), 0, height - 1)
+        keep = valid[row, col]
+        # (tried and measured worse on kitti06: averaging with the backward flow at the target,
+        # 0.19 vs 0.15 % ATE; starting tracks at corners instead of cell centres, 0.28 vs 0.16 %)
+        moved = live_xy + video.sample_bilinear(forward_px[frame].astype(np.float32), live_xy)
+        inside = (moved[:, 0] > 0) & (moved[:, 0] < width) & (moved[:, 1] > 0) & (moved[:, 1] < height)
+        keep &= inside
+        live_xy, live_id = moved[keep], live_id[keep]
+
+    point = np.concatenate(point_obs).astype(np.int64)
+    frame = np.concatenate(frame_obs).astype(np.int64)
+    xy = np.concatenate(xy_obs).reshape(-1, 2).astype(np.float64)
+    lengths = np.bincount(point, minlength=next_id)
+    keep = lengths[point] >= min_length
+    remap = np.cumsum(lengths >= min_length) - 1
+    return Tracks(remap[point[keep]], frame[keep], xy[keep], int((lengths >= min_length).sum()))
+
+
+def add_links(tracks: Tracks, links: list[tuple[int, int, np.ndarray, np.ndarray]]) -> Tracks:
+    """Tracks plus two-view tracks from matches (a, b, xy_a, xy_b) between keyframes."""
+    point, frame, xy, count = [tracks.point], [tracks.frame], [tracks.xy], tracks.count
+    for a, b, xy_a, xy_b in links:
+        ids = np.arange(count, count + len(xy_a))
+        point += [ids, ids]
+        frame += [np.full(len(ids), a), np.full(len(ids), b)]
+        xy += [xy_a, xy_b]
+        count += len(ids)
+    return Tracks(np.concatenate(point), np.concatenate(frame), np.concatenate(xy), count)
+
+
+def track_colors(tracks: Tracks, images: DiskArray) -> np.ndarray:
+    """Colour (point, 3) uint8 of each track at its first observation (one image read at a time)."""
+    order = np.argsort(tracks.point, kind="stable")
+    first = order[np.searchsorted(tracks.point[order], np.arange(tracks.count))]
+    xy, frames = tracks.xy[first], tracks.frame[first]
+    colors = np.zeros((tracks.count, 3), np.uint8)
+    height, width = images.frame_shape[:2]
+    col = np.clip(xy[:, 0].astype(int), 0, width - 1)
+    row = np.clip(xy[:, 1].astype(int), 0, height - 1)
+    for f in np.unique(frames):
+        sel = frames == f
+        colors[sel] = images[int(f)][row[sel], col[sel]]
+    return colors
+
+
+def track_spacing(size: tuple[int, int]) -> float:
+    width, height = size
+    return max(4.0, math.sqrt(width * height / TRACK_CELLS))
+
+
+@dataclass
+class Matches:
+    """Verified feature matches between keyframe pairs (a, b): pixels xy_a, xy_b (match, 2)."""
+
+    pairs: list[tuple[int, int]]
+    xy_a: list[np.ndarray]
+    xy_b: list[np.ndarray]
+    report: list[dict]  # per attempted pair: matches found
+
+    def save(self, path: Path) -> None:
+        arrays = {}
+        for k, (xa, xb) in enumerate(zip(self.xy_a, self.xy_b)):
+            arrays[f"a{k}"], arrays[f"b{k}"] = xa, xb
+        np.savez(path, pairs=np.array(self.pairs, np.int64).reshape(-1, 2), **arrays)
+        path.with_suffix(".json").write_text(json.dumps(self.report))
+
+    @staticmethod
+    def load(path: Path) -> Matches:
+        with np.load(path) as data:
+            pairs = [tuple(int(v) for v in p) for p in data["pairs"]]
+            xy_a = [data[f"a{k}"] for k in range(len(pairs))]
+            xy_b = [data[f"b{k}"] for k in range(len(pairs))]
+        return Matches(pairs, xy_a, xy_b, json.loads(path.with_suffix(".json").read_text()))
+
+
+def broken_pairs(flows: FlowSet) -> list[int]:
+    """Keyframe pairs i (joining i and i + 1) whose flow is mostly inconsistent: a jump or cut."""
+    return [i for i, c in enumerate(flows.consistent_fraction) if c < BROKEN_FLOW_FRACTION]
+
+
+def match_broken_pairs(images: DiskArray, intrinsics: np.ndarray, pairs: list[int]) -> Matches:
+    """SIFT matches verified by an essential matrix across the keyframe pairs where flow failed."""
+    out = Matches([], [], [], [])
+    for i in pairs:
+        a, b = images[i : i + 2]
+        xy_a, xy_b = sift_matches(a, b, intrinsics)
+        out.report.append({"pair": [i, i + 1], "matches": int(len(xy_a))})
+        if len(xy_a):
+            out.pairs.append((i, i + 1))
+            out.xy_a.append(xy_a)
+            out.xy_b.append(xy_b)
+    return out
+
+
+def run_tracks(flows: FlowSet, images: DiskArray, intrinsics: np.ndarray, *, static: bool, folder: Path,
+               reporter) -> tuple[Tracks, Matches]:
+    """The stage: flow tracks over all keyframes and matches across broken pairs, saved."""
+    with reporter.stage("tracks", total=flows.pairs + 1) as advance:
+        tracks = build_tracks(flows, spacing_px=track_spacing(flows.size), on_frame=lambda: advance(1))
+    broken = [] if static else broken_pairs(flows)
+    matches = match_broken_pairs(images, intrinsics, broken)
+    tracks.save(folder / "tracks.npz")
+    matches.save(folder / "matches.npz")
+    return tracks, matches
+
+
+def load_tracks(folder: Path) -> tuple[Tracks, Matches]:
+    try:
+        return Tracks.load(folder / "tracks.npz"), Matches.load(folder / "matches.npz")
+    except (OSError, ValueError, KeyError) as exc:
+        raise InputError(f"the tracks in {folder} are unreadable ({exc})", "rerun 'flowcam poses'") from None

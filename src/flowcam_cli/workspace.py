@@ -1,0 +1,531 @@
+"""The folders flowcam writes: proof of ownership, one writer at a time, runs that resume.
+
+An output folder DIR that flowcam writes holds, beside the results:
+
+    DIR/.flowcam.json        the ownership marker: what flowcam wrote (top-level names), the kind
+                             of result, its status ("complete" or "writing") and a hash of the
+                             settings that made it. Only names listed here are ever deleted.
+    DIR/.flowcam.lock        held (flock) by the run writing DIR, so a second run is refused at once
+    DIR/.flowcam-partial/    the run in progress: stage results under work/<stage>/ and the
+                             export being built. A killed run leaves it; `--resume` continues from
+                             its last completed stage, any other run removes it (and says so).
+
+Everything is built inside DIR and moved into place at the end, so DIR may be a mount point
+(`docker -v $PWD/out:/out`) or a symbolic link (the link stays, its target is filled). A
+result counts as complete only once the marker says so: an interrupted swap is detected.
+
+`DiskArray` keeps large per-frame arrays (keyframes, flow) on disk: written one frame at a
+time, read in slices that are copied out, so resident memory stays bounded for long videos.
+
+Nothing here imports torch: these checks run before the heavy work starts.
+"""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import hashlib
+import json
+import os
+import shutil
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ConfigError, ExportError
+
+MARKER = ".flowcam.json"
+LOCK = ".flowcam.lock"
+PARTIAL = ".flowcam-partial"
+TRASH_PREFIX = ".flowcam-old-"
+MAGIC = "flowcam-cli output"  # the marker's "written_by": a file that merely exists proves nothing
+MARKER_VERSION = 1
+OWN_NAMES = (MARKER, LOCK, PARTIAL)
+
+
+def _version() -> str:
+    from . import __version__
+
+    return __version__
+
+
+def settings_hash(*parts) -> str:
+    """A short stable hash of JSON-able values (settings, file identities, versions)."""
+    text = json.dumps(parts, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def file_identity(path: str | Path | None) -> dict | None:
+    """What identifies an input file or folder cheaply: its resolved path, size and mtime."""
+    if path is None:
+        return None
+    path = Path(path).expanduser()
+    try:
+        stat = path.stat()
+    except OSError:
+        return {"path": str(path)}
+    size = stat.st_size if path.is_file() else sum(1 for _ in path.iterdir())
+    return {"path": str(path.resolve()), "size": size, "mtime_ns": stat.st_mtime_ns}
+
+
+def folder_bytes(path: Path) -> int:
+    total = 0
+    for root, _, files in os.walk(path):
+        for name in files:
+            try:
+                total += os.lstat(os.path.join(root, name)).st_size
+            except OSError:
+                pass
+    return total
+
+
+def human_bytes(count: float) -> str:
+    for unit in ("B", "kB", "MB", "GB", "TB"):
+        if count < 1000 or unit == "TB":
+            return f"{count:.0f} {unit}" if unit in ("B", "kB") else f"{count:.1f} {unit}"
+        count /= 1000
+    return f"{count:.1f} TB"
+
+
+def parse_size(text: str | None) -> int | None:
+    """'4G', '1500M', '2.5GB', '800MiB' → bytes (powers of 1024 for the binary units)."""
+    if text is None:
+        return None
+    import re
+
+    match = re.fullmatch(r"\s*(\d+(?:\.\d+)?)\s*([kmgt]?)(i?b?)\s*", str(text).lower())
+    if not match:
+        raise ConfigError(f"{text!r} is not a memory size", "write e.g. 4G, 1500M or 800MiB")
+    value, prefix, _ = match.groups()
+    return int(float(value) * 1024 ** " kmgt".index(prefix or " "))
+
+
+# -- the marker -----------------------------------------------------------------------------
+
+
+def read_marker(folder: Path) -> dict | None:
+    """The ownership marker of `folder`, or None when there is none (or it is not flowcam's)."""
+    try:
+        data = json.loads((Path(folder) / MARKER).read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(data, dict) or data.get("written_by") != MAGIC or not isinstance(data.get("entries"), list):
+        return None
+    return data
+
+
+def write_json_atomic(path: Path, data) -> None:
+    """A JSON file written to a temporary name and renamed (never half-written)."""
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(data, indent=2, default=_json_default))
+    os.replace(tmp, path)
+
+
+def _json_default(value):
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (np.floating, np.integer, np.bool_)):
+        return value.item()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"not JSON serialisable: {type(value)}")
+
+
+def _write_marker(folder: Path, *, kind: str, status: str, entries: Iterable[str], settings: str | None,
+                  extra: dict | None = None) -> None:
+    write_json_atomic(folder / MARKER, {
+        "written_by": MAGIC,
+        "marker_version": MARKER_VERSION,
+        "flowcam_version": _version(),
+        "kind": kind,
+        "status": status,
+        "settings_hash": settings,
+        "entries": sorted(set(entries)),
+        "updated": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        **(extra or {}),
+    })
+
+
+def is_complete(folder: Path, kind: str, settings: str | None = None) -> bool:
+    """Whether `folder` holds a complete flowcam result of `kind` (made with `settings`, if given)."""
+    marker = read_marker(folder)
+    return (marker is not None and marker.get("kind") == kind and marker.get("status") == "complete"
+            and (settings is None or marker.get("settings_hash") == settings))
+
+
+def adopt(folder: Path, name: str) -> None:
+    """Record `name` (a top-level entry) as flowcam's in the marker of a complete result, before
+    writing it there (a fine-tuning checkpoint, the render folder)."""
+    marker = read_marker(folder)
+    if marker is None or name in marker["entries"]:
+        return
+    marker["entries"] = sorted(set(marker["entries"]) | {name})
+    write_json_atomic(folder / MARKER, marker)
+
+
+def user_entries(folder: Path, marker: dict | None) -> list[str]:
+    """Top-level names in `folder` that flowcam did not write."""
+    own = set(marker["entries"]) if marker else set()
+    return sorted(p.name for p in folder.iterdir()
+                  if p.name not in own and p.name not in OWN_NAMES and not p.name.startswith(TRASH_PREFIX)
+                  and not p.name.startswith(f".{MARKER}.tmp"))
+
+
+# -- the lock -------------------------------------------------------------------------------
+
+
+class FolderLock:
+    """An exclusive, non-blocking flock on DIR/.flowcam.lock (released when the process dies)."""
+
+    def __init__(self, folder: Path):
+        self.path = folder / LOCK
+        self.fd: int | None = None
+
+    def acquire(self, shown: Path) -> None:
+        for _ in range(5):
+            try:
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            except PermissionError:
+                raise ExportError(f"cannot write to {shown}: permission denied",
+                                  "choose another --out or make it writable") from None
+            except OSError as exc:
+                raise ExportError(f"cannot write to {shown}: {exc.strerror}", "choose another --out") from None
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as exc:
+                if exc.errno not in (errno.EAGAIN, errno.EACCES):
+                    os.close(fd)
+                    raise
+                holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "?"
+                os.close(fd)
+                raise ExportError(f"another flowcam run (pid {holder}) is writing to {shown}",
+                                  "wait for it to finish, or choose another --out") from None
+            try:  # the file may have been removed by the previous holder while we opened it
+                same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                os.ftruncate(fd, 0)
+                os.pwrite(fd, str(os.getpid()).encode(), 0)
+                self.fd = fd
+                return
+            os.close(fd)
+        raise ExportError(f"could not lock {shown}: its lock file keeps changing")
+
+    def release(self, remove: bool = True) -> None:
+        if self.fd is None:
+            return
+        if remove:
+            try:
+                os.unlink(self.path)
+            except OSError:
+                pass
+        os.close(self.fd)  # closing releases the flock
+        self.fd = None
+
+
+# -- the output folder ----------------------------------------------------------------------
+
+
+@dataclass
+class OutputFolder:
+    """An output folder being written by this process (see the module docstring).
+
+    `open()` checks, before any heavy work: that `out` does not contain or equal an input, that
+    it is new, empty, or a flowcam result of the same `kind` (replaced only with `overwrite`),
+    that it is writable and not being written by another run; it takes the lock, cleans up what
+    killed runs left, and prepares `partial` (reused with `resume` when `settings` match).
+    Use as a context manager: on an exception (including Ctrl-C and SIGTERM) the partial run is
+    removed, and so is DIR when this run created it. `commit()` moves the result into place."""
+
+    out: Path
+    kind: str
+    settings: str | None = None
+    overwrite: bool = False
+    resume: bool = False
+    inputs: tuple = ()
+    notices: list[str] = field(default_factory=list)  # what the checks found (stale runs removed, user files kept)
+    keep_partial_on_error: bool = False
+
+    def __post_init__(self):
+        self.shown = Path(self.out)
+        self.path = Path(os.path.realpath(Path(self.out).expanduser()))
+        self.partial = self.path / PARTIAL
+        self.work = self.partial / "work"
+        self._lock = FolderLock(self.path)
+        self._created = False
+        self.resumed = False
+        self.previous: dict | None = None  # the marker of the result being replaced
+
+    # -- checks and setup ------------------------------------------------------------------
+    def open(self) -> OutputFolder:
+        self._check_inputs()
+        if self.path.exists() and not self.path.is_dir():
+            raise ExportError(f"output {self.shown} exists and is not a folder", "choose another --out")
+        if self.path.is_dir():
+            self._check_existing()
+        else:
+            parent = next((p for p in self.path.parents if p.exists()), None)
+            if parent is not None and not os.access(parent, os.W_OK | os.X_OK):
+                raise ExportError(f"cannot create {self.shown}: {parent} is not writable",
+                                  "choose another --out or fix the permissions")
+            try:
+                self.path.mkdir(parents=True)  # mode 0777 less the umask, as any other tool
+            except FileExistsError:  # created meanwhile by a concurrent run: the lock decides
+                pass
+            except OSError as exc:
+                raise ExportError(f"cannot create {self.shown}: {exc.strerror}", "choose another --out") from None
+            else:
+                self._created = True
+        self._lock.acquire(self.shown)
+        try:
+            self._clean_leftovers()
+            self._prepare_partial()
+            self.check_free_space(50 * 2**20)
+        except BaseException:
+            self._release_after_failure()
+            raise
+        return self
+
+    def _check_inputs(self) -> None:
+        for item in self.inputs:
+            if item is None:
+                continue
+            source = Path(os.path.realpath(Path(item).expanduser()))
+            if source == self.path or self.path in source.parents:
+                raise ConfigError(
+                    f"--out {self.shown} {'is' if source == self.path else 'contains'} the input {item}: "
+                    "flowcam would write over it", "choose an --out folder outside the input")
+
+    def _check_existing(self) -> None:
+        marker = read_marker(self.path)
+        visible = [p.name for p in self.path.iterdir() if p.name not in OWN_NAMES and not p.name.startswith(TRASH_PREFIX)]
+        if not os.access(self.path, os.W_OK | os.X_OK):
+            raise ExportError(f"cannot write to {self.shown}: permission denied",
+                              "choose another --out or make it writable")
+        if marker is None:
+            if visible:
+                raise ExportError(
+                    f"{self.shown} is not empty and was not written by flowcam (no {MARKER}); "
+                    "refusing to write into it, even with --overwrite",
+                    "choose a new or empty --out folder")
+            return
+        if marker.get("kind") != self.kind:
+            raise ExportError(f"{self.shown} holds a flowcam {marker.get('kind')} result, not a {self.kind} one",
+                              "choose another --out")
+        self.previous = marker
+        has_result = any(name in marker["entries"] for name in visible)
+        if has_result and not (self.overwrite or self.resume):
+            state = "an incomplete" if marker.get("status") != "complete" else "a"
+            raise ExportError(f"{self.shown} already holds {state} flowcam result",
+                              "pass --overwrite to replace it, or choose another --out")
+        kept = user_entries(self.path, marker)
+        if kept:
+            self.notices.append(f"{self.shown} holds {len(kept)} file(s) flowcam did not write "
+                                f"({', '.join(kept[:3])}{'…' if len(kept) > 3 else ''}); they are left as they are")
+
+    def _clean_leftovers(self) -> None:
+        for trash in self.path.glob(f"{TRASH_PREFIX}*"):  # an interrupted swap: old flowcam entries
+            shutil.rmtree(trash, ignore_errors=True)
+        # temporary files of older flowcam versions (.NAME.tmp-*) beside the folder
+        for old in self.path.parent.glob(f".{self.path.name}.tmp-*"):
+            if old.is_dir():
+                self.notices.append(f"found {old} ({human_bytes(folder_bytes(old))}), left by a killed run of an "
+                                    "older flowcam; delete it when you no longer need it")
+
+    def _prepare_partial(self) -> None:
+        run_file = self.partial / "run.json"
+        if self.partial.exists():
+            try:
+                run = json.loads(run_file.read_text())
+            except (OSError, ValueError):
+                run = {}
+            if self.resume and run.get("settings_hash") == self.settings and self.settings is not None:
+                self.resumed = True
+                self.notices.append(f"resuming the interrupted run in {self.shown} (started {run.get('started', '?')})")
+                return
+            size = human_bytes(folder_bytes(self.partial))
+            shutil.rmtree(self.partial)
+            why = "it was made with other settings" if self.resume else "pass --resume to continue one instead"
+            self.notices.append(f"removed the partial results of an interrupted run in {self.shown} ({size}; {why})")
+        elif self.resume:
+            self.notices.append(f"nothing to resume in {self.shown}: starting from the beginning")
+        self.work.mkdir(parents=True)
+        write_json_atomic(run_file, {"settings_hash": self.settings, "pid": os.getpid(),
+                                     "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "flowcam_version": _version()})
+
+    def check_free_space(self, needed_bytes: float, what: str = "the results") -> None:
+        """Refuse to go on when the file system of DIR has less room than `needed_bytes`."""
+        try:
+            free = shutil.disk_usage(self.path).free
+        except OSError:
+            return
+        if free < needed_bytes:
+            raise ExportError(f"{self.shown} has {human_bytes(free)} free; {what} need about {human_bytes(needed_bytes)}",
+                              "free some space, choose another --out, or lower --resolution / --max-frames")
+
+    # -- stage results ---------------------------------------------------------------------
+    def stage_dir(self, name: str) -> Path:
+        path = self.work / name
+        path.mkdir(parents=True, exist_ok=True)
+        return path
+
+    def stage_done(self, name: str, key: str) -> dict | None:
+        """The record of a completed stage with this key (from a resumed run), else None."""
+        try:
+            record = json.loads((self.work / name / "stage.json").read_text())
+        except (OSError, ValueError):
+            return None
+        return record if record.get("key") == key and record.get("complete") else None
+
+    def finish_stage(self, name: str, key: str, record: dict | None = None) -> None:
+        """Mark a stage complete (written last, after all of the stage's files)."""
+        write_json_atomic(self.stage_dir(name) / "stage.json", {"stage": name, "key": key, "complete": True,
+                                                                **(record or {})})
+
+    def reset_stage(self, name: str) -> Path:
+        shutil.rmtree(self.work / name, ignore_errors=True)
+        return self.stage_dir(name)
+
+    # -- the end ---------------------------------------------------------------------------
+    def commit(self, keep: Iterable[str] = (), extra: dict | None = None) -> None:
+        """Move the partial result into DIR: flowcam's previous entries go (except `keep`), the
+        user's files stay, and the marker says "complete" only once everything is in place."""
+        keep = set(keep)
+        new = sorted(p.name for p in self.partial.iterdir() if p.name != "run.json")
+        old = list(self.previous["entries"]) if self.previous else []
+        clashes = [name for name in new if name not in old and (self.path / name).exists()]
+        if clashes:
+            raise ExportError(f"{self.shown / clashes[0]} exists and was not written by flowcam; refusing to replace it",
+                              "move it away or choose another --out")
+        _write_marker(self.path, kind=self.kind, status="writing", entries=set(old) | set(new), settings=self.settings)
+        trash = self.path / f"{TRASH_PREFIX}{os.getpid()}"
+        trash.mkdir(exist_ok=True)
+        for name in old:
+            target = self.path / name
+            if (name in new or name not in keep) and (target.exists() or target.is_symlink()):
+                os.rename(target, trash / name)
+        for name in new:
+            os.rename(self.partial / name, self.path / name)
+        kept = [name for name in keep if (self.path / name).exists() and name not in new]
+        _write_marker(self.path, kind=self.kind, status="complete", entries=set(new) | set(kept),
+                      settings=self.settings, extra=extra)
+        shutil.rmtree(trash, ignore_errors=True)
+        shutil.rmtree(self.partial, ignore_errors=True)
+        self._lock.release()
+
+    def discard(self) -> None:
+        """Remove the partial run (and DIR itself when this run created it and nothing else is there)."""
+        if not self.keep_partial_on_error:
+            shutil.rmtree(self.partial, ignore_errors=True)
+        self._release_after_failure()
+
+    def _release_after_failure(self) -> None:
+        self._lock.release()
+        if self._created and not self.keep_partial_on_error:
+            try:
+                self.path.rmdir()
+            except OSError:
+                pass
+
+    def __enter__(self) -> OutputFolder:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None:
+            self.discard()
+        else:
+            self._lock.release()
+
+
+# -- arrays on disk -------------------------------------------------------------------------
+
+
+_HEADER_BYTES = 256  # fixed, so that a growing array's header can be rewritten in place
+
+
+def _npy_header(shape: tuple[int, ...], dtype: np.dtype) -> bytes:
+    """A version-1.0 .npy header of exactly _HEADER_BYTES bytes."""
+    text = repr({"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False, "shape": tuple(shape)})
+    body = text.encode("latin1")
+    pad = _HEADER_BYTES - 10 - len(body) - 1
+    if pad < 0:
+        raise ValueError(f"array header too long for shape {shape}")
+    return b"\x93NUMPY\x01\x00" + (_HEADER_BYTES - 10).to_bytes(2, "little") + body + b" " * pad + b"\n"
+
+
+class DiskArray:
+    """A .npy file of per-frame arrays, written a frame (or a block) at a time and read in slices
+    that are copied out of a short-lived memory map: what was read is not kept resident.
+
+    `create(path, shape, dtype)` makes one of a known length; `create(path, (0, ...), dtype,
+    growable=True)` one that `append` extends (its header is rewritten by each append)."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        with open(self.path, "rb") as f:
+            version = np.lib.format.read_magic(f)
+            read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+            self.shape, _, self.dtype = read_header(f)
+            self.offset = f.tell()
+
+    @staticmethod
+    def create(path: Path, shape: tuple[int, ...], dtype, growable: bool = False) -> DiskArray:
+        """An array file of `shape` (zeros until written; sparse on disk)."""
+        dtype = np.dtype(dtype)
+        shape = tuple(int(v) for v in shape)
+        with open(path, "wb") as f:
+            f.write(_npy_header(shape, dtype))
+            f.truncate(_HEADER_BYTES + int(np.prod(shape, dtype=np.int64)) * dtype.itemsize)
+        return DiskArray(path)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    @property
+    def frame_shape(self) -> tuple[int, ...]:
+        return tuple(self.shape[1:])
+
+    @property
+    def frame_bytes(self) -> int:
+        return int(np.prod(self.frame_shape, dtype=np.int64)) * self.dtype.itemsize
+
+    def write(self, index: int, values: np.ndarray) -> None:
+        """values for frames index, index + 1, … (one frame, or a block with a leading axis)."""
+        values = np.ascontiguousarray(values, dtype=self.dtype)
+        fd = os.open(self.path, os.O_WRONLY)
+        try:
+            os.pwrite(fd, values.tobytes(), self.offset + index * self.frame_bytes)
+        finally:
+            os.close(fd)
+
+    def append(self, values: np.ndarray) -> None:
+        """Add one frame (or a block) at the end and update the header."""
+        values = np.ascontiguousarray(values, dtype=self.dtype)
+        count = 1 if values.shape == self.frame_shape else len(values)
+        self.write(len(self), values)
+        self.shape = (len(self) + count, *self.frame_shape)
+        fd = os.open(self.path, os.O_WRONLY)
+        try:
+            os.pwrite(fd, _npy_header(self.shape, self.dtype), 0)
+        finally:
+            os.close(fd)
+
+    def __getitem__(self, key) -> np.ndarray:
+        if len(self) == 0:
+            return np.zeros(self.shape, self.dtype)[key]
+        mapped = np.load(self.path, mmap_mode="r")
+        try:
+            return np.array(mapped[key])
+        finally:
+            del mapped
+
+    def read(self) -> np.ndarray:
+        return self[:]
+
+
+def array_path(folder: Path, name: str) -> Path:
+    return Path(folder) / f"{name}.npy"
