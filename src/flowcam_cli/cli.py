@@ -50,11 +50,17 @@ def install_signal_handlers() -> None:
 
 
 class TqdmReporter:
-    """Progress bars and warnings on stderr (a `pipeline.Reporter`; not derived from it, so that
-    `flowcam --help` does not import torch)."""
+    """Progress and warnings on stderr (a `pipeline.Reporter`; not derived from it, so that
+    `flowcam --help` does not import torch). On a terminal: tqdm bars with an ETA. Elsewhere (a
+    log file, docker logs, Slurm): a line per stage when it ends, and every PLAIN_EVERY_S
+    seconds for long ones, with the time left."""
 
-    def __init__(self, quiet: bool = False):
+    PLAIN_EVERY_S = 15.0
+
+    def __init__(self, quiet: bool = False, stream=None):
         self.quiet = quiet
+        self.stream = stream or sys.stderr
+        self.interactive = bool(getattr(self.stream, "isatty", lambda: False)())
         self.warnings: list[str] = []
 
     @contextlib.contextmanager
@@ -62,10 +68,35 @@ class TqdmReporter:
         if self.quiet:
             yield lambda n=1: None
             return
-        from tqdm import tqdm
+        if self.interactive:
+            from tqdm import tqdm
 
-        with tqdm(total=total, desc=f"{name:>14}", unit="it", file=sys.stderr, leave=False, dynamic_ncols=True) as bar:
-            yield bar.update
+            with tqdm(total=total, desc=f"{name:>17}", unit="it", file=self.stream, leave=False,
+                      dynamic_ncols=True) as bar:
+                yield bar.update
+            return
+        import time
+
+        state = {"count": 0, "printed": time.monotonic()}
+        started = time.monotonic()
+
+        def line(prefix: str) -> str:
+            elapsed = time.monotonic() - started
+            done = f"{state['count']}/{total}" if total else f"{state['count']}"
+            left = ""
+            if total and 0 < state["count"] < total and prefix != "done":
+                left = f", about {elapsed / state['count'] * (total - state['count']):.0f} s left"
+            return f"{name}: {done} ({elapsed:.1f} s{left})"
+
+        def advance(n=1):
+            state["count"] += n
+            now = time.monotonic()
+            if now - state["printed"] >= self.PLAIN_EVERY_S:
+                state["printed"] = now
+                print(line("progress"), file=self.stream, flush=True)
+
+        yield advance
+        print(line("done"), file=self.stream, flush=True)
 
     def warn(self, message):
         self.warnings.append(message)
@@ -294,6 +325,74 @@ def poses_report(out: Path, summary: dict) -> str:
     if summary["warnings"]:
         lines.append(f"  warnings       {len(summary['warnings'])} (see summary.json)")
     return "\n".join(lines)
+
+
+@app.command()
+def batch(
+    inputs: Annotated[list[str], typer.Argument(metavar="INPUT...", help="Videos, image folders, folders of those, "
+                                                "glob patterns (quoted), or manifests: a .txt with one path per line, "
+                                                "or a .csv with a 'path' column and optional 'name' and per-video "
+                                                "options (focal, fov, intrinsics, start, end, stride, max_frames, "
+                                                "resolution, flow_target, image_names, refine).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Batch folder: one result folder per input, logs/, and "
+                                                          "the report batch.json + batch.csv.")],
+    jobs: Annotated[int, typer.Option(min=1, help="Videos processed at once (worker processes, each loading the "
+                                                  "model once).")] = 1,
+    threads: Threads = None,
+    shard: Annotated[Optional[str], typer.Option(help="Only shard i of N ('i/N', 1-based: every N-th input from "
+                                                      "the i-th), for job arrays; each shard writes its own report.")] = None,
+    engine: Annotated[str, typer.Option(help="'local' (processes on this machine) or 'ray' (a local Ray, or the "
+                                             "cluster at --ray-address; needs flowcam-cli[ray]).")] = "local",
+    ray_address: Annotated[Optional[str], typer.Option(help="Join this Ray cluster (e.g. ray://head:10001 or "
+                                                            "auto) instead of starting a local Ray.")] = None,
+    retry_failed: Annotated[bool, typer.Option("--retry-failed", help="Also rerun the inputs that failed in an "
+                                                                      "earlier batch into --out.")] = False,
+    start: Start = None,
+    end: End = None,
+    max_frames: MaxFrames = None,
+    resolution: Resolution = None,
+    stride: Stride = None,
+    flow_target: FlowTarget = DEFAULT_TARGET_FRACTION,
+    focal: Annotated[Optional[float], typer.Option(help="Known focal length in pixels (all inputs).")] = None,
+    fov: Annotated[Optional[float], typer.Option(help="Known horizontal field of view in degrees (all inputs).")] = None,
+    model: Annotated[Optional[Path], typer.Option(help="Model checkpoint (default: the one shipped with flowcam).")] = None,
+    refine: Annotated[str, typer.Option(help="'ba' or 'none', as for poses.")] = "ba",
+    image_size: Annotated[str, typer.Option(help="'original' or 'working', as for poses.")] = "original",
+    image_names: Annotated[str, typer.Option(help="'auto', 'source' or 'frame', as for poses.")] = "auto",
+    dense_depth: Annotated[bool, typer.Option("--dense-depth", help="Also write COLMAP dense depth maps.")] = False,
+    max_memory: MaxMemory = None,
+    device: Device = "cpu",
+    json_out: JsonOut = False,
+    quiet: Quiet = False,
+    verbose: Verbose = False,
+) -> None:
+    """Run 'flowcam poses' on many inputs into --out/NAME, with a report.
+
+    Done results (same settings) are skipped, killed ones resume, failed ones are retried only
+    with --retry-failed; one bad input never stops the others; Ctrl-C stops cleanly and a rerun
+    continues. Exit code 1 when any input failed."""
+    from .batch import BatchOptions, run_batch
+
+    reporter = TqdmReporter(quiet)
+    with _errors(verbose):
+        options = poses_options(start=start, end=end, max_frames=max_frames, resolution=resolution, stride=stride,
+                                flow_target=flow_target, focal=focal, fov=fov, model=model, refine=refine,
+                                image_size=image_size, image_names=image_names, dense_depth=dense_depth,
+                                max_memory=max_memory, device=device)
+        report = run_batch(inputs, out, options, BatchOptions(jobs=jobs, threads=threads, shard=shard, engine=engine,
+                                                              ray_address=ray_address, retry_failed=retry_failed),
+                           reporter)
+        if json_out:
+            typer.echo(json.dumps(report, default=str))
+        elif not quiet:
+            counts = ", ".join(f"{n} {status}" for status, n in sorted(report["counts"].items()))
+            typer.echo(f"batch of {report['inputs']} input(s) in {report['seconds']:.0f} s: {counts}; report in "
+                       f"{out}/{'batch.json' if not shard else 'batch.shard-*.json'}")
+            for row in report["videos"]:
+                if row["status"] == "failed":
+                    typer.echo(f"  failed  {row['name']}: {row.get('error')}")
+        if report["counts"].get("failed"):
+            raise typer.Exit(1)
 
 
 @app.command()

@@ -158,18 +158,19 @@ def bundle_adjust(rec: pycolmap.Reconstruction, *, refine_focal: bool, loss_scal
     config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
     # Ceres logs recoverable step failures as warnings on stderr: keep them out of the output
     level, pycolmap.logging.minloglevel = pycolmap.logging.minloglevel, 2
-    iterations, reports, usable, termination = 0, [], True, "NO_CONVERGENCE"
+    iterations, steps, reports, usable, termination = 0, 0, [], True, "NO_CONVERGENCE"
     try:
         while iterations < max_iterations:
             chunk = min(ITERATION_CHUNK, max_iterations - iterations)
             options.ceres.solver_options.max_num_iterations = chunk
             summary = pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
             report = summary.brief_report().strip()
-            match = re.search(r"Iterations: (\d+)", report)
-            done = int(match.group(1)) if match else chunk
-            iterations += max(1, done)
+            ceres = getattr(summary, "ceres_summary", None)
+            done = (ceres.num_successful_steps + ceres.num_unsuccessful_steps) if ceres is not None else chunk
+            iterations += chunk  # the budget is spent by the chunk, whatever the solver reports
             if on_iterations is not None:
-                on_iterations(max(1, done))
+                on_iterations(chunk)
+            steps += done
             usable = usable and bool(summary.is_solution_usable())
             termination = str(summary.termination_type).split(".")[-1]
             reports.append(report)
@@ -178,7 +179,7 @@ def bundle_adjust(rec: pycolmap.Reconstruction, *, refine_focal: bool, loss_scal
     finally:
         pycolmap.logging.minloglevel = level
     return {"usable": usable, "termination": termination, "converged": termination == "CONVERGENCE",
-            "iterations": iterations, "report": reports[-1] if reports else ""}
+            "iterations": int(steps), "report": reports[-1] if reports else ""}
 
 
 def point_observations(rec: pycolmap.Reconstruction, frame_count: int) -> list[tuple[np.ndarray, np.ndarray]]:

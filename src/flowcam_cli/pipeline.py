@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from . import depth as depth_stage
-from . import export, video
+from . import video
 from .errors import ConfigError, InputError
 from .flow import DIS_PRESETS, FLOW_METHODS, FlowSet, compute_flow_set, default_workers, make_flow_estimator
 from .keyframes import KeyframeOptions, KeyframeSet, decode_keyframes, window_starts
@@ -236,6 +236,8 @@ def run_poses(video_path: Path, out: Path, options: PosesOptions, reporter: Repo
     for notice in folder.notices:
         reporter.warn(notice)
     with folder:
+        from . import export  # (imports torch: only once the input and options were checked)
+
         estimator = make_flow_estimator(options.flow, preset=options.flow_preset, weights=options.flow_weights,
                                         device="cpu" if options.device == "cpu" else options.device)
         timings: dict = {}
@@ -331,6 +333,7 @@ def _inference_stage(folder, key, keyframes, flows, options, working_given, repo
         model_k, k_info = inference_stage.estimate_intrinsics(model, clips.clip(start, end, None), reporter)
         k_info["sweep_keyframes"] = [start, end]
         result_k = inference_stage.scale_intrinsics(model_k, clips.size, clips.working_size)
+        k_info["warnings"] = focal_warnings(k_info, flows, start, end)
     finetune_info = None
     if options.finetune_steps > 0:
         from .finetune import FinetuneOptions, adapt
@@ -357,6 +360,8 @@ def _inference_stage(folder, key, keyframes, flows, options, working_given, repo
     elif working_given is not None:
         result.intrinsics_info = {"method": "given"}
     result.diagnostics["finetune"] = finetune_info
+    if k_info is not None:
+        result.diagnostics["warnings"] = k_info["warnings"] + result.diagnostics.get("warnings", [])
     path = folder.reset_stage("inference")
     result.save(path)
     folder.finish_stage("inference", key)
@@ -364,6 +369,26 @@ def _inference_stage(folder, key, keyframes, flows, options, working_given, repo
     for message in result.diagnostics.get("warnings", []):
         reporter.warn(message)
     return result, finetune_info
+
+
+USABLE_SWEEP_PAIRS = 3  # fewer keyframe pairs with usable flow make the focal sweep unreliable
+FLAT_SWEEP = 0.05  # a sweep whose best score is within 5 % of the median barely chose
+
+
+def focal_warnings(info: dict, flows: FlowSet, start: int, end: int) -> list[str]:
+    """What makes an estimated focal length doubtful: few pairs with usable flow, a flat sweep."""
+    from .tracks import BROKEN_FLOW_FRACTION
+
+    usable = sum(1 for k in range(start, end - 1)
+                 if flows.consistent_fraction[k] >= BROKEN_FLOW_FRACTION and flows.mean_motion_px[k] > 0.5)
+    out = []
+    if usable < USABLE_SWEEP_PAIRS:
+        out.append(f"the focal length was estimated from only {usable} keyframe pair(s) with usable flow: it may be "
+                   "far off (more keyframes help: raise --max-frames or lower --flow-target; or give --fov or --focal)")
+    elif info.get("sweep_contrast", 1.0) < FLAT_SWEEP:
+        out.append("the focal-length sweep barely preferred any value (little parallax?): the focal length may be "
+                   "off; give --fov or --focal if you know it")
+    return out
 
 
 def _assumed_k(size: tuple[int, int]) -> np.ndarray:
@@ -472,7 +497,7 @@ def _summary(keyframes: KeyframeSet, options, inference, scene: Scene, names, si
 def _export(folder: OutputFolder, keyframes: KeyframeSet, names, scene: Scene, size_out, source, options, summary,
             reporter, timings, images_written: bool = False) -> None:
     """Stage 7: images, model, transforms.json, trajectories, into the partial result."""
-    from . import colmap
+    from . import colmap, export
 
     tick = time.perf_counter()
     recon, maps = scene.reconstruction, scene.depth
@@ -592,6 +617,7 @@ def run_finetune(folder: Path, command: FinetuneCommand, reporter: Reporter = Re
     steps (and on Ctrl-C or SIGTERM, after which DIR's results stay as they were: resume with
     `resume=True`). The new result replaces DIR's once complete; its summary keeps the previous
     one's key numbers under "previous"."""
+    from . import export
     from . import inference as inference_stage
     from .finetune import AdaptState, FinetuneOptions, adapt
     from .model import load_checkpoint, resolve_device, save_checkpoint
@@ -735,7 +761,7 @@ def scene_cameras(folder: Path, summary: dict) -> np.ndarray:
 
 def run_render(folder: Path, command: RenderCommand, reporter: Reporter = Reporter()) -> dict:
     """`flowcam render DIR`: frames, an MP4 and a depth MP4 along a camera path."""
-    from . import render
+    from . import export, render
     from .evaluation import read_tum
     from .workspace import adopt
 

@@ -35,6 +35,8 @@ OUTLIER_PX = 4.0  # observations reprojecting worse than this after the first pa
 MIN_FRAME_OBSERVATIONS = 10  # a keyframe seen by fewer point tracks counts as not registered
 DEFAULT_MAX_OBSERVATIONS = 2_000_000  # about 1 GB of bundle adjustment; --max-memory scales it
 BYTES_PER_OBSERVATION = 500  # measured peak of pycolmap + Ceres per observation, with margin
+BA_PASSES = (100, 50, 50)  # the most iterations of each adjustment pass
+BA_ITERATIONS = sum(BA_PASSES)
 
 
 def lift(xy: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
@@ -217,7 +219,7 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
     stats: dict = {"bridges": bridges}
     if share < 1:
         stats["observations_share"] = share
-    with reporter.stage("bundle adjustment" if adjust else "sparse points", total=None) as advance:
+    with reporter.stage("bundle adjustment" if adjust else "sparse points", total=BA_ITERATIONS if adjust else None) as advance:
         rec, stats_model, adjusted = _sparse_model(world_from_cam, intrinsics, size, names, images, depth, all_tracks,
                                                    adjust=adjust, refine_focal=refine_focal, advance=advance)
     stats.update(stats_model)
@@ -274,7 +276,7 @@ def _sparse_model(world_from_cam, intrinsics, size, names, images, depth, all_tr
     }
     usable = False
     if adjust and tracks.count >= 10:
-        runs = [colmap.bundle_adjust(rec, refine_focal=refine_focal, max_iterations=100, on_iterations=advance)]
+        runs = [colmap.bundle_adjust(rec, refine_focal=refine_focal, max_iterations=BA_PASSES[0], on_iterations=advance)]
         cameras, camera_k, _, _ = colmap.read_model(rec, frames)
         points, ok = triangulate(all_tracks, cameras, camera_k)
         if ok.sum() >= 10:
@@ -282,10 +284,12 @@ def _sparse_model(world_from_cam, intrinsics, size, names, images, depth, all_tr
             observations = (tracks.point, tracks.frame, tracks.xy)
             rec = colmap.build_reconstruction(cameras, names, camera_k, size, observations, points[ok],
                                               track_colors(tracks, images), shared_focal=refine_focal)
-            runs.append(colmap.bundle_adjust(rec, refine_focal=refine_focal, on_iterations=advance))
+            runs.append(colmap.bundle_adjust(rec, refine_focal=refine_focal, max_iterations=BA_PASSES[1],
+                                             on_iterations=advance))
         stats["retriangulated"] = int(ok.sum())
         stats["outliers_removed"] = colmap.remove_outliers(rec, OUTLIER_PX)
-        runs.append(colmap.bundle_adjust(rec, refine_focal=refine_focal, on_iterations=advance))
+        runs.append(colmap.bundle_adjust(rec, refine_focal=refine_focal, max_iterations=BA_PASSES[2],
+                                         on_iterations=advance))
         stats["outliers_removed"] += colmap.remove_outliers(rec, OUTLIER_PX)  # what the last pass broke
         stats["bundle_adjustment"] = runs
         usable = all(r["usable"] for r in runs)
