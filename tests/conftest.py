@@ -69,7 +69,8 @@ def shared_sequence(name: str) -> Path:
 @pytest.fixture(scope="session")
 def small_scene(tmp_path_factory):
     """A `flowcam poses` result on a small synthetic orbit (128x96), with its ground truth."""
-    from flowcam_cli import pipeline, synthetic
+    from flowcam_cli import pipeline
+    from flowcam_cli.training import synthetic
 
     seq = synthetic.render_sequence("orbit", "room", n_frames=30, width=128, height=96, seed=21, motion_scale=1.5)
     folder = tmp_path_factory.mktemp("small_seq")

@@ -11,7 +11,9 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from flowcam_cli import pipeline, synthetic, training
+from flowcam_cli import pipeline, training
+
+from flowcam_cli.training import synthetic
 from flowcam_cli.cli import app
 from flowcam_cli.errors import ConfigError, InputError
 from flowcam_cli.finetune import AdaptState, FinetuneOptions, adapt

@@ -127,7 +127,7 @@ def _ground_truth_flow(seq, a, b):
 
 @pytest.mark.parametrize("kind", ["orbit", "forward", "pan"])
 def test_dis_agrees_with_the_renderers_ground_truth_flow(kind):
-    from flowcam_cli import synthetic
+    from flowcam_cli.training import synthetic
 
     seq = synthetic.render_sequence(kind, "room", n_frames=4, width=256, height=192, seed=2)
     gt, visible = _ground_truth_flow(seq, 0, 3)
@@ -143,7 +143,9 @@ def test_sift_matches_and_pnp_recover_a_wide_baseline_pose():
     """Where flow fails (a jump), feature matches + the first view's depth give the pose."""
     import torch
 
-    from flowcam_cli import geometry, synthetic
+    from flowcam_cli import geometry
+
+    from flowcam_cli.training import synthetic
 
     seq = synthetic.render_sequence("orbit", "room", n_frames=24, width=256, height=192, seed=2, motion_scale=2.0)
     a, b = 0, 12  # a wide jump: tens of pixels of motion

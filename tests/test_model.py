@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from flowcam_cli import geometry, synthetic, training
+from flowcam_cli import geometry, training
+
+from flowcam_cli.training import synthetic
 from flowcam_cli.errors import CheckpointError
 from flowcam_cli.model import (
     ClipInputs, FlowCamModel, ModelConfig, grid_pixels, load_checkpoint, lookup, save_checkpoint,

@@ -11,7 +11,8 @@ import torch
 from typer.testing import CliRunner
 
 from conftest import write_video
-from flowcam_cli import export, geometry, pipeline, synthetic, video
+from flowcam_cli import export, geometry, pipeline, video
+from flowcam_cli.training import synthetic
 from flowcam_cli.cli import app
 from flowcam_cli.errors import ConfigError, InputError
 from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory

@@ -21,7 +21,8 @@ import pytest
 from typer.testing import CliRunner
 
 from conftest import REPO, sliding_frames, write_video
-from flowcam_cli import pipeline, synthetic, video
+from flowcam_cli import pipeline, video
+from flowcam_cli.training import synthetic
 from flowcam_cli.cli import app
 from flowcam_cli.errors import ConfigError, ExportError, InputError
 from flowcam_cli.workspace import FolderLock

@@ -53,7 +53,7 @@ def test_ctrl_c_saves_and_stops(tmp_path, monkeypatch):
             os.kill(os.getpid(), signal.SIGINT)
         return original(*args, **kwargs)
 
-    monkeypatch.setattr(training, "clip_losses", interrupting)
+    monkeypatch.setattr("flowcam_cli.training.loop.clip_losses", interrupting)
     out = tmp_path / "model.pt"
     result = training.train(out, tiny_config(steps=100, checkpoint_every=1000), model_config=TINY)
     assert result.interrupted and result.step == 2

@@ -381,7 +381,7 @@ def plot_trajectories(gt_centres: np.ndarray, est_centres_aligned: np.ndarray | 
         raise InputError("plot_trajectories needs at least one centre on each side")
     # 1. Principal axes, right-handed, PC1 pointing from the first to the last centre.
     mean = gt.mean(0)
-    axes = np.linalg.svd(gt - mean)[2] if len(gt) > 1 else np.eye(3)
+    axes = np.linalg.svd(gt - mean, full_matrices=len(gt) < 3)[2] if len(gt) > 1 else np.eye(3)  # never an (n, n) U
     if (gt[-1] - gt[0]) @ axes[0] < 0:
         axes[0] = -axes[0]
     axes[2] = np.cross(axes[0], axes[1])

@@ -17,7 +17,7 @@ import torch
 
 from .errors import ConfigError
 from .model import ClipInputs, FlowCamModel
-from .training import LossWeights, TrainConfig, TrainingClip, clip_losses
+from .training.losses import LossWeights, TrainConfig, TrainingClip, clip_losses
 
 
 @dataclass

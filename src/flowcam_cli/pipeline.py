@@ -35,7 +35,7 @@ from .workspace import (DiskArray, OutputFolder, array_path, file_identity, pars
                         write_json_atomic)
 
 FINETUNE_CHECKPOINT = "finetune/checkpoint.pt"
-MEMORY_BASE = 900 * 2**20  # torch, pycolmap and the per-frame buffers, measured (peak RSS minus the adjustment)
+MEMORY_BASE = 700 * 2**20  # measured: the peak resident memory of a run whose adjustment is small (640 MB), with margin
 SCENE = "scene"  # the kind of result `poses` and `finetune` write
 
 

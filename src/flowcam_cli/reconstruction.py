@@ -34,7 +34,8 @@ VERSION = 1
 OUTLIER_PX = 4.0  # observations reprojecting worse than this after the first pass are dropped
 MIN_FRAME_OBSERVATIONS = 10  # a keyframe seen by fewer point tracks counts as not registered
 DEFAULT_MAX_OBSERVATIONS = 2_000_000  # about 1 GB of bundle adjustment; --max-memory scales it
-BYTES_PER_OBSERVATION = 500  # measured peak of pycolmap + Ceres per observation, with margin
+BYTES_PER_OBSERVATION = 600  # measured: 530 bytes of peak memory per adjusted observation (pycolmap + Ceres)
+MAX_TRACK_OBSERVATIONS = 16  # longer tracks are thinned evenly for the adjustment (see thin_tracks)
 BA_PASSES = (100, 50, 50)  # the most iterations of each adjustment pass
 BA_ITERATIONS = sum(BA_PASSES)
 
@@ -92,13 +93,14 @@ def triangulate(tracks: Tracks, world_from_cam: np.ndarray, intrinsics: np.ndarr
     starts = np.concatenate([[0], np.cumsum(lengths)])
     for length in np.unique(lengths[lengths >= 2]):  # batched by track length
         ids_all = np.flatnonzero(lengths == length)
-        for chunk in range(0, len(ids_all), 20000):  # bounded temporary memory
-            ids = ids_all[chunk : chunk + 20000]
+        step = max(1, 400_000 // int(length))  # bounded temporary memory: about 400k observations a batch
+        for chunk in range(0, len(ids_all), step):
+            ids = ids_all[chunk : chunk + step]
             idx = starts[ids][:, None] + np.arange(length)  # (track, length)
             p = projections[frame[idx]]  # (track, length, 3, 4)
             u, v = xy[idx][..., 0:1], xy[idx][..., 1:2]
             rows = np.concatenate([u * p[..., 2, :] - p[..., 0, :], v * p[..., 2, :] - p[..., 1, :]], axis=1)
-            homogeneous = np.linalg.svd(rows)[2][:, -1]  # (track, 4)
+            homogeneous = np.linalg.svd(rows, full_matrices=False)[2][:, -1]  # (track, 4); no (2L, 2L) U
             w = homogeneous[:, 3:4]
             good = np.abs(w[:, 0]) > 1e-12
             x = homogeneous[:, :3] / np.where(good[:, None], w, 1.0)
@@ -142,16 +144,37 @@ def bridge(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.ndarray
     return world, links, report, placed
 
 
+def thin_tracks(tracks: Tracks, max_per_track: int | None) -> Tracks:
+    """Tracks with at most `max_per_track` observations each, evenly spaced along the track
+    (first and last kept). Consecutive observations of a long flow track (every frame of a
+    --stride 1 run) add little but cost the adjustment the square of the track's length."""
+    lengths = tracks.lengths()
+    if max_per_track is None or lengths.max(initial=0) <= max_per_track:
+        return tracks
+    order = np.lexsort((tracks.frame, tracks.point))  # by track, then along it
+    point = tracks.point[order]
+    rank = np.arange(len(point)) - np.searchsorted(point, point)  # position along its track
+    spacing = np.maximum(lengths[point] - 1, 1) / (max_per_track - 1)
+    slot = np.round(rank / spacing)  # the nearest of the evenly spaced positions
+    keep = (lengths[point] <= max_per_track) | (np.round(slot * spacing) == rank)
+    idx = np.sort(order[keep])
+    return Tracks(tracks.point[idx], tracks.frame[idx], tracks.xy[idx], tracks.count)
+
+
 def bounded(tracks: Tracks, max_observations: int | None) -> tuple[Tracks, float]:
-    """At most `max_observations` observations: whole tracks kept by a fixed hash of their id
-    (deterministic, even over the video). Returns the tracks and the share kept."""
+    """At most `max_observations` observations: whole tracks, taken in the order of a fixed hash
+    of their id (deterministic, spread evenly over the video) while they fit. Returns the
+    tracks and the share of observations kept."""
     if max_observations is None or len(tracks.point) <= max_observations:
         return tracks, 1.0
-    share = max_observations / len(tracks.point)
     ids = np.arange(tracks.count, dtype=np.uint64)
     hashed = (ids * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(40)  # Fibonacci hashing: well spread
-    ok = hashed.astype(np.float64) / float(1 << 24) < share
-    return tracks.keep(ok), share
+    order = np.argsort(hashed, kind="stable")
+    fits = np.cumsum(tracks.lengths()[order]) <= max_observations
+    ok = np.zeros(tracks.count, bool)
+    ok[order[fits]] = True
+    kept = tracks.keep(ok)
+    return kept, len(kept.point) / len(tracks.point)
 
 
 @dataclass
@@ -214,11 +237,14 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
                 f"optical flow failed between keyframes {named} and feature matching could not bridge them: the "
                 "path may be wrong there — a cut in the video? split it there, or lower --flow-target")
     adjust = adjust and not static
-    all_tracks = add_links(tracks, links)
+    all_tracks = thin_tracks(add_links(tracks, links), MAX_TRACK_OBSERVATIONS)
+    uncapped = len(all_tracks.point)
     all_tracks, share = bounded(all_tracks, max_observations)
-    stats: dict = {"bridges": bridges}
+    stats: dict = {"bridges": bridges, "observations_before_cap": uncapped, "observation_cap": max_observations}
     if share < 1:
         stats["observations_share"] = share
+        warnings.append(f"the bundle adjustment used {100 * share:.0f} % of the {uncapped} track observations, to "
+                        f"stay within the memory bound (--max-memory)")
     with reporter.stage("bundle adjustment" if adjust else "sparse points", total=BA_ITERATIONS if adjust else None) as advance:
         rec, stats_model, adjusted = _sparse_model(world_from_cam, intrinsics, size, names, images, depth, all_tracks,
                                                    adjust=adjust, refine_focal=refine_focal, advance=advance)

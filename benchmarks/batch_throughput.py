@@ -1,0 +1,108 @@
+"""Batch throughput: short videos processed with `flowcam batch` by 1 worker, 2 workers and Ray.
+
+    python benchmarks/batch_throughput.py [--videos 8] [--frames 30] [--work DIR] [--no-ray]
+
+Renders `--videos` short synthetic clips (320x240, `--frames` frames, orbit and forward kinds,
+different scenes) with flowcam_cli.training.synthetic, then runs, each from a fresh batch folder
+and in its own child process (so interpreter start-up and model loading count):
+
+- `flowcam batch --jobs 1` (one process, all cores for each video),
+- `flowcam batch --jobs 2` (two worker processes, the cores shared out: one thread each on 2 cores),
+- `flowcam batch --jobs 2 --engine ray` (a local Ray on 127.0.0.1, when ray is installed).
+
+Prints wall time, videos per minute and the speed-up over --jobs 1, and checks that every run
+gives the same keyframes and (to 1e-6 of the scene size) the same cameras as --jobs 1.
+Run it on an idle machine: the numbers are wall-clock times.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from flowcam_cli import video
+from flowcam_cli.evaluation import read_trajectory
+from flowcam_cli.training import synthetic
+
+
+def render_clips(folder: Path, count: int, frames: int) -> list[Path]:
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for k in range(count):
+        path = folder / f"clip{k:02d}.mp4"
+        if not path.exists():
+            seq = synthetic.render_sequence(("orbit", "forward")[k % 2], synthetic.SCENE_KINDS[k % 2], n_frames=frames,
+                                            width=320, height=240, seed=100 + k, motion_scale=1.5)
+            video.write_video(path, list(seq.images), 15.0)
+        paths.append(path)
+    return paths
+
+
+def run(args: list[str]) -> tuple[float, float]:
+    """Wall time and peak memory (MB, the largest child) of one batch command."""
+    tick = time.perf_counter()
+    process = subprocess.Popen([sys.executable, "-m", "flowcam_cli", *args], stdout=subprocess.DEVNULL,
+                               stderr=subprocess.PIPE, text=True)
+    _, status, usage = os.wait4(process.pid, 0)
+    seconds = time.perf_counter() - tick
+    stderr = process.stderr.read()
+    if os.waitstatus_to_exitcode(status) != 0:
+        raise SystemExit(f"flowcam {' '.join(args)} failed:\n{stderr[-2000:]}")
+    return seconds, usage.ru_maxrss / 1024
+
+
+def same(a: Path, b: Path) -> bool:
+    pa, pb = read_trajectory(a), read_trajectory(b)
+    if pa.keys() != pb.keys():
+        return False
+    ca = np.stack([pa[k][:3, 3] for k in sorted(pa)])
+    cb = np.stack([pb[k][:3, 3] for k in sorted(pb)])
+    return bool(np.abs(ca - cb).max() <= 1e-6 * max(np.abs(ca).max(), 1e-9))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--videos", type=int, default=8)
+    parser.add_argument("--frames", type=int, default=30)
+    parser.add_argument("--work", type=Path, default=None, help="keep the clips and results here")
+    parser.add_argument("--no-ray", action="store_true")
+    args = parser.parse_args()
+    work = args.work or Path(tempfile.mkdtemp(prefix="flowcam-batch-bench-"))
+    clips = render_clips(work / "clips", args.videos, args.frames)
+    configs = [("--jobs 1", ["--jobs", "1"]), ("--jobs 2", ["--jobs", "2"])]
+    try:
+        import ray  # noqa: F401
+
+        if not args.no_ray:
+            configs.append(("--jobs 2 --engine ray", ["--jobs", "2", "--engine", "ray"]))
+    except ImportError:
+        print("(ray is not installed: pip install 'flowcam-cli[ray]' to time the Ray engine)")
+    rows = []
+    for label, extra in configs:
+        root = work / ("root_" + label.replace("--", "").replace(" ", "_"))
+        shutil.rmtree(root, ignore_errors=True)
+        seconds, peak = run(["batch", *map(str, clips), "--out", str(root), "--quiet", *extra])
+        report = json.loads((root / "batch.json").read_text())
+        rows.append((label, root, seconds, peak, report))
+    base = rows[0]
+    print(f"\n{len(clips)} videos of {args.frames} frames at 320x240, {os.cpu_count()} CPU cores\n")
+    print("| engine | wall time | videos / min | speed-up | largest process | same results as --jobs 1 |")
+    print("|---|---|---|---|---|---|")
+    for label, root, seconds, peak, report in rows:
+        agree = all(same(base[1] / f"clip{k:02d}", root / f"clip{k:02d}") for k in range(len(clips)))
+        print(f"| {label} | {seconds:.1f} s | {60 * len(clips) / seconds:.1f} | {base[2] / seconds:.2f}x | "
+              f"{peak:.0f} MB | {'yes' if agree else 'NO'} |")
+    print("\nper-video times (--jobs 1):", ", ".join(f"{r['seconds']:.1f}" for r in base[4]["videos"]), "s")
+
+
+if __name__ == "__main__":
+    main()
