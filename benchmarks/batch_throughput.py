@@ -11,7 +11,9 @@ and in its own child process (so interpreter start-up and model loading count):
 - `flowcam batch --jobs 2 --engine ray` (a local Ray on 127.0.0.1, when ray is installed).
 
 Prints wall time, videos per minute and the speed-up over --jobs 1, and checks that every run
-gives the same keyframes and (to 1e-6 of the scene size) the same cameras as --jobs 1.
+gives the same keyframes and (to 1e-6 of the scene size) the same cameras as --jobs 1. The
+memory column is the largest process the command waited for (os.wait4): Ray's workers are
+children of its own daemons, so for Ray it is the driver alone.
 Run it on an idle machine: the numbers are wall-clock times.
 """
 

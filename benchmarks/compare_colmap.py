@@ -149,7 +149,7 @@ def prepare_sequence(name: str, work: Path) -> dict:
         if (seq_dir / "distortion.txt").exists() and frames_dir.name == "frames":
             notes.append("frames mildly distorted; both tools get pinhole K")
     elif kind in SYNTHETIC_KINDS or kind == "static":
-        from flowcam_cli import synthetic
+        from flowcam_cli.training import synthetic
 
         name = f"synthetic_{kind}"
         seq_dir = work / "sequences" / name

@@ -18,7 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from flowcam_cli import flow, synthetic, video
+from flowcam_cli import flow, video
+
+from flowcam_cli.training import synthetic
 from flowcam_cli.pipeline import working_size_for
 
 REPO = Path(__file__).resolve().parents[1]

@@ -31,7 +31,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from flowcam_cli import export, pipeline, synthetic, video
+from flowcam_cli import export, pipeline, video
+
+from flowcam_cli.training import synthetic
 from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
 
 REPO = Path(__file__).resolve().parents[1]

@@ -20,7 +20,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from flowcam_cli import pipeline, synthetic, video
+from flowcam_cli import pipeline, video
+
+from flowcam_cli.training import synthetic
 from flowcam_cli.evaluation import evaluate_trajectory, read_tum
 from flowcam_cli.keyframes import select_keyframes
 from flowcam_cli.model import load_checkpoint

@@ -485,7 +485,7 @@ def run_batch(items: list[str], root: Path, poses_options, options: BatchOptions
         return report
 
     write_report()
-    options_dict = {k: v for k, v in asdict(poses_options).items()}
+    options_dict = {**asdict(poses_options), "threads": threads}  # every run keeps to its share of the cores
     with reporter.stage("batch", total=len(todo)) as advance:
         def on_row(row: dict) -> None:
             rows[row["name"]] = row

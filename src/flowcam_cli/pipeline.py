@@ -168,7 +168,14 @@ def configure_threads(threads: int | None) -> int:
 THREADS = {"count": None}
 
 
+_MODELS: dict = {}  # checkpoints loaded by this process (a batch worker loads each once)
+
+
 def _load_model(path, device_name: str):
+    """The checkpoint at `path` (None: the shipped one) on the device, loaded once per process
+    (a fresh copy of the weights each time: fine-tuning changes them)."""
+    import copy
+
     import torch
 
     from .model import load_checkpoint, resolve_device
@@ -176,7 +183,11 @@ def _load_model(path, device_name: str):
     if THREADS["count"]:
         torch.set_num_threads(THREADS["count"])
     device = resolve_device(device_name)
-    return load_checkpoint(path, device=device), device
+    key = (settings_hash(_model_identity(path)), str(device))
+    if key not in _MODELS:
+        _MODELS.clear()  # one at a time: a batch uses one model
+        _MODELS[key] = load_checkpoint(path, device=device)
+    return copy.deepcopy(_MODELS[key]), device
 
 
 def _model_identity(path) -> dict | None:
