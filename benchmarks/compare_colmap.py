@@ -1,22 +1,25 @@
-"""flowcam poses against COLMAP (pycolmap incremental SfM): same frames, same machine, one run each.
+"""flowcam poses against COLMAP (pycolmap's incremental and global mappers): same frames, same machine.
 
     python benchmarks/compare_colmap.py [--sequences NAME ...] [--colmap-size 640]
-        [--skip-colmap] [--skip-flowcam] [--json rows.json] [--work DIR] [--flowcam-args "..."]
+        [--colmap-mappers incremental global] [--skip-colmap] [--skip-flowcam] [--json rows.json]
+        [--work DIR] [--flowcam-args "..."]
 
 For every sequence (default: each real sequence in ../shared/data, then synthetic "room" scenes
 of the trajectory kinds forward, orbit, pan and shake, 60 frames at 320x240 rendered by
 flowcam_cli.synthetic) it runs
 
 - COLMAP, pycolmap 4.x: SIFT extraction on the CPU (one shared camera), sequential matching,
-  incremental mapping; once with the true intrinsics (PINHOLE, held fixed in bundle adjustment)
-  and once without (SIMPLE_RADIAL, refined). The images are the sequence's frames resized to
-  --colmap-size on the long side, named by frame index; the best (most registered images) of the
-  returned models is scored;
+  then the incremental mapper and the global mapper (`pycolmap.global_mapping`, GLOMAP; without
+  intrinsics `pycolmap.calibrate_view_graph` first); each once with the true intrinsics
+  (PINHOLE, held fixed in bundle adjustment) and once without (SIMPLE_RADIAL, refined). The
+  images are the sequence's frames resized to --colmap-size on the long side, named by frame
+  index; the best (most registered images) of the returned models is scored;
 - `flowcam poses` on an mp4 encoded from the same frames (mp4v, at the sequence's rate, so a
-  decoded frame number equals its frames/ index): --refine ba and --refine none, each with the
-  true intrinsics (--intrinsics fx,fy,cx,cy) and without; plus --refine ba with the true
-  intrinsics and --stride 1, which writes every frame (the dynamic keyframe choice writes only
-  keyframes, so only that run can show "every frame registered").
+  decoded frame number equals its frames/ index): --refine ba with the true intrinsics
+  (--intrinsics fx,fy,cx,cy) and without, each run 3 times (the median run is shown, with the
+  spread), --refine none with them, and --refine ba with them and --stride 1, which writes
+  every frame (the dynamic keyframe choice writes only keyframes, so only that run can show
+  "every frame registered", and it scores all frames beside the keyframe-only default).
 
 Each method runs in its own child process (COLMAP too: `--_colmap-child`), so its wall time and
 peak memory (the child's maximum resident set size, from os.wait4) are end to end: for COLMAP
@@ -26,10 +29,11 @@ referee, ../shared/tools/trajeval.py (Sim(3)-aligned ATE as % of the GT path len
 relative rotation error between consecutive estimated frames, the FlowCam paper's ATE over
 20-frame clips).
 
-Prints one table per sequence, a verdict per target of the issue (every frame registered; ATE
-within 2x of COLMAP with intrinsics wherever COLMAP registers >= 90 % of the frames; faster than
-COLMAP end to end) and, at the end, the verdicts over all sequences. --json also writes every
-row (all trajeval numbers, commands, logs).
+Prints one table per sequence, a verdict per target (every frame registered; ATE at most the
+better COLMAP mapper's with intrinsics wherever it registers >= 90 % of the frames, within 2x on
+ingp_fox; the focal length within 3 % without intrinsics; end-to-end time at most a third of
+the incremental mapper's and below the global mapper's) and, at the end, the verdicts over all
+sequences. --json also writes every row (all trajeval numbers, commands, logs).
 
 On the static EuRoC sequence the Sim(3) alignment is ill-posed (a zero-length path has no scale),
 so ATE there is meaningless; its note column gives the rotation error and the estimate's
@@ -75,12 +79,13 @@ IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp"}
 
 # (key, label, kind, settings)
 METHODS = [
-    ("colmap_K", "COLMAP known K", "colmap", {"known": True}),
-    ("colmap_noK", "COLMAP unknown K", "colmap", {"known": False}),
-    ("flowcam_ba_K", "flowcam ba known K", "flowcam", {"known": True, "refine": "ba"}),
+    ("colmap_K", "COLMAP known K", "colmap", {"known": True, "mapper": "incremental"}),
+    ("colmap_noK", "COLMAP unknown K", "colmap", {"known": False, "mapper": "incremental"}),
+    ("colmap_global_K", "COLMAP global known K", "colmap", {"known": True, "mapper": "global"}),
+    ("colmap_global_noK", "COLMAP global unknown K", "colmap", {"known": False, "mapper": "global"}),
+    ("flowcam_ba_K", "flowcam ba known K", "flowcam", {"known": True, "refine": "ba", "runs": 3}),
     ("flowcam_none_K", "flowcam none known K", "flowcam", {"known": True, "refine": "none"}),
-    ("flowcam_ba_noK", "flowcam ba unknown K", "flowcam", {"known": False, "refine": "ba"}),
-    ("flowcam_none_noK", "flowcam none unknown K", "flowcam", {"known": False, "refine": "none"}),
+    ("flowcam_ba_noK", "flowcam ba unknown K", "flowcam", {"known": False, "refine": "ba", "runs": 3}),
     ("flowcam_ba_K_s1", "flowcam ba known K stride 1", "flowcam", {"known": True, "refine": "ba", "stride": 1}),
 ]
 
@@ -289,13 +294,22 @@ def colmap_child(config_path: Path) -> int:
     pycolmap.match_sequential(db_path, matching_options=matching, device=pycolmap.Device.cpu)
     timings["match"] = time.perf_counter() - tick
 
-    options = pycolmap.IncrementalPipelineOptions()
-    if cfg["known"]:
-        options.ba_refine_focal_length = False
-        options.ba_refine_principal_point = False
-        options.ba_refine_extra_params = False
     tick = time.perf_counter()
-    recs = pycolmap.incremental_mapping(db_path, image_dir, models_dir, options)
+    if cfg.get("mapper") == "global":
+        if not cfg["known"]:
+            pycolmap.calibrate_view_graph(str(db_path))
+        options = pycolmap.GlobalPipelineOptions()
+        if cfg["known"]:
+            options.mapper.bundle_adjustment.refine_focal_length = False
+            options.mapper.bundle_adjustment.refine_extra_params = False
+        recs = pycolmap.global_mapping(db_path, image_dir, models_dir, options)
+    else:
+        options = pycolmap.IncrementalPipelineOptions()
+        if cfg["known"]:
+            options.ba_refine_focal_length = False
+            options.ba_refine_principal_point = False
+            options.ba_refine_extra_params = False
+        recs = pycolmap.incremental_mapping(db_path, image_dir, models_dir, options)
     timings["map"] = time.perf_counter() - tick
 
     result = {"models": len(recs), "registered": 0, "timings_s": timings,
@@ -312,11 +326,11 @@ def colmap_child(config_path: Path) -> int:
     return 0
 
 
-def run_colmap(seq: dict, known: bool, colmap_size: int, work: Path) -> dict:
+def run_colmap(seq: dict, known: bool, colmap_size: int, work: Path, mapper: str = "incremental") -> dict:
     work.mkdir(parents=True, exist_ok=True)
     (work / "result.json").unlink(missing_ok=True)
     config = {"work": str(work), "frames": [str(f) for f in seq["frames"]], "size": list(seq["size"]),
-              "colmap_size": colmap_size, "known": known, "K": list(seq["K"])}
+              "colmap_size": colmap_size, "known": known, "K": list(seq["K"]), "mapper": mapper}
     config_path = work / "config.json"
     config_path.write_text(json.dumps(config))
     cmd = [sys.executable, str(Path(__file__).resolve()), "--_colmap-child", str(config_path)]
@@ -349,6 +363,23 @@ def flowcam_command() -> list[str]:
 
 
 def run_flowcam(seq: dict, settings: dict, extra: list[str], out: Path) -> dict:
+    """One flowcam method, `settings["runs"]` times (default 1): the row of the run with the
+    median ATE, and the spread (min, max) of the ATE and the wall time over the runs."""
+    runs = []
+    for k in range(settings.get("runs", 1)):
+        runs.append(_run_flowcam_once(seq, settings, extra, out if k == 0 else out.with_name(f"{out.name}_run{k + 1}")))
+    scored = [r for r in runs if "error" not in r and "ate_pct_path" in (r.get("eval") or {})]
+    if len(scored) < len(runs) or len(runs) == 1:
+        return next((r for r in runs if "error" in r), runs[0])
+    scored.sort(key=lambda r: r["eval"]["ate_pct_path"])
+    row = dict(scored[len(scored) // 2])
+    ates = [r["eval"]["ate_pct_path"] for r in scored]
+    row["runs"] = {"count": len(runs), "ate_pct_path": ates, "wall_s": [r["wall_s"] for r in runs],
+                   "focal_rel_error": [r.get("focal_rel_error") for r in scored]}
+    return row
+
+
+def _run_flowcam_once(seq: dict, settings: dict, extra: list[str], out: Path) -> dict:
     cmd = [*flowcam_command(), "poses", str(seq["video"]), "--out", str(out), "--quiet", "--overwrite"]
     if settings["known"]:
         cmd += ["--intrinsics", ",".join(f"{v:.6f}" for v in seq["K"])]
@@ -371,6 +402,10 @@ def run_flowcam(seq: dict, settings: dict, extra: list[str], out: Path) -> dict:
     row["frames_in_range"] = summary.get("input", {}).get("frames_in_range")
     row["flowcam_timings_s"] = summary.get("timings_s")
     row["flowcam_warnings"] = summary.get("warnings")
+    row["verdict"] = (summary.get("verdict") or {}).get("overall")
+    written = summary.get("intrinsics_written") or {}
+    if written.get("fx"):  # in pixels of the written images: the video's (the benchmark's own frames)
+        row["focal_rel_error"] = written["fx"] / seq["K"][0] - 1
     row["eval"] = trajeval(seq["seq_dir"], out)
     model = out / "sparse" / "0"
     if model.is_dir():
@@ -409,6 +444,13 @@ def row_cells(seq: dict, row: dict) -> list[str]:
         note.append(f"COLMAP registered {row['colmap']['registered']} images ({row['colmap']['models']} models)")
     if row["kind"] == "colmap" and row.get("colmap", {}).get("models", 0) > 1:
         note.append(f"{row['colmap']['models']} models {row['colmap']['models_registered']}")
+    if row.get("runs"):
+        ates = row["runs"]["ate_pct_path"]
+        note.append(f"median of {row['runs']['count']} runs, ATE {min(ates):.3f}-{max(ates):.3f}")
+    if row.get("focal_rel_error") is not None and not row["settings"].get("known"):
+        note.append(f"focal {100 * row['focal_rel_error']:+.1f} %")
+    if row.get("verdict"):
+        note.append(f"verdict {row['verdict']}")
     return [row["label"], reg_cell, scored, kf,
             fmt(ev.get("ate_pct_path"), ".3f") if usable else "-",
             fmt(ev.get("rpe_rot_deg_mean"), ".3f") if usable else "-",
@@ -466,48 +508,65 @@ def verdicts(seq: dict, rows: dict[str, dict]) -> dict[str, dict]:
     else:
         out["registered"] = {"pass": None, "text": "stride-1 flowcam run not available"}
 
-    # 2. ATE within 2x of COLMAP-K where COLMAP-K registers >= 90 %
-    ck = rows.get("colmap_K")
+    # 2. ATE at most the better COLMAP mapper's with K (where it registers >= 90 %); ingp_fox within 2x
+    candidates = [rows.get(k) for k in ("colmap_K", "colmap_global_K")]
+    usable = [r for r in candidates if ok(r) and (r.get("est_registered") or 0) >= 0.9 * seq["n_frames"]
+              and "ate_pct_path" in (r.get("eval") or {})]
+    limit = 2.0 if seq["name"].startswith("ingp_fox") else 1.0
+    flow_K = [k for k in flow_keys if rows[k]["settings"].get("known") and rows[k]["settings"].get("refine") == "ba"]
     if seq["static"]:
         out["ate"] = {"pass": None, "text": "n/a: static sequence (Sim(3) alignment ill-posed)"}
-    elif not ok(ck):
-        out["ate"] = {"pass": None, "text": "n/a: COLMAP known K not run"}
-    elif (ck.get("est_registered") or 0) < 0.9 * seq["n_frames"] or "ate_pct_path" not in (ck.get("eval") or {}):
-        out["ate"] = {"pass": None, "text": f"n/a: COLMAP known K registered {ck.get('est_registered')}/"
-                                            f"{seq['n_frames']} (< 90 %)"}
-    elif not flow_keys:
+    elif not usable:
+        out["ate"] = {"pass": None, "text": "n/a: no COLMAP mapper with K registered >= 90 %"}
+    elif not flow_K:
         out["ate"] = {"pass": None, "text": "n/a: no flowcam run"}
     else:
-        ref = ck["eval"]["ate_pct_path"]
+        best = min(usable, key=lambda r: r["eval"]["ate_pct_path"])
+        ref = best["eval"]["ate_pct_path"]
         parts, passes = [], []
-        for k in flow_keys:
+        for k in flow_K:
             ate = (rows[k].get("eval") or {}).get("ate_pct_path") if ok(rows[k]) else None
             ratio = ate / ref if ate is not None and ref > 0 else None
-            good = ratio is not None and ratio <= 2.0
+            good = ratio is not None and ratio <= limit
             passes.append(good)
-            parts.append(f"{short(k)} {fmt(ratio, '.1f')}x {'ok' if good else 'FAIL'}" if ok(rows[k])
+            parts.append(f"{short(k)} {fmt(ratio, '.2f')}x {'ok' if good else 'FAIL'}" if ok(rows[k])
                          else f"{short(k)} failed")
-        out["ate"] = {"pass": all(passes), "text": f"vs COLMAP known K {ref:.3f} %: " + ", ".join(parts),
-                      "per_method": dict(zip(flow_keys, passes))}
+        out["ate"] = {"pass": all(passes), "text": f"vs {best['label']} {ref:.3f} % (limit {limit:g}x): " + ", ".join(parts),
+                      "per_method": dict(zip(flow_K, passes))}
 
-    # 3. faster than COLMAP end to end
-    colmap_walls = [(rows[k]["label"], rows[k]["wall_s"]) for k in ("colmap_K", "colmap_noK") if ok(rows.get(k))]
-    if not colmap_walls or not flow_keys:
+    # 3. focal length within 3 % without K
+    noK = rows.get("flowcam_ba_noK")
+    if seq["static"] or not ran(noK):
+        out["focal"] = {"pass": None, "text": "n/a"}
+    elif not ok(noK) or noK.get("focal_rel_error") is None:
+        out["focal"] = {"pass": False, "text": "flowcam unknown K failed"}
+    else:
+        errors = [e for e in (noK.get("runs") or {}).get("focal_rel_error", [noK["focal_rel_error"]]) if e is not None]
+        worst = max(abs(e) for e in errors)
+        out["focal"] = {"pass": worst <= 0.03, "text": "focal error " + ", ".join(f"{100 * e:+.1f} %" for e in errors)}
+
+    # 4. time: at most a third of COLMAP incremental's, and below its global mapper's
+    walls = {k: rows[k]["wall_s"] for k in ("colmap_K", "colmap_global_K") if ok(rows.get(k))}
+    if not walls or not flow_K:
         out["faster"] = {"pass": None, "text": "n/a: COLMAP or flowcam not run"}
     else:
-        ref_label, ref_wall = colmap_walls[0]
         parts, passes = [], []
-        for k in flow_keys:
-            speed = ref_wall / rows[k]["wall_s"] if ok(rows[k]) else None
-            passes.append(speed is not None and speed > 1.0)
-            parts.append(f"{short(k)} {speed:.2f}x" if speed is not None else f"{short(k)} failed")
-        out["faster"] = {"pass": all(passes), "text": f"speed-up vs {ref_label} ({ref_wall:.1f} s): " + ", ".join(parts),
-                         "per_method": dict(zip(flow_keys, passes))}
+        for k in flow_K:
+            wall = rows[k]["wall_s"] if ok(rows[k]) else None
+            good = wall is not None and wall <= walls.get("colmap_K", float("inf")) / 3 \
+                and wall < walls.get("colmap_global_K", float("inf"))
+            passes.append(good)
+            parts.append(f"{short(k)} {fmt(wall, '.1f')} s" + (" ok" if good else " FAIL"))
+        refs = ", ".join(f"{rows[k]['label']} {w:.1f} s" for k, w in walls.items())
+        out["faster"] = {"pass": all(passes), "text": f"vs {refs}: " + ", ".join(parts),
+                         "per_method": dict(zip(flow_K, passes))}
     return out
 
 
-TARGETS = [("registered", "every frame registered"), ("ate", "ATE within 2x of COLMAP-K (COLMAP >= 90 %)"),
-           ("faster", "faster than COLMAP end to end")]
+TARGETS = [("registered", "every frame registered"),
+           ("ate", "ATE <= the better COLMAP mapper with K (fox: 2x)"),
+           ("focal", "focal length within 3 % without K"),
+           ("faster", "time <= 1/3 incremental COLMAP and < global")]
 
 
 def mark(passed) -> str:
@@ -555,6 +614,8 @@ def main(argv: list[str] | None = None) -> int:
                              "'synthetic_' prefix optional). Default: all shared + the four synthetic kinds")
     parser.add_argument("--colmap-size", type=int, default=640, help="long side of COLMAP's images (default 640)")
     parser.add_argument("--skip-colmap", action="store_true")
+    parser.add_argument("--colmap-mappers", nargs="+", default=["incremental", "global"],
+                        choices=["incremental", "global"], help="which COLMAP mappers to run (default both)")
     parser.add_argument("--skip-flowcam", action="store_true")
     parser.add_argument("--json", type=Path, metavar="PATH", help="also write all rows as JSON")
     parser.add_argument("--work", type=Path, metavar="DIR", help="scratch folder (kept); default a temporary one")
@@ -599,7 +660,11 @@ def main(argv: list[str] | None = None) -> int:
                 log(f"[{seq['name']}] {label} ...")
                 run_dir = work / "runs" / seq["name"]
                 if kind == "colmap":
-                    row.update(run_colmap(seq, settings["known"], args.colmap_size, run_dir / key))
+                    if settings["mapper"] not in args.colmap_mappers:
+                        row["skipped"] = True
+                        rows[key] = row
+                        continue
+                    row.update(run_colmap(seq, settings["known"], args.colmap_size, run_dir / key, settings["mapper"]))
                 else:
                     row.update(run_flowcam(seq, settings, extra, run_dir / key))
                 ev = row.get("eval") or {}

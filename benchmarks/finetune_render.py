@@ -11,10 +11,11 @@ and reports after each budget:
 - ATE (% of the GT path, Sim(3)) of the bundle-adjusted and of the feed-forward poses;
 - depth error (synthetic only): mean absolute relative error of the written depth maps against
   the renderer's z-depth after one global median scale (the monocular scale is arbitrary);
-- novel-view quality: PSNR and SSIM of the held-out keyframes (every keyframe that is not a
-  render context: not the first, middle or last) re-rendered by the radiance field at their
-  estimated poses at --resolution, against the keyframes; and seconds per rendered frame for
-  the radiance field and for the point renderer;
+- novel-view quality: PSNR and SSIM of the held-out keyframes — the last quarter of the keyframes,
+  which fine-tuning never sees (`flowcam finetune --hold-out`) and which are not render contexts
+  (the first, middle and last of the other keyframes are) — re-rendered by the radiance field at
+  their estimated poses at --resolution, against the keyframes; and seconds per rendered frame
+  for the radiance field and for the point renderer;
 - the fine-tuning wall time.
 """
 
@@ -31,7 +32,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from flowcam_cli import export, pipeline, video
+from flowcam_cli import pipeline, video
 
 from flowcam_cli.training import synthetic
 from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
@@ -83,8 +84,8 @@ def depth_error(out: Path, gt_folder: Path) -> float | None:
         return None
     summary = pipeline.read_result(out)
     ratios, pairs = [], []
-    for index in summary["keyframes"]["indices"]:
-        estimate = np.load(out / "depth" / export.image_name(index).replace(".png", ".npy"))
+    for name, index in zip(summary["images"], summary["keyframes"]["indices"]):
+        estimate = np.load(out / "depth" / f"{Path(name).stem}.npy")
         truth = np.load(gt_folder / "depth" / f"{index:06d}.npy")
         truth = video.resize_nearest(truth, estimate.shape[::-1])
         valid = (estimate > 0) & (truth > 0)
@@ -95,22 +96,28 @@ def depth_error(out: Path, gt_folder: Path) -> float | None:
     return float(errors.mean())
 
 
+def held_out(count: int) -> int:
+    """How many of the last keyframes are held out: a quarter, at least 2."""
+    return max(2, count // 4)
+
+
 def render_quality(out: Path, resolution: int) -> tuple[float, float, float, float]:
     summary = pipeline.read_result(out)
     indices = summary["keyframes"]["indices"]
-    contexts = {0, len(indices) // 2, len(indices) - 1}
+    train = len(indices) - held_out(len(indices))
+    contexts = sorted({0, train // 2, train - 1})
     timings = {}
     for renderer in ("nerf", "points"):
-        record = pipeline.run_render(out, pipeline.RenderCommand(trajectory="input", renderer=renderer,
-                                                                 resolution=resolution, out=out / "render" / f"bench_{renderer}",
-                                                                 overwrite=True))
+        record = pipeline.run_render(out, pipeline.RenderCommand(
+            trajectory="input", renderer=renderer, resolution=resolution, out=out / "render" / f"bench_{renderer}",
+            overwrite=True, context=",".join(str(indices[c]) for c in contexts)))
         timings[renderer] = record["seconds_per_frame"]
         size = tuple(record["size"])
     scores = []
-    for i, index in enumerate(indices):
-        if i in contexts:
+    for i, (name, index) in enumerate(zip(summary["images"], indices)):
+        if i < train:
             continue
-        truth = video.resize(video.read_image(out / "images" / export.image_name(index)), size)
+        truth = video.resize(video.read_image(out / "images" / name), size)
         rendered = video.read_image(out / "render" / "bench_nerf" / "frames" / f"{i:06d}.png")
         scores.append((psnr(rendered, truth), ssim(rendered, truth)))
     mean = np.mean(np.array(scores), axis=0) if scores else (float("nan"), float("nan"))
@@ -153,7 +160,9 @@ def main() -> None:
                 shutil.copytree(out, target)
                 if budget > 0:
                     tick = time.perf_counter()
-                    pipeline.run_finetune(target, pipeline.FinetuneCommand(steps=budget, checkpoint_every=max(budget, 1)))
+                    keyframes = len(pipeline.read_result(target)["keyframes"]["indices"])
+                    pipeline.run_finetune(target, pipeline.FinetuneCommand(
+                        steps=budget, checkpoint_every=max(budget, 1), hold_out=held_out(keyframes)))
                     seconds = time.perf_counter() - tick if refine == "ba" else seconds
                 current[refine] = target
             ate = {r: evaluate_trajectory(read_trajectory(p), gt)["ate_pct_path"] for r, p in current.items()}

@@ -20,8 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from flowcam_cli import pipeline, video
-
+from flowcam_cli import video
 from flowcam_cli.training import synthetic
 from flowcam_cli.evaluation import evaluate_trajectory, read_tum
 from flowcam_cli.keyframes import select_keyframes
@@ -48,20 +47,32 @@ def sequences(seeds: int, shared: bool):
 
 
 def run(model, checkpoint, images, indices, intrinsics, gt, use_confidence):
-    size = pipeline.working_size_for(images[0].shape[1], images[0].shape[0], None)
+    """The stages of `flowcam poses --refine none` up to the network, in a scratch folder."""
+    import tempfile
+
+    from flowcam_cli import inference
+    from flowcam_cli.flow import compute_flow_set, make_flow_estimator
+    from flowcam_cli.keyframes import working_size_for
+    from flowcam_cli.workspace import DiskArray
+
+    size = working_size_for(images[0].shape[1], images[0].shape[0], None)
     thumbs = [video.to_gray(video.resize(im, video.working_size(size[0], size[1], 160))) for im in images]
     choice = select_keyframes(thumbs)
-    keyframes = np.stack([video.resize(images[p], size) for p in choice.positions])
-    flows = pipeline.pair_flows(list(keyframes), pipeline.make_flow_estimator("dis", preset="fine"))
-    k_working = pipeline._scale_to(intrinsics, (images[0].shape[1], images[0].shape[0]), size)
-    clip, _ = pipeline.network_clip(keyframes, flows, k_working, checkpoint, "cpu")
-    tick = time.perf_counter()
-    world, _, _ = pipeline.infer_windows(model, clip, window=15, overlap=3, depth_size=64,
-                                         use_confidence=use_confidence)
-    seconds = (time.perf_counter() - tick) / len(keyframes)
+    with tempfile.TemporaryDirectory(prefix="model-eval-") as tmp:
+        tmp = Path(tmp)
+        stack = DiskArray.create(tmp / "images.npy", (len(choice.positions), size[1], size[0], 3), np.uint8)
+        for k, p in enumerate(choice.positions):
+            stack.write(k, video.resize(images[p], size))
+        flows = compute_flow_set(stack, make_flow_estimator("dis", preset="fine"), tmp)
+        k_working = inference.scale_intrinsics(intrinsics, (images[0].shape[1], images[0].shape[0]), size)
+        clips = inference.NetworkClips(stack, flows, checkpoint, "cpu")
+        tick = time.perf_counter()
+        world, _, _, _ = inference.infer_windows(model, clips, k_working, window=15, overlap=3, depth_size=64,
+                                                 use_confidence=use_confidence)
+        seconds = (time.perf_counter() - tick) / len(choice.positions)
     estimate = {indices[p]: m for p, m in zip(choice.positions, world)}
     metrics = evaluate_trajectory(estimate, gt)
-    return len(keyframes), metrics["ate_pct_path"], metrics["rpe_rot_deg_mean"], seconds
+    return len(choice.positions), metrics["ate_pct_path"], metrics["rpe_rot_deg_mean"], seconds
 
 
 def main() -> None:

@@ -24,7 +24,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from flowcam_cli import synthetic
+from flowcam_cli.training import synthetic
 
 HERE = Path(__file__).resolve().parent
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import resource
 import shutil
 import signal
 import subprocess
@@ -122,11 +121,15 @@ def test_a_run_under_max_memory_stays_under_it(tmp_path):
     peaks under the bound."""
     clip = _clip(tmp_path, "long", "orbit", 9, frames=160)
     limit = "0.76G"
-    result = subprocess.run([sys.executable, "-m", "flowcam_cli", "poses", str(clip), "--out", str(tmp_path / "out"),
-                             "--stride", "1", "--max-memory", limit, "--quiet"], capture_output=True, text=True,
-                            timeout=900)
-    assert result.returncode == 0, result.stderr
-    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024
+    log = tmp_path / "stderr.txt"
+    with log.open("w") as stderr:
+        child = subprocess.Popen([sys.executable, "-m", "flowcam_cli", "poses", str(clip), "--out",
+                                  str(tmp_path / "out"), "--stride", "1", "--max-memory", limit, "--quiet"],
+                                 stdout=subprocess.DEVNULL, stderr=stderr)
+        _, status, usage = os.wait4(child.pid, 0)  # this child's own peak, not the largest of all earlier children
+        child.returncode = os.waitstatus_to_exitcode(status)
+    assert child.returncode == 0, log.read_text()
+    peak = usage.ru_maxrss * 1024
     refinement = json.loads((tmp_path / "out" / "summary.json").read_text())["refinement"]
     cap = pipeline.max_observations(limit)
     assert refinement["observations_before_cap"] > cap >= refinement["observations"]

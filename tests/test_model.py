@@ -178,3 +178,25 @@ def test_training_steps_lower_the_loss_on_a_fixed_clip(clip):
         optimizer.step()
     after = loss_now()
     assert after < 0.8 * before, (before, after)
+
+
+def test_the_shipped_models_feed_forward_poses_stay_accurate(tmp_path):
+    """The shipped checkpoint, through the whole pipeline, gives feed-forward poses (before any
+    bundle adjustment) within a stated bound on a held-out synthetic clip: a broken or untrained
+    checkpoint fails here (an untrained one measured 40-90 % of the path; the shipped one ~1-3 %)."""
+    import numpy as np
+
+    from conftest import write_video
+    from flowcam_cli import pipeline
+    from flowcam_cli.evaluation import evaluate_trajectory
+
+    seq = synthetic.render_sequence("orbit", "room", n_frames=40, width=160, height=120, seed=90_123, motion_scale=1.5)
+    path = write_video(tmp_path / "clip.mp4", list(seq.images), fps=15.0)
+    k = seq.intrinsics
+    summary = pipeline.run_poses(path, tmp_path / "out", pipeline.PosesOptions(
+        intrinsics=(k[0, 0], k[1, 1], k[0, 2], k[1, 2]), refine="none"))
+    feed_forward = np.load(tmp_path / "out" / "work" / "inference" / "world_from_cam.npy")
+    estimate = dict(zip(summary["keyframes"]["indices"], feed_forward))
+    metrics = evaluate_trajectory(estimate, dict(enumerate(seq.world_from_cam)))
+    assert metrics["ate_pct_path"] < 6.0, metrics["ate_pct_path"]
+    assert metrics["rpe_rot_deg_mean"] < 2.0, metrics["rpe_rot_deg_mean"]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import cv2
 import numpy as np
 import pycolmap
 import pytest
@@ -47,7 +48,7 @@ def test_layout_and_summary(result, sequence):
     for name in ("images", "sparse/0/cameras.bin", "sparse/0/images.bin", "sparse/0/points3D.bin",
                  "sparse/0/images.txt", "depth", "transforms.json", "trajectory.tum", "trajectory_frames.tum",
                  "trajectory.png", "summary.json", "sparse_pc.ply", "work/flow/flow.json",
-                 "work/keyframes/images.npy", "work/reconstruction/model", "stereo/depth_maps", ".flowcam.json"):
+                 "work/keyframes/images.npy", "work/reconstruction/model", "dense/fused.ply", ".flowcam.json"):
         assert (out / name).exists(), name
     on_disk = json.loads((out / "summary.json").read_text())
     assert on_disk["frames_registered"] == len(on_disk["keyframes"]["indices"]) >= 3
@@ -57,12 +58,12 @@ def test_layout_and_summary(result, sequence):
     assert not (out / ".flowcam-partial").exists() and not (out / ".flowcam.lock").exists()  # nothing left over
 
 
-def test_model_reads_back_with_pinhole_camera_at_image_size(result):
+def test_model_reads_back_with_its_camera_at_image_size(result):
     out, summary = result
     rec = load_model(out)
     assert rec.num_reg_images() == len(summary["keyframes"]["indices"])
     camera = rec.cameras[1]
-    assert camera.model.name in ("PINHOLE", "SIMPLE_PINHOLE")
+    assert camera.model.name == "SIMPLE_RADIAL"  # unknown intrinsics: one focal length and k1 estimated
     assert (camera.width, camera.height) == (192, 144)  # the input's size ("original")
     assert rec.num_points3D() > 100
 
@@ -150,30 +151,56 @@ def test_depth_maps_agree_with_cameras_and_flow(result):
     assert rec.num_points3D() > 0
 
 
-def read_colmap_depth(path):
-    """COLMAP's own reader (scripts/python/read_write_dense.py), restated: Fortran-order
-    (width, height) reshape, then transposed."""
-    data = path.read_bytes()
-    width, height, channels, rest = data.split(b"&", 3)
-    values = np.frombuffer(rest, np.float32)
-    return values.reshape((int(width), int(height), int(channels)), order="F").transpose(1, 0, 2).squeeze()
-
-
-def test_dense_depth_maps_are_in_colmap_layout(result):
+def test_dense_depth_is_a_colmap_workspace_that_fuses(result, sequence):
+    """--dense-depth: COLMAP's own reader takes the depth and normal maps, and its stereo fusion
+    puts points on the synthetic surfaces (checked against the exact depth of a view)."""
     out, summary = result
-    name = f"frame_{summary['keyframes']['indices'][0]:06d}.png"
-    dense = read_colmap_depth(out / "stereo" / "depth_maps" / f"{name}.geometric.bin")
-    assert dense.shape == (144, 192)  # at the written image size
-    npy = np.load(out / "depth" / name.replace(".png", ".npy"))
-    assert npy.shape == (288, 384) == tuple(summary["working_size"][::-1])  # the 192x144 input, enlarged 2x
-    # element for element (not transposed or scrambled): the working-size map, nearest-resized
-    assert np.array_equal(dense, video.resize_nearest(npy, (192, 144)))
+    seq, _ = sequence
+    dense = out / "dense"
+    for name in ("images", "sparse", "stereo/patch-match.cfg", "stereo/fusion.cfg", "fused.ply"):
+        assert (dense / name).exists(), name
+    name = summary["images"][0]
+    depth = pycolmap.DepthMap()
+    depth.read(str(dense / "stereo" / "depth_maps" / f"{name}.geometric.bin"))
+    normal = pycolmap.NormalMap()
+    normal.read(str(dense / "stereo" / "normal_maps" / f"{name}.geometric.bin"))
+    camera = pycolmap.Reconstruction(str(dense / "sparse")).cameras[1]
+    assert (depth.width, depth.height) == (normal.width, normal.height) == (camera.width, camera.height)
+    assert summary["dense_workspace"]["fused_points"] > 1000
+    fused = pycolmap.Reconstruction()
+    fused.import_PLY(str(dense / "fused.ply"))
+    points = np.array([p.xyz for p in fused.points3D.values()])
+    # the fused points, moved into the first ground-truth camera, lie where its exact depth says
+    estimate = read_trajectory(out)
+    keys = sorted(estimate)
+    src = np.stack([estimate[k][:3, 3] for k in keys])
+    dst = np.stack([seq.world_from_cam[k][:3, 3] for k in keys])
+    from flowcam_cli.evaluation import _umeyama
+
+    s, r, t = _umeyama(src, dst)
+    world = points @ (s * r).T + t
+    first = keys[0]
+    cam = (np.linalg.inv(seq.world_from_cam[first]) @ np.c_[world, np.ones(len(world))].T)[:3]
+    z = cam[2]
+    k = seq.intrinsics
+    u = k[0, 0] * cam[0] / np.maximum(z, 1e-9) + k[0, 2]
+    v = k[1, 1] * cam[1] / np.maximum(z, 1e-9) + k[1, 2]
+    h, w = seq.depth.shape[1:]
+    seen = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    true_z = seq.depth[first][v[seen].astype(int), u[seen].astype(int)]
+    visible = z[seen] <= true_z * 1.03  # in front of the visible surface or on it, not behind it
+    on_surface = np.abs(z[seen][visible] / true_z[visible] - 1) < 0.03
+    assert seen.sum() > 200 and on_surface.mean() > 0.8, (seen.sum(), on_surface.mean())
 
 
-def test_colmap_depth_writer_layout_on_a_non_square_map(tmp_path):
-    depth = np.arange(6, dtype=np.float32).reshape(2, 3)
-    export.write_colmap_depth(tmp_path / "d.bin", depth)
-    assert np.array_equal(read_colmap_depth(tmp_path / "d.bin"), depth)
+def test_depth_png_reads_as_the_npy_with_nerfstudios_rule(result):
+    out, summary = result
+    transforms = json.loads((out / "transforms.json").read_text())
+    for frame in transforms["frames"][:3]:
+        png = cv2.imread(str(out / frame["depth_file_path"]), cv2.IMREAD_UNCHANGED)
+        npy = np.load(out / frame["depth_file_path"].replace(".png", ".npy"))
+        assert png.dtype == np.uint16 and png.shape == npy.shape
+        assert np.allclose(png * 1e-3, npy, atol=0.5e-3 + 1e-6)  # depth_unit_scale_factor 1e-3
 
 
 def test_known_intrinsics_are_kept_and_working_size_export(sequence, tmp_path):
@@ -271,8 +298,9 @@ def test_original_size_export_scales_the_camera_and_the_points(sequence, tmp_pat
     errors = [np.linalg.norm(camera.img_from_cam(image.cam_from_world() * rec.points3D[p.point3D_id].xyz) - p.xy)
               for p in image.points2D if p.has_point3D()]
     assert np.median(errors) < 2.0  # 2D points scaled with the camera (else ~ half the image off)
-    dense = read_colmap_depth(out / "stereo" / "depth_maps" / f"{image.name}.geometric.bin")
-    assert dense.shape == (144, 192)
+    depth = pycolmap.DepthMap()
+    depth.read(str(out / "dense" / "stereo" / "depth_maps" / f"{image.name}.geometric.bin"))
+    assert abs(depth.width - 96) <= 2 and abs(depth.height - 72) <= 2  # the working size (less the undistorted border)
 
 
 def test_help_does_not_import_torch():

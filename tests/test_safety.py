@@ -24,7 +24,7 @@ from conftest import REPO, sliding_frames, write_video
 from flowcam_cli import pipeline, video
 from flowcam_cli.training import synthetic
 from flowcam_cli.cli import app
-from flowcam_cli.errors import ConfigError, ExportError, InputError
+from flowcam_cli.errors import ConfigError, ExportError, GeometryError, InputError
 from flowcam_cli.workspace import FolderLock
 
 runner = CliRunner()
@@ -236,7 +236,7 @@ def test_a_killed_run_is_found_and_cleaned_by_the_next(tmp_path):
     process.kill()
     process.wait()
     assert (out / ".flowcam-partial").is_dir()
-    result = flowcam("poses", EXAMPLE, "--out", out, "--max-frames", "6", "--refine", "none")
+    result = flowcam("poses", EXAMPLE, "--out", out, "--stride", "4", "--refine", "none", "--resolution", "160")
     assert result.returncode == 0, result.stderr
     assert "removed the partial results of an interrupted run" in result.stderr
     assert not (out / ".flowcam-partial").exists()
@@ -354,7 +354,11 @@ def test_the_default_orbit_of_an_arc_capture_stays_on_the_arc(done, tmp_path):
 
 def test_too_few_keyframes_for_the_focal_length_is_said(tmp_path):
     # 4 keyframes of the 75-frame example: the flow between them breaks, the sweep has nothing to go by
-    summary = pipeline.run_poses(EXAMPLE, tmp_path / "out", pipeline.PosesOptions(resolution=128, max_frames=4))
+    try:
+        summary = pipeline.run_poses(EXAMPLE, tmp_path / "out", pipeline.PosesOptions(resolution=128, max_frames=4))
+    except GeometryError as exc:  # or the verdict stops the run: the focal length is implausible
+        assert "field of view" in str(exc) and "--fov" in str(exc)
+        return
     assert any("focal length" in w and "--fov" in w for w in summary["warnings"]), summary["warnings"]
 
 

@@ -219,6 +219,11 @@ def poses_options(**values):
     from .pipeline import PosesOptions
 
     values["intrinsics"] = _parse_intrinsics(values.get("intrinsics"))
+    if values.get("distortion") is not None:
+        try:
+            values["distortion"] = tuple(float(v) for v in values["distortion"].replace(" ", "").split(","))
+        except ValueError:
+            raise ConfigError(f"--distortion {values['distortion']!r}: numbers k1,k2[,p1,p2]") from None
     for name in ("focal", "fov", "flow_target"):
         _number(name.replace("_", "-"), values.get(name))
     return PosesOptions(**values)
@@ -242,6 +247,16 @@ def poses(
     intrinsics: Annotated[
         Optional[str], typer.Option(help="Known intrinsics 'fx,fy,cx,cy' in pixels of the input video.")
     ] = None,
+    distortion: Annotated[
+        Optional[str], typer.Option(help="Known lens distortion 'k1,k2[,p1,p2]' (OpenCV's), with --intrinsics.")
+    ] = None,
+    camera_model: Annotated[
+        str, typer.Option(help="'auto' (unknown intrinsics: one focal length and radial distortion k1 are "
+                               "estimated; known: held), 'pinhole', 'simple_radial' or 'opencv' (fx, fy, k1, k2, "
+                               "p1, p2).")
+    ] = "auto",
+    undistort: Annotated[bool, typer.Option("--undistort", help="Also write undistorted images and a PINHOLE model "
+                                                                "to DIR/undistorted (for 3D Gaussian Splatting).")] = False,
     model: Annotated[Optional[Path], typer.Option(help="Model checkpoint (default: the one shipped with flowcam).")] = None,
     device: Device = "auto",
     window: Annotated[int, typer.Option(min=3, help="Keyframes per feed-forward window.")] = 15,
@@ -249,6 +264,18 @@ def poses(
     refine: Annotated[
         str, typer.Option(help="'ba': bundle adjustment over flow tracks (removes drift); 'none': feed-forward poses.")
     ] = "ba",
+    init: Annotated[
+        str, typer.Option(help="Where bundle adjustment starts: 'auto' (COLMAP's global mapper over flow and "
+                               "feature matches, and FlowCam's chained poses too where it fails or leaves doubts; "
+                               "the one that keeps more observations within the outlier bound wins), 'global', "
+                               "'network'; for measuring what the network's start is worth, the network-free "
+                               "'constant-velocity' and 'essential' (essential-matrix odometry).")
+    ] = "auto",
+    feature_matches: Annotated[
+        bool, typer.Option("--feature-matches/--no-feature-matches",
+                           help="Match SIFT features between keyframes that flow does not join (jumps, revisits, the "
+                                "end of an orbit meeting its start) and adjust them with the flow tracks.")
+    ] = True,
     finetune_steps: Annotated[int, typer.Option(min=0, help="Test-time fine-tuning steps before estimating (0 = off).")] = 0,
     image_size: Annotated[
         str, typer.Option(help="Size of the written images and camera: 'original' (input size) or 'working'.")
@@ -258,6 +285,11 @@ def poses(
                                "EXIF kept where possible), 'frame' (frame_000123.png by source frame number), or "
                                "'auto' (source for image folders, frame for videos).")
     ] = "auto",
+    depth_method: Annotated[
+        str, typer.Option(help="'dense': every pixel triangulated from its flow to neighbouring keyframes with the "
+                               "refined cameras, checked across views, the network's depth where geometry cannot "
+                               "tell; 'network': the network's depth alone, scaled to the sparse points.")
+    ] = "dense",
     depth_size: Annotated[int, typer.Option(min=16, help="Long side of the network's depth maps before upsampling "
                                                          "(the network works at its training resolution, 128 px for "
                                                          "the shipped model).")] = 64,
@@ -289,9 +321,10 @@ def poses(
         options = poses_options(
             start=start, end=end, max_frames=max_frames, resolution=resolution, stride=stride,
             flow_target=flow_target, flow=flow, flow_preset=flow_preset, flow_weights=flow_weights, focal=focal, fov=fov,
-            intrinsics=intrinsics, model=model, device=device, window=window, overlap=overlap,
-            refine=refine, finetune_steps=finetune_steps, image_size=image_size, image_names=image_names,
-            depth_size=depth_size, text=text, dense_depth=dense_depth, overwrite=overwrite, resume=resume,
+            intrinsics=intrinsics, distortion=distortion, camera_model=camera_model, undistort=undistort,
+            model=model, device=device, window=window, overlap=overlap,
+            refine=refine, init=init, feature_matches=feature_matches, finetune_steps=finetune_steps, image_size=image_size, image_names=image_names,
+            depth_method=depth_method, depth_size=depth_size, text=text, dense_depth=dense_depth, overwrite=overwrite, resume=resume,
             threads=threads, max_memory=max_memory,
         )
         summary = run_poses(video_path, out, options, reporter)
@@ -320,6 +353,10 @@ def poses_report(out: Path, summary: dict) -> str:
         + ", ".join(f"{name} {value:.1f}" for name, value in summary["timings_s"].items() if name != "total")
         + ")",
     ]
+    verdict = summary.get("verdict") or {}
+    if verdict:
+        reasons = "; ".join(check["reason"] for check in verdict.get("checks", []))
+        lines.append(f"  verdict        {verdict['overall']}" + (f" ({reasons})" if reasons else ""))
     if summary.get("resumed_stages"):
         lines.append(f"  resumed        {', '.join(summary['resumed_stages'])} from the interrupted run")
     if summary["warnings"]:
@@ -562,6 +599,8 @@ def finetune(
     clip_frames: Annotated[int, typer.Option(min=3, help="Keyframes per fine-tuning sub-clip.")] = 6,
     checkpoint_every: Annotated[int, typer.Option(min=1, help="Save DIR/finetune/checkpoint.pt every N steps.")] = 50,
     resume: Annotated[bool, typer.Option("--resume", help="Continue from DIR/finetune/checkpoint.pt.")] = False,
+    hold_out: Annotated[int, typer.Option(min=0, help="Leave the last N keyframes out of the fine-tuning (to "
+                                                      "measure novel views on them honestly).")] = 0,
     device: Device = "auto",
     threads: Threads = None,
     json_out: JsonOut = False,
@@ -579,7 +618,8 @@ def finetune(
         if steps is None and time_budget is None:
             steps = 200
         command = FinetuneCommand(steps=steps, time=time_budget, lr=lr, clip_frames=clip_frames,
-                                  checkpoint_every=checkpoint_every, resume=resume, device=device, threads=threads)
+                                  checkpoint_every=checkpoint_every, resume=resume, device=device, threads=threads,
+                                  hold_out=hold_out)
         summary = run_finetune(folder, command, reporter)
         info = summary["finetune"]
         if summary.get("interrupted"):

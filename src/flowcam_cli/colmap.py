@@ -7,6 +7,7 @@ source frame number, the last run of digits in the file stem (``frame_000123.png
 
 from __future__ import annotations
 
+import os
 import re
 import signal
 from pathlib import Path
@@ -87,32 +88,73 @@ def read_world_from_cam(model_dir: str | Path, numbers: dict[str, int] | None = 
 # Writing and bundle adjustment
 
 
+CAMERA_MODELS = ("pinhole", "simple_radial", "opencv")
+
+
+def make_camera(model: str, size: tuple[int, int], intrinsics: np.ndarray,
+                distortion: tuple[float, ...] | None = None) -> pycolmap.Camera:
+    """A COLMAP camera for images of `size` (width, height): "pinhole" (PINHOLE, fx and fy),
+    "simple_pinhole" (one focal: square pixels), "simple_radial" (one focal, k1), "opencv" (fx, fy,
+    k1, k2, p1, p2). `intrinsics` (3, 3) in pixels of that size; `distortion` the coefficients."""
+    width, height = size
+    fx, fy, cx, cy = intrinsics[0, 0], intrinsics[1, 1], intrinsics[0, 2], intrinsics[1, 2]
+    coefficients = list(distortion or ())
+    if model == "pinhole":
+        params = [fx, fy, cx, cy]
+        name = "PINHOLE"
+    elif model == "simple_pinhole":
+        params, name = [(fx + fy) / 2, cx, cy], "SIMPLE_PINHOLE"
+    elif model == "simple_radial":
+        params, name = [(fx + fy) / 2, cx, cy, (coefficients + [0.0])[0]], "SIMPLE_RADIAL"
+    elif model == "opencv":
+        params, name = [fx, fy, cx, cy, *(coefficients + [0.0] * 4)[:4]], "OPENCV"
+    else:
+        raise ValueError(f"unknown camera model {model!r}")
+    return pycolmap.Camera(model=name, width=width, height=height, params=[float(v) for v in params], camera_id=1)
+
+
+def copy_camera(camera: pycolmap.Camera) -> pycolmap.Camera:
+    """An independent copy, with id 1 (the one camera of our models)."""
+    return pycolmap.Camera(model=camera.model.name, width=camera.width, height=camera.height,
+                           params=list(camera.params), camera_id=1)
+
+
+def camera_record(camera: pycolmap.Camera) -> dict:
+    """fx, fy, cx, cy, the distortion coefficients (k1, k2, p1, p2; zero where the model has none),
+    the model's name and its raw parameters."""
+    k = np.array(camera.calibration_matrix(), np.float64)
+    record = {"fx": float(k[0, 0]), "fy": float(k[1, 1]), "cx": float(k[0, 2]), "cy": float(k[1, 2]),
+              "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0, "model": camera.model.name,
+              "params": [float(v) for v in camera.params], "width": int(camera.width), "height": int(camera.height)}
+    extra = [float(camera.params[i]) for i in camera.extra_params_idxs()]
+    for name, value in zip(("k1", "k2", "p1", "p2"), extra):
+        record[name] = value
+    return record
+
+
+def pinhole_pixels(camera: pycolmap.Camera, xy: np.ndarray) -> np.ndarray:
+    """Pixels (m, 2) of a distorted camera as its undistorted pinhole (calibration_matrix) sees them."""
+    if camera.model.name in ("PINHOLE", "SIMPLE_PINHOLE") or not len(xy):
+        return np.asarray(xy, np.float64)
+    k = np.array(camera.calibration_matrix(), np.float64)
+    normalized = camera.cam_from_img(np.asarray(xy, np.float64))
+    return normalized * np.array([k[0, 0], k[1, 1]]) + k[:2, 2]
+
+
 def build_reconstruction(
     world_from_cam: np.ndarray,
     names: list[str],
-    intrinsics: np.ndarray,
-    size: tuple[int, int],
+    camera: pycolmap.Camera,
     observations: tuple[np.ndarray, np.ndarray, np.ndarray],
     points: np.ndarray,
     colors: np.ndarray,
-    *,
-    shared_focal: bool = False,
 ) -> pycolmap.Reconstruction:
-    """A COLMAP model with one shared pinhole camera.
+    """A COLMAP model with one shared camera (see `make_camera`).
 
-    world_from_cam (frame, 4, 4); names (frame,) image file names; intrinsics (3, 3) in pixels of
-    size (width, height); observations = (point index (obs,), frame index (obs,), xy (obs, 2) in
-    pixels, centres at +0.5 as COLMAP's); points (point, 3) world; colors (point, 3) uint8.
-    `shared_focal`: a SIMPLE_PINHOLE camera (one focal), which bundle adjustment can refine
-    without fx and fy drifting apart; otherwise PINHOLE."""
-    width, height = size
-    fx, fy, cx, cy = intrinsics[0, 0], intrinsics[1, 1], intrinsics[0, 2], intrinsics[1, 2]
-    if shared_focal:
-        camera = pycolmap.Camera(model="SIMPLE_PINHOLE", width=width, height=height,
-                                 params=[(fx + fy) / 2, cx, cy], camera_id=1)
-    else:
-        camera = pycolmap.Camera(model="PINHOLE", width=width, height=height,
-                                 params=[fx, fy, cx, cy], camera_id=1)
+    world_from_cam (frame, 4, 4); names (frame,) image file names; observations = (point index
+    (obs,), frame index (obs,), xy (obs, 2) in pixels of the camera, centres at +0.5 as COLMAP's);
+    points (point, 3) world; colors (point, 3) uint8."""
+    camera = copy_camera(camera)
     rec = pycolmap.Reconstruction()
     rec.add_camera_with_trivial_rig(camera)
     point_of_obs, frame_of_obs, xy = observations
@@ -138,14 +180,15 @@ def build_reconstruction(
     return rec
 
 
-def bundle_adjust(rec: pycolmap.Reconstruction, *, refine_focal: bool, loss_scale_px: float = 2.0,
-                  max_iterations: int = 50, on_iterations=None) -> dict:
-    """Refine poses and points (and the focal length when asked) with a robust (Cauchy) loss.
+def bundle_adjust(rec: pycolmap.Reconstruction, *, refine_focal: bool, refine_extra: bool = False,
+                  loss_scale_px: float = 2.0, max_iterations: int = 50, on_iterations=None) -> dict:
+    """Refine poses and points (and the focal length, the distortion coefficients when asked)
+    with a robust (Cauchy) loss.
     The first two cameras fix the gauge (the first pose, and the scale by the second's position).
     Solved in chunks of ITERATION_CHUNK iterations until converged or `max_iterations` ran, so
     that `on_iterations(n)` reports progress."""
     options = pycolmap.BundleAdjustmentOptions(
-        refine_focal_length=refine_focal, refine_principal_point=False, refine_extra_params=False,
+        refine_focal_length=refine_focal, refine_principal_point=False, refine_extra_params=refine_extra,
         print_summary=False,
     )
     options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
@@ -214,6 +257,43 @@ def write_ply(rec: pycolmap.Reconstruction, path: Path) -> None:
     rec.export_PLY(str(path))
 
 
+def reprojection_rms(rec: pycolmap.Reconstruction) -> float:
+    """Root mean square reprojection error (px) over every observation of a 3D point."""
+    squares, count = 0.0, 0
+    for image in rec.images.values():
+        if not image.has_pose:
+            continue
+        camera = rec.cameras[image.camera_id]
+        cam_from_world = image.cam_from_world()
+        xy, xyz = [], []
+        for point2d in image.points2D:
+            if point2d.has_point3D():
+                xy.append(point2d.xy)
+                xyz.append(rec.points3D[point2d.point3D_id].xyz)
+        if not xy:
+            continue
+        local = np.array([cam_from_world * p for p in xyz])
+        front = local[:, 2] > 1e-9
+        projected = np.array([camera.img_from_cam(p) for p in local[front]]).reshape(-1, 2)
+        squares += float(((projected - np.array(xy)[front]) ** 2).sum())
+        count += int(front.sum())
+    return float(np.sqrt(squares / count)) if count else float("nan")
+
+
+def spanning_points(rec: pycolmap.Reconstruction, frame_count: int) -> np.ndarray:
+    """For each cut between consecutive images (id = frame + 1), the 3D points seen on both sides
+    of it (by an image up to the cut and one after): what holds the two parts of the video
+    together, directly or across a jump. (frame - 1,)"""
+    cuts = np.zeros(frame_count + 1, np.int64)
+    for point in rec.points3D.values():
+        frames = [element.image_id - 1 for element in point.track.elements]
+        first, last = min(frames), max(frames)
+        if last > first:
+            cuts[first] += 1
+            cuts[last] -= 1
+    return np.cumsum(cuts)[: frame_count - 1]
+
+
 def mean_reprojection_error(rec: pycolmap.Reconstruction) -> float:
     rec.update_point_3d_errors()
     return float(rec.compute_mean_reprojection_error())
@@ -247,6 +327,10 @@ def remove_outliers(rec: pycolmap.Reconstruction, max_error_px: float) -> int:
     return removed
 
 
+def read_camera(rec: pycolmap.Reconstruction) -> pycolmap.Camera:
+    return copy_camera(rec.cameras[1])
+
+
 def read_model(rec: pycolmap.Reconstruction, frame_count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The refined state: world_from_cam (frame, 4, 4) in image-id order (image id = frame + 1),
     intrinsics (3, 3), points (point, 3) and their colours (point, 3)."""
@@ -264,20 +348,13 @@ def read_model(rec: pycolmap.Reconstruction, frame_count: int) -> tuple[np.ndarr
 
 
 def rescaled(rec: pycolmap.Reconstruction, size: tuple[int, int]) -> pycolmap.Reconstruction:
-    """A copy whose camera and 2D points are for images resized to size (width, height)."""
+    """A copy whose camera and 2D points are for images resized to size (width, height). A camera
+    with one focal length keeps it (scaled by the mean of the two axes' scales: square pixels stay
+    square, fx = fy)."""
     out = pycolmap.Reconstruction(rec)
     camera = out.cameras[1]
     sx, sy = size[0] / camera.width, size[1] / camera.height
-    params = np.array(camera.params, np.float64)
-    if camera.model.name == "SIMPLE_PINHOLE":
-        params = [params[0] * sx, params[1] * sx, params[2] * sy]
-        if abs(sx - sy) > 1e-3:  # non-uniform resize: needs two focal lengths
-            params = [params[0], params[0] * sy / sx, params[1], params[2]]
-            camera = pycolmap.Camera(model="PINHOLE", width=size[0], height=size[1], params=params, camera_id=1)
-    else:
-        params = [params[0] * sx, params[1] * sy, params[2] * sx, params[3] * sy]
-    camera.width, camera.height = size
-    camera.params = params
+    camera.rescale(int(size[0]), int(size[1]))
     out.cameras[1] = camera
     for image in out.images.values():
         for point in image.points2D:
@@ -299,3 +376,170 @@ def write_model(rec: pycolmap.Reconstruction, folder: Path, *, text: bool = Fals
     rec.write_binary(str(folder))
     if text:
         rec.write_text(str(folder))
+
+
+# --------------------------------------------------------------------------------------------
+# Global structure from motion (GLOMAP in COLMAP 4) over our own correspondences
+
+
+GLOBAL_MAPPER_TRACKS = 2000
+
+
+def global_mapping(names: list[str], camera: pycolmap.Camera, keypoints: list[np.ndarray],
+                   pairs: list[tuple[int, int]], matches: list[np.ndarray], *, intrinsics_known: bool,
+                   work: Path, seed: int = 0, trust_prior: bool = False) -> tuple[list[dict[int, np.ndarray]], pycolmap.Camera | None, dict]:
+    """pycolmap's global mapper (rotation averaging, global positioning, bundle adjustment) on
+    keyframes `names` with `keypoints` (frame → (n, 2) pixels of `camera`) and matches between
+    keyframe `pairs` (keypoint indices, (m, 2)). One shared camera, held fixed when the
+    intrinsics are known; otherwise calibrated over the view graph from the fundamental
+    matrices first (its focal length only a starting value, unless `trust_prior`: measured on a
+    synthetic orbit with true FOV 60°, starting values of 40°, 81° and 120° gave 59.8°, 59.8° and
+    58.3° untrusted, but 59.9°, 57.4° and 116° trusted), then refined with its distortion. Returns the models found (largest first), each
+    {frame: world_from_cam}, the refined camera of the largest, and a report."""
+    work.mkdir(parents=True, exist_ok=True)
+    database = work / "database.db"
+    database.unlink(missing_ok=True)
+    camera = copy_camera(camera)
+    camera.has_prior_focal_length = intrinsics_known or trust_prior
+    verify = pycolmap.TwoViewGeometryOptions()
+    verify.ransac.max_error = 2.0
+    verify.ransac.random_seed = seed  # deterministic: the same result from every run
+    level = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = 0 if os.environ.get("FLOWCAM_COLMAP_LOG") else 2
+    report = {"pairs": len(pairs)}
+    try:
+        db = pycolmap.Database.open(str(database))
+        try:
+            camera_id = db.write_camera(camera)
+            image_ids = []
+            for name, xy in zip(names, keypoints):
+                image_id = db.write_image(pycolmap.Image(name=name, camera_id=camera_id))
+                db.write_keypoints(image_id, np.asarray(xy, np.float32).reshape(-1, 2))
+                image_ids.append(image_id)
+            verified = 0
+            for (a, b), m in zip(pairs, matches):
+                m = np.asarray(m, np.uint32).reshape(-1, 2)
+                db.write_matches(image_ids[a], image_ids[b], m)
+                pa, pb = np.asarray(keypoints[a], np.float64), np.asarray(keypoints[b], np.float64)
+                if intrinsics_known:
+                    geometry = pycolmap.estimate_calibrated_two_view_geometry(camera, pa, camera, pb, m, verify)
+                else:
+                    geometry = pycolmap.estimate_two_view_geometry(camera, pa, camera, pb, m, verify)
+                if len(geometry.inlier_matches) >= 15:
+                    db.write_two_view_geometry(image_ids[a], image_ids[b], geometry)
+                    verified += 1
+            report["verified_pairs"] = verified
+        finally:
+            db.close()
+        if not intrinsics_known:
+            calibration = pycolmap.ViewGraphCalibrationOptions()
+            calibration.random_seed = seed
+            report["view_graph_calibrated"] = bool(pycolmap.calibrate_view_graph(str(database), calibration))
+        options = pycolmap.GlobalPipelineOptions()
+        options.random_seed = seed
+        options.mapper.random_seed = seed
+        for part in ("rotation_averaging", "global_positioning", "retriangulation"):  # each has its own seed
+            getattr(options.mapper, part).random_seed = seed
+        threads = THREADS["ceres"]
+        options.num_threads = threads
+        options.mapper.num_threads = threads
+        options.mapper.bundle_adjustment.refine_focal_length = not intrinsics_known
+        options.mapper.bundle_adjustment.refine_extra_params = not intrinsics_known
+        # a start for our own adjustment (which re-triangulates every track): positions from a
+        # bounded set of tracks are enough, and its retriangulation would be done twice
+        options.mapper.keep_max_num_tracks = GLOBAL_MAPPER_TRACKS
+        options.mapper.skip_retriangulation = True
+        models = pycolmap.global_mapping(str(database), str(work), str(work / "models"), options)
+    finally:
+        pycolmap.logging.minloglevel = level
+    by_name = {name: frame for frame, name in enumerate(names)}
+    found = []
+    for rec in sorted(models.values(), key=lambda r: -r.num_reg_images()):
+        cameras = {}
+        for image in rec.images.values():
+            if image.has_pose and image.name in by_name:
+                matrix = np.eye(4)
+                matrix[:3] = image.cam_from_world().inverse().matrix()
+                cameras[by_name[image.name]] = matrix
+        if cameras:
+            found.append((cameras, rec))
+    report["models"] = [len(c) for c, _ in found]
+    if not found:
+        return [], None, report
+    mapped = copy_camera(found[0][1].cameras[next(iter(found[0][1].cameras))])
+    report["camera"] = {"model": mapped.model.name, "params": [float(v) for v in mapped.params]}
+    return [c for c, _ in found], mapped, report
+
+
+def undistort(model_dir: Path, images_dir: Path, out: Path) -> None:
+    """COLMAP's image undistorter: out/images (undistorted), out/sparse (PINHOLE), out/stereo (the
+    dense workspace's configuration), and COLMAP's run scripts."""
+    level, pycolmap.logging.minloglevel = pycolmap.logging.minloglevel, 2
+    try:
+        pycolmap.undistort_images(str(out), str(model_dir), str(images_dir), output_type="COLMAP",
+                                  num_threads=THREADS["ceres"])
+    finally:
+        pycolmap.logging.minloglevel = level
+
+
+def _normals(depth: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
+    """Unit normals (h, w, 3) of a z-depth map in its camera, facing the camera; 0 where invalid."""
+    height, width = depth.shape
+    ys, xs = np.mgrid[0:height, 0:width] + 0.5
+    points = np.stack([(xs - intrinsics[0, 2]) / intrinsics[0, 0] * depth,
+                       (ys - intrinsics[1, 2]) / intrinsics[1, 1] * depth, depth], -1)
+    normal = np.cross(np.gradient(points, axis=1), np.gradient(points, axis=0))
+    normal /= np.linalg.norm(normal, axis=-1, keepdims=True) + 1e-12
+    normal[normal[..., 2] > 0] *= -1
+    normal[depth <= 0] = 0
+    return normal.astype(np.float32)
+
+
+def dense_workspace(model: pycolmap.Reconstruction, images: list[np.ndarray], names: list[str],
+                    depth: list[np.ndarray], out: Path) -> int:
+    """A COLMAP dense workspace in `out` (what `colmap image_undistorter` writes: images/,
+    sparse/ with a PINHOLE camera, stereo/ with patch-match.cfg and fusion.cfg), filled with our
+    depth maps as geometric depth and normal maps in COLMAP's format, and fused by COLMAP's stereo
+    fusion into out/fused.ply. `model` and `images` at the depth maps' size. Returns the number
+    of fused points."""
+    import tempfile
+
+    from . import video
+
+    with tempfile.TemporaryDirectory(dir=out.parent, prefix=".dense-") as tmp:
+        tmp = Path(tmp)
+        (tmp / "images").mkdir()
+        (tmp / "sparse").mkdir()
+        for name, image in zip(names, images):
+            video.write_image(tmp / "images" / name, image)
+        model.write_binary(str(tmp / "sparse"))
+        undistort(tmp / "sparse", tmp / "images", out)
+    undistorted = pycolmap.Reconstruction(str(out / "sparse"))
+    camera = undistorted.cameras[next(iter(undistorted.cameras))]
+    k_u = np.array(camera.calibration_matrix(), np.float64)
+    source = model.cameras[1]
+    ys, xs = np.mgrid[0 : camera.height, 0 : camera.width] + 0.5
+    normalized = np.stack([(xs.ravel() - k_u[0, 2]) / k_u[0, 0], (ys.ravel() - k_u[1, 2]) / k_u[1, 1],
+                           np.ones(xs.size)], 1)
+    where = source.img_from_cam(normalized)  # the pixel of our (distorted) depth map each one shows
+    col = np.floor(where[:, 0]).astype(np.int64)
+    row = np.floor(where[:, 1]).astype(np.int64)
+    for name, d in zip(names, depth):
+        inside = (col >= 0) & (col < d.shape[1]) & (row >= 0) & (row < d.shape[0])
+        z = np.zeros(xs.size, np.float32)
+        z[inside] = d[row[inside], col[inside]]
+        z = z.reshape(camera.height, camera.width)
+        valid = z[z > 0]
+        low, high = (float(valid.min()), float(valid.max())) if len(valid) else (0.0, 1.0)
+        pycolmap.DepthMap.from_array(z, low, high).write(str(out / "stereo" / "depth_maps" / f"{name}.geometric.bin"))
+        pycolmap.NormalMap.from_array(_normals(z, k_u)).write(
+            str(out / "stereo" / "normal_maps" / f"{name}.geometric.bin"))
+    options = pycolmap.StereoFusionOptions()
+    options.num_threads = THREADS["ceres"]
+    level, pycolmap.logging.minloglevel = pycolmap.logging.minloglevel, 2
+    try:
+        fused = pycolmap.stereo_fusion(str(out / "fused.ply"), str(out), input_type="geometric", options=options,
+                                       output_type="PLY")
+    finally:
+        pycolmap.logging.minloglevel = level
+    return int(fused.num_points3D()) if fused is not None else 0

@@ -1,16 +1,28 @@
-"""Stage 6, depth maps at the working size, in the scene's units.
+"""Stage 6, depth maps at the working size, in the scene's units: dense multi-view depth from the
+refined cameras, filled with the network's depth where geometry cannot tell.
 
-Each keyframe's depth is the network's rendered depth, upsampled by normalised interpolation
-(invalid pixels never pull valid ones towards 0) and scaled so that its median agrees with the
-refined sparse points seen in that keyframe.
+For each keyframe, every pixel is triangulated along its ray from its optical flow to up to
+NEIGHBOURS keyframes on each side (flow chained through the keyframes between, both directions,
+forward-backward consistent only), by linear least squares in its depth, with the refined
+cameras (undistorted). A pixel's depth counts as measured where it reprojects within
+MAX_REPROJECTION_PX into at least one neighbour under a triangulation angle of MIN_ANGLE_DEG,
+and where the neighbours' own measured depth agrees with it (COLMAP's geometric consistency:
+the point moved into a neighbour must land at that neighbour's depth within CONSISTENCY).
+Where it is not measured (little parallax, occlusion, no texture, a single view), the network's
+depth fills in, scaled to the measured pixels of that keyframe — never the other way round.
+
+Each keyframe gets a confidence in [0, 1]: for measured pixels the share of neighbours that
+agree, scaled by how well the triangulation angle conditions the depth; FILL_CONFIDENCE for
+filled pixels; 0 where there is no depth.
 
 The scene unit is chosen here: poses, points and depth are all multiplied by `scene_scale` so
 that the 99th percentile of the depth is DEPTH_UNIT_TARGET units. Then depth in thousandths of a
 unit fits a 16-bit PNG (up to 65.5 units) with 1 % precision down to 0.1 unit, which is what
 nerfstudio reads by default (`depth_unit_scale_factor` 1e-3).
 
-Written per keyframe into the output's depth/ folder: NAME.npy (float32 z-depth, 0 = invalid),
-NAME.png (uint16, thousandths of a unit, 0 = invalid) and preview/NAME.png (colours, not data).
+Written per keyframe into the output's depth/ folder: STEM.npy (float32 z-depth, 0 = invalid),
+STEM.png (uint16, thousandths of a unit, 0 = invalid), STEM.confidence.png (uint8, confidence
+× 255) and preview/STEM.png (colours, not data).
 """
 
 from __future__ import annotations
@@ -22,15 +34,21 @@ import numpy as np
 
 from . import video
 
-VERSION = 1
+VERSION = 2
 DEPTH_UNIT_TARGET = 20.0  # the 99th percentile of the depth, in scene units
 PNG_UNIT = 1e-3  # a 16-bit depth PNG counts thousandths of a scene unit
+NEIGHBOURS = 2  # keyframes on each side the flow is chained to
+MIN_ANGLE_DEG = 1.0  # below, a triangulated depth is too ill-conditioned to count as measured
+GOOD_ANGLE_DEG = 5.0  # at and above, the angle no longer lowers the confidence
+MAX_REPROJECTION_PX = 1.5
+CONSISTENCY = 0.02  # relative depth difference a neighbour's measured depth may have
+FILL_CONFIDENCE = 0.2
 
 
-def depth_names(image_name: str) -> tuple[str, str, str]:
-    """The files of one keyframe's depth: data (.npy), 16-bit PNG and colour preview."""
+def depth_names(image_name: str) -> tuple[str, str, str, str]:
+    """The files of one keyframe's depth: data (.npy), 16-bit PNG, confidence PNG, colour preview."""
     stem = Path(image_name).stem
-    return f"{stem}.npy", f"{stem}.png", f"preview/{stem}.png"
+    return f"{stem}.npy", f"{stem}.png", f"{stem}.confidence.png", f"preview/{stem}.png"
 
 
 def upsample_depth(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -63,32 +81,220 @@ def choose_scene_scale(depths: list[np.ndarray]) -> float:
     return DEPTH_UNIT_TARGET / high if high > 0 else 1.0
 
 
+# -- dense multi-view depth -------------------------------------------------------------------
+
+
+def _compose(flow_ab: np.ndarray, valid_ab: np.ndarray, flow_bc: np.ndarray,
+             valid_bc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Flow a → c through b, and where both steps are consistent."""
+    from .flow import warp
+
+    moved = warp(np.concatenate([flow_bc, valid_bc[..., None].astype(np.float32)], -1), flow_ab.astype(np.float32))
+    return flow_ab + moved[..., :2], valid_ab & (moved[..., 2] > 0.999)
+
+
+_GRIDS: dict = {}
+
+
+def _grid(shape: tuple[int, int]) -> np.ndarray:
+    """Pixel centres (height * width, 2) of an image of shape (height, width)."""
+    if shape not in _GRIDS:
+        height, width = shape
+        ys, xs = np.mgrid[0:height, 0:width].astype(np.float32)
+        _GRIDS.clear()
+        _GRIDS[shape] = np.stack([xs.ravel() + 0.5, ys.ravel() + 0.5], 1)
+    return _GRIDS[shape]
+
+
+def neighbour_flows(flows, frame: int, frames: int, neighbours: int = NEIGHBOURS) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    """(neighbour, flow frame → neighbour (h, w, 2), valid (h, w)) for up to `neighbours`
+    keyframes on each side, chaining consecutive flows."""
+    out = []
+    flow = valid = None
+    for k in range(frame, min(frames - 1, frame + neighbours)):  # forwards
+        pair = flows.pair(k)
+        f, v = pair.forward_px[0], pair.forward_valid[0]
+        flow, valid = (f, v) if flow is None else _compose(flow, valid, f, v)
+        out.append((k + 1, flow, valid))
+    flow = valid = None
+    for k in range(frame - 1, max(-1, frame - 1 - neighbours), -1):  # backwards: pair k joins k and k + 1
+        pair = flows.pair(k)
+        f, v = pair.backward_px[0], pair.backward_valid[0]
+        flow, valid = (f, v) if flow is None else _compose(flow, valid, f, v)
+        out.append((k, flow, valid))
+    return out
+
+
+def triangulate_pixels(rays: np.ndarray, matched: list[np.ndarray], neighbours_from_cam: list[np.ndarray],
+                       k: np.ndarray, valid: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Depth along each ray (n, 3: z = 1 directions in the keyframe's camera) from its matched
+    pixels (n, 2) in the neighbours (cam_j_from_cam (4, 4) each; pinhole K), by least squares
+    over the neighbours where `valid`. Returns z (n,) (0 where none), the best triangulation angle
+    (n,) in degrees and the number of neighbours it reprojects into within MAX_REPROJECTION_PX."""
+    n = len(rays)
+    a_sum = np.zeros(n)
+    b_sum = np.zeros(n)
+    for q, pose, ok in zip(matched, neighbours_from_cam, valid):
+        rot, t = pose[:3, :3], pose[:3, 3]
+        projected_dir = rays @ (k @ rot).T  # (n, 3): K R r
+        kt = k @ t
+        for axis in (0, 1):
+            a = q[:, axis] * projected_dir[:, 2] - projected_dir[:, axis]
+            b = q[:, axis] * kt[2] - kt[axis]
+            a_sum += np.where(ok, a * a, 0.0)
+            b_sum += np.where(ok, a * b, 0.0)
+    z = np.where(a_sum > 1e-12, -b_sum / np.maximum(a_sum, 1e-12), 0.0)
+    angle = np.zeros(n)
+    agree = np.zeros(n, np.int64)
+    points = rays * z[:, None]
+    for q, pose, ok in zip(matched, neighbours_from_cam, valid):
+        local = points @ pose[:3, :3].T + pose[:3, 3]
+        front = local[:, 2] > 1e-9
+        pixel = (local @ k.T)[:, :2] / np.where(front, local[:, 2], 1.0)[:, None]
+        fits = ok & front & (np.linalg.norm(pixel - q, axis=1) <= MAX_REPROJECTION_PX)
+        centre = -pose[:3, :3].T @ pose[:3, 3]  # the neighbour's centre in this camera
+        to_j = centre[None] - points
+        cos = np.einsum("ij,ij->i", points, to_j) / (np.linalg.norm(points, axis=1) * np.linalg.norm(to_j, axis=1)
+                                                     + 1e-12)
+        theta = np.degrees(np.arccos(np.clip(-cos, -1, 1)))  # angle between the two rays at the point
+        theta = np.minimum(theta, 180 - theta)
+        angle = np.where(fits, np.maximum(angle, theta), angle)
+        agree += fits
+    z = np.where(z > 0, z, 0.0)
+    return z, angle, agree
+
+
 @dataclass
 class DepthMaps:
     scene_scale: float  # scene units per reconstruction unit
-    point_scale_per_frame: list[float]
+    point_scale_per_frame: list[float]  # network depth → reconstruction units, per keyframe
     names: list[str]  # image names, in keyframe order
     stats: dict = field(default_factory=dict)
 
 
+def _network_fill(network: np.ndarray, measured: np.ndarray, fallback_scale: float) -> np.ndarray:
+    """The network's depth (already at the working size) scaled to the measured depth of the keyframe."""
+    ok = (network > 0) & (measured > 0)
+    scale = float(np.median(measured[ok] / network[ok])) if ok.sum() >= 50 else fallback_scale
+    return network * scale, scale
+
+
+def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.ndarray, size: tuple[int, int],
+                point_scales: list[float], *, neighbours: int = NEIGHBOURS, on_frame=None):
+    """Yield, per keyframe: (measured depth, its agreeing-neighbour count, triangulation angle,
+    the filled depth, confidence) at the working size (see the module docstring). Measured maps
+    are kept for a sliding window only, for the geometric consistency check."""
+    from . import colmap
+
+    width, height = size
+    frames = len(world_from_cam)
+    k = np.array(camera.calibration_matrix(), np.float64)
+    grid = _grid((height, width)).astype(np.float64)
+    pinhole = colmap.pinhole_pixels(camera, grid)
+    rays = np.concatenate([pinhole, np.ones((len(grid), 1))], 1) @ np.linalg.inv(k).T
+    cam_from_world = np.linalg.inv(world_from_cam)
+    raw: dict[int, tuple] = {}
+
+    def measure(f: int):
+        if f not in raw:
+            matched, poses, valid, near = [], [], [], []
+            for j, flow, ok in neighbour_flows(flows, f, frames, neighbours):
+                matched.append(colmap.pinhole_pixels(camera, grid + flow.reshape(-1, 2).astype(np.float64)))
+                poses.append(cam_from_world[j] @ world_from_cam[f])
+                valid.append(ok.ravel())
+                near.append(j)
+            if matched:
+                z, angle, agree = triangulate_pixels(rays, matched, poses, k, valid)
+            else:
+                z, angle, agree = np.zeros(len(grid)), np.zeros(len(grid)), np.zeros(len(grid), np.int64)
+            raw[f] = (z, angle, agree, near)
+        return raw[f]
+
+    for f in range(frames):
+        for stale in [key for key in raw if key < f - neighbours]:
+            del raw[stale]
+        z, angle, agree, near = measure(f)
+        measured = (z > 0) & (agree >= 1) & (angle >= MIN_ANGLE_DEG)
+        consistent = np.zeros(len(z), np.int64)
+        points = rays * z[:, None]
+        for j in near:
+            zj, angle_j, agree_j, _ = measure(j)
+            ok_j = (zj > 0) & (agree_j >= 1) & (angle_j >= MIN_ANGLE_DEG)
+            pose = cam_from_world[j] @ world_from_cam[f]
+            local = points @ pose[:3, :3].T + pose[:3, 3]
+            front = local[:, 2] > 1e-9
+            pixel = (local @ k.T)[:, :2] / np.where(front, local[:, 2], 1.0)[:, None]
+            distorted = _distort(camera, pixel, k)
+            col = np.floor(distorted[:, 0]).astype(np.int64)
+            row = np.floor(distorted[:, 1]).astype(np.int64)
+            inside = front & (col >= 0) & (col < width) & (row >= 0) & (row < height)
+            flat = np.where(inside, row * width + col, 0)
+            there = np.where(inside & ok_j[flat], zj[flat], 0.0)
+            consistent += (there > 0) & (np.abs(there - local[:, 2]) <= CONSISTENCY * np.maximum(local[:, 2], 1e-9))
+        keep = measured & (consistent >= 1)
+        depth = np.where(keep, z, 0.0).reshape(height, width)
+        network = upsample_depth(network_depth[f], size)
+        fill, scale = _network_fill(network, depth, point_scales[f] if f < len(point_scales) else 1.0)
+        filled = np.where(depth > 0, depth, fill).astype(np.float32)
+        conditioning = np.clip((angle - MIN_ANGLE_DEG) / (GOOD_ANGLE_DEG - MIN_ANGLE_DEG), 0.25, 1.0)
+        share = consistent / max(len(near), 1)
+        confidence = np.where(keep, np.clip(share, 0, 1) * conditioning, 0.0).reshape(height, width)
+        confidence = np.where((depth <= 0) & (fill > 0), FILL_CONFIDENCE, confidence).astype(np.float32)
+        if on_frame is not None:
+            on_frame()
+        yield depth.astype(np.float32), filled, confidence, scale
+
+
+def _distort(camera, pinhole_xy: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """Pinhole pixels back to the camera's (distorted) pixels."""
+    if camera.model.name in ("PINHOLE", "SIMPLE_PINHOLE"):
+        return pinhole_xy
+    normalized = (pinhole_xy - k[:2, 2]) / np.array([k[0, 0], k[1, 1]])
+    return camera.img_from_cam(np.concatenate([normalized, np.ones((len(normalized), 1))], 1))
+
+
 def write_depth(depth_low: np.ndarray, observations: list[tuple[np.ndarray, np.ndarray]], size: tuple[int, int],
-                image_names: list[str], out: Path, *, rescale_to_points: bool, reporter) -> DepthMaps:
-    """The stage: every keyframe's depth map (see the module docstring) into `out`."""
+                image_names: list[str], out: Path, *, rescale_to_points: bool, reporter, flows=None,
+                world_from_cam: np.ndarray | None = None, camera=None, dense: bool = True) -> DepthMaps:
+    """The stage: every keyframe's depth map and confidence (see the module docstring) into `out`.
+    Without `dense` (or without cameras and flow: --refine none, a static camera), the network's
+    depth scaled per keyframe to the sparse points."""
+    import time
+
+    tick = time.perf_counter()
     factors = [point_scale(d, xy, z, size) if rescale_to_points else 1.0
                for d, (xy, z) in zip(depth_low, observations)]
-    scene_scale = choose_scene_scale([d * f for d, f in zip(depth_low, factors)])
     (out / "preview").mkdir(parents=True, exist_ok=True)
+    frames = len(image_names)
+    dense = dense and flows is not None and world_from_cam is not None and camera is not None and frames >= 2
+    measured_share = []
+    # the unit is chosen from a first, cheap look (the network's depth at the points' scale)
+    scene_scale = choose_scene_scale([d * f for d, f in zip(depth_low, factors)])
     clipped = 0
-    with reporter.stage("depth", total=len(image_names)) as advance:
-        for name, low, factor in zip(image_names, depth_low, factors):
-            depth = upsample_depth(low, size) * (factor * scene_scale)
-            data, png, preview = depth_names(name)
+    with reporter.stage("depth", total=frames) as advance:
+        if dense:
+            maps = dense_depth(flows, world_from_cam, camera, depth_low, size, factors)
+        else:
+            maps = ((None, upsample_depth(low, size) * factor, None, factor) for low, factor in zip(depth_low, factors))
+        for name, (measured, filled, confidence, _) in zip(image_names, maps):
+            depth = filled * scene_scale
+            if confidence is None:
+                confidence = np.where(depth > 0, FILL_CONFIDENCE, 0.0).astype(np.float32)
+            if measured is not None:
+                measured_share.append(float((measured > 0).mean()))
+            data, png, conf, preview = depth_names(name)
             np.save(out / data, depth.astype(np.float32))
             millis = np.round(depth / PNG_UNIT)
             clipped += int((millis > 65535).sum())
             video.write_image(out / png, np.where(millis > 65535, 0, millis).astype(np.uint16))
+            video.write_image(out / conf, np.round(np.clip(confidence, 0, 1) * 255).astype(np.uint8))
             video.write_image(out / preview, video.colorize_depth(depth))
             advance(1)
-    return DepthMaps(scene_scale, factors, list(image_names),
-                     {"method": "network depth, scaled per frame to the sparse points" if rescale_to_points
-                      else "network depth", "png_unit": PNG_UNIT, "png_clipped_pixels": clipped})
+    stats = {"method": ("dense: flow to neighbouring keyframes triangulated with the refined cameras, checked "
+                        "across views, the network's depth where not measured") if dense else
+             ("network depth, scaled per frame to the sparse points" if rescale_to_points else "network depth"),
+             "png_unit": PNG_UNIT, "png_clipped_pixels": clipped,
+             "seconds_per_keyframe": round((time.perf_counter() - tick) / max(frames, 1), 3)}
+    if measured_share:
+        stats["measured_share"] = float(np.mean(measured_share))
+    return DepthMaps(scene_scale, factors, list(image_names), stats)

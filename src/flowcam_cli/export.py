@@ -5,7 +5,8 @@
     DIR/sparse/0/{cameras,images,points3D}.bin  COLMAP model (+ .txt with --text), written pixels
     DIR/sparse_pc.ply                        the sparse points (nerfstudio's ply_file_path)
     DIR/depth/STEM.npy, STEM.png, preview/   z-depth (float32; 16-bit PNG in thousandths of a unit)
-    DIR/stereo/depth_maps/*.geometric.bin    COLMAP dense depth (with --dense-depth)
+    DIR/dense/                               a COLMAP dense workspace, fused.ply (with --dense-depth)
+    DIR/undistorted/{images,sparse,stereo}   undistorted images and a PINHOLE model (with --undistort)
     DIR/transforms.json                      nerfstudio / instant-ngp: OpenGL camera-to-world
     DIR/trajectory.tum                       camera-to-world, TUM, time in seconds
     DIR/trajectory_frames.tum                the same, indexed by source frame number
@@ -54,15 +55,6 @@ def image_names(indices: list[int], names: list[str], kind: str, mode: str = "au
     if len(set(n.lower() for n in out)) != len(out):  # e.g. a.tif and a.png both became a.png
         return [image_name(i) for i in indices]
     return out
-
-
-def write_colmap_depth(path: Path, depth: np.ndarray) -> None:
-    """COLMAP's dense depth-map format: a text header 'width&height&channels&', then float32
-    values row by row (COLMAP's Mat<float> layout)."""
-    height, width = depth.shape
-    with open(path, "wb") as f:
-        f.write(f"{width}&{height}&1&".encode())
-        f.write(np.ascontiguousarray(depth, np.float32).tobytes())
 
 
 def tum_lines(stamps: list[float], world_from_cam: np.ndarray, header: str) -> str:
@@ -120,7 +112,7 @@ def transforms_json(names: list[str], world_from_cam: np.ndarray, camera: dict, 
         "fl_x": camera["fx"], "fl_y": camera["fy"], "cx": camera["cx"], "cy": camera["cy"],
         "w": int(size[0]), "h": int(size[1]),
         "k1": camera.get("k1", 0.0), "k2": camera.get("k2", 0.0), "p1": camera.get("p1", 0.0),
-        "p2": camera.get("p2", 0.0),
+        "p2": camera.get("p2", 0.0),  # the real coefficients (zero for a pinhole camera)
         "applied_transform": np.eye(4)[:3].tolist(),
         "ply_file_path": "sparse_pc.ply",
         **instant_ngp_frame(world_from_cam, points),
@@ -147,9 +139,18 @@ def write_images(folder: Path, names: list[str], images, source_files: list[Path
     return how
 
 
+def write_dense_workspace(folder: Path, model_working, images, names: list[str], depth_folder: Path) -> int:
+    """DIR/dense: COLMAP's dense workspace at the working size with our depth and normal maps,
+    and COLMAP's stereo fusion of them (DIR/dense/fused.ply). Returns the fused points."""
+    from .depth import depth_names
+
+    depth = [np.load(depth_folder / depth_names(n)[0]) for n in names]
+    return colmap.dense_workspace(model_working, list(images), names, depth, folder / "dense")
+
+
 def write_scene(folder: Path, *, names: list[str], indices: list[int], times: tuple[list[float], str],
                 model_working, size_out: tuple[int, int], world_from_cam: np.ndarray, depth_files: list[str],
-                depth_folder: Path | None, text: bool, dense_depth: bool) -> dict:
+                undistort: bool = False, text: bool = False) -> dict:
     """The COLMAP model (rescaled to the written size), PLY, transforms.json, trajectories and
     plot into `folder` (the images and depth maps are written by their own stages).
     Returns the written camera's parameters."""
@@ -160,16 +161,10 @@ def write_scene(folder: Path, *, names: list[str], indices: list[int], times: tu
         model = colmap.rescaled(model, size_out)
     colmap.write_model(model, folder / "sparse" / "0", text=text)
     colmap.write_ply(model, folder / "sparse_pc.ply")
-    _, intrinsics_out, points, _ = colmap.read_model(model, len(names))
-    written = {"fx": float(intrinsics_out[0, 0]), "fy": float(intrinsics_out[1, 1]), "cx": float(intrinsics_out[0, 2]),
-               "cy": float(intrinsics_out[1, 2]), "model": model.cameras[1].model.name}
-    if dense_depth and depth_folder is not None:
-        dense = folder / "stereo" / "depth_maps"
-        dense.mkdir(parents=True)
-        for name, file in zip(names, depth_files):
-            d = np.load(depth_folder / file.replace(".png", ".npy"))
-            resized = d if (d.shape[1], d.shape[0]) == (width, height) else video.resize_nearest(d, size_out)
-            write_colmap_depth(dense / f"{name}.geometric.bin", resized)
+    if undistort:  # a PINHOLE copy for consumers that need one (3D Gaussian Splatting)
+        colmap.undistort(folder / "sparse" / "0", folder / "images", folder / "undistorted")
+    _, _, points, _ = colmap.read_model(model, len(names))
+    written = colmap.camera_record(model.cameras[1])
     write_json_atomic(folder / "transforms.json",
                       transforms_json(names, world_from_cam, written, size_out, depth_files, points))
     stamps, header = times

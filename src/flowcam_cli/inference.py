@@ -183,12 +183,14 @@ def estimate_intrinsics(model: FlowCamModel, clip: ClipInputs, reporter=None) ->
             stage.__exit__(None, None, None)
     focal = min(scores, key=scores.get)  # the best focal length actually scored
     fov = math.degrees(2 * math.atan(width / 2 / focal))
+    edge = i in (0, len(candidates) - 1)  # the best candidate at an end of the range: no minimum found
     ordered = sorted(scores.items())
     values = np.array([s for _, s in ordered])
     info = {
         "method": "estimated: FOV regressor + focal sweep scored by pose-induced flow error",
         "regressor_fov_deg": regressed_fov,
         "sweep_fov_deg": fov,
+        "sweep_at_range_end": bool(edge),
         "sweep_pairs": int(clip.images.shape[0] - 1),
         # how much the best score stands out: near 0 = a flat sweep (the focal length is unreliable)
         "sweep_contrast": float((np.median(values) - values.min()) / max(np.median(values), 1e-9)),

@@ -28,7 +28,7 @@ import numpy as np
 
 from . import depth as depth_stage
 from . import video
-from .errors import ConfigError, InputError
+from .errors import ConfigError, GeometryError, InputError
 from .flow import DIS_PRESETS, FLOW_METHODS, FlowSet, compute_flow_set, default_workers, make_flow_estimator
 from .keyframes import KeyframeOptions, KeyframeSet, decode_keyframes, window_starts
 from .workspace import (DiskArray, OutputFolder, array_path, file_identity, parse_size, read_marker, settings_hash,
@@ -68,6 +68,12 @@ class PosesOptions(KeyframeOptions):
     window: int = 15  # keyframes per feed-forward window
     overlap: int = 3  # keyframes shared by consecutive windows (>= 2)
     refine: str = "ba"  # "ba": bundle adjustment over flow tracks; "none": feed-forward only
+    init: str = "auto"  # where the adjustment starts: "network", "global" (mapper), "auto" (both, the better)
+    feature_matches: bool = True  # SIFT matches between non-adjacent keyframes (jumps, loops); off: flow only
+    camera_model: str = "auto"  # auto (radial distortion estimated when the intrinsics are unknown), pinhole, simple_radial, opencv
+    distortion: tuple[float, ...] | None = None  # k1, k2[, p1, p2] with the given intrinsics
+    undistort: bool = False  # also write undistorted images with a PINHOLE model (DIR/undistorted)
+    depth_method: str = "dense"  # "dense": multi-view depth from the refined cameras; "network": its depth, scaled
     depth_size: int = 64  # long side of the rendered depth maps (upsampled to working size)
     image_size: str = "original"  # written images: "original" input size or "working" size
     image_names: str = "auto"  # "source" file names (image folders), "frame" numbers, or auto
@@ -81,7 +87,9 @@ class PosesOptions(KeyframeOptions):
 
 
 RESULT_SETTINGS = ("start", "end", "max_frames", "resolution", "stride", "flow_target", "flow", "flow_weights",
-                   "flow_preset", "focal", "fov", "intrinsics", "model", "window", "overlap", "refine", "depth_size",
+                   "flow_preset", "focal", "fov", "intrinsics", "model", "window", "overlap", "refine", "init",
+                   "feature_matches", "camera_model", "distortion", "undistort", "depth_method",
+                   "depth_size",
                    "image_size", "image_names", "text", "dense_depth", "finetune_steps", "max_memory")
 
 
@@ -92,7 +100,9 @@ def _finite(name: str, value) -> None:
 
 def check_poses_options(options: PosesOptions) -> None:
     """Every option checked before anything is decoded or loaded (torch is not imported)."""
-    choices = {"refine": ("ba", "none"), "image_size": ("original", "working"),
+    choices = {"refine": ("ba", "none"), "init": ("auto", "network", "global", "constant-velocity", "essential"),
+               "camera_model": ("auto", "pinhole", "simple_radial", "opencv"), "depth_method": ("dense", "network"),
+               "image_size": ("original", "working"),
                "image_names": ("auto", "source", "frame"), "flow": FLOW_METHODS, "flow_preset": tuple(DIS_PRESETS)}
     for name, allowed in choices.items():
         if getattr(options, name) not in allowed:
@@ -103,6 +113,11 @@ def check_poses_options(options: PosesOptions) -> None:
     if options.intrinsics is not None:
         if len(options.intrinsics) != 4 or not all(math.isfinite(v) for v in options.intrinsics):
             raise ConfigError(f"--intrinsics {options.intrinsics}: four finite numbers fx,fy,cx,cy")
+    if options.distortion is not None:
+        if len(options.distortion) not in (1, 2, 4) or not all(math.isfinite(v) for v in options.distortion):
+            raise ConfigError(f"--distortion {options.distortion}: one, two or four finite numbers k1[,k2[,p1,p2]]")
+        if options.focal is None and options.fov is None and options.intrinsics is None:
+            raise ConfigError("--distortion needs the intrinsics too", "give --intrinsics fx,fy,cx,cy (or --focal)")
     if not 0 < options.flow_target < 0.5:
         raise ConfigError(f"--flow-target {options.flow_target} must be a fraction of the diagonal in (0, 0.5)")
     if options.threads is not None and options.threads < 1:
@@ -345,6 +360,12 @@ def _inference_stage(folder, key, keyframes, flows, options, working_given, repo
         k_info["sweep_keyframes"] = [start, end]
         result_k = inference_stage.scale_intrinsics(model_k, clips.size, clips.working_size)
         k_info["warnings"] = focal_warnings(k_info, flows, start, end)
+        if k_info["sweep_at_range_end"]:  # the network found no minimum: start the geometry from a common lens
+            result_k = _assumed_k(keyframes.working_size)
+            k_info["start_fov_deg"] = 60.0
+            k_info["warnings"].append(
+                f"the network's field-of-view sweep ended at the edge of its range ({k_info['sweep_fov_deg']:.0f}°): "
+                "the focal length is estimated from the geometry alone, starting from 60°")
     finetune_info = None
     if options.finetune_steps > 0:
         from .finetune import FinetuneOptions, adapt
@@ -414,43 +435,68 @@ class Scene:
     reconstruction: object  # reconstruction.Reconstruction (reconstruction units)
     depth: object  # depth.DepthMaps (scene_scale: scene units per reconstruction unit)
     warnings: list
+    matches: dict | None = None  # the feature-matching stage's statistics
 
 
 def _estimate(folder, inference_key, flow_key, keyframes, flows, inference, names, options, *, intrinsics_given, max_observations,
               reporter, timings, resumed, refine_focal=None) -> Scene:
-    """Stages 4-6: tracks, reconstruction, depth maps."""
+    """Stages 4-6: tracks and feature matches, reconstruction, depth maps."""
+    from . import matching
     from . import reconstruction as recon
     from . import tracks as tracks_stage
 
-    tracks_key = settings_hash("tracks", flow_key, np.round(inference.intrinsics, 6).tolist(), keyframes.static)
-    tracks, matches = _stage(folder, "tracks", tracks_key,
-                             lambda path: tracks_stage.run_tracks(flows, keyframes.images, inference.intrinsics,
-                                                                  static=keyframes.static, folder=path,
-                                                                  reporter=reporter),
-                             tracks_stage.load_tracks, timings, resumed)
+    tracks_key = settings_hash("tracks", flow_key, tracks_stage.VERSION)
+    tracks = _stage(folder, "tracks", tracks_key, lambda path: tracks_stage.run_tracks(flows, path, reporter),
+                    tracks_stage.load_tracks, timings, resumed)
     refine_focal = (not intrinsics_given) if refine_focal is None else refine_focal
-    recon_key = settings_hash("reconstruction", inference_key, tracks_key, options.refine, refine_focal,
-                              max_observations, names)
+    known_k = None if refine_focal else inference.intrinsics
+    features = keypoints = None
+    matches_key = ""
+    if not keyframes.static and options.feature_matches:
+        matches_key = settings_hash("matches", flow_key, matching.VERSION, None if known_k is None else known_k.tolist())
+        features = _stage(folder, "matches", matches_key,
+                          lambda path: matching.run_matching(keyframes.images, known_k, path, reporter,
+                                                             workers=THREADS["count"]),
+                          matching.FeatureMatches.load, timings, resumed)
+        keypoints = matching.load_keypoints(folder.work / "matches")
+    broken = [] if keyframes.static else tracks_stage.broken_pairs(flows)
+    recon_key = settings_hash("reconstruction", recon.VERSION, inference_key, tracks_key, matches_key, options.refine,
+                              refine_focal, max_observations, names, options.init, options.camera_model,
+                              options.distortion)
     reconstruction = _stage(
         folder, "reconstruction", recon_key,
         lambda path: recon.reconstruct(inference.world_from_cam, inference.intrinsics, inference.depth,
-                                       keyframes.images, tracks, matches, names, keyframes.indices,
-                                       inference.pose_source, adjust=options.refine == "ba",
+                                       keyframes.images, tracks, broken, features, keypoints, names,
+                                       keyframes.indices, inference.pose_source, adjust=options.refine == "ba",
                                        refine_focal=refine_focal, static=keyframes.static, folder=path,
-                                       reporter=reporter, max_observations=max_observations),
+                                       reporter=reporter, max_observations=max_observations, start=options.init,
+                                       camera_model=options.camera_model,
+                                       distortion=tuple(options.distortion) if options.distortion else None),
         recon.Reconstruction.load, timings, resumed)
     for message in reconstruction.warnings:
         reporter.warn(message)
+    verdict = reconstruction.stats.get("verdict", {"overall": "good", "checks": []})
+    if verdict["overall"] == "failed":
+        reasons = "; ".join(c["reason"] for c in verdict["checks"] if c["level"] == "failed")
+        raise GeometryError(f"the reconstruction failed: {reasons}",
+                            "try --stride 1 or a lower --flow-target (more keyframes), give the intrinsics if you "
+                            "know them (--fov, --focal), or check the video for cuts and motion blur")
+    for check in verdict["checks"]:
+        reporter.warn(f"weak: {check['reason']}")
 
-    depth_key = settings_hash("depth", recon_key, depth_stage.VERSION)
+    depth_key = settings_hash("depth", recon_key, depth_stage.VERSION, options.depth_method)
 
     def compute_depth(path):
         from . import colmap
 
-        observations = colmap.point_observations(reconstruction.model(), len(names))
+        model = reconstruction.model()
+        observations = colmap.point_observations(model, len(names))
+        adjusted = reconstruction.stats["mode"] == "ba"
         maps = depth_stage.write_depth(inference.depth, observations, keyframes.working_size, names,
-                                       folder.partial / "depth", rescale_to_points=reconstruction.stats["mode"] == "ba",
-                                       reporter=reporter)
+                                       folder.partial / "depth", rescale_to_points=adjusted, reporter=reporter,
+                                       flows=flows, world_from_cam=reconstruction.world_from_cam,
+                                       camera=colmap.read_camera(model),
+                                       dense=adjusted and options.depth_method == "dense")
         write_json_atomic(path / "depth.json", asdict(maps))
         return maps
 
@@ -463,7 +509,8 @@ def _estimate(folder, inference_key, flow_key, keyframes, flows, inference, name
         return depth_stage.DepthMaps(**record)
 
     maps = _stage(folder, "depth", depth_key, compute_depth, load_depth, timings, resumed)
-    return Scene(reconstruction, maps, list(inference.diagnostics.get("warnings", [])) + reconstruction.warnings)
+    return Scene(reconstruction, maps, list(inference.diagnostics.get("warnings", [])) + reconstruction.warnings,
+                 features.stats if features is not None else None)
 
 
 def _summary(keyframes: KeyframeSet, options, inference, scene: Scene, names, size_out, intrinsics_given) -> dict:
@@ -499,6 +546,8 @@ def _summary(keyframes: KeyframeSet, options, inference, scene: Scene, names, si
                   "depth_png_unit": depth_stage.PNG_UNIT},
         "windows": inference.diagnostics.get("windows"),
         "refinement": recon.stats,
+        "verdict": recon.stats.get("verdict"),
+        "matches": scene.matches,
         "pose_source": dict(zip(names, recon.pose_source)),
         "depth": maps.stats,
         "warnings": keyframes.warnings + scene.warnings,
@@ -533,7 +582,11 @@ def _export(folder: OutputFolder, keyframes: KeyframeSet, names, scene: Scene, s
             folder.partial, names=names, indices=keyframes.indices,
             times=export.trajectory_times(keyframes.indices, keyframes.timestamps, keyframes.source.get("fps")),
             model_working=model, size_out=size_out, world_from_cam=world, depth_files=depth_files,
-            depth_folder=folder.partial / "depth", text=options.text, dense_depth=options.dense_depth)
+            text=options.text, undistort=options.undistort)
+        if options.dense_depth:
+            summary["dense_workspace"] = {"folder": "dense", "fused_points": export.write_dense_workspace(
+                folder.partial, model, (keyframes.images[k] for k in range(len(keyframes))), names,
+                folder.partial / "depth")}
     work = folder.partial / "work"
     work.mkdir(exist_ok=True)
     summary["intrinsics_written"] = written
@@ -614,6 +667,17 @@ class FinetuneCommand:
     resume: bool = False
     device: str = "auto"
     threads: int | None = None
+    hold_out: int = 0  # the last N keyframes are left out of the fine-tuning (to measure novel views on them)
+
+
+class _FirstFrames:
+    """The sub-clips of a clip source that stay within its first `frames` keyframes."""
+
+    def __init__(self, source, frames: int):
+        self.source, self.frames = source, frames
+
+    def sub_clip(self, start: int, end: int):
+        return self.source.sub_clip(start, end)
 
 
 def _model_path(value) -> str | None:
@@ -654,8 +718,9 @@ def run_finetune(folder: Path, command: FinetuneCommand, reporter: Reporter = Re
         reporter.warn(notice)
     with out:
         timings: dict = {}
-        for stage in ("keyframes", "flow", "tracks"):  # what fine-tuning does not change
-            _link_tree(folder / "work" / stage, out.work / stage)
+        for stage in ("keyframes", "flow", "tracks", "matches"):  # what fine-tuning does not change
+            if (folder / "work" / stage).is_dir():
+                _link_tree(folder / "work" / stage, out.work / stage)
         keyframes = KeyframeSet.load(out.work / "keyframes")
         flows = FlowSet.load(out.work / "flow")
         recon_before = Reconstruction.load(folder / "work" / "reconstruction")
@@ -687,8 +752,14 @@ def run_finetune(folder: Path, command: FinetuneCommand, reporter: Reporter = Re
 
         adopt(folder, "finetune")  # the checkpoint is flowcam's, even if this run stops early
         checkpoint_path.parent.mkdir(exist_ok=True)
+        source = clips
+        if command.hold_out:
+            if not 0 < command.hold_out <= len(keyframes) - 3:
+                raise ConfigError(f"--hold-out {command.hold_out}: keep at least 3 of the {len(keyframes)} keyframes")
+            source = _FirstFrames(clips, len(keyframes) - command.hold_out)
         tick = time.perf_counter()
-        model, info = adapt(model, clips, options=budget, state=state, reporter=reporter, save=save)
+        model, info = adapt(model, source, options=budget, state=state, reporter=reporter, save=save)
+        info["held_out_keyframes"] = keyframes.indices[len(keyframes) - command.hold_out:] if command.hold_out else []
         timings["finetune"] = round(time.perf_counter() - tick, 3)
         info.update(base_model=base_model, checkpoint=FINETUNE_CHECKPOINT)
         if info["interrupted"]:

@@ -19,6 +19,7 @@ COLMAP model at the working size and the statistics.
 from __future__ import annotations
 
 import json
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,7 +28,7 @@ import numpy as np
 from . import colmap, video
 from .errors import GeometryError, InputError
 from .flow import pose_from_matches
-from .tracks import Matches, Tracks, add_links, track_colors
+from .tracks import Tracks, add_links, track_colors
 from .workspace import DiskArray
 
 VERSION = 1
@@ -119,28 +120,40 @@ def triangulate(tracks: Tracks, world_from_cam: np.ndarray, intrinsics: np.ndarr
 
 
 def bridge(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.ndarray, size: tuple[int, int],
-           matches: Matches) -> tuple[np.ndarray, list, list[dict], list[int]]:
-    """Place the keyframes after each matched broken pair (a, a + 1): the matches lifted with
-    keyframe a's depth give cam_{a+1}_from_cam_a by PnP; every later camera moves rigidly with
-    keyframe a + 1. Returns the cameras, the PnP inlier matches as links for the adjustment, a
-    report per broken pair and the keyframes placed by a bridge."""
+           broken: list[int], features, keypoints: list[np.ndarray] | None) -> tuple[np.ndarray, list, list[dict], list[int]]:
+    """Re-localise after each broken keyframe pair (i, i + 1), where flow failed: among the
+    verified feature matches between a keyframe a <= i (any earlier one, not only the neighbour)
+    and b > i, lifted with keyframe a's depth, the PnP pose of b with the most inliers places the
+    whole piece after the break (which moves rigidly with it). Returns the cameras, the PnP
+    inlier matches as links for the adjustment, a report per break and the keyframes placed."""
     world = world_from_cam.copy()
     links, report, placed = [], [], []
-    for (a, b), xy_a, xy_b in zip(matches.pairs, matches.xy_a, matches.xy_b):
-        entry = {"pair": [a, b], "matches": int(len(xy_a)), "bridged": False}
+    for i in broken:
+        entry = {"pair": [i, i + 1], "bridged": False, "candidates": 0}
         report.append(entry)
-        cam, z = lift(xy_a, depth[a], intrinsics, size)
-        xy_a, xy_b, cam = xy_a[z > 0], xy_b[z > 0], cam[z > 0]
-        next_from_this, inliers = pose_from_matches(cam, xy_b, intrinsics)
-        entry["pnp_inliers"] = int(len(inliers))
-        if next_from_this is None:
+        if features is None or keypoints is None:
             continue
-        moved = world[a] @ np.linalg.inv(next_from_this)
-        world[b:] = (moved @ np.linalg.inv(world[b]))[None] @ world[b:]
+        best = None
+        later = [j for j in broken if j > i]
+        end = min(later[0] if later else len(world) - 1, i + 8)  # within the piece after the break
+        for (a, b), m in zip(features.pairs, features.matches):
+            if not (a <= i < b <= end):
+                continue
+            entry["candidates"] += 1
+            xy_a, xy_b = keypoints[a][m[:, 0]].astype(np.float64), keypoints[b][m[:, 1]].astype(np.float64)
+            cam, z = lift(xy_a, depth[a], intrinsics, size)
+            ok = z > 0
+            b_from_a, inliers = pose_from_matches(cam[ok], xy_b[ok], intrinsics)
+            if b_from_a is not None and (best is None or len(inliers) > len(best[3])):
+                best = (a, b, b_from_a, inliers, xy_a[ok], xy_b[ok])
+        if best is None:
+            continue
+        a, b, b_from_a, inliers, xy_a, xy_b = best
+        moved = world[a] @ np.linalg.inv(b_from_a)  # where b belongs
+        world[i + 1 :] = (moved @ np.linalg.inv(world[b]))[None] @ world[i + 1 :]
         links.append((a, b, xy_a[inliers], xy_b[inliers]))
-        entry["bridged"] = True
-        placed.append(b)
-    attempted = {tuple(e["pair"]) for e in report}
+        entry.update(bridged=True, via=[a, b], pnp_inliers=int(len(inliers)))
+        placed.extend(range(i + 1, b + 1))
     return world, links, report, placed
 
 
@@ -212,49 +225,215 @@ class Reconstruction:
                               record["pose_source"], record["warnings"], record["weak_keyframes"])
 
 
+MAX_GLOBAL_KEYFRAMES = 800  # longer videos skip the global mapper (its adjustment is not bounded)
+FLOW_PAIR_SPAN = 5  # flow tracks give the view graph the pairs up to this many keyframes apart
+MIN_PAIR_TRACKS = 30
+
+
+def flow_view_graph(tracks: Tracks, frames: int, span: int = FLOW_PAIR_SPAN) -> tuple[list[np.ndarray], list, list]:
+    """The flow tracks as keypoints per keyframe and matches between keyframes up to `span`
+    apart that share at least MIN_PAIR_TRACKS tracks (for the global mapper)."""
+    order = np.lexsort((tracks.point, tracks.frame))
+    frame, point, xy = tracks.frame[order], tracks.point[order], tracks.xy[order]
+    starts = np.searchsorted(frame, np.arange(frames + 1))
+    keypoints = [xy[starts[f] : starts[f + 1]] for f in range(frames)]
+    ids = [point[starts[f] : starts[f + 1]] for f in range(frames)]
+    pairs, matches = [], []
+    for a in range(frames):
+        for b in range(a + 1, min(frames, a + span + 1)):
+            common, ia, ib = np.intersect1d(ids[a], ids[b], assume_unique=True, return_indices=True)
+            if len(common) >= MIN_PAIR_TRACKS:
+                pairs.append((a, b))
+                matches.append(np.stack([ia, ib], 1))
+    return keypoints, pairs, matches
+
+
+def choose_camera(camera_model: str, size: tuple[int, int], intrinsics: np.ndarray, *, intrinsics_known: bool,
+                  distortion: tuple[float, ...] | None) -> tuple[object, bool, bool]:
+    """The starting camera and what the adjustment refines (focal, distortion). Known intrinsics
+    are held (PINHOLE, or OPENCV with the given distortion); unknown ones are refined: `auto` and
+    `simple_radial` a single focal length (square pixels) and k1, `pinhole` a single focal
+    length, `opencv` fx, fy and k1, k2, p1, p2."""
+    if camera_model not in ("auto",) + colmap.CAMERA_MODELS:
+        raise ValueError(camera_model)
+    if intrinsics_known:
+        if distortion:
+            model = "simple_radial" if camera_model == "simple_radial" and len(distortion) == 1 else "opencv"
+        else:
+            model = "pinhole" if camera_model in ("auto", "pinhole") else camera_model
+        refine_extra = not distortion and model != "pinhole"
+    else:
+        model = {"auto": "simple_radial", "pinhole": "simple_pinhole"}.get(camera_model, camera_model)
+        refine_extra = model in ("simple_radial", "opencv") and not distortion
+    return colmap.make_camera(model, size, intrinsics, distortion), not intrinsics_known, refine_extra
+
+
+def constant_velocity_start(tracks: Tracks, camera, frames: int) -> np.ndarray:
+    """A network-free start: no rotation, one step forward (along z) per keyframe."""
+    world = np.repeat(np.eye(4)[None], frames, 0)
+    world[:, 2, 3] = np.arange(frames) * 0.1
+    return world
+
+
+def essential_start(tracks: Tracks, camera, frames: int) -> np.ndarray:
+    """A network-free start: visual odometry from the essential matrix of each consecutive pair's
+    flow tracks (a unit step per pair; a pair without a solution repeats the previous motion)."""
+    import cv2
+
+    pinhole, k = _pinhole(tracks, camera)
+    order = np.lexsort((pinhole.point, pinhole.frame))
+    frame, point, xy = pinhole.frame[order], pinhole.point[order], pinhole.xy[order]
+    starts = np.searchsorted(frame, np.arange(frames + 1))
+    world = [np.eye(4)]
+    step = np.eye(4)
+    step[2, 3] = -0.1
+    for a in range(frames - 1):
+        pa, pb = point[starts[a] : starts[a + 1]], point[starts[a + 1] : starts[a + 2]]
+        _, ia, ib = np.intersect1d(pa, pb, assume_unique=True, return_indices=True)
+        if len(ia) >= 8:
+            xa, xb = xy[starts[a] + ia] - 0.5, xy[starts[a + 1] + ib] - 0.5
+            try:
+                e, mask = cv2.findEssentialMat(xa, xb, k, method=cv2.RANSAC, prob=0.999, threshold=1.0)
+                if e is not None and e.shape == (3, 3):
+                    _, rot, t, _ = cv2.recoverPose(e, xa, xb, k, mask=mask)
+                    step = np.eye(4)
+                    step[:3, :3], step[:3, 3] = rot, 0.1 * t.ravel() / max(np.linalg.norm(t), 1e-12)
+            except cv2.error:
+                pass
+        world.append(world[-1] @ np.linalg.inv(step))  # step is cam_{a+1}_from_cam_a
+    return np.stack(world)
+
+
+NETWORK_FREE_STARTS = {"constant-velocity": constant_velocity_start, "essential": essential_start}
+
+
+def _global_start(names, size, camera, tracks, features, keypoints, *, intrinsics_known, folder):
+    """The keyframes placed by the global mapper over flow and feature correspondences, or None."""
+    frames = len(names)
+    flow_keypoints, pairs, matches = flow_view_graph(tracks, frames)
+    all_keypoints = flow_keypoints
+    if features is not None and keypoints is not None:
+        offsets = [len(k) for k in flow_keypoints]
+        all_keypoints = [np.concatenate([f, k.astype(np.float64)]) for f, k in zip(flow_keypoints, keypoints)]
+        known = {pair: n for n, pair in enumerate(pairs)}
+        for (a, b), m in zip(features.pairs, features.matches):
+            shifted = m + np.array([offsets[a], offsets[b]])
+            if (a, b) in known:
+                matches[known[(a, b)]] = np.concatenate([matches[known[(a, b)]], shifted])
+            else:
+                known[(a, b)] = len(pairs)
+                pairs.append((a, b))
+                matches.append(shifted)
+    models, mapped_camera, report = colmap.global_mapping(names, camera, all_keypoints, pairs, matches,
+                                                          intrinsics_known=intrinsics_known, work=folder / "global")
+    shutil.rmtree(folder / "global", ignore_errors=True)
+    if not models:
+        return None, None, report
+    world = np.full((frames, 4, 4), np.nan)
+    for frame, matrix in models[0].items():
+        world[frame] = matrix
+    return world, (camera if intrinsics_known else mapped_camera), report
+
+
 def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.ndarray, images: DiskArray,
-                tracks: Tracks, matches: Matches, names: list[str], indices: list[int], pose_source: list[str], *,
-                adjust: bool, refine_focal: bool, static: bool, folder: Path, reporter,
-                max_observations: int | None = DEFAULT_MAX_OBSERVATIONS) -> Reconstruction:
-    """The stage (see the module docstring); the model is written to folder/model."""
+                tracks: Tracks, broken: list[int], features, keypoints, names: list[str], indices: list[int],
+                pose_source: list[str], *, adjust: bool, refine_focal: bool, static: bool, folder: Path, reporter,
+                max_observations: int | None = DEFAULT_MAX_OBSERVATIONS, start: str = "auto",
+                camera_model: str = "auto", distortion: tuple[float, ...] | None = None) -> Reconstruction:
+    """The stage (see the module docstring); the model is written to folder/model.
+
+    `start`: "network" — the network's chained poses (re-localised across breaks); "global" —
+    the global mapper over flow and feature correspondences; "auto" — the global mapper, and the
+    network's poses too where it fails or leaves doubts (then the one that keeps more
+    observations within the outlier bound, and then the lower error, wins). Videos of more than
+    MAX_GLOBAL_KEYFRAMES keyframes start from the network's poses (a bounded adjustment)."""
     frames = len(names)
     size = (images.frame_shape[1], images.frame_shape[0])
     warnings: list[str] = []
     pose_source = list(pose_source)
-    links, bridges = [], []
-    if matches.report:
-        world_from_cam, links, bridges, placed = bridge(world_from_cam, intrinsics, depth, size, matches)
-        for b in placed:
-            pose_source[b] = "SIFT bridge (flow failed from the keyframe before)"
-        failed = [tuple(r["pair"]) for r in matches.report if tuple(r["pair"]) not in
-                  {tuple(e["pair"]) for e in bridges if e["bridged"]}]
-        if links:
-            warnings.append(f"optical flow failed between {len(matches.report)} keyframe pair(s); {len(links)} "
-                            "reconnected with SIFT matches")
-        if failed:
-            named = ", ".join(f"{indices[a]}→{indices[b]}" for a, b in failed[:5]) + ("…" if len(failed) > 5 else "")
-            warnings.append(
-                f"optical flow failed between keyframes {named} and feature matching could not bridge them: the "
-                "path may be wrong there — a cut in the video? split it there, or lower --flow-target")
     adjust = adjust and not static
-    all_tracks = thin_tracks(add_links(tracks, links), MAX_TRACK_OBSERVATIONS)
+    requested = adjust
+    camera, refine_focal, refine_extra = choose_camera(camera_model, size, intrinsics, intrinsics_known=not refine_focal,
+                                                       distortion=distortion)
+    if static:
+        refine_focal = refine_extra = False
+    feed_forward = world_from_cam.copy()
+    world_from_cam, links, bridges, placed = bridge(world_from_cam, intrinsics, depth, size, broken, features,
+                                                    keypoints)
+    for b in placed:
+        pose_source[b] = "re-localised by PnP on feature matches (flow failed before it)"
+    failed = [tuple(e["pair"]) for e in bridges if not e["bridged"]]
+    if links:
+        warnings.append(f"optical flow failed between {len(bridges)} keyframe pair(s); {len(links)} re-localised "
+                        "with verified feature matches")
+    flow_tracks = thin_tracks(tracks, MAX_TRACK_OBSERVATIONS)
+    parts = [flow_tracks]
+    if features is not None and features.tracks.count:
+        parts.append(thin_tracks(features.tracks, MAX_TRACK_OBSERVATIONS))
+    all_tracks = add_links(merge_tracks(parts), links)
     uncapped = len(all_tracks.point)
     all_tracks, share = bounded(all_tracks, max_observations)
-    stats: dict = {"bridges": bridges, "observations_before_cap": uncapped, "observation_cap": max_observations}
+    stats: dict = {"bridges": bridges, "observations_before_cap": uncapped, "observation_cap": max_observations,
+                   "feature_tracks": features.tracks.count if features is not None else 0}
     if share < 1:
         stats["observations_share"] = share
         warnings.append(f"the bundle adjustment used {100 * share:.0f} % of the {uncapped} track observations, to "
                         f"stay within the memory bound (--max-memory)")
-    with reporter.stage("bundle adjustment" if adjust else "sparse points", total=BA_ITERATIONS if adjust else None) as advance:
-        rec, stats_model, adjusted = _sparse_model(world_from_cam, intrinsics, size, names, images, depth, all_tracks,
-                                                   adjust=adjust, refine_focal=refine_focal, advance=advance)
-    stats.update(stats_model)
-    if adjust and not adjusted:
+    starts: dict = {}
+    reasons: list[str] = []
+    if adjust and start in ("auto", "global") and 3 <= frames <= MAX_GLOBAL_KEYFRAMES:
+        with reporter.stage("global mapper", total=None):
+            # its input bounded like the adjustment's: its memory grows with the correspondences
+            world, mapped, report = _global_start(names, size, camera, bounded(tracks, max_observations)[0],
+                                                  features, keypoints,
+                                                  intrinsics_known=not refine_focal, folder=folder)
+        stats["global_mapper"] = report
+        registered = 0 if world is None else int(np.isfinite(world[:, 0, 0]).sum())
+        report["registered"] = registered
+        if registered == frames:
+            with reporter.stage("bundle adjustment", total=BA_ITERATIONS) as advance:
+                starts["global"] = _sparse_model(world, mapped, size, names, images, depth, all_tracks, adjust=True,
+                                                 refine_focal=refine_focal, refine_extra=refine_extra,
+                                                 advance=advance, init="triangulate")
+            reasons = _doubts(starts["global"], [], None, frames)
+        else:
+            reasons = [f"the global mapper registered {registered} of {frames} keyframes"
+                       + (f" in {len(report['models'])} pieces" if len(report.get("models", [])) > 1 else "")]
+    if start == "network" or not adjust or (start == "auto" and (reasons or not starts)):
+        total = BA_ITERATIONS if adjust else None
+        with reporter.stage("bundle adjustment (network start)" if adjust else "sparse points", total=total) as advance:
+            starts["network"] = _sparse_model(world_from_cam, camera, size, names, images, depth, all_tracks,
+                                              adjust=adjust, refine_focal=refine_focal, refine_extra=refine_extra,
+                                              advance=advance)
+    stats["network_start_because"] = reasons
+    if adjust and start in NETWORK_FREE_STARTS:  # for measuring what the network's start is worth
+        world = NETWORK_FREE_STARTS[start](tracks, camera, frames)
+        with reporter.stage(f"bundle adjustment ({start} start)", total=BA_ITERATIONS) as advance:
+            starts[start] = _sparse_model(world, camera, size, names, images, depth, all_tracks, adjust=True,
+                                          refine_focal=refine_focal, refine_extra=refine_extra, advance=advance,
+                                          init="triangulate")
+    usable = {name: result for name, result in starts.items() if result[2] or not adjust}
+    if not usable:
         warnings.append("bundle adjustment did not give a usable solution (or had too few tracks to run); "
                         "kept the feed-forward poses")
-        rec, stats_model, _ = _sparse_model(world_from_cam, intrinsics, size, names, images, depth, all_tracks,
-                                            adjust=False, refine_focal=False, advance=lambda n=1: None)
-        stats.update(stats_model)
+        usable = {"network": _sparse_model(world_from_cam, camera, size, names, images, depth, all_tracks,
+                                           adjust=False, refine_focal=False, refine_extra=False,
+                                           advance=lambda n=1: None)}
+        adjust = False
+    scores = {name: (result[1]["observations_kept"], -result[1]["reprojection_error_px_after"])
+              for name, result in usable.items()}
+    chosen = max(scores, key=scores.get)
+    rec, stats_model, _ = usable[chosen]
+    stats.update(stats_model)
+    stats["start"] = chosen
+    stats["starts"] = {name: {"observations_kept": r[1]["observations_kept"],
+                              "reprojection_error_px": r[1]["reprojection_error_px_after"]}
+                       for name, r in starts.items()}
+    if failed and chosen != "global":
+        named = ", ".join(f"{indices[a]}→{indices[b]}" for a, b in failed[:5]) + ("…" if len(failed) > 5 else "")
+        warnings.append(
+            f"optical flow failed between keyframes {named} and no verified feature match re-localised the next "
+            "keyframe: the path may be wrong there — a cut in the video? split it there, or lower --flow-target")
     if stats["points3D"] == 0:
         raise GeometryError("no 3D points could be triangulated from the flow tracks",
                             "the video may be too short, too blurry or without texture")
@@ -272,9 +451,15 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
         shown = [indices[i] for i in weak]
         warnings.append(f"{len(weak)} keyframe(s) are weakly constrained (fewer than {MIN_FRAME_OBSERVATIONS} "
                         f"point tracks): {shown[:8]}{'…' if len(shown) > 8 else ''}")
-    stats["mode"] = "ba" if adjust and adjusted else ("none" if not adjust else "none (fallback)")
+    stats["mode"] = "ba" if adjust else ("none (fallback)" if requested else "none")
+    stats["verdict"] = assess(stats, rec, refined, refined_k, feed_forward, size,
+                              focal_prior=intrinsics[0, 0] if refine_focal else None, indices=indices, weak=weak,
+                              static=static, depth=depth)
     if stats["mode"] == "ba":
-        pose_source = [s if s == "static" else f"bundle adjustment (started from: {s})" for s in pose_source]
+        if chosen == "global":
+            pose_source = ["global mapper over flow and feature matches, then bundle adjustment"] * frames
+        else:
+            pose_source = [s if s == "static" else f"bundle adjustment (started from: {s})" for s in pose_source]
     model_dir = folder / "model"
     colmap.write_model(rec, model_dir)
     result = Reconstruction(refined, refined_k, model_dir, stats, pose_source, warnings, weak)
@@ -282,18 +467,177 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
     return result
 
 
-def _sparse_model(world_from_cam, intrinsics, size, names, images, depth, all_tracks, *, adjust, refine_focal,
-                  advance):
-    """The sparse model from the tracks: with `adjust`, points from the network's depth →
-    bundle adjustment → every track re-triangulated → adjustment → outliers removed →
-    adjustment. Without: the points from the depth, kept where they agree with the cameras.
-    Returns the pycolmap model, statistics and whether the adjustment was usable."""
+LONG_RANGE = 8  # feature tracks spanning more keyframes than this join what flow cannot (loops, jumps)
+MAX_INCONSISTENT_SHARE = 0.25
+
+
+def _doubts(result, failed: list, features, frames: int) -> list[str]:
+    """Why the network-started reconstruction may be wrong, so that `auto` also tries the global
+    mapper: an unusable adjustment, a break nothing re-localised, weakly seen keyframes, or
+    long-range feature tracks (a revisit, the end of an orbit meeting its start) that the
+    adjusted cameras cannot explain: a loop left open."""
+    rec, stats, usable = result
+    reasons = []
+    if not usable:
+        reasons.append("the adjustment was not usable")
+    if failed:
+        reasons.append(f"{len(failed)} break(s) were not re-localised")
+    if (colmap.observation_counts(rec, frames) < MIN_FRAME_OBSERVATIONS).any():
+        reasons.append("some keyframes are weakly constrained")
+    if features is not None and features.tracks.count:
+        t = features.tracks
+        first = np.full(t.count, np.iinfo(np.int64).max)
+        last = np.full(t.count, -1)
+        np.minimum.at(first, t.point, t.frame)
+        np.maximum.at(last, t.point, t.frame)
+        long_range = (last - first) > LONG_RANGE
+        if long_range.sum() >= 20:
+            cameras, k, _, _ = colmap.read_model(rec, frames)
+            subset = t.keep(long_range)
+            _, fits = triangulate(subset, cameras, k, min_angle_deg=0.0)
+            share = 1 - fits.mean()
+            stats["long_range_inconsistent_share"] = float(share)
+            if share > MAX_INCONSISTENT_SHARE:
+                reasons.append(f"{100 * share:.0f} % of {int(long_range.sum())} long-range feature tracks do not fit "
+                               "the cameras (an open loop?)")
+    return reasons
+
+
+MAX_RMS_PX = (1.0, 2.0)  # reprojection RMS after outlier removal: above the first weak, the second failed
+MAX_OUTLIER_SHARE = (0.15, 0.35)
+MIN_COVISIBLE = (20, 5)  # 3D points seen across a cut between keyframes: below the first weak, the second failed
+FOV_RANGE_DEG = (8.0, 150.0)  # a horizontal field of view outside it is not a camera's
+MAX_FOCAL_CHANGE = 0.3  # bundle adjustment moving an estimated focal length further is doubtful
+MAX_NETWORK_DISAGREEMENT_DEG = 3.0  # median relative-rotation gap between the network and the result
+
+
+def _rotation_gap_deg(a: np.ndarray, b: np.ndarray) -> float:
+    """Median angle between the consecutive relative rotations of two trajectories."""
+    rel_a = np.einsum("nji,njk->nik", a[:-1, :3, :3], a[1:, :3, :3])
+    rel_b = np.einsum("nji,njk->nik", b[:-1, :3, :3], b[1:, :3, :3])
+    diff = np.einsum("nji,njk->nik", rel_a, rel_b)
+    cos = np.clip((np.trace(diff, axis1=1, axis2=2) - 1) / 2, -1, 1)
+    return float(np.degrees(np.median(np.arccos(cos)))) if len(cos) else 0.0
+
+
+def network_depth_agreement(rec, depth: np.ndarray, size: tuple[int, int]) -> float:
+    """How well the network's depth maps agree with the refined points: per keyframe, after one
+    scale (the median ratio), the share of its points whose depth the map gives within 25 %;
+    the median over keyframes."""
+    from .depth import point_scale
+
+    shares = []
+    for (xy, z), d in zip(colmap.point_observations(rec, len(depth)), depth):
+        if len(z) < 10:
+            continue
+        hd, wd = d.shape
+        col = np.clip((xy[:, 0] * wd / size[0]).astype(int), 0, wd - 1)
+        row = np.clip((xy[:, 1] * hd / size[1]).astype(int), 0, hd - 1)
+        z_map = d[row, col] * point_scale(d, xy, z, size)
+        ok = (z_map > 0) & (z > 0)
+        if ok.sum() >= 10:
+            shares.append(float((np.abs(z_map[ok] / z[ok] - 1) < 0.25).mean()))
+    return float(np.median(shares)) if shares else float("nan")
+
+
+MIN_DEPTH_AGREEMENT = 0.35  # below it, the network's depth maps do not describe the scene
+
+
+def assess(stats: dict, rec, world_from_cam: np.ndarray, intrinsics: np.ndarray, feed_forward: np.ndarray,
+           size: tuple[int, int], *, focal_prior: float | None, indices: list[int], weak: list[int],
+           static: bool, depth: np.ndarray | None = None) -> dict:
+    """The verdict on a reconstruction: "good", "weak" (it warns and names what) or "failed" (the
+    run stops with the reason), from the adjustment's convergence, the reprojection error and
+    the share of observations removed as outliers, the focal length's plausibility, how well
+    each keyframe is seen and joined to the next, and whether the network's own poses agree."""
+    checks: list[tuple[str, str]] = []
+    frames = len(world_from_cam)
+    runs = stats.get("bundle_adjustment") or []
+    if stats.get("mode") == "ba" and runs and not runs[-1].get("converged"):
+        checks.append(("weak", "the last bundle adjustment pass stopped before converging"))
+    adjusted = stats.get("mode") == "ba"  # feed-forward poses (--refine none) are not failed for their error
+    rms = stats.get("rms_px", float("nan"))
+    if np.isfinite(rms) and rms > MAX_RMS_PX[0]:
+        checks.append(("failed" if rms > MAX_RMS_PX[1] and adjusted else "weak",
+                       f"reprojection error {rms:.2f} px RMS after outlier removal"))
+    before = stats.get("observations_before_outlier_removal")
+    if before:
+        share = stats.get("outliers_removed", 0) / before
+        stats["outlier_share"] = share
+        if share > MAX_OUTLIER_SHARE[0]:
+            checks.append(("failed" if share > MAX_OUTLIER_SHARE[1] and adjusted else "weak",
+                           f"{100 * share:.0f} % of the observations were removed as outliers"))
+    fov = float(np.degrees(2 * np.arctan(size[0] / 2 / intrinsics[0, 0])))
+    if not FOV_RANGE_DEG[0] <= fov <= FOV_RANGE_DEG[1]:
+        checks.append(("failed", f"the focal length gives a {fov:.0f}° field of view: not a plausible camera"))
+    elif focal_prior is not None and abs(intrinsics[0, 0] / focal_prior - 1) > MAX_FOCAL_CHANGE:
+        checks.append(("weak", f"bundle adjustment moved the focal length {100 * (intrinsics[0, 0] / focal_prior - 1):+.0f} % "
+                               "from the sweep's estimate: give --fov or --focal if you know it"))
+    if weak:
+        checks.append(("weak", f"{len(weak)} keyframe(s) seen by fewer than {MIN_FRAME_OBSERVATIONS} tracks: "
+                               f"{[indices[i] for i in weak][:8]}"))
+    if not static and frames > 1:
+        shared = colmap.spanning_points(rec, frames)
+        stats["spanning_points_min"] = int(shared.min())
+        thin = np.flatnonzero(shared < MIN_COVISIBLE[0])
+        if len(thin):
+            worst = int(np.argmin(shared))
+            checks.append(("failed" if shared[worst] < MIN_COVISIBLE[1] else "weak",
+                           f"the video's two sides of {len(thin)} keyframe cut(s) share fewer than {MIN_COVISIBLE[0]} "
+                           f"points (fewest: {int(shared[worst])}, between {indices[worst]} and {indices[worst + 1]}): "
+                           "the parts may not fit together"))
+        gap = _rotation_gap_deg(feed_forward, world_from_cam)
+        stats["network_rotation_gap_deg"] = gap
+        if depth is not None:
+            agreement = network_depth_agreement(rec, depth, size)
+            stats["network_depth_agreement"] = agreement
+            if np.isfinite(agreement) and agreement < MIN_DEPTH_AGREEMENT:
+                checks.append(("weak", f"the network's depth agrees with the refined points for only "
+                                       f"{100 * agreement:.0f} % of them (within 25 %): its depth maps are unreliable "
+                                       "here (a model unsuited to this video, or an untrained checkpoint?)"))
+        if gap > MAX_NETWORK_DISAGREEMENT_DEG:
+            checks.append(("weak", f"the network's feed-forward poses disagree with the result by {gap:.1f}° a "
+                                   "keyframe pair: a model unsuited to this video, or a damaged checkpoint?"))
+    overall = "failed" if any(level == "failed" for level, _ in checks) else ("weak" if checks else "good")
+    return {"overall": overall, "checks": [{"level": level, "reason": reason} for level, reason in checks],
+            "fov_deg": fov, "rms_px": rms}
+
+
+def merge_tracks(parts: list[Tracks]) -> Tracks:
+    """Several sets of tracks as one (ids renumbered)."""
+    point, frame, xy, count = [], [], [], 0
+    for t in parts:
+        point.append(t.point + count)
+        frame.append(t.frame)
+        xy.append(t.xy)
+        count += t.count
+    return Tracks(np.concatenate(point), np.concatenate(frame), np.concatenate(xy), count)
+
+
+def _pinhole(tracks: Tracks, camera) -> tuple[Tracks, np.ndarray]:
+    """The tracks with their pixels undistorted (as the camera's pinhole sees them), and that K."""
+    k = np.array(camera.calibration_matrix(), np.float64)
+    return Tracks(tracks.point, tracks.frame, colmap.pinhole_pixels(camera, tracks.xy), tracks.count), k
+
+
+def _sparse_model(world_from_cam, camera, size, names, images, depth, all_tracks, *, adjust, refine_focal,
+                  refine_extra, advance, init: str = "depth"):
+    """The sparse model from the tracks: with `adjust`, points from the network's depth (or, with
+    init="triangulate", triangulated from the given cameras) → bundle adjustment → every track
+    re-triangulated → adjustment → outliers removed → adjustment. Without: the points from the
+    depth, kept where they agree with the cameras. `camera` is a pycolmap camera at the working
+    size (distortion handled: our own geometry works on undistorted pixels). Returns the
+    pycolmap model, statistics and whether the adjustment was usable."""
     frames = len(names)
-    points, ok = initial_points(all_tracks, world_from_cam, intrinsics, depth, size)
+    pinhole, k = _pinhole(all_tracks, camera)
+    if init == "triangulate":
+        points, ok = triangulate(pinhole, world_from_cam, k, max_error_px=4 * OUTLIER_PX)
+    else:
+        points, ok = initial_points(pinhole, world_from_cam, k, depth, size)
     tracks = all_tracks.keep(ok)
     observations = (tracks.point, tracks.frame, tracks.xy)
-    rec = colmap.build_reconstruction(world_from_cam, names, intrinsics, size, observations, points[ok],
-                                      track_colors(tracks, images), shared_focal=refine_focal)
+    rec = colmap.build_reconstruction(world_from_cam, names, camera, observations, points[ok],
+                                      track_colors(tracks, images))
     stats = {
         "tracks": all_tracks.count,
         "observations": int(len(all_tracks.point)),
@@ -301,26 +645,32 @@ def _sparse_model(world_from_cam, intrinsics, size, names, images, depth, all_tr
         "reprojection_error_px_before": colmap.mean_reprojection_error(rec),
     }
     usable = False
+    flags = {"refine_focal": refine_focal, "refine_extra": refine_extra}
     if adjust and tracks.count >= 10:
-        runs = [colmap.bundle_adjust(rec, refine_focal=refine_focal, max_iterations=BA_PASSES[0], on_iterations=advance)]
-        cameras, camera_k, _, _ = colmap.read_model(rec, frames)
-        points, ok = triangulate(all_tracks, cameras, camera_k)
+        runs = [colmap.bundle_adjust(rec, **flags, max_iterations=BA_PASSES[0], on_iterations=advance)]
+        cameras, _, _, _ = colmap.read_model(rec, frames)
+        adjusted_camera = colmap.read_camera(rec)
+        pinhole, k = _pinhole(all_tracks, adjusted_camera)
+        points, ok = triangulate(pinhole, cameras, k)
         if ok.sum() >= 10:
             tracks = all_tracks.keep(ok)
             observations = (tracks.point, tracks.frame, tracks.xy)
-            rec = colmap.build_reconstruction(cameras, names, camera_k, size, observations, points[ok],
-                                              track_colors(tracks, images), shared_focal=refine_focal)
-            runs.append(colmap.bundle_adjust(rec, refine_focal=refine_focal, max_iterations=BA_PASSES[1],
-                                             on_iterations=advance))
+            rec = colmap.build_reconstruction(cameras, names, adjusted_camera, observations, points[ok],
+                                              track_colors(tracks, images))
+            runs.append(colmap.bundle_adjust(rec, **flags, max_iterations=BA_PASSES[1], on_iterations=advance))
         stats["retriangulated"] = int(ok.sum())
+        stats["rms_px_before_outlier_removal"] = colmap.reprojection_rms(rec)
+        stats["observations_before_outlier_removal"] = int(colmap.observation_counts(rec, frames).sum())
         stats["outliers_removed"] = colmap.remove_outliers(rec, OUTLIER_PX)
-        runs.append(colmap.bundle_adjust(rec, refine_focal=refine_focal, max_iterations=BA_PASSES[2],
-                                         on_iterations=advance))
+        runs.append(colmap.bundle_adjust(rec, **flags, max_iterations=BA_PASSES[2], on_iterations=advance))
         stats["outliers_removed"] += colmap.remove_outliers(rec, OUTLIER_PX)  # what the last pass broke
         stats["bundle_adjustment"] = runs
         usable = all(r["usable"] for r in runs)
     else:
         stats["outliers_removed"] = colmap.remove_outliers(rec, 4 * OUTLIER_PX)
     stats["reprojection_error_px_after"] = colmap.mean_reprojection_error(rec)
+    stats["rms_px"] = colmap.reprojection_rms(rec)
     stats["points3D"] = int(rec.num_points3D())
+    stats["observations_kept"] = int(colmap.observation_counts(rec, frames).sum())
+    stats["camera"] = colmap.camera_record(rec.cameras[1])
     return rec, stats, usable

@@ -1,21 +1,19 @@
-"""Stage 4, tracks and matches: point tracks from chained optical flow, and verified feature
-matches between keyframes where the flow breaks.
+"""Stage 4, tracks: point tracks from chained optical flow (the appearance-based matches
+between keyframes are `matching.py`'s).
 
 Pixels are followed through the keyframes by chaining forward-backward-consistent flow: a track
 ends where the flow fails the consistency test or leaves the image, new tracks start on a grid
 where the image is not covered. Where flow fails between two consecutive keyframes (a jump or a
-cut), SIFT matches verified by an essential matrix join them instead (`matches`); the
-reconstruction places the later keyframes with them.
+cut: `broken_pairs`), the reconstruction re-localises with feature matches instead.
 
-Nothing here depends on the network: `finetune` reuses this stage as it is. The result (`Tracks`
-and the matches, in work/tracks/) is compact: 16 bytes per observation.
+Nothing here depends on the network: `finetune` reuses this stage as it is. The result (`Tracks`,
+in work/tracks/) is compact: 16 bytes per observation.
 
 Pixel positions use the project convention (centres at +0.5), which is also COLMAP's.
 """
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,7 +22,7 @@ import numpy as np
 
 from . import video
 from .errors import InputError
-from .flow import FlowSet, sift_matches
+from .flow import FlowSet
 from .workspace import DiskArray
 
 VERSION = 1
@@ -155,64 +153,21 @@ def track_spacing(size: tuple[int, int]) -> float:
     return max(4.0, math.sqrt(width * height / TRACK_CELLS))
 
 
-@dataclass
-class Matches:
-    """Verified feature matches between keyframe pairs (a, b): pixels xy_a, xy_b (match, 2)."""
-
-    pairs: list[tuple[int, int]]
-    xy_a: list[np.ndarray]
-    xy_b: list[np.ndarray]
-    report: list[dict]  # per attempted pair: matches found
-
-    def save(self, path: Path) -> None:
-        arrays = {}
-        for k, (xa, xb) in enumerate(zip(self.xy_a, self.xy_b)):
-            arrays[f"a{k}"], arrays[f"b{k}"] = xa, xb
-        np.savez(path, pairs=np.array(self.pairs, np.int64).reshape(-1, 2), **arrays)
-        path.with_suffix(".json").write_text(json.dumps(self.report))
-
-    @staticmethod
-    def load(path: Path) -> Matches:
-        with np.load(path) as data:
-            pairs = [tuple(int(v) for v in p) for p in data["pairs"]]
-            xy_a = [data[f"a{k}"] for k in range(len(pairs))]
-            xy_b = [data[f"b{k}"] for k in range(len(pairs))]
-        return Matches(pairs, xy_a, xy_b, json.loads(path.with_suffix(".json").read_text()))
-
-
 def broken_pairs(flows: FlowSet) -> list[int]:
     """Keyframe pairs i (joining i and i + 1) whose flow is mostly inconsistent: a jump or cut."""
     return [i for i, c in enumerate(flows.consistent_fraction) if c < BROKEN_FLOW_FRACTION]
 
 
-def match_broken_pairs(images: DiskArray, intrinsics: np.ndarray, pairs: list[int]) -> Matches:
-    """SIFT matches verified by an essential matrix across the keyframe pairs where flow failed."""
-    out = Matches([], [], [], [])
-    for i in pairs:
-        a, b = images[i : i + 2]
-        xy_a, xy_b = sift_matches(a, b, intrinsics)
-        out.report.append({"pair": [i, i + 1], "matches": int(len(xy_a))})
-        if len(xy_a):
-            out.pairs.append((i, i + 1))
-            out.xy_a.append(xy_a)
-            out.xy_b.append(xy_b)
-    return out
-
-
-def run_tracks(flows: FlowSet, images: DiskArray, intrinsics: np.ndarray, *, static: bool, folder: Path,
-               reporter) -> tuple[Tracks, Matches]:
-    """The stage: flow tracks over all keyframes and matches across broken pairs, saved."""
+def run_tracks(flows: FlowSet, folder: Path, reporter) -> Tracks:
+    """The stage: flow tracks over all keyframes, saved."""
     with reporter.stage("tracks", total=flows.pairs + 1) as advance:
         tracks = build_tracks(flows, spacing_px=track_spacing(flows.size), on_frame=lambda: advance(1))
-    broken = [] if static else broken_pairs(flows)
-    matches = match_broken_pairs(images, intrinsics, broken)
     tracks.save(folder / "tracks.npz")
-    matches.save(folder / "matches.npz")
-    return tracks, matches
+    return tracks
 
 
-def load_tracks(folder: Path) -> tuple[Tracks, Matches]:
+def load_tracks(folder: Path) -> Tracks:
     try:
-        return Tracks.load(folder / "tracks.npz"), Matches.load(folder / "matches.npz")
+        return Tracks.load(folder / "tracks.npz")
     except (OSError, ValueError, KeyError) as exc:
         raise InputError(f"the tracks in {folder} are unreadable ({exc})", "rerun 'flowcam poses'") from None

@@ -1,0 +1,133 @@
+"""Depth-map accuracy against ground truth: the dense multi-view depth against the network's.
+
+    python benchmarks/depth_accuracy.py [--sequences orbit forward pan shake 7scenes] [--finetune 0 50]
+        [--work DIR] [--json rows.json]
+
+For every sequence — synthetic "room" scenes of the trajectory kinds forward, orbit, pan and shake
+(60 frames at 320x240 rendered by flowcam_cli.training.synthetic, exact z-depth), and 7scenes'
+first 300 frames with its Kinect depth (`../shared/data/7scenes_redkitchen_f0000-0299/depth/`,
+uint16 mm; the depth camera is not registered to the colour camera, a few cm apart with other
+intrinsics, so read those rows at the 5-10 % level) — it runs `flowcam poses` with the true
+intrinsics twice, `--depth-method dense` (the default) and `--depth-method network`, and, for
+each `--finetune` budget above 0, `flowcam finetune` on both results.
+
+Scores every keyframe's depth map (depth/STEM.npy; pixels where both are valid) against the
+ground truth resized to the map's size by nearest neighbour, with
+- one global scale: the Sim(3) scale of the trajectory's alignment to the ground truth (the
+  scale a user actually gets), and
+- per-frame median scaling (the shape alone);
+absolute relative error, RMSE (GT units) and the share of pixels within 1.25x (δ < 1.25), the
+means over keyframes, and the share of pixels the dense depth measured (the rest is the
+network's depth, scaled). Time per keyframe is the depth stage's, from summary.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from flowcam_cli import video
+from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+SYNTHETIC = ("orbit", "forward", "pan", "shake")
+
+
+def synthetic_sequence(kind: str, work: Path) -> Path:
+    from flowcam_cli.training import synthetic
+
+    folder = work / f"seq_{kind}"
+    if not (folder / "gt_poses.txt").exists():
+        seq = synthetic.render_sequence(kind, "room", n_frames=60, width=320, height=240, seed=7, motion_scale=1.0)
+        synthetic.write_sequence(seq, folder)
+    return folder
+
+
+def scores(out: Path, sequence: Path) -> dict:
+    summary = json.loads((out / "summary.json").read_text())
+    alignment = evaluate_trajectory(read_trajectory(out), read_trajectory(sequence))
+    rows = {"global": [], "median": []}
+    for name, index in zip(summary["images"], summary["keyframes"]["indices"]):
+        estimate = np.load(out / "depth" / f"{Path(name).stem}.npy")
+        truth_file = sequence / "depth" / f"{index:06d}.npy"
+        if truth_file.exists():
+            truth = np.load(truth_file).astype(np.float32)
+        else:
+            import cv2
+
+            truth = cv2.imread(str(sequence / "depth" / f"{index:06d}.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000
+        truth = video.resize_nearest(truth, (estimate.shape[1], estimate.shape[0]))
+        ok = (estimate > 0) & (truth > 0)
+        if ok.sum() < 100:
+            continue
+        for kind in rows:
+            factor = alignment["sim3_scale"] if kind == "global" else float(np.median(truth[ok] / estimate[ok]))
+            e, g = estimate[ok] * factor, truth[ok]
+            rows[kind].append((float(np.mean(np.abs(e - g) / g)), float(np.sqrt(np.mean((e - g) ** 2))),
+                               float(np.mean(np.maximum(e / g, g / e) < 1.25))))
+    out_scores = {kind: dict(zip(("abs_rel", "rmse", "delta_125"), np.mean(r, axis=0).tolist())) for kind, r in rows.items()}
+    depth = summary["depth"]
+    out_scores.update(seconds_per_keyframe=depth.get("seconds_per_keyframe"), measured_share=depth.get("measured_share"),
+                      ate_pct=alignment["ate_pct_path"], keyframes=summary["frames_total"])
+    return out_scores
+
+
+def flowcam(*args: str) -> None:
+    done = subprocess.run([sys.executable, "-m", "flowcam_cli", *args, "--quiet"], capture_output=True, text=True)
+    if done.returncode != 0:
+        raise SystemExit(f"flowcam {' '.join(args)} failed:\n{done.stderr[-2000:]}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--sequences", nargs="+", default=[*SYNTHETIC, "7scenes"])
+    parser.add_argument("--finetune", type=int, nargs="+", default=[0])
+    parser.add_argument("--work", type=Path, default=None)
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args()
+    work = args.work or Path(tempfile.mkdtemp(prefix="flowcam-depth-"))
+    work.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for name in args.sequences:
+        if name == "7scenes":
+            sequence = SHARED / "7scenes_redkitchen_f0000-0299"
+            if not sequence.is_dir():
+                print(f"skipping 7scenes: {sequence} is not here")
+                continue
+            source = sequence / "frames"
+        else:
+            sequence = synthetic_sequence(name, work)
+            source = sequence / "video.mp4"
+        k = (sequence / "intrinsics.txt").read_text().split()
+        for method in ("dense", "network"):
+            out = work / f"{name}_{method}"
+            shutil.rmtree(out, ignore_errors=True)
+            flowcam("poses", str(source), "--out", str(out), "--intrinsics", ",".join(k[:4]), "--depth-method", method)
+            for budget in args.finetune:
+                if budget:
+                    flowcam("finetune", str(out), "--steps", str(budget))
+                row = {"sequence": name, "depth": method, "finetune_steps": budget, **scores(out, sequence)}
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+                if args.json:
+                    args.json.write_text(json.dumps(rows, indent=1))
+    print("\n| sequence | depth | fine-tune steps | abs-rel (global scale) | RMSE | δ<1.25 | abs-rel (median scale) | "
+          "δ<1.25 | measured pixels | s per keyframe |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        g, m = r["global"], r["median"]
+        measured = f"{100 * r['measured_share']:.0f} %" if r.get("measured_share") is not None else "–"
+        print(f"| {r['sequence']} | {r['depth']} | {r['finetune_steps']} | {g['abs_rel']:.3f} | {g['rmse']:.3f} | "
+              f"{g['delta_125']:.3f} | {m['abs_rel']:.3f} | {m['delta_125']:.3f} | {measured} | "
+              f"{r['seconds_per_keyframe']:.2f} |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,258 @@
+"""Stage 4b, feature matches: a second, appearance-based view of the scene beside the flow tracks.
+
+Optical flow only ever joins consecutive keyframes. Here every keyframe gets SIFT keypoints
+(OpenCV, at the working size), and pairs of keyframes that are *not* neighbours are matched and
+verified geometrically, so that a jump between two frames, a revisited place or the end of a
+360° orbit meeting its start are seen:
+
+- candidate pairs: COLMAP-style quadratic sequential overlap (i with i + 2, i + 4, i + 8, …),
+  and appearance retrieval — a vocabulary of SIFT words learnt from the video's own descriptors
+  (k-means; nothing is downloaded), tf-idf histograms, the most similar keyframes of each;
+- verification: Lowe's ratio test (0.8), then robust estimation (OpenCV's USAC, MAGSAC++) of
+  the essential matrix (known intrinsics) or the fundamental matrix (unknown), MAX_ERROR_PX from
+  the model, kept with at least MIN_INLIERS inliers making up MIN_INLIER_RATIO of the matches;
+- feature tracks: the verified matches chained across keyframes (union-find on keypoints), a
+  keypoint seen twice in one keyframe splitting its track.
+
+The result (`FeatureMatches`, in work/matches/) holds the verified pairs, their inlier matches
+and the feature tracks, which the reconstruction adjusts together with the flow tracks.
+"""
+
+from __future__ import annotations
+
+import json
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .flow import default_workers
+from .tracks import Tracks
+from .workspace import DiskArray
+
+VERSION = 1
+MAX_FEATURES = 1536  # SIFT keypoints per keyframe
+RATIO = 0.8  # Lowe's ratio test
+MAX_ERROR_PX = 2.0  # RANSAC: epipolar error of an inlier at the working size
+MIN_INLIERS = 20
+MIN_INLIER_RATIO = 0.25
+VOCABULARY_WORDS = 256
+RETRIEVED = 4  # most similar keyframes (beyond the sequential ones) matched per keyframe
+LOCAL = 3  # keyframes closer than this in the sequence are left to the flow (and quadratic overlap)
+
+
+def extract_features(image: np.ndarray, max_features: int = MAX_FEATURES) -> tuple[np.ndarray, np.ndarray]:
+    """SIFT keypoints (n, 2) in the project's pixel convention (centres at +0.5) and descriptors
+    (n, 128) uint8 of an RGB image."""
+    sift = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=0.02)  # more features in low texture
+    keys, desc = sift.detectAndCompute(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), None)
+    if desc is None or not keys:
+        return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.uint8)
+    xy = np.array([k.pt for k in keys], np.float32) + 0.5
+    return xy, np.clip(np.round(desc), 0, 255).astype(np.uint8)
+
+
+def vocabulary(descriptors: list[np.ndarray], words: int = VOCABULARY_WORDS, sample: int = 30_000,
+               seed: int = 0) -> np.ndarray:
+    """k-means centres (words, 128) float32 of a deterministic sample of the video's descriptors."""
+    pool = np.concatenate([d for d in descriptors if len(d)]) if descriptors else np.zeros((0, 128), np.uint8)
+    if len(pool) == 0:
+        return np.zeros((0, 128), np.float32)
+    rng = np.random.default_rng(seed)
+    if len(pool) > sample:
+        pool = pool[np.sort(rng.choice(len(pool), sample, replace=False))]
+    words = int(min(words, max(2, len(pool) // 20)))
+    cv2.setRNGSeed(seed)
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 10, 1.0)
+    _, _, centres = cv2.kmeans(pool.astype(np.float32), words, None, criteria, 1, cv2.KMEANS_PP_CENTERS)
+    return centres
+
+
+def bag_of_words(descriptors: list[np.ndarray], centres: np.ndarray) -> np.ndarray:
+    """tf-idf word histograms (frame, words), L2-normalised."""
+    frames = len(descriptors)
+    hist = np.zeros((frames, len(centres)), np.float32)
+    if len(centres) == 0:
+        return hist
+    matcher = cv2.BFMatcher(cv2.NORM_L2)
+    for f, d in enumerate(descriptors):
+        if len(d):
+            words = np.array([m.trainIdx for m in matcher.match(d.astype(np.float32), centres)])
+            hist[f] = np.bincount(words, minlength=len(centres))
+    document_frequency = (hist > 0).sum(0)
+    idf = np.log((frames + 1) / (document_frequency + 1)).astype(np.float32)
+    weighted = hist * idf
+    return weighted / np.maximum(np.linalg.norm(weighted, axis=1, keepdims=True), 1e-12)
+
+
+def candidate_pairs(frames: int, bow: np.ndarray | None, retrieved: int = RETRIEVED) -> list[tuple[int, int]]:
+    """Quadratic sequential overlap (i, i + 2^k, k >= 1) and, from the bag-of-words similarity,
+    the `retrieved` most similar keyframes of each beyond LOCAL of it; each pair once, (a < b)."""
+    pairs = set()
+    for i in range(frames):
+        k = 2
+        while i + k < frames:
+            pairs.add((i, i + k))
+            k *= 2
+    if bow is not None and retrieved > 0 and frames > LOCAL + 1:
+        similarity = bow @ bow.T
+        index = np.arange(frames)
+        for i in range(frames):
+            scores = np.where(np.abs(index - i) >= LOCAL, similarity[i], -np.inf)
+            for j in np.argsort(-scores)[:retrieved]:
+                if np.isfinite(scores[j]) and scores[j] > 0:
+                    pairs.add((min(i, int(j)), max(i, int(j))))
+    return sorted(pairs)
+
+
+def ratio_matches(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float = RATIO) -> np.ndarray:
+    """Matches (m, 2) whose nearest neighbour is clearly nearer than the second (Lowe)."""
+    if len(desc_a) < 2 or len(desc_b) < 2:
+        return np.zeros((0, 2), np.int64)
+    pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(desc_a.astype(np.float32), desc_b.astype(np.float32), k=2)
+    good = [(m.queryIdx, m.trainIdx) for m, *rest in pairs if rest and m.distance < ratio * rest[0].distance]
+    return np.array(good, np.int64).reshape(-1, 2)
+
+
+def verify(xy_a: np.ndarray, xy_b: np.ndarray, matches: np.ndarray, intrinsics: np.ndarray | None,
+           size: tuple[int, int]) -> np.ndarray:
+    """The inlier matches of a RANSAC essential (intrinsics given) or fundamental matrix fit, or
+    none when too few agree (see the module docstring)."""
+    if len(matches) < MIN_INLIERS:
+        return np.zeros((0, 2), np.int64)
+    pa = xy_a[matches[:, 0]].astype(np.float64) - 0.5  # OpenCV's pixel centres are at integers
+    pb = xy_b[matches[:, 1]].astype(np.float64) - 0.5
+    try:
+        if intrinsics is not None:
+            _, mask = cv2.findEssentialMat(pa, pb, intrinsics, method=cv2.USAC_MAGSAC, prob=0.999,
+                                           threshold=MAX_ERROR_PX)
+        else:
+            _, mask = cv2.findFundamentalMat(pa, pb, cv2.USAC_MAGSAC, MAX_ERROR_PX, 0.999)
+    except cv2.error:
+        return np.zeros((0, 2), np.int64)
+    if mask is None:
+        return np.zeros((0, 2), np.int64)
+    inliers = matches[mask.ravel().astype(bool)]
+    if len(inliers) < MIN_INLIERS or len(inliers) < MIN_INLIER_RATIO * len(matches):
+        return np.zeros((0, 2), np.int64)
+    return inliers
+
+
+def feature_tracks(keypoints: list[np.ndarray], pairs: list[tuple[int, int]], matches: list[np.ndarray]) -> Tracks:
+    """Chain verified matches into tracks (union-find over (keyframe, keypoint)); a track that
+    would hold two keypoints of one keyframe is cut to its first."""
+    offsets = np.concatenate([[0], np.cumsum([len(k) for k in keypoints])])
+    parent = np.arange(offsets[-1])
+
+    def find(x):
+        root = x
+        while parent[root] != root:
+            root = parent[root]
+        while parent[x] != root:
+            parent[x], x = root, parent[x]
+        return root
+
+    for (a, b), m in zip(pairs, matches):
+        for i, j in m:
+            ra, rb = find(offsets[a] + i), find(offsets[b] + j)
+            if ra != rb:
+                parent[max(ra, rb)] = min(ra, rb)
+    used = np.zeros(offsets[-1], bool)
+    for (a, b), m in zip(pairs, matches):
+        used[offsets[a] + m[:, 0]] = True
+        used[offsets[b] + m[:, 1]] = True
+    nodes = np.flatnonzero(used)
+    if not len(nodes):
+        return Tracks(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2)), 0)
+    roots = np.array([find(n) for n in nodes])
+    frame = np.searchsorted(offsets, nodes, side="right") - 1
+    order = np.lexsort((frame, roots))
+    roots, frame, nodes = roots[order], frame[order], nodes[order]
+    first_in_frame = np.ones(len(nodes), bool)
+    first_in_frame[1:] = ~((roots[1:] == roots[:-1]) & (frame[1:] == frame[:-1]))
+    roots, frame, nodes = roots[first_in_frame], frame[first_in_frame], nodes[first_in_frame]
+    _, point, counts = np.unique(roots, return_inverse=True, return_counts=True)
+    keep = counts[point] >= 2
+    remap = np.cumsum(counts >= 2) - 1
+    xy = np.concatenate(keypoints)[nodes[keep]].astype(np.float64)
+    return Tracks(remap[point[keep]], frame[keep].astype(np.int64), xy, int((counts >= 2).sum()))
+
+
+@dataclass
+class FeatureMatches:
+    """The stage's result: verified pairs with their inlier matches, and the feature tracks."""
+
+    pairs: list[tuple[int, int]]
+    matches: list[np.ndarray]  # (m, 2) keypoint indices per verified pair
+    tracks: Tracks
+    stats: dict = field(default_factory=dict)
+
+    def save(self, folder: Path) -> None:
+        np.savez(folder / "verified.npz", pairs=np.array(self.pairs, np.int64).reshape(-1, 2),
+                 **{f"m{k}": m.astype(np.int32) for k, m in enumerate(self.matches)})
+        self.tracks.save(folder / "feature_tracks.npz")
+        (folder / "matches.json").write_text(json.dumps({"version": VERSION, **self.stats}, indent=1))
+
+    @staticmethod
+    def load(folder: Path) -> FeatureMatches:
+        with np.load(folder / "verified.npz") as data:
+            pairs = [tuple(int(v) for v in p) for p in data["pairs"]]
+            matches = [data[f"m{k}"].astype(np.int64) for k in range(len(pairs))]
+        stats = json.loads((folder / "matches.json").read_text())
+        stats.pop("version", None)
+        return FeatureMatches(pairs, matches, Tracks.load(folder / "feature_tracks.npz"), stats)
+
+
+def keypoints_path(folder: Path) -> Path:
+    return folder / "keypoints.npz"
+
+
+def load_keypoints(folder: Path) -> list[np.ndarray]:
+    with np.load(keypoints_path(folder)) as data:
+        return [data[f"k{i}"] for i in range(int(data["count"]))]
+
+
+def run_matching(images: DiskArray, intrinsics: np.ndarray | None, folder: Path, reporter, *,
+                 max_features: int = MAX_FEATURES, retrieved: int = RETRIEVED, workers: int | None = None) -> FeatureMatches:
+    """The stage: features of every keyframe, candidate pairs, verified matches, feature tracks."""
+    frames = len(images)
+    size = (images.frame_shape[1], images.frame_shape[0])
+    keypoints, descriptors = [], []
+    with reporter.stage("features", total=frames) as advance:
+        for f in range(frames):
+            xy, desc = extract_features(images[f], max_features)
+            keypoints.append(xy)
+            descriptors.append(desc)
+            advance(1)
+    np.savez(keypoints_path(folder), count=frames, **{f"k{i}": k for i, k in enumerate(keypoints)})
+    bow = bag_of_words(descriptors, vocabulary(descriptors)) if frames > LOCAL + 1 else None
+    candidates = candidate_pairs(frames, bow, retrieved)
+    def check(pair):
+        a, b = pair
+        cv2.setRNGSeed(a * 100_003 + b)  # OpenCV's RNG is per thread: seed per pair, whatever thread runs it
+        return verify(keypoints[a], keypoints[b], ratio_matches(descriptors[a], descriptors[b]), intrinsics, size)
+
+    pairs, verified = [], []
+    with reporter.stage("matching", total=len(candidates)) as advance:
+        pool = ThreadPoolExecutor(max(1, workers or default_workers()), thread_name_prefix="match")
+        try:  # OpenCV releases the GIL: one pair per thread
+            for pair, inliers in zip(candidates, pool.map(check, candidates)):
+                if len(inliers):
+                    pairs.append(pair)
+                    verified.append(inliers)
+                advance(1)
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+    tracks = feature_tracks(keypoints, pairs, verified)
+    far = [(a, b) for a, b in pairs if b - a > 8]
+    stats = {"keypoints_per_keyframe": float(np.mean([len(k) for k in keypoints])) if keypoints else 0.0,
+             "candidate_pairs": len(candidates), "verified_pairs": len(pairs), "verified_far_pairs": len(far),
+             "feature_tracks": tracks.count, "feature_observations": int(len(tracks.point)),
+             "thresholds": {"ratio": RATIO, "ransac_px": MAX_ERROR_PX, "min_inliers": MIN_INLIERS,
+                            "min_inlier_ratio": MIN_INLIER_RATIO,
+                            "model": "essential (intrinsics known)" if intrinsics is not None else "fundamental"}}
+    result = FeatureMatches(pairs, verified, tracks, stats)
+    result.save(folder)
+    return result

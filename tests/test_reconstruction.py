@@ -1,0 +1,155 @@
+"""Poses that hold on hard video: a cut, a full orbit that must close, a lens with radial
+distortion, square pixels, and a verdict that never calls a broken run good."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import cv2
+import numpy as np
+import pycolmap
+import pytest
+
+from conftest import write_video
+from flowcam_cli import pipeline
+from flowcam_cli.errors import GeometryError
+from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
+from flowcam_cli.model import FlowCamModel, ModelConfig, save_checkpoint
+from flowcam_cli.training import synthetic
+
+
+def _known(seq) -> tuple:
+    k = seq.intrinsics
+    return (k[0, 0], k[1, 1], k[0, 2], k[1, 2])
+
+
+def _gt(seq, indices=None) -> dict:
+    indices = range(len(seq.world_from_cam)) if indices is None else indices
+    return {i: seq.world_from_cam[n] for n, i in enumerate(indices)}
+
+
+def test_a_cut_is_reconnected_in_one_model(tmp_path):
+    seq = synthetic.render_sequence("orbit", "room", n_frames=60, width=192, height=144, seed=12, motion_scale=1.5)
+    kept = [i for i in range(60) if not 24 <= i < 36]  # twelve frames cut out: a jump the flow cannot follow
+    path = write_video(tmp_path / "cut.mp4", [seq.images[i] for i in kept], fps=15.0)
+    out = tmp_path / "out"
+    summary = pipeline.run_poses(path, out, pipeline.PosesOptions(intrinsics=_known(seq)))
+    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    assert rec.num_reg_images() == summary["frames_total"]
+    assert not (out / "sparse" / "1").exists()
+    truth = {n: seq.world_from_cam[i] for n, i in enumerate(kept)}
+    metrics = evaluate_trajectory(read_trajectory(out), truth)
+    assert metrics["ate_pct_path"] < 1.0, metrics["ate_pct_path"]  # measured: ~0.1 %
+    assert summary["verdict"]["overall"] in ("good", "weak")
+
+
+def _full_orbit(frames: int = 72, width: int = 160, height: int = 120):
+    """A camera circling the room's centre once, looking in: the last frame meets the first."""
+    scene = synthetic.make_scene("room", seed=5)
+    intrinsics = synthetic.intrinsics_from_fov(width, height, 60.0)
+    centre, radius = np.array([0.0, -1.0, 0.0]), 2.2
+    cameras = []
+    for t in np.linspace(0, 2 * math.pi, frames, endpoint=False):
+        eye = centre + radius * np.array([math.sin(t), 0.0, math.cos(t)])
+        forward = -np.array([math.sin(t), 0.0, math.cos(t)])  # looking in, at the objects in the middle
+        x = np.cross([0.0, -1.0, 0.0], forward)
+        x /= np.linalg.norm(x)
+        y = np.cross(forward, x)
+        m = np.eye(4)
+        m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = x, y, forward, eye
+        cameras.append(m)
+    world = np.stack(cameras)
+    images, _ = synthetic.render_views(scene, world, intrinsics, width, height)
+    return images, world, intrinsics
+
+
+def test_a_full_orbit_closes_its_loop(tmp_path):
+    images, world, intrinsics = _full_orbit()
+    path = write_video(tmp_path / "orbit360.mp4", list(images), fps=15.0)
+    truth = dict(enumerate(world))
+    k = (intrinsics[0, 0], intrinsics[1, 1], intrinsics[0, 2], intrinsics[1, 2])
+    closed = pipeline.run_poses(path, tmp_path / "closed", pipeline.PosesOptions(intrinsics=k, stride=3))
+    assert closed["matches"]["verified_far_pairs"] > 0  # end-to-start pairs were found and verified
+    chained = pipeline.run_poses(path, tmp_path / "chained", pipeline.PosesOptions(
+        intrinsics=k, stride=3, init="network", feature_matches=False))
+    end_closed = _end_error(tmp_path / "closed", truth)
+    end_chained = _end_error(tmp_path / "chained", truth)
+    assert end_closed * 5 <= end_chained, (end_closed, end_chained)
+
+
+def _end_error(out, truth) -> float:
+    """Error of the last camera relative to the first, after aligning the estimate to the truth
+    on the first few cameras only (what drift leaves at the end of the loop), over the path."""
+    estimate = read_trajectory(out)
+    keys = sorted(estimate)
+    head = {k: estimate[k] for k in keys[:6]}
+    from flowcam_cli.evaluation import _umeyama
+
+    src = np.stack([head[k][:3, 3] for k in head])
+    dst = np.stack([truth[k][:3, 3] for k in head])
+    s, r, t = _umeyama(src, dst)
+    last = s * r @ estimate[keys[-1]][:3, 3] + t
+    path = sum(np.linalg.norm(truth[b][:3, 3] - truth[a][:3, 3]) for a, b in zip(keys[:-1], keys[1:]))
+    return float(np.linalg.norm(last - truth[keys[-1]][:3, 3]) / path)
+
+
+def _distort(images: np.ndarray, intrinsics: np.ndarray, k1: float) -> list[np.ndarray]:
+    """Images as a SIMPLE_RADIAL lens with coefficient k1 would see them."""
+    height, width = images.shape[1:3]
+    camera = pycolmap.Camera(model="SIMPLE_RADIAL", width=width, height=height,
+                             params=[intrinsics[0, 0], intrinsics[0, 2], intrinsics[1, 2], k1])
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
+    pixels = np.stack([xs.ravel() + 0.5, ys.ravel() + 0.5], 1)
+    normalized = camera.cam_from_img(pixels)  # where each distorted pixel looks
+    source = normalized * intrinsics[0, 0] + intrinsics[:2, 2]  # the pinhole pixel showing that
+    map_x = (source[:, 0] - 0.5).reshape(height, width).astype(np.float32)
+    map_y = (source[:, 1] - 0.5).reshape(height, width).astype(np.float32)
+    return [cv2.remap(im, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT) for im in images]
+
+
+def test_radial_distortion_is_recovered(tmp_path):
+    seq = synthetic.render_sequence("orbit", "room", n_frames=48, width=256, height=192, seed=14, motion_scale=1.5)
+    k1 = -0.12
+    path = write_video(tmp_path / "lens.mp4", _distort(seq.images, seq.intrinsics, k1), fps=15.0)
+    summary = pipeline.run_poses(path, tmp_path / "out", pipeline.PosesOptions())
+    camera = pycolmap.Reconstruction(str(tmp_path / "out" / "sparse" / "0")).cameras[1]
+    assert camera.model.name == "SIMPLE_RADIAL"
+    assert camera.params[3] == pytest.approx(k1, abs=0.03)  # measured: within 0.01
+    assert camera.params[0] == pytest.approx(seq.intrinsics[0, 0], rel=0.05)
+    transforms = json.loads((tmp_path / "out" / "transforms.json").read_text())
+    assert transforms["k1"] == pytest.approx(camera.params[3])
+
+
+def test_square_pixels_keep_fx_equal_fy(tmp_path):
+    seq = synthetic.render_sequence("orbit", "room", n_frames=30, width=256, height=144, seed=15, motion_scale=1.5)
+    path = write_video(tmp_path / "wide.mp4", list(seq.images), fps=15.0)
+    summary = pipeline.run_poses(path, tmp_path / "out", pipeline.PosesOptions(resolution=200))  # 200x113: not exact 16:9
+    camera = pycolmap.Reconstruction(str(tmp_path / "out" / "sparse" / "0")).cameras[1]
+    fx, fy = camera.focal_length_x, camera.focal_length_y
+    assert fx == pytest.approx(fy, rel=1e-9)
+    assert summary["intrinsics_written"]["fx"] == pytest.approx(summary["intrinsics_written"]["fy"], rel=1e-9)
+
+
+def test_an_untrained_network_is_never_called_good(tmp_path):
+    seq = synthetic.render_sequence("orbit", "room", n_frames=30, width=160, height=120, seed=16, motion_scale=1.5)
+    path = write_video(tmp_path / "clip.mp4", list(seq.images), fps=15.0)
+    checkpoint = tmp_path / "untrained.pt"
+    save_checkpoint(checkpoint, FlowCamModel(ModelConfig()), metadata={"train_config": {"width": 128, "height": 96}})
+    try:
+        summary = pipeline.run_poses(path, tmp_path / "out", pipeline.PosesOptions(model=checkpoint))
+    except GeometryError as exc:
+        assert "failed" in str(exc)
+        return
+    assert summary["verdict"]["overall"] in ("weak", "failed"), summary["verdict"]
+
+
+def test_a_broken_focal_is_never_called_good(tmp_path):
+    seq = synthetic.render_sequence("orbit", "room", n_frames=30, width=160, height=120, seed=17, motion_scale=1.5)
+    path = write_video(tmp_path / "clip.mp4", list(seq.images), fps=15.0)
+    try:
+        summary = pipeline.run_poses(path, tmp_path / "out", pipeline.PosesOptions(focal=12.0))  # ~163°: no such lens
+    except GeometryError as exc:
+        assert "failed" in str(exc)
+        return
+    assert summary["verdict"]["overall"] in ("weak", "failed"), summary["verdict"]
