@@ -153,3 +153,48 @@ def test_a_broken_focal_is_never_called_good(tmp_path):
         assert "failed" in str(exc)
         return
     assert summary["verdict"]["overall"] in ("weak", "failed"), summary["verdict"]
+
+
+def _noisy_scene(rng, noise_px: float, frames: int = 8, points: int = 400):
+    """A sideways-moving, turning camera over random points, observations with Gaussian noise;
+    the model starts at the truth (focal 200 px at 320x240)."""
+    from flowcam_cli import colmap
+
+    k = np.array([[200.0, 0, 160], [0, 200, 120], [0, 0, 1]])
+    xyz = rng.uniform([-3, -2, 4], [3, 2, 9], size=(points, 3))
+    world = np.stack([np.eye(4)] * frames)
+    for f in range(frames):
+        world[f, :3, :3] = cv2.Rodrigues(np.array([0.0, math.radians(3 * f), 0.0]))[0]
+        world[f, :3, 3] = [0.25 * f, 0.0, 0.05 * f]
+    pix = []
+    for f in range(frames):
+        cam = (np.linalg.inv(world[f]) @ np.c_[xyz, np.ones(points)].T)[:3].T
+        pix.append(cam[:, :2] / cam[:, 2:] * 200 + [160, 120] + rng.normal(0, noise_px, (points, 2)))
+    pix = np.stack(pix)  # (frame, point, 2)
+    seen = ((pix > 0) & (pix < [320, 240])).all(axis=(0, 2))  # by every camera
+    xyz, pix, points = xyz[seen], pix[:, seen], int(seen.sum())
+    observations = (np.tile(np.arange(points), frames), np.repeat(np.arange(frames), points),
+                    pix.reshape(-1, 2) + 0.5)
+    camera = colmap.make_camera("simple_pinhole", (320, 240), k)
+    rec = colmap.build_reconstruction(world, [f"{f}.png" for f in range(frames)], camera, observations, xyz,
+                                      np.zeros((points, 3), np.uint8))
+    return rec
+
+
+def test_the_focal_uncertainty_matches_the_spread_of_repeated_adjustments():
+    """The reported 1-sigma focal uncertainty (bundle-adjustment covariance) agrees with the
+    spread of the focal length over repeated adjustments with fresh noise, and grows with it."""
+    from flowcam_cli import colmap
+
+    rng = np.random.default_rng(3)
+    focals, predicted = [], []
+    for _ in range(12):
+        rec = _noisy_scene(rng, 1.0)
+        colmap.bundle_adjust(rec, refine_focal=True, loss_scale_px=10.0, max_iterations=50)
+        focals.append(rec.cameras[1].params[0])
+        predicted.append(colmap.focal_uncertainty(rec, refine_extra=False)["focal_std_px"])
+    spread, sigma = float(np.std(focals, ddof=1)), float(np.median(predicted))
+    assert 0.5 * spread < sigma < 2.0 * spread, (spread, sigma)
+    louder = _noisy_scene(np.random.default_rng(4), 3.0)
+    colmap.bundle_adjust(louder, refine_focal=True, loss_scale_px=10.0, max_iterations=50)
+    assert colmap.focal_uncertainty(louder, refine_extra=False)["focal_std_px"] > 2 * sigma

@@ -343,7 +343,9 @@ def poses_report(out: Path, summary: dict) -> str:
         f"  keyframes      {len(k['indices'])} of {summary['input']['frames_in_range']} frames ({k['method']}), "
         f"{summary['frames_registered']} registered",
         f"  intrinsics     fx {written['fx']:.1f}  fy {written['fy']:.1f}  "
-        f"({summary['fov_deg']:.1f}° horizontal; {summary['intrinsics']['method'].split(':')[0]})",
+        f"({summary['fov_deg']:.1f}° horizontal; {summary['intrinsics']['method'].split(':')[0]}"
+        + (f", ± {ref['focal_uncertainty']['focal_std_pct']:.2f} % from the adjustment"
+           if ref.get("focal_uncertainty") else "") + ")",
         f"  sparse model   {ref['points3D']} points from {ref['tracks']} flow tracks; reprojection error "
         f"{ref['reprojection_error_px_before']:.2f} px → {ref['reprojection_error_px_after']:.2f} px"
         + (" (bundle adjusted)" if ref["mode"] == "ba" else ""),

@@ -225,6 +225,49 @@ def bundle_adjust(rec: pycolmap.Reconstruction, *, refine_focal: bool, refine_ex
             "iterations": int(steps), "report": reports[-1] if reports else ""}
 
 
+MAX_COVARIANCE_IMAGES = 1500  # the covariance's Schur complement over the poses is dense
+
+
+def focal_uncertainty(rec: pycolmap.Reconstruction, *, refine_extra: bool) -> dict | None:
+    """The 1-sigma uncertainty of the refined focal length(s) from the bundle adjustment's
+    covariance at the current solution (Ceres, via pycolmap.estimate_ba_covariance), scaled by
+    the reprojection RMS. Flow tracks are not independent observations, so it is a lower bound
+    on the real error, not a confidence interval. None where it cannot be estimated."""
+    if rec.num_reg_images() > MAX_COVARIANCE_IMAGES:
+        return None
+    options = pycolmap.BundleAdjustmentOptions(refine_focal_length=True, refine_principal_point=False,
+                                               refine_extra_params=refine_extra, print_summary=False)
+    options.ceres.solver_options.num_threads = THREADS["ceres"]
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in rec.reg_image_ids():
+        config.add_image(image_id)
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    camera = rec.cameras[next(iter(rec.cameras))]
+    level, pycolmap.logging.minloglevel = pycolmap.logging.minloglevel, 2
+    try:
+        adjuster = pycolmap.create_default_ceres_bundle_adjuster(options, config, rec)
+        covariance_options = pycolmap.BACovarianceOptions()
+        covariance_options.params = pycolmap.BACovarianceOptionsParams.ALL
+        covariance = pycolmap.estimate_ba_covariance(covariance_options, rec, adjuster)
+        block = None if covariance is None else covariance.get_other_params_cov(camera.params)
+    except (RuntimeError, ValueError):
+        block = None
+    finally:
+        pycolmap.logging.minloglevel = level
+    if block is None:
+        return None
+    fixed = set(camera.principal_point_idxs()) | (set() if refine_extra else set(camera.extra_params_idxs()))
+    variable = [i for i in range(len(camera.params)) if i not in fixed]
+    if len(variable) != block.shape[0]:
+        return None
+    rms = reprojection_rms(rec)
+    std = np.sqrt(np.clip(np.diag(block), 0, None)) * rms
+    focal = [float(std[variable.index(i)]) for i in camera.focal_length_idxs()]
+    return {"focal_std_px": max(focal), "focal_std_pct": 100 * float(max(f / camera.params[i] for f, i in
+                                                                           zip(focal, camera.focal_length_idxs()))),
+            "method": "bundle-adjustment covariance, scaled by the reprojection RMS (a lower bound)"}
+
+
 def point_observations(rec: pycolmap.Reconstruction, frame_count: int) -> list[tuple[np.ndarray, np.ndarray]]:
     """For each image (id = frame + 1): the pixels (obs, 2) of its observations of 3D points and
     those points' z-depth (obs,) in that camera."""

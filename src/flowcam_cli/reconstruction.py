@@ -31,7 +31,7 @@ from .flow import pose_from_matches
 from .tracks import Tracks, add_links, track_colors
 from .workspace import DiskArray
 
-VERSION = 1
+VERSION = 2  # 2: the focal length's uncertainty
 OUTLIER_PX = 4.0  # observations reprojecting worse than this after the first pass are dropped
 MIN_FRAME_OBSERVATIONS = 10  # a keyframe seen by fewer point tracks counts as not registered
 DEFAULT_MAX_OBSERVATIONS = 2_000_000  # about 1 GB of bundle adjustment; --max-memory scales it
@@ -452,6 +452,8 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
         warnings.append(f"{len(weak)} keyframe(s) are weakly constrained (fewer than {MIN_FRAME_OBSERVATIONS} "
                         f"point tracks): {shown[:8]}{'…' if len(shown) > 8 else ''}")
     stats["mode"] = "ba" if adjust else ("none (fallback)" if requested else "none")
+    if adjust and refine_focal:
+        stats["focal_uncertainty"] = colmap.focal_uncertainty(rec, refine_extra=refine_extra)
     stats["verdict"] = assess(stats, rec, refined, refined_k, feed_forward, size,
                               focal_prior=intrinsics[0, 0] if refine_focal else None, indices=indices, weak=weak,
                               static=static, depth=depth)
