@@ -33,14 +33,13 @@ import json
 import shutil
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
-TRAJEVAL = SHARED.parent / "tools" / "trajeval.py"
+from common import SHARED, TRAJEVAL, Rows, add_output_options, work_folder
+
 CONFIGS = [("auto", []), ("global", ["--init", "global"]), ("network", ["--init", "network"]),
            ("network, flow only", ["--init", "network", "--no-feature-matches"]),
            ("essential", ["--init", "essential"]), ("constant-velocity", ["--init", "constant-velocity"])]
@@ -83,12 +82,10 @@ def main() -> None:
     parser.add_argument("--sequences", nargs="+", default=default + ["forward", "orbit", "pan", "shake"])
     parser.add_argument("--runs", type=int, default=1)
     parser.add_argument("--finetune", type=int, nargs="*", default=[50, 200])
-    parser.add_argument("--work", type=Path, default=None)
-    parser.add_argument("--json", type=Path, default=None)
+    add_output_options(parser)
     args = parser.parse_args()
-    work = args.work or Path(tempfile.mkdtemp(prefix="flowcam-ablation-"))
-    work.mkdir(parents=True, exist_ok=True)
-    rows = []
+    work = work_folder(args.work, "flowcam-ablation-")
+    rows = Rows(args.json)
     for name in args.sequences:
         source, folder = sequence(name, work)
         k = (folder / "intrinsics.txt").read_text().split()
@@ -113,10 +110,7 @@ def main() -> None:
                         row[key + "_spread"] = [float(min(values)), float(max(values))]
                     row["chosen"] = good[0]["start"]
                     row["verdict"] = good[0]["verdict"]
-                rows.append(row)
-                print(json.dumps({k2: v for k2, v in row.items() if k2 != "runs"}), flush=True)
-                if args.json:
-                    args.json.write_text(json.dumps(rows, indent=1))
+                rows.add(row, {k2: v for k2, v in row.items() if k2 != "runs"})
         base = work / f"{name}_K_network_0"
         for budget in args.finetune:
             if not (base / "summary.json").exists():
@@ -127,10 +121,7 @@ def main() -> None:
             seconds, error = flowcam(["finetune", str(target), "--steps", str(budget)])
             row = {"sequence": name, "intrinsics": "known", "start": f"network + finetune {budget}",
                    "seconds": seconds, "error": error, **({} if error else score(target, folder))}
-            rows.append(row)
-            print(json.dumps(row), flush=True)
-            if args.json:
-                args.json.write_text(json.dumps(rows, indent=1))
+            rows.add(row)
     print("\n| sequence | intrinsics | start | ATE % | rotation error ° | focal error | time | chosen / verdict |")
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:

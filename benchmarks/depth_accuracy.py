@@ -28,7 +28,6 @@ import json
 import shutil
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +35,8 @@ import numpy as np
 from flowcam_cli import video
 from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+from common import SHARED, Rows, add_output_options, work_folder
+
 SYNTHETIC = ("orbit", "forward", "pan", "shake")
 
 
@@ -89,12 +89,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--sequences", nargs="+", default=[*SYNTHETIC, "7scenes"])
     parser.add_argument("--finetune", type=int, nargs="+", default=[0])
-    parser.add_argument("--work", type=Path, default=None)
-    parser.add_argument("--json", type=Path, default=None)
+    add_output_options(parser)
     args = parser.parse_args()
-    work = args.work or Path(tempfile.mkdtemp(prefix="flowcam-depth-"))
-    work.mkdir(parents=True, exist_ok=True)
-    rows = []
+    work = work_folder(args.work, "flowcam-depth-")
+    rows = Rows(args.json)
     for name in args.sequences:
         if name == "7scenes":
             sequence = SHARED / "7scenes_redkitchen_f0000-0299"
@@ -114,10 +112,7 @@ def main() -> None:
                 if budget:
                     flowcam("finetune", str(out), "--steps", str(budget))
                 row = {"sequence": name, "depth": method, "finetune_steps": budget, **scores(out, sequence)}
-                rows.append(row)
-                print(json.dumps(row), flush=True)
-                if args.json:
-                    args.json.write_text(json.dumps(rows, indent=1))
+                rows.add(row)
     print("\n| sequence | depth | fine-tune steps | abs-rel (global scale) | RMSE | δ<1.25 | abs-rel (median scale) | "
           "δ<1.25 | measured pixels | s per keyframe |")
     print("|---|---|---|---|---|---|---|---|---|---|")

@@ -22,12 +22,12 @@ import os
 import shutil
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+from common import Rows, add_output_options, work_folder
 from flowcam_cli import video
 from flowcam_cli.training import synthetic
 
@@ -60,23 +60,21 @@ def run(args: list[str]) -> tuple[float, float, str]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--frames", type=int, nargs="+", default=[1000, 5000, 36000])
-    parser.add_argument("--work", type=Path, default=None)
     parser.add_argument("--max-memory", default=None, help="pass --max-memory to every run")
-    parser.add_argument("--json", type=Path, default=None, help="also write the rows here")
+    add_output_options(parser)
     parser.add_argument("--_make", nargs=2, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args._make:  # in a child, so that this process stays small: a child's peak memory counts its parent's
         make_video(Path(args._make[0]), int(args._make[1]))
         return
-    work = args.work or Path(tempfile.mkdtemp(prefix="flowcam-long-"))
-    work.mkdir(parents=True, exist_ok=True)
+    work = work_folder(args.work, "flowcam-long-")
     longest = max(args.frames)
     clip = work / f"orbit_{longest}.mp4"
     if not clip.exists():
         tick = time.perf_counter()
         subprocess.run([sys.executable, __file__, "--_make", str(clip), str(longest)], check=True)
         print(f"wrote {clip} ({longest} frames, 1280x720) in {time.perf_counter() - tick:.0f} s", flush=True)
-    rows = []
+    rows = Rows(args.json)
     for frames in sorted(args.frames):
         out = work / f"run_{frames}"
         shutil.rmtree(out, ignore_errors=True)
@@ -89,11 +87,8 @@ def main() -> None:
                "observations_before_cap": summary["refinement"].get("observations_before_cap"),
                "stages_s": summary["timings_s"], "output_mb": round(sum(p.stat().st_size for p in out.rglob("*")
                                                                         if p.is_file()) / 2**20)}
-        rows.append(row)
-        print(json.dumps(row), flush=True)
         shutil.rmtree(out / "work", ignore_errors=True)  # keep the exports, free the disk
-        if args.json:
-            args.json.write_text(json.dumps(rows, indent=1))
+        rows.add(row)
     print("\n| frames | keyframes | wall time | per 1 000 frames | peak memory | adjusted observations | "
           "decode+keyframes / flow / network / BA / depth+export (s) |")
     print("|---|---|---|---|---|---|---|")

@@ -139,6 +139,16 @@ def test_dis_agrees_with_the_renderers_ground_truth_flow(kind):
     assert epe.mean() < 0.6 and np.median(epe) < 0.3
 
 
+def _verified_matches(image_a, image_b, intrinsics):
+    """matching.py's verified SIFT matches between two images, as matched pixels xy_a, xy_b."""
+    from flowcam_cli import matching
+
+    (xy_a, desc_a), (xy_b, desc_b) = matching.extract_features(image_a), matching.extract_features(image_b)
+    m = matching.verify(xy_a, xy_b, matching.ratio_matches(desc_a, desc_b), intrinsics,
+                        (image_a.shape[1], image_a.shape[0]))
+    return xy_a[m[:, 0]].astype(np.float64), xy_b[m[:, 1]].astype(np.float64)
+
+
 def test_sift_matches_and_pnp_recover_a_wide_baseline_pose():
     """Where flow fails (a jump), feature matches + the first view's depth give the pose."""
     import torch
@@ -149,7 +159,7 @@ def test_sift_matches_and_pnp_recover_a_wide_baseline_pose():
 
     seq = synthetic.render_sequence("orbit", "room", n_frames=24, width=256, height=192, seed=2, motion_scale=2.0)
     a, b = 0, 12  # a wide jump: tens of pixels of motion
-    xy_a, xy_b = flow.sift_matches(seq.images[a], seq.images[b], seq.intrinsics)
+    xy_a, xy_b = _verified_matches(seq.images[a], seq.images[b], seq.intrinsics)
     assert len(xy_a) >= 30
     rows = np.clip((xy_a[:, 1]).astype(int), 0, 191)
     cols = np.clip((xy_a[:, 0]).astype(int), 0, 255)
@@ -161,5 +171,5 @@ def test_sift_matches_and_pnp_recover_a_wide_baseline_pose():
     angle = np.degrees(np.arccos(np.clip((np.trace(b_from_a[:3, :3].T @ truth[:3, :3]) - 1) / 2, -1, 1)))
     assert angle < 1.0
     assert np.linalg.norm(b_from_a[:3, 3] - truth[:3, 3]) < 0.05 * np.linalg.norm(truth[:3, 3]) + 0.02
-    empty = flow.sift_matches(np.zeros((64, 64, 3), np.uint8), np.zeros((64, 64, 3), np.uint8), seq.intrinsics)
+    empty = _verified_matches(np.zeros((64, 64, 3), np.uint8), np.zeros((64, 64, 3), np.uint8), seq.intrinsics)
     assert len(empty[0]) == 0

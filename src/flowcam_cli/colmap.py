@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import re
 import signal
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -141,6 +142,15 @@ def pinhole_pixels(camera: pycolmap.Camera, xy: np.ndarray) -> np.ndarray:
     return normalized * np.array([k[0, 0], k[1, 1]]) + k[:2, 2]
 
 
+def distorted_pixels(camera: pycolmap.Camera, xy: np.ndarray) -> np.ndarray:
+    """The inverse of `pinhole_pixels`: pinhole pixels (m, 2) back to the camera's own."""
+    if camera.model.name in ("PINHOLE", "SIMPLE_PINHOLE") or not len(xy):
+        return np.asarray(xy, np.float64)
+    k = np.array(camera.calibration_matrix(), np.float64)
+    normalized = (np.asarray(xy, np.float64) - k[:2, 2]) / np.array([k[0, 0], k[1, 1]])
+    return camera.img_from_cam(np.concatenate([normalized, np.ones((len(normalized), 1))], 1))
+
+
 def build_reconstruction(
     world_from_cam: np.ndarray,
     names: list[str],
@@ -180,6 +190,33 @@ def build_reconstruction(
     return rec
 
 
+@contextmanager
+def _quiet(level: int = 2):
+    """pycolmap's (glog's) messages below `level` kept off stderr for the block (Ceres logs
+    recoverable step failures as warnings; COLMAP's stages narrate)."""
+    previous, pycolmap.logging.minloglevel = pycolmap.logging.minloglevel, level
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = previous
+
+
+def _adjustment(rec: pycolmap.Reconstruction, *, refine_focal: bool,
+                refine_extra: bool) -> tuple[pycolmap.BundleAdjustmentOptions, pycolmap.BundleAdjustmentConfig]:
+    """The options and configuration of our adjustments: every registered image, the gauge
+    fixed by the first two cameras, the principal point held."""
+    options = pycolmap.BundleAdjustmentOptions(
+        refine_focal_length=refine_focal, refine_principal_point=False, refine_extra_params=refine_extra,
+        print_summary=False,
+    )
+    options.ceres.solver_options.num_threads = THREADS["ceres"]
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in rec.reg_image_ids():
+        config.add_image(image_id)
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    return options, config
+
+
 def bundle_adjust(rec: pycolmap.Reconstruction, *, refine_focal: bool, refine_extra: bool = False,
                   loss_scale_px: float = 2.0, max_iterations: int = 50, on_iterations=None) -> dict:
     """Refine poses and points (and the focal length, the distortion coefficients when asked)
@@ -187,22 +224,12 @@ def bundle_adjust(rec: pycolmap.Reconstruction, *, refine_focal: bool, refine_ex
     The first two cameras fix the gauge (the first pose, and the scale by the second's position).
     Solved in chunks of ITERATION_CHUNK iterations until converged or `max_iterations` ran, so
     that `on_iterations(n)` reports progress."""
-    options = pycolmap.BundleAdjustmentOptions(
-        refine_focal_length=refine_focal, refine_principal_point=False, refine_extra_params=refine_extra,
-        print_summary=False,
-    )
+    options, config = _adjustment(rec, refine_focal=refine_focal, refine_extra=refine_extra)
     options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     options.ceres.loss_function_scale = loss_scale_px
     options.ceres.solver_options.function_tolerance = 1e-6  # relative cost change: converged
-    options.ceres.solver_options.num_threads = THREADS["ceres"]
-    config = pycolmap.BundleAdjustmentConfig()
-    for image_id in rec.reg_image_ids():
-        config.add_image(image_id)
-    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
-    # Ceres logs recoverable step failures as warnings on stderr: keep them out of the output
-    level, pycolmap.logging.minloglevel = pycolmap.logging.minloglevel, 2
     iterations, steps, reports, usable, termination = 0, 0, [], True, "NO_CONVERGENCE"
-    try:
+    with _quiet():
         while iterations < max_iterations:
             chunk = min(ITERATION_CHUNK, max_iterations - iterations)
             options.ceres.solver_options.max_num_iterations = chunk
@@ -219,8 +246,6 @@ def bundle_adjust(rec: pycolmap.Reconstruction, *, refine_focal: bool, refine_ex
             reports.append(report)
             if termination != "NO_CONVERGENCE" or not usable:
                 break
-    finally:
-        pycolmap.logging.minloglevel = level
     return {"usable": usable, "termination": termination, "converged": termination == "CONVERGENCE",
             "iterations": int(steps), "report": reports[-1] if reports else ""}
 
@@ -235,25 +260,17 @@ def focal_uncertainty(rec: pycolmap.Reconstruction, *, refine_extra: bool) -> di
     on the real error, not a confidence interval. None where it cannot be estimated."""
     if rec.num_reg_images() > MAX_COVARIANCE_IMAGES:
         return None
-    options = pycolmap.BundleAdjustmentOptions(refine_focal_length=True, refine_principal_point=False,
-                                               refine_extra_params=refine_extra, print_summary=False)
-    options.ceres.solver_options.num_threads = THREADS["ceres"]
-    config = pycolmap.BundleAdjustmentConfig()
-    for image_id in rec.reg_image_ids():
-        config.add_image(image_id)
-    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    options, config = _adjustment(rec, refine_focal=True, refine_extra=refine_extra)
     camera = rec.cameras[next(iter(rec.cameras))]
-    level, pycolmap.logging.minloglevel = pycolmap.logging.minloglevel, 2
     try:
-        adjuster = pycolmap.create_default_ceres_bundle_adjuster(options, config, rec)
-        covariance_options = pycolmap.BACovarianceOptions()
-        covariance_options.params = pycolmap.BACovarianceOptionsParams.ALL
-        covariance = pycolmap.estimate_ba_covariance(covariance_options, rec, adjuster)
-        block = None if covariance is None else covariance.get_other_params_cov(camera.params)
+        with _quiet():
+            adjuster = pycolmap.create_default_ceres_bundle_adjuster(options, config, rec)
+            covariance_options = pycolmap.BACovarianceOptions()
+            covariance_options.params = pycolmap.BACovarianceOptionsParams.ALL
+            covariance = pycolmap.estimate_ba_covariance(covariance_options, rec, adjuster)
+            block = None if covariance is None else covariance.get_other_params_cov(camera.params)
     except (RuntimeError, ValueError):
         block = None
-    finally:
-        pycolmap.logging.minloglevel = level
     if block is None:
         return None
     fixed = set(camera.principal_point_idxs()) | (set() if refine_extra else set(camera.extra_params_idxs()))
@@ -447,10 +464,8 @@ def global_mapping(names: list[str], camera: pycolmap.Camera, keypoints: list[np
     verify = pycolmap.TwoViewGeometryOptions()
     verify.ransac.max_error = 2.0
     verify.ransac.random_seed = seed  # deterministic: the same result from every run
-    level = pycolmap.logging.minloglevel
-    pycolmap.logging.minloglevel = 0 if os.environ.get("FLOWCAM_COLMAP_LOG") else 2
     report = {"pairs": len(pairs)}
-    try:
+    with _quiet(0 if os.environ.get("FLOWCAM_COLMAP_LOG") else 2):
         db = pycolmap.Database.open(str(database))
         try:
             camera_id = db.write_camera(camera)
@@ -493,8 +508,6 @@ def global_mapping(names: list[str], camera: pycolmap.Camera, keypoints: list[np
         options.mapper.keep_max_num_tracks = GLOBAL_MAPPER_TRACKS
         options.mapper.skip_retriangulation = True
         models = pycolmap.global_mapping(str(database), str(work), str(work / "models"), options)
-    finally:
-        pycolmap.logging.minloglevel = level
     by_name = {name: frame for frame, name in enumerate(names)}
     found = []
     for rec in sorted(models.values(), key=lambda r: -r.num_reg_images()):
@@ -517,12 +530,9 @@ def global_mapping(names: list[str], camera: pycolmap.Camera, keypoints: list[np
 def undistort(model_dir: Path, images_dir: Path, out: Path) -> None:
     """COLMAP's image undistorter: out/images (undistorted), out/sparse (PINHOLE), out/stereo (the
     dense workspace's configuration), and COLMAP's run scripts."""
-    level, pycolmap.logging.minloglevel = pycolmap.logging.minloglevel, 2
-    try:
+    with _quiet():
         pycolmap.undistort_images(str(out), str(model_dir), str(images_dir), output_type="COLMAP",
                                   num_threads=THREADS["ceres"])
-    finally:
-        pycolmap.logging.minloglevel = level
 
 
 def _normals(depth: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
@@ -579,10 +589,7 @@ def dense_workspace(model: pycolmap.Reconstruction, images: list[np.ndarray], na
             str(out / "stereo" / "normal_maps" / f"{name}.geometric.bin"))
     options = pycolmap.StereoFusionOptions()
     options.num_threads = THREADS["ceres"]
-    level, pycolmap.logging.minloglevel = pycolmap.logging.minloglevel, 2
-    try:
+    with _quiet():
         fused = pycolmap.stereo_fusion(str(out / "fused.ply"), str(out), input_type="geometric", options=options,
                                        output_type="PLY")
-    finally:
-        pycolmap.logging.minloglevel = level
     return int(fused.num_points3D()) if fused is not None else 0

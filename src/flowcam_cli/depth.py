@@ -125,6 +125,15 @@ def neighbour_flows(flows, frame: int, frames: int, neighbours: int = NEIGHBOURS
     return out
 
 
+def _project(points: np.ndarray, pose: np.ndarray, k: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points (n, 3) moved by `pose` (4, 4) into another camera: their coordinates there, whether
+    they lie in front of it, and their pinhole pixels (n, 2) under K."""
+    local = points @ pose[:3, :3].T + pose[:3, 3]
+    front = local[:, 2] > 1e-9
+    pixel = (local @ k.T)[:, :2] / np.where(front, local[:, 2], 1.0)[:, None]
+    return local, front, pixel
+
+
 def triangulate_pixels(rays: np.ndarray, matched: list[np.ndarray], neighbours_from_cam: list[np.ndarray],
                        k: np.ndarray, valid: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Depth along each ray (n, 3: z = 1 directions in the keyframe's camera) from its matched
@@ -148,9 +157,7 @@ def triangulate_pixels(rays: np.ndarray, matched: list[np.ndarray], neighbours_f
     agree = np.zeros(n, np.int64)
     points = rays * z[:, None]
     for q, pose, ok in zip(matched, neighbours_from_cam, valid):
-        local = points @ pose[:3, :3].T + pose[:3, 3]
-        front = local[:, 2] > 1e-9
-        pixel = (local @ k.T)[:, :2] / np.where(front, local[:, 2], 1.0)[:, None]
+        _, front, pixel = _project(points, pose, k)
         fits = ok & front & (np.linalg.norm(pixel - q, axis=1) <= MAX_REPROJECTION_PX)
         centre = -pose[:3, :3].T @ pose[:3, 3]  # the neighbour's centre in this camera
         to_j = centre[None] - points
@@ -176,14 +183,14 @@ def _network_fill(network: np.ndarray, measured: np.ndarray, fallback_scale: flo
     """The network's depth (already at the working size) scaled to the measured depth of the keyframe."""
     ok = (network > 0) & (measured > 0)
     scale = float(np.median(measured[ok] / network[ok])) if ok.sum() >= 50 else fallback_scale
-    return network * scale, scale
+    return network * scale
 
 
 def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.ndarray, size: tuple[int, int],
                 point_scales: list[float], *, neighbours: int = NEIGHBOURS, on_frame=None):
-    """Yield, per keyframe: (measured depth, its agreeing-neighbour count, triangulation angle,
-    the filled depth, confidence) at the working size (see the module docstring). Measured maps
-    are kept for a sliding window only, for the geometric consistency check."""
+    """Yield, per keyframe: (measured depth, the filled depth, confidence) at the working size
+    (see the module docstring). Measured maps are kept for a sliding window only, for the
+    geometric consistency check."""
     from . import colmap
 
     width, height = size
@@ -221,10 +228,8 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
             zj, angle_j, agree_j, _ = measure(j)
             ok_j = (zj > 0) & (agree_j >= 1) & (angle_j >= MIN_ANGLE_DEG)
             pose = cam_from_world[j] @ world_from_cam[f]
-            local = points @ pose[:3, :3].T + pose[:3, 3]
-            front = local[:, 2] > 1e-9
-            pixel = (local @ k.T)[:, :2] / np.where(front, local[:, 2], 1.0)[:, None]
-            distorted = _distort(camera, pixel, k)
+            local, front, pixel = _project(points, pose, k)
+            distorted = colmap.distorted_pixels(camera, pixel)
             col = np.floor(distorted[:, 0]).astype(np.int64)
             row = np.floor(distorted[:, 1]).astype(np.int64)
             inside = front & (col >= 0) & (col < width) & (row >= 0) & (row < height)
@@ -234,7 +239,7 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
         keep = measured & (consistent >= 1)
         depth = np.where(keep, z, 0.0).reshape(height, width)
         network = upsample_depth(network_depth[f], size)
-        fill, scale = _network_fill(network, depth, point_scales[f] if f < len(point_scales) else 1.0)
+        fill = _network_fill(network, depth, point_scales[f] if f < len(point_scales) else 1.0)
         filled = np.where(depth > 0, depth, fill).astype(np.float32)
         conditioning = np.clip((angle - MIN_ANGLE_DEG) / (GOOD_ANGLE_DEG - MIN_ANGLE_DEG), 0.25, 1.0)
         share = consistent / max(len(near), 1)
@@ -242,15 +247,7 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
         confidence = np.where((depth <= 0) & (fill > 0), FILL_CONFIDENCE, confidence).astype(np.float32)
         if on_frame is not None:
             on_frame()
-        yield depth.astype(np.float32), filled, confidence, scale
-
-
-def _distort(camera, pinhole_xy: np.ndarray, k: np.ndarray) -> np.ndarray:
-    """Pinhole pixels back to the camera's (distorted) pixels."""
-    if camera.model.name in ("PINHOLE", "SIMPLE_PINHOLE"):
-        return pinhole_xy
-    normalized = (pinhole_xy - k[:2, 2]) / np.array([k[0, 0], k[1, 1]])
-    return camera.img_from_cam(np.concatenate([normalized, np.ones((len(normalized), 1))], 1))
+        yield depth.astype(np.float32), filled, confidence
 
 
 def write_depth(depth_low: np.ndarray, observations: list[tuple[np.ndarray, np.ndarray]], size: tuple[int, int],
@@ -275,8 +272,8 @@ def write_depth(depth_low: np.ndarray, observations: list[tuple[np.ndarray, np.n
         if dense:
             maps = dense_depth(flows, world_from_cam, camera, depth_low, size, factors)
         else:
-            maps = ((None, upsample_depth(low, size) * factor, None, factor) for low, factor in zip(depth_low, factors))
-        for name, (measured, filled, confidence, _) in zip(image_names, maps):
+            maps = ((None, upsample_depth(low, size) * factor, None) for low, factor in zip(depth_low, factors))
+        for name, (measured, filled, confidence) in zip(image_names, maps):
             depth = filled * scene_scale
             if confidence is None:
                 confidence = np.where(depth > 0, FILL_CONFIDENCE, 0.0).astype(np.float32)

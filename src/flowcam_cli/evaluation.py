@@ -211,7 +211,7 @@ def _umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.nd
     return scale, rot, mean_dst - scale * rot @ mean_src
 
 
-def _angle_deg(rotation: np.ndarray) -> np.ndarray:
+def rotation_angle_deg(rotation: np.ndarray) -> np.ndarray:
     """Rotation angle in degrees of (..., 3, 3), by the trace (the referee's definition)."""
     cos = (np.trace(rotation, axis1=-2, axis2=-1) - 1) / 2
     return np.degrees(np.arccos(np.clip(cos, -1, 1)))
@@ -266,12 +266,12 @@ def evaluate_trajectory(estimate: dict[int, np.ndarray], ground_truth: dict[int,
     # 2. Orientations after the best global rotation: the chordal mean of R_gt R_est^T.
     u, _, vt = np.linalg.svd((gt[:, :3, :3] @ np.swapaxes(est[:, :3, :3], -1, -2)).sum(0))
     rot_o = u @ np.diag([1, 1, np.linalg.det(u @ vt)]) @ vt
-    rot_err = _angle_deg(np.swapaxes(rot_o @ est[:, :3, :3], -1, -2) @ gt[:, :3, :3])
+    rot_err = rotation_angle_deg(np.swapaxes(rot_o @ est[:, :3, :3], -1, -2) @ gt[:, :3, :3])
 
     # 3. Relative motion between consecutive matched frames.
     step_est = np.linalg.inv(est[:-1]) @ est[1:]
     step_gt = np.linalg.inv(gt[:-1]) @ gt[1:]
-    rpe_rot = _angle_deg(np.swapaxes(step_est[:, :3, :3], -1, -2) @ step_gt[:, :3, :3])
+    rpe_rot = rotation_angle_deg(np.swapaxes(step_est[:, :3, :3], -1, -2) @ step_gt[:, :3, :3])
     rpe_tdir = [
         float(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1, 1))))
         for a, b in zip(step_est[:, :3, 3], step_gt[:, :3, 3])

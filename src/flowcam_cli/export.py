@@ -20,7 +20,6 @@ Everything is written into the output folder's partial area and moved into place
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 

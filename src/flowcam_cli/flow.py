@@ -276,34 +276,6 @@ def pair_flows(
     return PairFlow(forward, backward, fwd_valid, bwd_valid, estimator.name)
 
 
-def sift_matches(image_a: np.ndarray, image_b: np.ndarray, intrinsics: np.ndarray, *, max_features: int = 4000,
-                 ratio: float = 0.8, min_matches: int = 15) -> tuple[np.ndarray, np.ndarray]:
-    """Wide-baseline correspondences where optical flow fails (a jump or cut in the video):
-    SIFT with Lowe's ratio test, verified by an essential matrix (RANSAC, 1 px). Returns matched
-    pixels xy_a, xy_b (match, 2) in the project convention (pixel centres at +0.5), possibly empty."""
-    sift = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=0.02)  # more features in low texture
-    keys_a, desc_a = sift.detectAndCompute(_gray(image_a), None)
-    keys_b, desc_b = sift.detectAndCompute(_gray(image_b), None)
-    empty = np.zeros((0, 2)), np.zeros((0, 2))
-    if desc_a is None or desc_b is None or len(keys_a) < min_matches or len(keys_b) < min_matches:
-        return empty
-    pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(desc_a, desc_b, k=2)
-    good = [m for m, *rest in pairs if rest and m.distance < ratio * rest[0].distance]
-    if len(good) < min_matches:
-        return empty
-    # OpenCV puts pixel centres at integers; ours are at +0.5
-    xy_a = np.array([keys_a[m.queryIdx].pt for m in good], np.float64) + 0.5
-    xy_b = np.array([keys_b[m.trainIdx].pt for m in good], np.float64) + 0.5
-    try:
-        _, inliers = cv2.findEssentialMat(xy_a, xy_b, intrinsics, method=cv2.RANSAC, prob=0.999, threshold=1.0)
-    except cv2.error:  # degenerate samples (OpenCV's polynomial solver gives up)
-        return empty
-    if inliers is None:
-        return empty
-    keep = inliers.ravel().astype(bool)
-    return (xy_a[keep], xy_b[keep]) if keep.sum() >= min_matches else empty
-
-
 def pose_from_matches(points_a: np.ndarray, xy_b: np.ndarray, intrinsics: np.ndarray,
                       min_inliers: int = 12) -> tuple[np.ndarray | None, np.ndarray]:
     """cam_b_from_cam_a (4, 4) from 3D points in camera a (match, 3) seen at pixels xy_b of

@@ -14,8 +14,8 @@ verified geometrically, so that a jump between two frames, a revisited place or 
 - feature tracks: the verified matches chained across keyframes (union-find on keypoints), a
   keypoint seen twice in one keyframe splitting its track.
 
-The result (`FeatureMatches`, in work/matches/) holds the verified pairs, their inlier matches
-and the feature tracks, which the reconstruction adjusts together with the flow tracks.
+The result (`FeatureMatches`, in work/matches/) holds the keypoints, the verified pairs, their
+inlier matches and the feature tracks, which the reconstruction adjusts together with the flow tracks.
 """
 
 from __future__ import annotations
@@ -184,12 +184,15 @@ def feature_tracks(keypoints: list[np.ndarray], pairs: list[tuple[int, int]], ma
 class FeatureMatches:
     """The stage's result: verified pairs with their inlier matches, and the feature tracks."""
 
+    keypoints: list[np.ndarray]  # (n, 2) SIFT keypoints of each keyframe, pixels at the working size
     pairs: list[tuple[int, int]]
     matches: list[np.ndarray]  # (m, 2) keypoint indices per verified pair
     tracks: Tracks
     stats: dict = field(default_factory=dict)
 
     def save(self, folder: Path) -> None:
+        np.savez(folder / "keypoints.npz", count=len(self.keypoints),
+                 **{f"k{i}": k for i, k in enumerate(self.keypoints)})
         np.savez(folder / "verified.npz", pairs=np.array(self.pairs, np.int64).reshape(-1, 2),
                  **{f"m{k}": m.astype(np.int32) for k, m in enumerate(self.matches)})
         self.tracks.save(folder / "feature_tracks.npz")
@@ -200,18 +203,11 @@ class FeatureMatches:
         with np.load(folder / "verified.npz") as data:
             pairs = [tuple(int(v) for v in p) for p in data["pairs"]]
             matches = [data[f"m{k}"].astype(np.int64) for k in range(len(pairs))]
+        with np.load(folder / "keypoints.npz") as data:
+            keypoints = [data[f"k{i}"] for i in range(int(data["count"]))]
         stats = json.loads((folder / "matches.json").read_text())
         stats.pop("version", None)
-        return FeatureMatches(pairs, matches, Tracks.load(folder / "feature_tracks.npz"), stats)
-
-
-def keypoints_path(folder: Path) -> Path:
-    return folder / "keypoints.npz"
-
-
-def load_keypoints(folder: Path) -> list[np.ndarray]:
-    with np.load(keypoints_path(folder)) as data:
-        return [data[f"k{i}"] for i in range(int(data["count"]))]
+        return FeatureMatches(keypoints, pairs, matches, Tracks.load(folder / "feature_tracks.npz"), stats)
 
 
 def run_matching(images: DiskArray, intrinsics: np.ndarray | None, folder: Path, reporter, *,
@@ -226,7 +222,6 @@ def run_matching(images: DiskArray, intrinsics: np.ndarray | None, folder: Path,
             keypoints.append(xy)
             descriptors.append(desc)
             advance(1)
-    np.savez(keypoints_path(folder), count=frames, **{f"k{i}": k for i, k in enumerate(keypoints)})
     bow = bag_of_words(descriptors, vocabulary(descriptors)) if frames > LOCAL + 1 else None
     candidates = candidate_pairs(frames, bow, retrieved)
     def check(pair):
@@ -253,6 +248,6 @@ def run_matching(images: DiskArray, intrinsics: np.ndarray | None, folder: Path,
              "thresholds": {"ratio": RATIO, "ransac_px": MAX_ERROR_PX, "min_inliers": MIN_INLIERS,
                             "min_inlier_ratio": MIN_INLIER_RATIO,
                             "model": "essential (intrinsics known)" if intrinsics is not None else "fundamental"}}
-    result = FeatureMatches(pairs, verified, tracks, stats)
+    result = FeatureMatches(keypoints, pairs, verified, tracks, stats)
     result.save(folder)
     return result

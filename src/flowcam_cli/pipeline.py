@@ -31,8 +31,7 @@ from . import video
 from .errors import ConfigError, GeometryError, InputError
 from .flow import DIS_PRESETS, FLOW_METHODS, FlowSet, compute_flow_set, default_workers, make_flow_estimator
 from .keyframes import KeyframeOptions, KeyframeSet, decode_keyframes, window_starts
-from .workspace import (DiskArray, OutputFolder, array_path, file_identity, parse_size, read_marker, settings_hash,
-                        write_json_atomic)
+from .workspace import OutputFolder, file_identity, parse_size, read_marker, settings_hash, write_json_atomic
 
 FINETUNE_CHECKPOINT = "finetune/checkpoint.pt"
 MEMORY_BASE = 700 * 2**20  # measured: the peak resident memory of a run whose adjustment is small (640 MB), with margin
@@ -450,7 +449,7 @@ def _estimate(folder, inference_key, flow_key, keyframes, flows, inference, name
                     tracks_stage.load_tracks, timings, resumed)
     refine_focal = (not intrinsics_given) if refine_focal is None else refine_focal
     known_k = None if refine_focal else inference.intrinsics
-    features = keypoints = None
+    features = None
     matches_key = ""
     if not keyframes.static and options.feature_matches:
         matches_key = settings_hash("matches", flow_key, matching.VERSION, None if known_k is None else known_k.tolist())
@@ -458,7 +457,6 @@ def _estimate(folder, inference_key, flow_key, keyframes, flows, inference, name
                           lambda path: matching.run_matching(keyframes.images, known_k, path, reporter,
                                                              workers=THREADS["count"]),
                           matching.FeatureMatches.load, timings, resumed)
-        keypoints = matching.load_keypoints(folder.work / "matches")
     broken = [] if keyframes.static else tracks_stage.broken_pairs(flows)
     recon_key = settings_hash("reconstruction", recon.VERSION, inference_key, tracks_key, matches_key, options.refine,
                               refine_focal, max_observations, names, options.init, options.camera_model,
@@ -466,7 +464,7 @@ def _estimate(folder, inference_key, flow_key, keyframes, flows, inference, name
     reconstruction = _stage(
         folder, "reconstruction", recon_key,
         lambda path: recon.reconstruct(inference.world_from_cam, inference.intrinsics, inference.depth,
-                                       keyframes.images, tracks, broken, features, keypoints, names,
+                                       keyframes.images, tracks, broken, features, names,
                                        keyframes.indices, inference.pose_source, adjust=options.refine == "ba",
                                        refine_focal=refine_focal, static=keyframes.static, folder=path,
                                        reporter=reporter, max_observations=max_observations, start=options.init,

@@ -120,7 +120,7 @@ def triangulate(tracks: Tracks, world_from_cam: np.ndarray, intrinsics: np.ndarr
 
 
 def bridge(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.ndarray, size: tuple[int, int],
-           broken: list[int], features, keypoints: list[np.ndarray] | None) -> tuple[np.ndarray, list, list[dict], list[int]]:
+           broken: list[int], features) -> tuple[np.ndarray, list, list[dict], list[int]]:
     """Re-localise after each broken keyframe pair (i, i + 1), where flow failed: among the
     verified feature matches between a keyframe a <= i (any earlier one, not only the neighbour)
     and b > i, lifted with keyframe a's depth, the PnP pose of b with the most inliers places the
@@ -131,7 +131,7 @@ def bridge(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.ndarray
     for i in broken:
         entry = {"pair": [i, i + 1], "bridged": False, "candidates": 0}
         report.append(entry)
-        if features is None or keypoints is None:
+        if features is None:
             continue
         best = None
         later = [j for j in broken if j > i]
@@ -140,7 +140,8 @@ def bridge(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.ndarray
             if not (a <= i < b <= end):
                 continue
             entry["candidates"] += 1
-            xy_a, xy_b = keypoints[a][m[:, 0]].astype(np.float64), keypoints[b][m[:, 1]].astype(np.float64)
+            xy_a = features.keypoints[a][m[:, 0]].astype(np.float64)
+            xy_b = features.keypoints[b][m[:, 1]].astype(np.float64)
             cam, z = lift(xy_a, depth[a], intrinsics, size)
             ok = z > 0
             b_from_a, inliers = pose_from_matches(cam[ok], xy_b[ok], intrinsics)
@@ -230,9 +231,10 @@ FLOW_PAIR_SPAN = 5  # flow tracks give the view graph the pairs up to this many 
 MIN_PAIR_TRACKS = 30
 
 
-def flow_view_graph(tracks: Tracks, frames: int, span: int = FLOW_PAIR_SPAN) -> tuple[list[np.ndarray], list, list]:
+def flow_view_graph(tracks: Tracks, frames: int, span: int = FLOW_PAIR_SPAN,
+                    min_tracks: int = MIN_PAIR_TRACKS) -> tuple[list[np.ndarray], list, list]:
     """The flow tracks as keypoints per keyframe and matches between keyframes up to `span`
-    apart that share at least MIN_PAIR_TRACKS tracks (for the global mapper)."""
+    apart that share at least `min_tracks` tracks (for the global mapper)."""
     order = np.lexsort((tracks.point, tracks.frame))
     frame, point, xy = tracks.frame[order], tracks.point[order], tracks.xy[order]
     starts = np.searchsorted(frame, np.arange(frames + 1))
@@ -242,7 +244,7 @@ def flow_view_graph(tracks: Tracks, frames: int, span: int = FLOW_PAIR_SPAN) -> 
     for a in range(frames):
         for b in range(a + 1, min(frames, a + span + 1)):
             common, ia, ib = np.intersect1d(ids[a], ids[b], assume_unique=True, return_indices=True)
-            if len(common) >= MIN_PAIR_TRACKS:
+            if len(common) >= min_tracks:
                 pairs.append((a, b))
                 matches.append(np.stack([ia, ib], 1))
     return keypoints, pairs, matches
@@ -281,17 +283,14 @@ def essential_start(tracks: Tracks, camera, frames: int) -> np.ndarray:
     import cv2
 
     pinhole, k = _pinhole(tracks, camera)
-    order = np.lexsort((pinhole.point, pinhole.frame))
-    frame, point, xy = pinhole.frame[order], pinhole.point[order], pinhole.xy[order]
-    starts = np.searchsorted(frame, np.arange(frames + 1))
+    keypoints, pairs, matches = flow_view_graph(pinhole, frames, span=1, min_tracks=8)
+    found = {a: m for (a, _), m in zip(pairs, matches)}
     world = [np.eye(4)]
     step = np.eye(4)
     step[2, 3] = -0.1
     for a in range(frames - 1):
-        pa, pb = point[starts[a] : starts[a + 1]], point[starts[a + 1] : starts[a + 2]]
-        _, ia, ib = np.intersect1d(pa, pb, assume_unique=True, return_indices=True)
-        if len(ia) >= 8:
-            xa, xb = xy[starts[a] + ia] - 0.5, xy[starts[a + 1] + ib] - 0.5
+        if a in found:
+            xa, xb = keypoints[a][found[a][:, 0]] - 0.5, keypoints[a + 1][found[a][:, 1]] - 0.5
             try:
                 e, mask = cv2.findEssentialMat(xa, xb, k, method=cv2.RANSAC, prob=0.999, threshold=1.0)
                 if e is not None and e.shape == (3, 3):
@@ -307,14 +306,14 @@ def essential_start(tracks: Tracks, camera, frames: int) -> np.ndarray:
 NETWORK_FREE_STARTS = {"constant-velocity": constant_velocity_start, "essential": essential_start}
 
 
-def _global_start(names, size, camera, tracks, features, keypoints, *, intrinsics_known, folder):
+def _global_start(names, size, camera, tracks, features, *, intrinsics_known, folder):
     """The keyframes placed by the global mapper over flow and feature correspondences, or None."""
     frames = len(names)
     flow_keypoints, pairs, matches = flow_view_graph(tracks, frames)
     all_keypoints = flow_keypoints
-    if features is not None and keypoints is not None:
+    if features is not None:
         offsets = [len(k) for k in flow_keypoints]
-        all_keypoints = [np.concatenate([f, k.astype(np.float64)]) for f, k in zip(flow_keypoints, keypoints)]
+        all_keypoints = [np.concatenate([f, k.astype(np.float64)]) for f, k in zip(flow_keypoints, features.keypoints)]
         known = {pair: n for n, pair in enumerate(pairs)}
         for (a, b), m in zip(features.pairs, features.matches):
             shifted = m + np.array([offsets[a], offsets[b]])
@@ -336,7 +335,7 @@ def _global_start(names, size, camera, tracks, features, keypoints, *, intrinsic
 
 
 def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.ndarray, images: DiskArray,
-                tracks: Tracks, broken: list[int], features, keypoints, names: list[str], indices: list[int],
+                tracks: Tracks, broken: list[int], features, names: list[str], indices: list[int],
                 pose_source: list[str], *, adjust: bool, refine_focal: bool, static: bool, folder: Path, reporter,
                 max_observations: int | None = DEFAULT_MAX_OBSERVATIONS, start: str = "auto",
                 camera_model: str = "auto", distortion: tuple[float, ...] | None = None) -> Reconstruction:
@@ -358,8 +357,7 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
     if static:
         refine_focal = refine_extra = False
     feed_forward = world_from_cam.copy()
-    world_from_cam, links, bridges, placed = bridge(world_from_cam, intrinsics, depth, size, broken, features,
-                                                    keypoints)
+    world_from_cam, links, bridges, placed = bridge(world_from_cam, intrinsics, depth, size, broken, features)
     for b in placed:
         pose_source[b] = "re-localised by PnP on feature matches (flow failed before it)"
     failed = [tuple(e["pair"]) for e in bridges if not e["bridged"]]
@@ -385,8 +383,7 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
         with reporter.stage("global mapper", total=None):
             # its input bounded like the adjustment's: its memory grows with the correspondences
             world, mapped, report = _global_start(names, size, camera, bounded(tracks, max_observations)[0],
-                                                  features, keypoints,
-                                                  intrinsics_known=not refine_focal, folder=folder)
+                                                  features, intrinsics_known=not refine_focal, folder=folder)
         stats["global_mapper"] = report
         registered = 0 if world is None else int(np.isfinite(world[:, 0, 0]).sum())
         report["registered"] = registered
@@ -395,7 +392,7 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
                 starts["global"] = _sparse_model(world, mapped, size, names, images, depth, all_tracks, adjust=True,
                                                  refine_focal=refine_focal, refine_extra=refine_extra,
                                                  advance=advance, init="triangulate")
-            reasons = _doubts(starts["global"], [], None, frames)
+            reasons = _doubts(starts["global"], frames)
         else:
             reasons = [f"the global mapper registered {registered} of {frames} keyframes"
                        + (f" in {len(report['models'])} pieces" if len(report.get("models", [])) > 1 else "")]
@@ -469,39 +466,15 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
     return result
 
 
-LONG_RANGE = 8  # feature tracks spanning more keyframes than this join what flow cannot (loops, jumps)
-MAX_INCONSISTENT_SHARE = 0.25
-
-
-def _doubts(result, failed: list, features, frames: int) -> list[str]:
-    """Why the network-started reconstruction may be wrong, so that `auto` also tries the global
-    mapper: an unusable adjustment, a break nothing re-localised, weakly seen keyframes, or
-    long-range feature tracks (a revisit, the end of an orbit meeting its start) that the
-    adjusted cameras cannot explain: a loop left open."""
-    rec, stats, usable = result
+def _doubts(result, frames: int) -> list[str]:
+    """Why the global mapper's reconstruction may be wrong, so that `auto` also tries the
+    network's start: an unusable adjustment or weakly seen keyframes."""
+    rec, _, usable = result
     reasons = []
     if not usable:
         reasons.append("the adjustment was not usable")
-    if failed:
-        reasons.append(f"{len(failed)} break(s) were not re-localised")
     if (colmap.observation_counts(rec, frames) < MIN_FRAME_OBSERVATIONS).any():
         reasons.append("some keyframes are weakly constrained")
-    if features is not None and features.tracks.count:
-        t = features.tracks
-        first = np.full(t.count, np.iinfo(np.int64).max)
-        last = np.full(t.count, -1)
-        np.minimum.at(first, t.point, t.frame)
-        np.maximum.at(last, t.point, t.frame)
-        long_range = (last - first) > LONG_RANGE
-        if long_range.sum() >= 20:
-            cameras, k, _, _ = colmap.read_model(rec, frames)
-            subset = t.keep(long_range)
-            _, fits = triangulate(subset, cameras, k, min_angle_deg=0.0)
-            share = 1 - fits.mean()
-            stats["long_range_inconsistent_share"] = float(share)
-            if share > MAX_INCONSISTENT_SHARE:
-                reasons.append(f"{100 * share:.0f} % of {int(long_range.sum())} long-range feature tracks do not fit "
-                               "the cameras (an open loop?)")
     return reasons
 
 
@@ -515,11 +488,12 @@ MAX_NETWORK_DISAGREEMENT_DEG = 3.0  # median relative-rotation gap between the n
 
 def _rotation_gap_deg(a: np.ndarray, b: np.ndarray) -> float:
     """Median angle between the consecutive relative rotations of two trajectories."""
+    from .evaluation import rotation_angle_deg
+
     rel_a = np.einsum("nji,njk->nik", a[:-1, :3, :3], a[1:, :3, :3])
     rel_b = np.einsum("nji,njk->nik", b[:-1, :3, :3], b[1:, :3, :3])
-    diff = np.einsum("nji,njk->nik", rel_a, rel_b)
-    cos = np.clip((np.trace(diff, axis1=1, axis2=2) - 1) / 2, -1, 1)
-    return float(np.degrees(np.median(np.arccos(cos)))) if len(cos) else 0.0
+    angles = rotation_angle_deg(np.einsum("nji,njk->nik", rel_a, rel_b))
+    return float(np.median(angles)) if len(angles) else 0.0
 
 
 def network_depth_agreement(rec, depth: np.ndarray, size: tuple[int, int]) -> float:
