@@ -67,7 +67,7 @@ def run(model, checkpoint, images, indices, intrinsics, gt, use_confidence):
         k_working = inference.scale_intrinsics(intrinsics, (images[0].shape[1], images[0].shape[0]), size)
         clips = inference.NetworkClips(stack, flows, checkpoint, "cpu")
         tick = time.perf_counter()
-        world, _, _, _ = inference.infer_windows(model, clips, k_working, window=15, overlap=3, depth_size=64,
+        world, _, _, _, _ = inference.infer_windows(model, clips, k_working, window=15, overlap=3, depth_size=64,
                                                  use_confidence=use_confidence)
         seconds = (time.perf_counter() - tick) / len(choice.positions)
     estimate = {indices[p]: m for p, m in zip(choice.positions, world)}

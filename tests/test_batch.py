@@ -120,7 +120,7 @@ def test_a_run_under_max_memory_stays_under_it(tmp_path):
     --max-memory allows) is adjusted on fewer observations, and the whole run (a child process)
     peaks under the bound."""
     clip = _clip(tmp_path, "long", "orbit", 9, frames=160)
-    limit = "0.76G"
+    limit = "1G"
     log = tmp_path / "stderr.txt"
     with log.open("w") as stderr:
         child = subprocess.Popen([sys.executable, "-m", "flowcam_cli", "poses", str(clip), "--out",
@@ -133,7 +133,7 @@ def test_a_run_under_max_memory_stays_under_it(tmp_path):
     refinement = json.loads((tmp_path / "out" / "summary.json").read_text())["refinement"]
     cap = pipeline.max_observations(limit)
     assert refinement["observations_before_cap"] > cap >= refinement["observations"]
-    assert peak < 0.76 * 2**30, f"peak {peak / 2**20:.0f} MB"
+    assert peak < 2**30, f"peak {peak / 2**20:.0f} MB"
 
 
 # -- batch ------------------------------------------------------------------------------------

@@ -58,6 +58,15 @@ def test_chunking_does_not_change_the_result(clip):
     assert torch.allclose(whole.depth, chunked.depth, atol=1e-5)
 
 
+def test_encoding_a_few_frames_at_a_time_gives_the_same_features(clip):
+    model = tiny_model().eval()
+    with torch.no_grad():
+        whole, whole_coarse = model.encode(clip.inputs, chunk=100)
+        parts, parts_coarse = model.encode(clip.inputs, chunk=2)
+    assert parts.shape == whole.shape and parts_coarse.shape == whole_coarse.shape
+    assert torch.allclose(whole, parts, atol=1e-5) and torch.allclose(whole_coarse, parts_coarse, atol=1e-5)
+
+
 def test_gradients_are_finite_through_the_whole_clip_pass(clip):
     model = tiny_model().train()
     config = training.TrainConfig(rays_per_frame=16, pose_grid=8)

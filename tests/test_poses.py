@@ -58,6 +58,21 @@ def test_layout_and_summary(result, sequence):
     assert not (out / ".flowcam-partial").exists() and not (out / ".flowcam.lock").exists()  # nothing left over
 
 
+def test_the_networks_flow_confidence_is_kept_and_can_cut_tracks(result, sequence, tmp_path):
+    out, summary = result
+    confidence = np.load(out / "work" / "inference" / "flow_confidence.npy")
+    assert confidence.shape[0] == summary["frames_total"] - 1 and confidence.shape[1:] == (24, 32)  # the pose grid
+    assert ((confidence >= 0) & (confidence <= 1)).all() and confidence.std() > 0
+    assert summary["refinement"]["flow_steps_cut_by_confidence"] == 0  # off by default
+    _, folder = sequence
+    cut = pipeline.run_poses(folder / "video.mp4", tmp_path / "cut", pipeline.PosesOptions(flow_confidence=0.25))
+    refinement = cut["refinement"]
+    assert refinement["flow_steps_cut_by_confidence"] > 0
+    assert refinement["observations_before_cap"] < summary["refinement"]["observations_before_cap"]
+    metrics = evaluate_trajectory(read_trajectory(tmp_path / "cut"), read_trajectory(folder))
+    assert metrics["ate_pct_path"] < 2.0  # the bound of the default run's test
+
+
 def test_model_reads_back_with_its_camera_at_image_size(result):
     out, summary = result
     rec = load_model(out)

@@ -16,6 +16,7 @@ from flowcam_cli import pipeline
 from flowcam_cli.errors import GeometryError
 from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
 from flowcam_cli.model import FlowCamModel, ModelConfig, save_checkpoint
+from flowcam_cli.tracks import Tracks, split_unconfident
 from flowcam_cli.training import synthetic
 
 
@@ -198,3 +199,20 @@ def test_the_focal_uncertainty_matches_the_spread_of_repeated_adjustments():
     louder = _noisy_scene(np.random.default_rng(4), 3.0)
     colmap.bundle_adjust(louder, refine_focal=True, loss_scale_px=10.0, max_iterations=50)
     assert colmap.focal_uncertainty(louder, refine_extra=False)["focal_std_px"] > 2 * sigma
+
+
+def test_flow_tracks_are_cut_where_the_network_trusts_the_flow_least():
+    """Two tracks over frames 0-3 on a 2x2 confidence grid over a 100x100 image: the right half
+    of frame 2 is distrusted in the pair 1→2, so the track on the right is cut there."""
+    left, right = [25.0, 50.0], [75.0, 50.0]
+    tracks = Tracks(np.repeat([0, 1], 4), np.tile(np.arange(4), 2), np.array([left] * 4 + [right] * 4), 2)
+    confidence = np.full((3, 2, 2), 0.5, np.float16)
+    confidence[1, :, 1] = 0.01  # pair 1 (keyframe 2 back to 1), right column
+    cut, steps = split_unconfident(tracks, confidence, (100, 100), 0.25)
+    assert steps == 1
+    assert cut.count == 3  # the left track whole, the right one in two pieces (0-1 and 2-3)
+    pieces = sorted(tuple(cut.frame[cut.point == p]) for p in range(cut.count))
+    assert pieces == [(0, 1), (0, 1, 2, 3), (2, 3)]
+    none, steps = split_unconfident(tracks, confidence, (100, 100), 0.0)
+    assert steps == 0 and none.count == 2  # a share of 0 cuts nothing
+

@@ -276,6 +276,11 @@ def poses(
                            help="Match SIFT features between keyframes that flow does not join (jumps, revisits, the "
                                 "end of an orbit meeting its start) and adjust them with the flow tracks.")
     ] = True,
+    flow_confidence: Annotated[
+        float, typer.Option(min=0.0, max=0.9,
+                            help="Cut the share of each keyframe pair's flow-track steps that the network's "
+                                 "flow-confidence MLP trusts least, before the adjustment (0 = off).")
+    ] = 0.0,
     finetune_steps: Annotated[int, typer.Option(min=0, help="Test-time fine-tuning steps before estimating (0 = off).")] = 0,
     image_size: Annotated[
         str, typer.Option(help="Size of the written images and camera: 'original' (input size) or 'working'.")
@@ -323,7 +328,8 @@ def poses(
             flow_target=flow_target, flow=flow, flow_preset=flow_preset, flow_weights=flow_weights, focal=focal, fov=fov,
             intrinsics=intrinsics, distortion=distortion, camera_model=camera_model, undistort=undistort,
             model=model, device=device, window=window, overlap=overlap,
-            refine=refine, init=init, feature_matches=feature_matches, finetune_steps=finetune_steps, image_size=image_size, image_names=image_names,
+            refine=refine, init=init, feature_matches=feature_matches,
+            flow_confidence=flow_confidence, finetune_steps=finetune_steps, image_size=image_size, image_names=image_names,
             depth_method=depth_method, depth_size=depth_size, text=text, dense_depth=dense_depth, overwrite=overwrite, resume=resume,
             threads=threads, max_memory=max_memory,
         )

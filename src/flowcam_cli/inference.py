@@ -26,9 +26,9 @@ from .errors import ConfigError, GeometryError, InputError
 from .flow import FlowSet, PairFlow
 from .model import ClipInputs, FlowCamModel, induced_flow_residual
 from .keyframes import window_starts
-from .workspace import DiskArray
+from .workspace import DiskArray, release_memory
 
-VERSION = 1
+VERSION = 2  # 2: the flow-confidence grids
 
 
 def model_resolution(checkpoint) -> int:
@@ -61,7 +61,7 @@ class NetworkClips:
     and flows are kept in memory when they take less than `cache_bytes` (most videos), else
     read and resized per window."""
 
-    def __init__(self, images: DiskArray, flows: FlowSet, checkpoint, device, cache_bytes: float = 400e6):
+    def __init__(self, images: DiskArray, flows: FlowSet, checkpoint, device, cache_bytes: float = 100e6):
         self.images = images
         self.flows = flows
         self.device = device
@@ -212,10 +212,16 @@ class Inference:
     intrinsics_info: dict
     pose_source: list[str]  # per keyframe: "network", "neighbour motion", "static"
     diagnostics: dict = field(default_factory=dict)  # windows (with their Sim(3) scale), invalid pairs
+    # (pair, rows, cols) float16: the confidence MLP's trust in the flow match from keyframe i + 1
+    # back to i, on the pose solve's grid over keyframe i + 1 (all ones with the ablation's
+    # use_confidence=False)
+    flow_confidence: np.ndarray | None = None
 
     def save(self, folder: Path) -> None:
         np.save(folder / "world_from_cam.npy", self.world_from_cam)
         np.save(folder / "depth.npy", self.depth)
+        if self.flow_confidence is not None:
+            np.save(folder / "flow_confidence.npy", self.flow_confidence)
         (folder / "inference.json").write_text(json.dumps({
             "version": VERSION, "intrinsics": self.intrinsics.tolist(), "intrinsics_info": self.intrinsics_info,
             "pose_source": self.pose_source, "diagnostics": self.diagnostics}, indent=1))
@@ -226,12 +232,13 @@ class Inference:
             record = json.loads((folder / "inference.json").read_text())
             world = np.load(folder / "world_from_cam.npy")
             depth = np.load(folder / "depth.npy")
+            confidence = np.load(folder / "flow_confidence.npy") if (folder / "flow_confidence.npy").exists() else None
         except (OSError, ValueError) as exc:
             raise InputError(f"the network's results in {folder} are unreadable ({exc})", "rerun 'flowcam poses'") from None
         if record.get("version") != VERSION:
             raise InputError(f"{folder} was written by another flowcam version", "rerun 'flowcam poses'")
         return Inference(world, depth, np.array(record["intrinsics"]), record["intrinsics_info"],
-                         record["pose_source"], record["diagnostics"])
+                         record["pose_source"], record["diagnostics"], confidence)
 
 
 @torch.no_grad()
@@ -254,6 +261,9 @@ def infer_windows(model: FlowCamModel, clips: NetworkClips, intrinsics: np.ndarr
     world = np.zeros((frames, 4, 4))
     depth = np.zeros((frames, hd, wd), np.float32)
     done = np.zeros(frames, bool)
+    grid = model_grid(clips.size, model.config.pose_grid)
+    confidence = np.ones((max(frames - 1, 0), *grid), np.float16)
+    pair_done = np.zeros(max(frames - 1, 0), bool)
     source = ["network"] * frames
     invalid_pairs: list[int] = []
     alignments = []
@@ -265,6 +275,13 @@ def infer_windows(model: FlowCamModel, clips: NetworkClips, intrinsics: np.ndarr
             sub = clips.clip(start, end, intrinsics)
             features, _ = model.encode(sub)
             estimate = model.estimate_poses(sub, features, use_confidence=use_confidence)
+            if use_confidence:  # the network's trust in each flow match, wherever the flow is consistent or not
+                pixels = estimate.pixels.expand(end - start - 1, -1, -1)
+                trust = model.flow_weights(features, sub.size, pixels, estimate.matched, torch.ones_like(estimate.flow_valid))
+                trust = trust.reshape(end - start - 1, *grid).cpu().numpy()
+                for k in np.flatnonzero(~pair_done[start:end - 1]):
+                    confidence[start + k] = trust[k]
+                pair_done[start:end - 1] = True
             rel = estimate.cam_prev_from_cam.double().cpu().numpy()
             ok = estimate.valid.cpu().numpy()
             for k in np.flatnonzero(~ok):  # an ill-posed pair: assume the motion of its neighbour
@@ -299,12 +316,20 @@ def infer_windows(model: FlowCamModel, clips: NetworkClips, intrinsics: np.ndarr
                     depth[start + k] = z[j]
                 done[start + new] = True
                 advance(len(new))
+            del sub, features, estimate
+            release_memory()
     finally:
         if stage is not None:
             stage.__exit__(None, None, None)
     for pair in invalid_pairs:
         source[pair] = "neighbour motion (the pose solve was ill-posed)"
-    return world, depth, source, {"windows": alignments, "invalid_pairs": invalid_pairs}
+    return world, depth, source, {"windows": alignments, "invalid_pairs": invalid_pairs}, confidence
+
+
+def model_grid(size: tuple[int, int], long_side: int) -> tuple[int, int]:
+    """(rows, cols) of the pose solve's pixel grid (`model.grid_pixels`) on an image of (width, height)."""
+    width, height = size
+    return max(2, round(long_side * height / max(height, width))), max(2, round(long_side * width / max(height, width)))
 
 
 def run_inference(model: FlowCamModel, clips: NetworkClips, flows: FlowSet, *, given: np.ndarray | None, static: bool,
@@ -327,7 +352,7 @@ def run_inference(model: FlowCamModel, clips: NetworkClips, flows: FlowSet, *, g
         model_k, info = estimate_intrinsics(model, clip, reporter)
         info["sweep_keyframes"] = [start, end]
         intrinsics = scale_intrinsics(model_k, clips.size, clips.working_size)
-    world, depth, source, diagnostics = infer_windows(model, clips, intrinsics, window=window, overlap=overlap,
+    world, depth, source, diagnostics, confidence = infer_windows(model, clips, intrinsics, window=window, overlap=overlap,
                                                       depth_size=depth_size, reporter=reporter,
                                                       use_confidence=use_confidence)
     if static:
@@ -342,4 +367,4 @@ def run_inference(model: FlowCamModel, clips: NetworkClips, flows: FlowSet, *, g
         warnings.append(f"the pose solve was ill-posed for {len(diagnostics['invalid_pairs'])} keyframe pair(s) "
                         "(too few consistent flow matches); their motion was taken from a neighbour")
     diagnostics["warnings"] = warnings
-    return Inference(world, depth, intrinsics, info, source, diagnostics)
+    return Inference(world, depth, intrinsics, info, source, diagnostics, confidence)

@@ -421,8 +421,11 @@ class FlowCamModel(nn.Module):
         self.register_buffer("rgb_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
     # -- encoding ---------------------------------------------------------------------------
-    def encode(self, clip: ClipInputs) -> tuple[Tensor, Tensor]:
-        """Pixel-aligned features (frame, feature_dim, h/2, w/2) and the coarse global map."""
+    def encode(self, clip: ClipInputs, chunk: int = 4) -> tuple[Tensor, Tensor]:
+        """Pixel-aligned features (frame, feature_dim, h/2, w/2) and the coarse global map.
+
+        Without gradients the frames go through the encoder `chunk` at a time (every layer is
+        per frame), so the activations of a whole window are never in memory at once."""
         x = torch.cat(
             [
                 (clip.images - self.rgb_mean) / self.rgb_std,
@@ -430,7 +433,10 @@ class FlowCamModel(nn.Module):
             ],
             1,
         )
-        return self.encoder(x)
+        if torch.is_grad_enabled() or x.shape[0] <= chunk:
+            return self.encoder(x)
+        parts = [self.encoder(x[i : i + chunk]) for i in range(0, x.shape[0], chunk)]
+        return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
 
     def predict_fov_deg(self, coarse: Tensor) -> Tensor:
         """Horizontal field of view (frame,) in degrees from the coarse maps (frame, C, h, w)."""

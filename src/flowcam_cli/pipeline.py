@@ -31,10 +31,11 @@ from . import video
 from .errors import ConfigError, GeometryError, InputError
 from .flow import DIS_PRESETS, FLOW_METHODS, FlowSet, compute_flow_set, default_workers, make_flow_estimator
 from .keyframes import KeyframeOptions, KeyframeSet, decode_keyframes, window_starts
-from .workspace import OutputFolder, file_identity, parse_size, read_marker, settings_hash, write_json_atomic
+from .workspace import (OutputFolder, file_identity, parse_size, read_marker, release_memory, settings_hash, single_heap,
+                        write_json_atomic)
 
 FINETUNE_CHECKPOINT = "finetune/checkpoint.pt"
-MEMORY_BASE = 700 * 2**20  # measured: the peak resident memory of a run whose adjustment is small (640 MB), with margin
+MEMORY_BASE = 750 * 2**20  # measured: the resident memory before the adjustment (about 660 MB, 390 of it libraries), with margin
 SCENE = "scene"  # the kind of result `poses` and `finetune` write
 
 
@@ -69,6 +70,7 @@ class PosesOptions(KeyframeOptions):
     refine: str = "ba"  # "ba": bundle adjustment over flow tracks; "none": feed-forward only
     init: str = "auto"  # where the adjustment starts: "network", "global" (mapper), "auto" (both, the better)
     feature_matches: bool = True  # SIFT matches between non-adjacent keyframes (jumps, loops); off: flow only
+    flow_confidence: float = 0.0  # the share of each pair's flow-track steps the network trusts least, cut (0: off)
     camera_model: str = "auto"  # auto (radial distortion estimated when the intrinsics are unknown), pinhole, simple_radial, opencv
     distortion: tuple[float, ...] | None = None  # k1, k2[, p1, p2] with the given intrinsics
     undistort: bool = False  # also write undistorted images with a PINHOLE model (DIR/undistorted)
@@ -87,7 +89,7 @@ class PosesOptions(KeyframeOptions):
 
 RESULT_SETTINGS = ("start", "end", "max_frames", "resolution", "stride", "flow_target", "flow", "flow_weights",
                    "flow_preset", "focal", "fov", "intrinsics", "model", "window", "overlap", "refine", "init",
-                   "feature_matches", "camera_model", "distortion", "undistort", "depth_method",
+                   "feature_matches", "flow_confidence", "camera_model", "distortion", "undistort", "depth_method",
                    "depth_size",
                    "image_size", "image_names", "text", "dense_depth", "finetune_steps", "max_memory")
 
@@ -119,6 +121,8 @@ def check_poses_options(options: PosesOptions) -> None:
             raise ConfigError("--distortion needs the intrinsics too", "give --intrinsics fx,fy,cx,cy (or --focal)")
     if not 0 < options.flow_target < 0.5:
         raise ConfigError(f"--flow-target {options.flow_target} must be a fraction of the diagonal in (0, 0.5)")
+    if not 0 <= options.flow_confidence <= 0.9:  # (NaN fails too)
+        raise ConfigError(f"--flow-confidence {options.flow_confidence}: a share in [0, 0.9] (0 = off)")
     if options.threads is not None and options.threads < 1:
         raise ConfigError(f"--threads {options.threads}: at least 1")
     if options.finetune_steps < 0:
@@ -167,11 +171,13 @@ def input_intrinsics(options: PosesOptions, info: video.SourceInfo) -> np.ndarra
 
 
 def configure_threads(threads: int | None) -> int:
-    """CPU threads for OpenCV, torch (when it loads) and Ceres; returns the count."""
+    """CPU threads for OpenCV, torch (when it loads) and Ceres; returns the count. Also keeps
+    the threads' allocations in one heap (see `workspace.single_heap`)."""
     import cv2
 
     from . import colmap
 
+    single_heap()
     count = threads or default_workers()
     cv2.setNumThreads(count)
     colmap.set_threads(count)
@@ -236,6 +242,7 @@ def _stage(folder: OutputFolder, name: str, key: str, compute, load, timings: di
     else:
         result = compute(folder.reset_stage(name))
         folder.finish_stage(name, key)
+        release_memory()
     timings[name] = round(time.perf_counter() - tick, 3)
     return result
 
@@ -286,8 +293,11 @@ def run_poses(video_path: Path, out: Path, options: PosesOptions, reporter: Repo
 
         working_given = None if given is None else _scale_k(given, (source.info.width, source.info.height),
                                                             keyframes.working_size)
-        inference_key = settings_hash("inference", flow_key, _model_identity(options.model), options.window,
-                                      options.overlap, options.depth_size, working_given, options.finetune_steps)
+        from .inference import VERSION as INFERENCE_VERSION
+
+        inference_key = settings_hash("inference", INFERENCE_VERSION, flow_key, _model_identity(options.model),
+                                      options.window, options.overlap, options.depth_size, working_given,
+                                      options.finetune_steps)
         inference, finetune_info = _inference_stage(folder, inference_key, keyframes, flows, options, working_given,
                                                     reporter, timings, resumed)
         names = export.image_names(keyframes.indices, keyframes.names, keyframes.source["kind"], options.image_names)
@@ -396,6 +406,8 @@ def _inference_stage(folder, key, keyframes, flows, options, working_given, repo
     path = folder.reset_stage("inference")
     result.save(path)
     folder.finish_stage("inference", key)
+    del clips
+    release_memory()
     timings["inference"] = round(time.perf_counter() - tick, 3)
     for message in result.diagnostics.get("warnings", []):
         reporter.warn(message)
@@ -460,7 +472,7 @@ def _estimate(folder, inference_key, flow_key, keyframes, flows, inference, name
     broken = [] if keyframes.static else tracks_stage.broken_pairs(flows)
     recon_key = settings_hash("reconstruction", recon.VERSION, inference_key, tracks_key, matches_key, options.refine,
                               refine_focal, max_observations, names, options.init, options.camera_model,
-                              options.distortion)
+                              options.distortion, options.flow_confidence)
     reconstruction = _stage(
         folder, "reconstruction", recon_key,
         lambda path: recon.reconstruct(inference.world_from_cam, inference.intrinsics, inference.depth,
@@ -469,7 +481,9 @@ def _estimate(folder, inference_key, flow_key, keyframes, flows, inference, name
                                        refine_focal=refine_focal, static=keyframes.static, folder=path,
                                        reporter=reporter, max_observations=max_observations, start=options.init,
                                        camera_model=options.camera_model,
-                                       distortion=tuple(options.distortion) if options.distortion else None),
+                                       distortion=tuple(options.distortion) if options.distortion else None,
+                                       flow_confidence=inference.flow_confidence,
+                                       flow_confidence_share=options.flow_confidence),
         recon.Reconstruction.load, timings, resumed)
     for message in reconstruction.warnings:
         reporter.warn(message)

@@ -7,6 +7,9 @@ then refines all poses and points (and the focal length when it was estimated) t
 track is re-triangulated from the adjusted cameras (so the result hinges little on the network's
 depth), adjusted again, observations that still reproject badly are dropped, and a last pass
 runs. Keyframes seen by fewer than `MIN_FRAME_OBSERVATIONS` tracks count as weakly constrained.
+With `flow_confidence_share`, flow tracks are first cut at that share of each keyframe pair's
+steps that the network's confidence MLP trusts least (the paper's weights, used to reject,
+since the adjustment takes no weight per observation).
 
 Memory stays bounded on long videos: the adjustment runs on at most `max_observations`
 observations (whole tracks, chosen evenly by a fixed hash of their id; every keyframe keeps its
@@ -28,14 +31,14 @@ import numpy as np
 from . import colmap, video
 from .errors import GeometryError, InputError
 from .flow import pose_from_matches
-from .tracks import Tracks, add_links, track_colors
+from .tracks import Tracks, add_links, split_unconfident, track_colors
 from .workspace import DiskArray
 
 VERSION = 2  # 2: the focal length's uncertainty
 OUTLIER_PX = 4.0  # observations reprojecting worse than this after the first pass are dropped
 MIN_FRAME_OBSERVATIONS = 10  # a keyframe seen by fewer point tracks counts as not registered
-DEFAULT_MAX_OBSERVATIONS = 2_000_000  # about 1 GB of bundle adjustment; --max-memory scales it
-BYTES_PER_OBSERVATION = 600  # measured: 530 bytes of peak memory per adjusted observation (pycolmap + Ceres)
+DEFAULT_MAX_OBSERVATIONS = 2_000_000  # about 3.5 GB of bundle adjustment; --max-memory scales it
+BYTES_PER_OBSERVATION = 2000  # measured: 1.5-1.7 kB of peak memory per adjusted observation (global mapper, Ceres, covariance)
 MAX_TRACK_OBSERVATIONS = 16  # longer tracks are thinned evenly for the adjustment (see thin_tracks)
 BA_PASSES = (100, 50, 50)  # the most iterations of each adjustment pass
 BA_ITERATIONS = sum(BA_PASSES)
@@ -338,7 +341,8 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
                 tracks: Tracks, broken: list[int], features, names: list[str], indices: list[int],
                 pose_source: list[str], *, adjust: bool, refine_focal: bool, static: bool, folder: Path, reporter,
                 max_observations: int | None = DEFAULT_MAX_OBSERVATIONS, start: str = "auto",
-                camera_model: str = "auto", distortion: tuple[float, ...] | None = None) -> Reconstruction:
+                camera_model: str = "auto", distortion: tuple[float, ...] | None = None,
+                flow_confidence: np.ndarray | None = None, flow_confidence_share: float = 0.0) -> Reconstruction:
     """The stage (see the module docstring); the model is written to folder/model.
 
     `start`: "network" — the network's chained poses (re-localised across breaks); "global" —
@@ -357,6 +361,11 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
     if static:
         refine_focal = refine_extra = False
     feed_forward = world_from_cam.copy()
+    steps_cut = dropped = 0
+    if flow_confidence_share > 0 and flow_confidence is not None and len(flow_confidence):
+        observations = len(tracks.point)
+        tracks, steps_cut = split_unconfident(tracks, flow_confidence, size, flow_confidence_share)
+        dropped = observations - len(tracks.point)
     world_from_cam, links, bridges, placed = bridge(world_from_cam, intrinsics, depth, size, broken, features)
     for b in placed:
         pose_source[b] = "re-localised by PnP on feature matches (flow failed before it)"
@@ -372,7 +381,9 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
     uncapped = len(all_tracks.point)
     all_tracks, share = bounded(all_tracks, max_observations)
     stats: dict = {"bridges": bridges, "observations_before_cap": uncapped, "observation_cap": max_observations,
-                   "feature_tracks": features.tracks.count if features is not None else 0}
+                   "feature_tracks": features.tracks.count if features is not None else 0,
+                   "flow_confidence_share": flow_confidence_share, "flow_steps_cut_by_confidence": steps_cut,
+                   "flow_observations_dropped_by_confidence": dropped}
     if share < 1:
         stats["observations_share"] = share
         warnings.append(f"the bundle adjustment used {100 * share:.0f} % of the {uncapped} track observations, to "

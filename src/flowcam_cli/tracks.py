@@ -121,6 +121,38 @@ def build_tracks(flows: FlowSet, *, spacing_px: float, min_length: int = MIN_TRA
     return Tracks(remap[point[keep]], frame[keep], xy[keep], int((lengths >= min_length).sum()))
 
 
+def split_unconfident(tracks: Tracks, confidence: np.ndarray, size: tuple[int, int],
+                      share: float) -> tuple[Tracks, int]:
+    """Flow tracks cut where the network trusts the flow least: `confidence` (pair, rows, cols)
+    is its trust in the match from keyframe i + 1 back to i on a grid over keyframe i + 1 (of
+    `size`, width and height). Of each pair's track steps from i to i + 1, the `share` in the
+    least trusted cells are cut (the track ends at i, a new one starts at i + 1): the weights
+    rank matches within a pair (the pose solve normalises them), so the cut is relative too.
+    Returns the tracks (those left shorter than MIN_TRACK_LENGTH dropped) and the steps cut."""
+    order = np.lexsort((tracks.frame, tracks.point))
+    point, frame, xy = tracks.point[order], tracks.frame[order], tracks.xy[order]
+    step = np.zeros(len(point), bool)
+    step[1:] = (point[1:] == point[:-1]) & (frame[1:] == frame[:-1] + 1)
+    at = np.flatnonzero(step)
+    rows, cols = confidence.shape[1:]
+    col = np.clip((xy[at, 0] * cols / size[0]).astype(int), 0, cols - 1)
+    row = np.clip((xy[at, 1] * rows / size[1]).astype(int), 0, rows - 1)
+    trust = confidence[frame[at] - 1, row, col].astype(np.float32)
+    pair = frame[at] - 1
+    bar = np.full(len(confidence), -np.inf, np.float32)
+    for p in np.unique(pair):
+        bar[p] = np.quantile(trust[pair == p], share)
+    cut = np.zeros(len(point), bool)
+    cut[at] = trust < bar[pair]
+    starts = np.ones(len(point), bool)
+    starts[1:] = point[1:] != point[:-1]
+    new_id = np.cumsum(starts | cut) - 1
+    lengths = np.bincount(new_id)
+    keep = lengths[new_id] >= MIN_TRACK_LENGTH
+    remap = np.cumsum(lengths >= MIN_TRACK_LENGTH) - 1
+    return Tracks(remap[new_id[keep]], frame[keep], xy[keep], int((lengths >= MIN_TRACK_LENGTH).sum())), int(cut.sum())
+
+
 def add_links(tracks: Tracks, links: list[tuple[int, int, np.ndarray, np.ndarray]]) -> Tracks:
     """Tracks plus two-view tracks from matches (a, b, xy_a, xy_b) between keyframes."""
     point, frame, xy, count = [tracks.point], [tracks.frame], [tracks.xy], tracks.count

@@ -103,6 +103,37 @@ def parse_size(text: str | None) -> int | None:
     return int(float(value) * 1024 ** " kmgt".index(prefix or " "))
 
 
+def _glibc():
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None)
+        return libc if hasattr(libc, "mallopt") and hasattr(libc, "malloc_trim") else None
+    except OSError:  # not glibc (macOS, musl): nothing to tune
+        return None
+
+
+def single_heap() -> None:
+    """One malloc arena for all threads. With one per thread (glibc's default), the network's
+    worker threads now and then left 200-350 MB of freed blocks in their own heaps, peaks that
+    `--max-memory` cannot plan for (measured on 2 cores: see the README's memory notes)."""
+    libc = _glibc()
+    if libc is not None:
+        libc.mallopt(-8, 1)  # M_ARENA_MAX
+
+
+def release_memory() -> None:
+    """Hand back what a stage (or a network window) freed: a collection, then glibc's trim of
+    the freed blocks it keeps for reuse (measured: 40-250 MB back after a network window).
+    Called between stages, so that each peak starts from what is in use."""
+    import gc
+
+    gc.collect()
+    libc = _glibc()
+    if libc is not None:
+        libc.malloc_trim(0)
+
+
 # -- the marker -----------------------------------------------------------------------------
 
 
