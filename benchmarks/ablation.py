@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common import SHARED, TRAJEVAL, Rows, add_output_options, work_folder
+from common import SHARED, TRAJEVAL, parse_with_output
 
 CONFIGS = [("auto", []), ("global", ["--init", "global"]), ("network", ["--init", "network"]),
            ("network, flow only", ["--init", "network", "--no-feature-matches"]),
@@ -56,6 +56,18 @@ def sequence(name: str, work: Path) -> tuple[Path, Path]:
         seq = synthetic.render_sequence(name, "room", n_frames=60, width=320, height=240, seed=1)
         synthetic.write_sequence(seq, folder, overwrite=True)
     return folder / "video.mp4", folder
+
+
+def default_sequences() -> list[str]:
+    """The shared sequences with a moving camera, then the synthetic kinds."""
+    shared = [p.name for p in sorted(SHARED.iterdir()) if (p / "gt_poses.txt").exists() and "static" not in p.name] \
+        if SHARED.is_dir() else []
+    return shared + ["forward", "orbit", "pan", "shake"]
+
+
+def intrinsics_option(folder: Path) -> str:
+    """--intrinsics fx,fy,cx,cy from a sequence's intrinsics.txt."""
+    return ",".join((folder / "intrinsics.txt").read_text().split()[:4])
 
 
 def score(out: Path, folder: Path) -> dict:
@@ -77,18 +89,12 @@ def flowcam(args: list[str]) -> tuple[float, str]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    default = [p.name for p in sorted(SHARED.iterdir()) if (p / "gt_poses.txt").exists() and "static" not in p.name] \
-        if SHARED.is_dir() else []
-    parser.add_argument("--sequences", nargs="+", default=default + ["forward", "orbit", "pan", "shake"])
+    parser.add_argument("--sequences", nargs="+", default=default_sequences())
     parser.add_argument("--runs", type=int, default=1)
     parser.add_argument("--finetune", type=int, nargs="*", default=[50, 200])
-    add_output_options(parser)
-    args = parser.parse_args()
-    work = work_folder(args.work, "flowcam-ablation-")
-    rows = Rows(args.json)
+    args, work, rows = parse_with_output(parser, "flowcam-ablation-")
     for name in args.sequences:
         source, folder = sequence(name, work)
-        k = (folder / "intrinsics.txt").read_text().split()
         for known in (True, False):
             for label, extra in CONFIGS:
                 runs = []
@@ -97,7 +103,7 @@ def main() -> None:
                     shutil.rmtree(out, ignore_errors=True)
                     cmd = ["poses", str(source), "--out", str(out), *extra]
                     if known:
-                        cmd += ["--intrinsics", ",".join(k[:4])]
+                        cmd += ["--intrinsics", intrinsics_option(folder)]
                     seconds, error = flowcam(cmd)
                     runs.append({"seconds": seconds, "error": error, **({} if error else score(out, folder))})
                 good = [r for r in runs if not r["error"]]

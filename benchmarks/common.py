@@ -36,3 +36,11 @@ class Rows(list):
         print(json.dumps(row if shown is None else shown), flush=True)
         if self.path:
             self.path.write_text(json.dumps(self, indent=1))
+
+
+def parse_with_output(parser: argparse.ArgumentParser, prefix: str):
+    """The output options added and the arguments parsed: (args, scratch folder, rows)."""
+    add_output_options(parser)
+    args = parser.parse_args()
+    return args, work_folder(args.work, prefix), Rows(args.json)
+

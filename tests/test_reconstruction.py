@@ -16,7 +16,7 @@ from flowcam_cli import pipeline
 from flowcam_cli.errors import GeometryError
 from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
 from flowcam_cli.model import FlowCamModel, ModelConfig, save_checkpoint
-from flowcam_cli.tracks import Tracks, split_unconfident
+from flowcam_cli.tracks import Tracks, split_by_span, split_unconfident
 from flowcam_cli.training import synthetic
 
 
@@ -215,4 +215,12 @@ def test_flow_tracks_are_cut_where_the_network_trusts_the_flow_least():
     assert pieces == [(0, 1), (0, 1, 2, 3), (2, 3)]
     none, steps = split_unconfident(tracks, confidence, (100, 100), 0.0)
     assert steps == 0 and none.count == 2  # a share of 0 cuts nothing
+
+
+def test_flow_tracks_are_cut_into_pieces_of_at_most_the_span():
+    """A track over keyframes 0-6 and one over 2-4, span 3: pieces 0-2, 3-5 (6 alone is dropped)
+    and 2-4 whole."""
+    tracks = Tracks(np.repeat([0, 1], [7, 3]), np.r_[np.arange(7), np.arange(2, 5)], np.zeros((10, 2)), 2)
+    pieces = split_by_span(tracks, 3)
+    assert sorted(tuple(pieces.frame[pieces.point == p]) for p in range(pieces.count)) == [(0, 1, 2), (2, 3, 4), (3, 4, 5)]
 

@@ -266,7 +266,7 @@ def test_all_black_frames_are_not_a_static_camera(tmp_path):
 
 @pytest.mark.parametrize("option", [("--focal", "nan"), ("--focal", "inf"), ("--fov", "-inf"),
                                     ("--intrinsics", "nan,500,320,240"), ("--intrinsics", "500,500,9999,240"),
-                                    ("--flow-confidence", "0.95"), ("--flow-confidence", "nan")])
+                                    ("--flow-confidence", "0.95"), ("--flow-confidence", "nan"), ("--track-span", "1")])
 def test_numbers_that_are_not_finite_are_option_errors(clip, tmp_path, option):
     result = runner.invoke(app, ["poses", str(clip), "--out", str(tmp_path / "out"), *option, "--quiet"])
     assert result.exit_code == 2, result.output

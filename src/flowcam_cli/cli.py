@@ -281,6 +281,10 @@ def poses(
                             help="Cut the share of each keyframe pair's flow-track steps that the network's "
                                  "flow-confidence MLP trusts least, before the adjustment (0 = off).")
     ] = 0.0,
+    track_span: Annotated[
+        int, typer.Option(min=0, help="Cut flow tracks into pieces of at most this many keyframes before the "
+                                      "adjustment (chained flow drifts; 0 = whole tracks).")
+    ] = 0,
     finetune_steps: Annotated[int, typer.Option(min=0, help="Test-time fine-tuning steps before estimating (0 = off).")] = 0,
     image_size: Annotated[
         str, typer.Option(help="Size of the written images and camera: 'original' (input size) or 'working'.")
@@ -329,7 +333,7 @@ def poses(
             intrinsics=intrinsics, distortion=distortion, camera_model=camera_model, undistort=undistort,
             model=model, device=device, window=window, overlap=overlap,
             refine=refine, init=init, feature_matches=feature_matches,
-            flow_confidence=flow_confidence, finetune_steps=finetune_steps, image_size=image_size, image_names=image_names,
+            flow_confidence=flow_confidence, track_span=track_span, finetune_steps=finetune_steps, image_size=image_size, image_names=image_names,
             depth_method=depth_method, depth_size=depth_size, text=text, dense_depth=dense_depth, overwrite=overwrite, resume=resume,
             threads=threads, max_memory=max_memory,
         )

@@ -71,6 +71,7 @@ class PosesOptions(KeyframeOptions):
     init: str = "auto"  # where the adjustment starts: "network", "global" (mapper), "auto" (both, the better)
     feature_matches: bool = True  # SIFT matches between non-adjacent keyframes (jumps, loops); off: flow only
     flow_confidence: float = 0.0  # the share of each pair's flow-track steps the network trusts least, cut (0: off)
+    track_span: int = 0  # flow tracks cut into pieces of at most this many keyframes (0: whole tracks)
     camera_model: str = "auto"  # auto (radial distortion estimated when the intrinsics are unknown), pinhole, simple_radial, opencv
     distortion: tuple[float, ...] | None = None  # k1, k2[, p1, p2] with the given intrinsics
     undistort: bool = False  # also write undistorted images with a PINHOLE model (DIR/undistorted)
@@ -89,7 +90,7 @@ class PosesOptions(KeyframeOptions):
 
 RESULT_SETTINGS = ("start", "end", "max_frames", "resolution", "stride", "flow_target", "flow", "flow_weights",
                    "flow_preset", "focal", "fov", "intrinsics", "model", "window", "overlap", "refine", "init",
-                   "feature_matches", "flow_confidence", "camera_model", "distortion", "undistort", "depth_method",
+                   "feature_matches", "flow_confidence", "track_span", "camera_model", "distortion", "undistort", "depth_method",
                    "depth_size",
                    "image_size", "image_names", "text", "dense_depth", "finetune_steps", "max_memory")
 
@@ -123,6 +124,8 @@ def check_poses_options(options: PosesOptions) -> None:
         raise ConfigError(f"--flow-target {options.flow_target} must be a fraction of the diagonal in (0, 0.5)")
     if not 0 <= options.flow_confidence <= 0.9:  # (NaN fails too)
         raise ConfigError(f"--flow-confidence {options.flow_confidence}: a share in [0, 0.9] (0 = off)")
+    if options.track_span < 0 or options.track_span == 1:
+        raise ConfigError(f"--track-span {options.track_span}: at least 2 keyframes (0 = whole tracks)")
     if options.threads is not None and options.threads < 1:
         raise ConfigError(f"--threads {options.threads}: at least 1")
     if options.finetune_steps < 0:
@@ -472,7 +475,7 @@ def _estimate(folder, inference_key, flow_key, keyframes, flows, inference, name
     broken = [] if keyframes.static else tracks_stage.broken_pairs(flows)
     recon_key = settings_hash("reconstruction", recon.VERSION, inference_key, tracks_key, matches_key, options.refine,
                               refine_focal, max_observations, names, options.init, options.camera_model,
-                              options.distortion, options.flow_confidence)
+                              options.distortion, options.flow_confidence, options.track_span)
     reconstruction = _stage(
         folder, "reconstruction", recon_key,
         lambda path: recon.reconstruct(inference.world_from_cam, inference.intrinsics, inference.depth,
@@ -483,7 +486,8 @@ def _estimate(folder, inference_key, flow_key, keyframes, flows, inference, name
                                        camera_model=options.camera_model,
                                        distortion=tuple(options.distortion) if options.distortion else None,
                                        flow_confidence=inference.flow_confidence,
-                                       flow_confidence_share=options.flow_confidence),
+                                       flow_confidence_share=options.flow_confidence,
+                                       track_span=options.track_span),
         recon.Reconstruction.load, timings, resumed)
     for message in reconstruction.warnings:
         reporter.warn(message)

@@ -9,7 +9,8 @@ depth), adjusted again, observations that still reproject badly are dropped, and
 runs. Keyframes seen by fewer than `MIN_FRAME_OBSERVATIONS` tracks count as weakly constrained.
 With `flow_confidence_share`, flow tracks are first cut at that share of each keyframe pair's
 steps that the network's confidence MLP trusts least (the paper's weights, used to reject,
-since the adjustment takes no weight per observation).
+since the adjustment takes no weight per observation). With `track_span`, flow tracks are cut
+into pieces of at most that many keyframes.
 
 Memory stays bounded on long videos: the adjustment runs on at most `max_observations`
 observations (whole tracks, chosen evenly by a fixed hash of their id; every keyframe keeps its
@@ -31,7 +32,7 @@ import numpy as np
 from . import colmap, video
 from .errors import GeometryError, InputError
 from .flow import pose_from_matches
-from .tracks import Tracks, add_links, split_unconfident, track_colors
+from .tracks import Tracks, add_links, split_by_span, split_unconfident, track_colors
 from .workspace import DiskArray
 
 VERSION = 2  # 2: the focal length's uncertainty
@@ -342,7 +343,8 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
                 pose_source: list[str], *, adjust: bool, refine_focal: bool, static: bool, folder: Path, reporter,
                 max_observations: int | None = DEFAULT_MAX_OBSERVATIONS, start: str = "auto",
                 camera_model: str = "auto", distortion: tuple[float, ...] | None = None,
-                flow_confidence: np.ndarray | None = None, flow_confidence_share: float = 0.0) -> Reconstruction:
+                flow_confidence: np.ndarray | None = None, flow_confidence_share: float = 0.0,
+                track_span: int = 0) -> Reconstruction:
     """The stage (see the module docstring); the model is written to folder/model.
 
     `start`: "network" — the network's chained poses (re-localised across breaks); "global" —
@@ -366,6 +368,8 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
         observations = len(tracks.point)
         tracks, steps_cut = split_unconfident(tracks, flow_confidence, size, flow_confidence_share)
         dropped = observations - len(tracks.point)
+    if track_span:
+        tracks = split_by_span(tracks, track_span)
     world_from_cam, links, bridges, placed = bridge(world_from_cam, intrinsics, depth, size, broken, features)
     for b in placed:
         pose_source[b] = "re-localised by PnP on feature matches (flow failed before it)"
@@ -383,7 +387,7 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
     stats: dict = {"bridges": bridges, "observations_before_cap": uncapped, "observation_cap": max_observations,
                    "feature_tracks": features.tracks.count if features is not None else 0,
                    "flow_confidence_share": flow_confidence_share, "flow_steps_cut_by_confidence": steps_cut,
-                   "flow_observations_dropped_by_confidence": dropped}
+                   "flow_observations_dropped_by_confidence": dropped, "track_span": track_span}
     if share < 1:
         stats["observations_share"] = share
         warnings.append(f"the bundle adjustment used {100 * share:.0f} % of the {uncapped} track observations, to "

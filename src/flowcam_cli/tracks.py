@@ -153,6 +153,24 @@ def split_unconfident(tracks: Tracks, confidence: np.ndarray, size: tuple[int, i
     return Tracks(remap[new_id[keep]], frame[keep], xy[keep], int((lengths >= MIN_TRACK_LENGTH).sum())), int(cut.sum())
 
 
+def split_by_span(tracks: Tracks, span: int) -> Tracks:
+    """Tracks cut into pieces of at most `span` consecutive keyframes, counted from each track's
+    first keyframe (pieces shorter than MIN_TRACK_LENGTH dropped). Chained flow drifts a little
+    with every step, so a long track's late observations need not be the same scene point."""
+    order = np.lexsort((tracks.frame, tracks.point))
+    point, frame, xy = tracks.point[order], tracks.frame[order], tracks.xy[order]
+    first = np.ones(len(point), bool)
+    first[1:] = point[1:] != point[:-1]
+    since = frame - frame[first][np.cumsum(first) - 1]
+    piece = np.ones(len(point), bool)
+    piece[1:] = first[1:] | (since[1:] // span != since[:-1] // span)
+    new_id = np.cumsum(piece) - 1
+    lengths = np.bincount(new_id)
+    keep = lengths[new_id] >= MIN_TRACK_LENGTH
+    remap = np.cumsum(lengths >= MIN_TRACK_LENGTH) - 1
+    return Tracks(remap[new_id[keep]], frame[keep], xy[keep], int((lengths >= MIN_TRACK_LENGTH).sum()))
+
+
 def add_links(tracks: Tracks, links: list[tuple[int, int, np.ndarray, np.ndarray]]) -> Tracks:
     """Tracks plus two-view tracks from matches (a, b, xy_a, xy_b) between keyframes."""
     point, frame, xy, count = [tracks.point], [tracks.frame], [tracks.xy], tracks.count

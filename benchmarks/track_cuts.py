@@ -1,9 +1,11 @@
-"""Does the network's flow confidence help the bundle adjustment? The same reconstruction stage
-with flow tracks cut at each keyframe pair's least trusted steps (`--flow-confidence SHARE`),
-against no cut and against cutting the same share of steps at random.
+"""Which flow-track steps to cut before the bundle adjustment: the same reconstruction stage with
+the flow tracks cut at each keyframe pair's least trusted steps (`--flow-confidence SHARE`: does
+the network's flow confidence help?), at the same share of steps chosen at random, and into
+pieces of at most N keyframes (`--track-span N`: do long chained-flow tracks carry drift?),
+against no cut.
 
-    python benchmarks/flow_confidence.py [--sequences NAME ...] [--shares 0.1 0.25] [--seeds 3]
-        [--work DIR] [--json rows.json]
+    python benchmarks/track_cuts.py [--sequences NAME ...] [--shares 0.1 0.25] [--seeds 3]
+        [--spans 8 4 3] [--work DIR] [--json rows.json]
 
 For every sequence (default: the shared sequences in ../shared/data but the static one, and the
 synthetic kinds forward, orbit, pan and shake of benchmarks/ablation.py), `flowcam poses` runs
@@ -24,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ablation import sequence
-from common import Rows, add_output_options, work_folder
+from ablation import default_sequences, intrinsics_option, sequence
+from common import parse_with_output
 
 
 class _Quiet:
@@ -41,16 +43,18 @@ class _Quiet:
         pass
 
 
-def variants(shares: list[float], seeds: int):
-    yield "no cut", 0.0, None
+def variants(shares: list[float], seeds: int, spans: list[int]):
+    """(label, confidence share, random seed or None, track span)."""
+    yield "no cut", 0.0, None, 0
     for share in shares:
-        yield f"network {share:g}", share, None
+        yield f"network {share:g}", share, None, 0
         for seed in range(seeds):
-            yield f"random {share:g}", share, seed
+            yield f"random {share:g}", share, seed, 0
+    for span in spans:
+        yield f"span {span}", 0.0, None, span
 
 
 def main() -> None:
-    from common import SHARED
     from flowcam_cli import reconstruction
     from flowcam_cli.evaluation import evaluate_trajectory, read_tum
     from flowcam_cli.flow import FlowSet
@@ -60,23 +64,18 @@ def main() -> None:
     from flowcam_cli.tracks import broken_pairs, load_tracks
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    default = [p.name for p in sorted(SHARED.iterdir()) if (p / "gt_poses.txt").exists() and "static" not in p.name] \
-        if SHARED.is_dir() else []
-    parser.add_argument("--sequences", nargs="+", default=["forward", "orbit", "pan", "shake"] + default)
-    parser.add_argument("--shares", type=float, nargs="+", default=[0.1, 0.25])
+    parser.add_argument("--sequences", nargs="+", default=default_sequences())
+    parser.add_argument("--shares", type=float, nargs="*", default=[0.1, 0.25])
     parser.add_argument("--seeds", type=int, default=3)
-    add_output_options(parser)
-    args = parser.parse_args()
-    work = work_folder(args.work, "flowcam-confidence-")
-    rows = Rows(args.json)
+    parser.add_argument("--spans", type=int, nargs="*", default=[8, 4, 3])
+    args, work, rows = parse_with_output(parser, "flowcam-track-cuts-")
     for name in args.sequences:
         source, folder = sequence(name, work)
-        k = (folder / "intrinsics.txt").read_text().split()
         out = work / f"{name}_run"
         if not (out / "summary.json").exists():
             shutil.rmtree(out, ignore_errors=True)
             subprocess.run([sys.executable, "-m", "flowcam_cli", "poses", str(source), "--out", str(out),
-                            "--intrinsics", ",".join(k[:4]), "--quiet"], check=True)
+                            "--intrinsics", intrinsics_option(folder), "--quiet"], check=True)
         stages = out / "work"
         keyframes = KeyframeSet.load(stages / "keyframes")
         inference = Inference.load(stages / "inference")
@@ -86,7 +85,7 @@ def main() -> None:
         names = [f"frame_{i:06d}.png" for i in keyframes.indices]
         truth = read_tum(folder / "gt_poses.txt")
         results: dict[str, list] = {}
-        for label, share, seed in variants(args.shares, args.seeds):
+        for label, share, seed, span in variants(args.shares, args.seeds, args.spans):
             confidence = inference.flow_confidence
             if seed is not None:
                 confidence = np.random.default_rng(seed).random(confidence.shape).astype(np.float16)
@@ -98,7 +97,7 @@ def main() -> None:
                     inference.world_from_cam, inference.intrinsics, inference.depth, keyframes.images, tracks, broken,
                     features, names, keyframes.indices, inference.pose_source, adjust=True, refine_focal=False,
                     static=False, folder=scratch, reporter=_Quiet(), flow_confidence=confidence,
-                    flow_confidence_share=share)
+                    flow_confidence_share=share, track_span=span)
             except Exception as exc:  # a variant that fails is a result too
                 results.setdefault(label, []).append({"error": str(exc)[:120]})
                 continue
