@@ -275,10 +275,8 @@ def infer_windows(model: FlowCamModel, clips: NetworkClips, intrinsics: np.ndarr
             sub = clips.clip(start, end, intrinsics)
             features, _ = model.encode(sub)
             estimate = model.estimate_poses(sub, features, use_confidence=use_confidence)
-            if use_confidence:  # the network's trust in each flow match, wherever the flow is consistent or not
-                pixels = estimate.pixels.expand(end - start - 1, -1, -1)
-                trust = model.flow_weights(features, sub.size, pixels, estimate.matched, torch.ones_like(estimate.flow_valid))
-                trust = trust.reshape(end - start - 1, *grid).cpu().numpy()
+            if estimate.confidence is not None:  # the network's trust in each flow match, consistent or not
+                trust = estimate.confidence.reshape(end - start - 1, *grid).float().cpu().numpy()
                 for k in np.flatnonzero(~pair_done[start:end - 1]):
                     confidence[start + k] = trust[k]
                 pair_done[start:end - 1] = True

@@ -384,6 +384,7 @@ class PoseEstimate:
     weights: Tensor  # (pair, point) in [0, 1]: confidence × flow validity
     flow_valid: Tensor  # (pair, point) bool: forward-backward consistent, inside frame t-1
     valid: Tensor  # (pair,) bool: the solve was well posed
+    confidence: Tensor | None = None  # (pair, point) the confidence MLP's trust alone (None: not used)
 
 
 def grid_pixels(size: tuple[int, int], long_side: int, *, like: Tensor) -> Tensor:
@@ -507,15 +508,15 @@ class FlowCamModel(nn.Module):
         return _stack_renders(outputs, (targets, points))
 
     # -- poses ------------------------------------------------------------------------------
-    def flow_weights(self, features: Tensor, size, pixels: Tensor, matched: Tensor, valid: Tensor) -> Tensor:
+    def flow_confidence(self, features: Tensor, size, pixels: Tensor, matched: Tensor) -> Tensor:
         """Confidence (pair, point) in [0, 1] of correspondences pixels (pair, point, 2) in frame
-        t ↔ matched (pair, point, 2) in frame t-1, times the flow's validity mask."""
+        t ↔ matched (pair, point, 2) in frame t-1."""
         feat_t = lookup(features[1:], pixels, size)
         feat_prev = lookup(features[:-1], matched, size)
         height, width = size
         motion = (matched - pixels) / math.hypot(height, width) * 10.0
         logits = self.confidence(torch.cat([feat_t, feat_prev, motion], -1))[..., 0]
-        return torch.sigmoid(logits) * valid.to(logits.dtype)
+        return torch.sigmoid(logits)
 
     def estimate_poses(self, clip: ClipInputs, features: Tensor, *, jitter: bool = False,
                        use_confidence: bool = True, intrinsics: Tensor | None = None,
@@ -536,10 +537,8 @@ class FlowCamModel(nn.Module):
         valid = valid & inside
         current = self.render_single(features[1:], clip.images[1:], pixels, intrinsics, jitter=jitter)
         previous = self.render_single(features[:-1], clip.images[:-1], matched, intrinsics, jitter=jitter)
-        if use_confidence:
-            weights = self.flow_weights(features, size, pixels, matched, valid)
-        else:
-            weights = valid.to(grid.dtype)
+        confidence = self.flow_confidence(features, size, pixels, matched) if use_confidence else None
+        weights = valid.to(grid.dtype) if confidence is None else confidence * valid.to(confidence.dtype)
         prev_from_cam, ok = geometry.weighted_procrustes(
             current.surface, previous.surface, weights, raise_on_degenerate=False
         )
@@ -553,6 +552,7 @@ class FlowCamModel(nn.Module):
             weights=weights,
             flow_valid=valid,
             valid=ok,
+            confidence=confidence,
         )
 
 

@@ -146,11 +146,7 @@ def split_unconfident(tracks: Tracks, confidence: np.ndarray, size: tuple[int, i
     cut[at] = trust < bar[pair]
     starts = np.ones(len(point), bool)
     starts[1:] = point[1:] != point[:-1]
-    new_id = np.cumsum(starts | cut) - 1
-    lengths = np.bincount(new_id)
-    keep = lengths[new_id] >= MIN_TRACK_LENGTH
-    remap = np.cumsum(lengths >= MIN_TRACK_LENGTH) - 1
-    return Tracks(remap[new_id[keep]], frame[keep], xy[keep], int((lengths >= MIN_TRACK_LENGTH).sum())), int(cut.sum())
+    return _pieces(starts | cut, frame, xy), int(cut.sum())
 
 
 def split_by_span(tracks: Tracks, span: int) -> Tracks:
@@ -164,11 +160,15 @@ def split_by_span(tracks: Tracks, span: int) -> Tracks:
     since = frame - frame[first][np.cumsum(first) - 1]
     piece = np.ones(len(point), bool)
     piece[1:] = first[1:] | (since[1:] // span != since[:-1] // span)
-    new_id = np.cumsum(piece) - 1
+    return _pieces(piece, frame, xy)
+
+
+def _pieces(starts: np.ndarray, frame: np.ndarray, xy: np.ndarray) -> Tracks:
+    """Observations sorted by track and frame, a new track at each `starts`; those shorter than
+    MIN_TRACK_LENGTH dropped."""
+    new_id = np.cumsum(starts) - 1
     lengths = np.bincount(new_id)
-    keep = lengths[new_id] >= MIN_TRACK_LENGTH
-    remap = np.cumsum(lengths >= MIN_TRACK_LENGTH) - 1
-    return Tracks(remap[new_id[keep]], frame[keep], xy[keep], int((lengths >= MIN_TRACK_LENGTH).sum()))
+    return Tracks(new_id, frame, xy, len(lengths)).keep(lengths >= MIN_TRACK_LENGTH)
 
 
 def add_links(tracks: Tracks, links: list[tuple[int, int, np.ndarray, np.ndarray]]) -> Tracks:

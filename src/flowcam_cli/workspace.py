@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import errno
 import fcntl
+import functools
 import hashlib
 import json
 import os
@@ -103,6 +104,7 @@ def parse_size(text: str | None) -> int | None:
     return int(float(value) * 1024 ** " kmgt".index(prefix or " "))
 
 
+@functools.lru_cache(maxsize=1)
 def _glibc():
     try:
         import ctypes
