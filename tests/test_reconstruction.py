@@ -12,11 +12,11 @@ import pycolmap
 import pytest
 
 from conftest import write_video
-from flowcam_cli import pipeline
+from flowcam_cli import colmap, pipeline
 from flowcam_cli.errors import GeometryError
 from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
 from flowcam_cli.model import FlowCamModel, ModelConfig, save_checkpoint
-from flowcam_cli.tracks import Tracks, split_by_span, split_unconfident
+from flowcam_cli.tracks import Tracks, connected_pieces, split_at_pairs, split_by_span, split_unconfident
 from flowcam_cli.training import synthetic
 
 
@@ -43,6 +43,49 @@ def test_a_cut_is_reconnected_in_one_model(tmp_path):
     metrics = evaluate_trajectory(read_trajectory(out), truth)
     assert metrics["ate_pct_path"] < 1.0, metrics["ate_pct_path"]  # measured: ~0.1 %
     assert summary["verdict"]["overall"] in ("good", "weak")
+
+
+def test_two_unrelated_shots_become_two_models(tmp_path):
+    """An orbit in one scene, then a cut to a forward walk in another: nothing joins them, so
+    they are written as sparse/0 and sparse/1, each right in its own frame, and the run says so
+    (weak, never good). Before, the few flow pixels that passed the consistency test across the
+    cut glued the two into one model called good."""
+    a = synthetic.render_sequence("orbit", "room", n_frames=30, width=192, height=144, seed=12, motion_scale=1.5)
+    b = synthetic.render_sequence("forward", "ground", n_frames=30, width=192, height=144, seed=3)
+    path = write_video(tmp_path / "two.mp4", list(a.images) + list(b.images), fps=15.0)
+    out = tmp_path / "out"
+    summary = pipeline.run_poses(path, out, pipeline.PosesOptions(intrinsics=_known(a)))
+    assert summary["verdict"]["overall"] == "weak"
+    assert any("came apart into 2 pieces" in w for w in summary["warnings"])
+    models = summary["models"]
+    assert [m["folder"] for m in models] == ["sparse/0", "sparse/1"] and not (out / "sparse" / "2").exists()
+    truth = {i: (a.world_from_cam[i] if i < 30 else b.world_from_cam[i - 30]) for i in range(60)}
+    for n, model in enumerate(models):
+        frames = model["frames"]
+        assert all(f < 30 for f in frames) or all(f >= 30 for f in frames), frames  # one shot each
+        cameras = colmap.read_world_from_cam(out / "sparse" / str(n))
+        assert sorted(cameras) == frames
+        metrics = evaluate_trajectory(cameras, {f: truth[f] for f in frames})
+        assert metrics["ate_pct_path"] < 2.0, (n, metrics["ate_pct_path"])  # measured: 0.04 % and 0.36 %
+        rec = pycolmap.Reconstruction(str(out / "sparse" / str(n)))
+        assert rec.num_points3D() > 100 and rec.compute_mean_reprojection_error() < 1.5
+    assert summary["frames_registered"] == models[0]["keyframes"] < summary["frames_total"]
+    transforms = json.loads((out / "transforms.json").read_text())
+    assert len(transforms["frames"]) == models[0]["keyframes"]  # nerfstudio gets sparse/0, one frame
+    assert sorted(read_trajectory(out)) == models[0]["frames"]
+
+
+def test_tracks_are_cut_at_broken_pairs_and_keyframes_group_into_pieces():
+    # track 0 over keyframes 0-3, track 1 over 2-4; the pair 1→2 is broken
+    tracks = Tracks(np.repeat([0, 1], [4, 3]), np.r_[np.arange(4), np.arange(2, 5)], np.zeros((7, 2)), 2)
+    cut = split_at_pairs(tracks, [1])
+    assert sorted(tuple(cut.frame[cut.point == p]) for p in range(cut.count)) == [(0, 1), (2, 3), (2, 3, 4)]
+    assert split_at_pairs(tracks, []).count == 2
+    # keyframes 0-1 share 3 points, 2-4 share 3 points each, 1-2 only one: two pieces, 5 alone
+    point = np.r_[np.repeat([0, 1, 2], 2), np.repeat([3, 4, 5], 3), [6, 6]]
+    frame = np.r_[np.tile([0, 1], 3), np.tile([2, 3, 4], 3), [1, 2]]
+    assert connected_pieces(point, frame, 6, min_shared=3) == [[2, 3, 4], [0, 1], [5]]
+    assert connected_pieces(point, frame, 6, min_shared=1) == [[0, 1, 2, 3, 4], [5]]
 
 
 def _full_orbit(frames: int = 72, width: int = 160, height: int = 120):
@@ -159,8 +202,6 @@ def test_a_broken_focal_is_never_called_good(tmp_path):
 def _noisy_scene(rng, noise_px: float, frames: int = 8, points: int = 400):
     """A sideways-moving, turning camera over random points, observations with Gaussian noise;
     the model starts at the truth (focal 200 px at 320x240)."""
-    from flowcam_cli import colmap
-
     k = np.array([[200.0, 0, 160], [0, 200, 120], [0, 0, 1]])
     xyz = rng.uniform([-3, -2, 4], [3, 2, 9], size=(points, 3))
     world = np.stack([np.eye(4)] * frames)
@@ -185,8 +226,6 @@ def _noisy_scene(rng, noise_px: float, frames: int = 8, points: int = 400):
 def test_the_focal_uncertainty_matches_the_spread_of_repeated_adjustments():
     """The reported 1-sigma focal uncertainty (bundle-adjustment covariance) agrees with the
     spread of the focal length over repeated adjustments with fresh noise, and grows with it."""
-    from flowcam_cli import colmap
-
     rng = np.random.default_rng(3)
     focals, predicted = [], []
     for _ in range(12):

@@ -341,7 +341,8 @@ def test_eval_counts_the_estimated_frames(done, clip, tmp_path):
 def test_the_default_orbit_of_an_arc_capture_stays_on_the_arc(done, tmp_path):
     from flowcam_cli import render
 
-    world = pipeline.scene_cameras(done, pipeline.read_result(done))
+    world, piece = pipeline.scene_cameras(done, pipeline.read_result(done))
+    world = world[piece]
     arc = render.camera_arc_deg(world)
     assert 20 < arc < 300  # the synthetic orbit covers part of a circle
     record = pipeline.run_render(done, pipeline.RenderCommand(renderer="points", frames=4, resolution=48,

@@ -351,7 +351,10 @@ def poses_report(out: Path, summary: dict) -> str:
     lines = [
         f"wrote {out}/",
         f"  keyframes      {len(k['indices'])} of {summary['input']['frames_in_range']} frames ({k['method']}), "
-        f"{summary['frames_registered']} registered",
+        f"{summary['frames_registered']} registered"
+        + (f" in sparse/0 (the video came apart into {len(summary['models'])} models: "
+           + ", ".join(f"sparse/{n} {m['keyframes']}" for n, m in enumerate(summary['models'][:4]))
+           + (", …" if len(summary['models']) > 4 else "") + ")" if len(summary.get("models") or []) > 1 else ""),
         f"  intrinsics     fx {written['fx']:.1f}  fy {written['fy']:.1f}  "
         f"({summary['fov_deg']:.1f}° horizontal; {summary['intrinsics']['method'].split(':')[0]}"
         + (f", ± {ref['focal_uncertainty']['focal_std_pct']:.2f} % from the adjustment"

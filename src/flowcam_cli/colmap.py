@@ -246,6 +246,8 @@ def bundle_adjust(rec: pycolmap.Reconstruction, *, refine_focal: bool, refine_ex
             reports.append(report)
             if termination != "NO_CONVERGENCE" or not usable:
                 break
+    finite = all(np.isfinite(image.cam_from_world().matrix()).all() for image in rec.images.values())
+    usable = usable and finite and all(np.isfinite(camera.params).all() for camera in rec.cameras.values())
     return {"usable": usable, "termination": termination, "converged": termination == "CONVERGENCE",
             "iterations": int(steps), "report": reports[-1] if reports else ""}
 
@@ -340,18 +342,52 @@ def reprojection_rms(rec: pycolmap.Reconstruction) -> float:
     return float(np.sqrt(squares / count)) if count else float("nan")
 
 
-def spanning_points(rec: pycolmap.Reconstruction, frame_count: int) -> np.ndarray:
-    """For each cut between consecutive images (id = frame + 1), the 3D points seen on both sides
-    of it (by an image up to the cut and one after): what holds the two parts of the video
-    together, directly or across a jump. (frame - 1,)"""
-    cuts = np.zeros(frame_count + 1, np.int64)
+def spanning_points(rec: pycolmap.Reconstruction, frames: list[int]) -> np.ndarray:
+    """For each cut between consecutive images of `frames` (a piece's keyframes in order; image
+    id = frame + 1), the 3D points seen on both sides of it (by an image up to the cut and one
+    after): what holds the two parts together, directly or across a jump. (len(frames) - 1,)"""
+    rank = {frame + 1: k for k, frame in enumerate(frames)}
+    cuts = np.zeros(len(frames) + 1, np.int64)
     for point in rec.points3D.values():
-        frames = [element.image_id - 1 for element in point.track.elements]
-        first, last = min(frames), max(frames)
-        if last > first:
-            cuts[first] += 1
-            cuts[last] -= 1
-    return np.cumsum(cuts)[: frame_count - 1]
+        ranks = [rank[e.image_id] for e in point.track.elements if e.image_id in rank]
+        if len(ranks) and max(ranks) > min(ranks):
+            cuts[min(ranks)] += 1
+            cuts[max(ranks)] -= 1
+    return np.cumsum(cuts)[: max(len(frames) - 1, 0)]
+
+
+def track_elements(rec: pycolmap.Reconstruction) -> tuple[np.ndarray, np.ndarray]:
+    """Every observation of a 3D point: the point's id (obs,) and its image's frame (obs,), image
+    id = frame + 1."""
+    point, frame = [], []
+    for point_id, p in rec.points3D.items():
+        for element in p.track.elements:
+            point.append(point_id)
+            frame.append(element.image_id - 1)
+    return np.array(point, np.int64), np.array(frame, np.int64)
+
+
+def piece_model(rec: pycolmap.Reconstruction, frames: list[int]) -> pycolmap.Reconstruction:
+    """The model of one piece: the images of `frames` (ids kept: frame + 1) with all their
+    keypoints, and the 3D points seen at least twice among them."""
+    out = pycolmap.Reconstruction()
+    out.add_camera_with_trivial_rig(copy_camera(rec.cameras[1]))
+    keep = {frame + 1 for frame in frames}
+    for image_id in sorted(keep):
+        image = rec.images[image_id]
+        xy = np.array([p.xy for p in image.points2D], np.float64).reshape(-1, 2)
+        out.add_image_with_trivial_frame(pycolmap.Image(name=image.name, keypoints=xy, camera_id=1, image_id=image_id),
+                                         image.cam_from_world())
+    for p in rec.points3D.values():
+        elements = [(e.image_id, e.point2D_idx) for e in p.track.elements if e.image_id in keep]
+        if len({image_id for image_id, _ in elements}) < 2:
+            continue
+        track = pycolmap.Track()
+        for image_id, index in elements:
+            track.add_element(image_id, index)
+        out.add_point3D(p.xyz, track, p.color)
+    out.update_point_3d_errors()
+    return out
 
 
 def mean_reprojection_error(rec: pycolmap.Reconstruction) -> float:

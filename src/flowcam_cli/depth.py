@@ -106,18 +106,26 @@ def _grid(shape: tuple[int, int]) -> np.ndarray:
     return _GRIDS[shape]
 
 
-def neighbour_flows(flows, frame: int, frames: int, neighbours: int = NEIGHBOURS) -> list[tuple[int, np.ndarray, np.ndarray]]:
+def neighbour_flows(flows, frame: int, frames: int, neighbours: int = NEIGHBOURS,
+                    piece: np.ndarray | None = None) -> list[tuple[int, np.ndarray, np.ndarray]]:
     """(neighbour, flow frame → neighbour (h, w, 2), valid (h, w)) for up to `neighbours`
-    keyframes on each side, chaining consecutive flows."""
+    keyframes on each side, chaining consecutive flows; with `piece` (frame,), the model each
+    keyframe belongs to, only through keyframes of the frame's own model (the cameras of two
+    models are not in one frame)."""
+    same = (lambda j: True) if piece is None else (lambda j: piece[j] == piece[frame])
     out = []
     flow = valid = None
     for k in range(frame, min(frames - 1, frame + neighbours)):  # forwards
+        if not same(k + 1):
+            break
         pair = flows.pair(k)
         f, v = pair.forward_px[0], pair.forward_valid[0]
         flow, valid = (f, v) if flow is None else _compose(flow, valid, f, v)
         out.append((k + 1, flow, valid))
     flow = valid = None
     for k in range(frame - 1, max(-1, frame - 1 - neighbours), -1):  # backwards: pair k joins k and k + 1
+        if not same(k):
+            break
         pair = flows.pair(k)
         f, v = pair.backward_px[0], pair.backward_valid[0]
         flow, valid = (f, v) if flow is None else _compose(flow, valid, f, v)
@@ -187,10 +195,12 @@ def _network_fill(network: np.ndarray, measured: np.ndarray, fallback_scale: flo
 
 
 def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.ndarray, size: tuple[int, int],
-                point_scales: list[float], *, neighbours: int = NEIGHBOURS, on_frame=None):
+                point_scales: list[float], *, neighbours: int = NEIGHBOURS, on_frame=None,
+                piece: np.ndarray | None = None):
     """Yield, per keyframe: (measured depth, the filled depth, confidence) at the working size
     (see the module docstring). Measured maps are kept for a sliding window only, for the
-    geometric consistency check."""
+    geometric consistency check. `piece` (frame,): the model of each keyframe, when the video
+    came apart (neighbours only within a model)."""
     from . import colmap
 
     width, height = size
@@ -205,7 +215,7 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
     def measure(f: int):
         if f not in raw:
             matched, poses, valid, near = [], [], [], []
-            for j, flow, ok in neighbour_flows(flows, f, frames, neighbours):
+            for j, flow, ok in neighbour_flows(flows, f, frames, neighbours, piece):
                 matched.append(colmap.pinhole_pixels(camera, grid + flow.reshape(-1, 2).astype(np.float64)))
                 poses.append(cam_from_world[j] @ world_from_cam[f])
                 valid.append(ok.ravel())
@@ -252,7 +262,8 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
 
 def write_depth(depth_low: np.ndarray, observations: list[tuple[np.ndarray, np.ndarray]], size: tuple[int, int],
                 image_names: list[str], out: Path, *, rescale_to_points: bool, reporter, flows=None,
-                world_from_cam: np.ndarray | None = None, camera=None, dense: bool = True) -> DepthMaps:
+                world_from_cam: np.ndarray | None = None, camera=None, dense: bool = True,
+                pieces: list[list[int]] | None = None) -> DepthMaps:
     """The stage: every keyframe's depth map and confidence (see the module docstring) into `out`.
     Without `dense` (or without cameras and flow: --refine none, a static camera), the network's
     depth scaled per keyframe to the sparse points."""
@@ -270,7 +281,12 @@ def write_depth(depth_low: np.ndarray, observations: list[tuple[np.ndarray, np.n
     clipped = 0
     with reporter.stage("depth", total=frames) as advance:
         if dense:
-            maps = dense_depth(flows, world_from_cam, camera, depth_low, size, factors)
+            piece = None
+            if pieces and len(pieces) > 1:
+                piece = np.full(frames, -1)
+                for n, members in enumerate(pieces):
+                    piece[members] = n
+            maps = dense_depth(flows, world_from_cam, camera, depth_low, size, factors, piece=piece)
         else:
             maps = ((None, upsample_depth(low, size) * factor, None) for low, factor in zip(depth_low, factors))
         for name, (measured, filled, confidence) in zip(image_names, maps):

@@ -2,7 +2,8 @@
 
     DIR/images/NAME                          keyframes (frame_000123.png, or the source file names
                                              of an image folder, bytes and EXIF kept where possible)
-    DIR/sparse/0/{cameras,images,points3D}.bin  COLMAP model (+ .txt with --text), written pixels
+    DIR/sparse/0/{cameras,images,points3D}.bin  COLMAP model (+ .txt with --text), written pixels;
+                                             sparse/1, … when the video came apart into pieces
     DIR/sparse_pc.ply                        the sparse points (nerfstudio's ply_file_path)
     DIR/depth/STEM.npy, STEM.png, preview/   z-depth (float32; 16-bit PNG in thousandths of a unit)
     DIR/dense/                               a COLMAP dense workspace, fused.ply (with --dense-depth)
@@ -95,14 +96,15 @@ def instant_ngp_frame(world_from_cam: np.ndarray, points: np.ndarray) -> dict:
 
 
 def transforms_json(names: list[str], world_from_cam: np.ndarray, camera: dict, size: tuple[int, int],
-                    depth_files: list[str] | None, points: np.ndarray) -> dict:
+                    depth_files: list[str] | None, points: np.ndarray, image_ids: list[int] | None = None) -> dict:
     """nerfstudio's transforms.json (also read by instant-ngp): OpenGL camera-to-world per frame;
     our world frame is the COLMAP model's, so applied_transform is the identity. depth_file_path
     points at 16-bit PNGs in thousandths of a scene unit (nerfstudio's default depth_unit_scale_factor)."""
     opengl = geometry.opengl_from_opencv(torch.from_numpy(world_from_cam)).numpy()
+    image_ids = image_ids or list(range(1, len(names) + 1))
     frames = []
     for i, (name, matrix) in enumerate(zip(names, opengl)):
-        frame = {"file_path": f"images/{name}", "transform_matrix": matrix.tolist(), "colmap_im_id": i + 1}
+        frame = {"file_path": f"images/{name}", "transform_matrix": matrix.tolist(), "colmap_im_id": image_ids[i]}
         if depth_files is not None:
             frame["depth_file_path"] = f"depth/{depth_files[i]}"
         frames.append(frame)
@@ -149,29 +151,38 @@ def write_dense_workspace(folder: Path, model_working, images, names: list[str],
 
 def write_scene(folder: Path, *, names: list[str], indices: list[int], times: tuple[list[float], str],
                 model_working, size_out: tuple[int, int], world_from_cam: np.ndarray, depth_files: list[str],
-                undistort: bool = False, text: bool = False) -> dict:
+                undistort: bool = False, text: bool = False, pieces: list[list[int]] | None = None) -> dict:
     """The COLMAP model (rescaled to the written size), PLY, transforms.json, trajectories and
-    plot into `folder` (the images and depth maps are written by their own stages).
+    plot into `folder` (the images and depth maps are written by their own stages). A video that
+    came apart (`pieces`: keyframe positions per model, largest first) gets one model per piece,
+    sparse/0, sparse/1, …; the PLY, transforms.json, the trajectories and the plot are sparse/0's.
     Returns the written camera's parameters."""
     width, height = size_out
     model = model_working
     camera = model.cameras[1]
     if (camera.width, camera.height) != (width, height):
         model = colmap.rescaled(model, size_out)
-    colmap.write_model(model, folder / "sparse" / "0", text=text)
-    colmap.write_ply(model, folder / "sparse_pc.ply")
+    pieces = pieces or [list(range(len(names)))]
+    main = pieces[0]
+    models = [colmap.piece_model(model, piece) for piece in pieces] if len(pieces) > 1 else [model]
+    for n, piece_model in enumerate(models):
+        colmap.write_model(piece_model, folder / "sparse" / str(n), text=text)
+    model_main = models[0]
+    colmap.write_ply(model_main, folder / "sparse_pc.ply")
     if undistort:  # a PINHOLE copy for consumers that need one (3D Gaussian Splatting)
         colmap.undistort(folder / "sparse" / "0", folder / "images", folder / "undistorted")
-    _, _, points, _ = colmap.read_model(model, len(names))
+    points = np.array([p.xyz for p in model_main.points3D.values()]).reshape(-1, 3)
     written = colmap.camera_record(model.cameras[1])
+    world = world_from_cam[main]
     write_json_atomic(folder / "transforms.json",
-                      transforms_json(names, world_from_cam, written, size_out, depth_files, points))
+                      transforms_json([names[k] for k in main], world, written, size_out,
+                                      [depth_files[k] for k in main], points, image_ids=[k + 1 for k in main]))
     stamps, header = times
-    (folder / "trajectory.tum").write_text(tum_lines(stamps, world_from_cam, header))
+    (folder / "trajectory.tum").write_text(tum_lines([stamps[k] for k in main], world, header))
     (folder / "trajectory_frames.tum").write_text(
-        tum_lines(indices, world_from_cam, "time = source frame number (not seconds: see trajectory.tum)"))
-    plot_trajectories(world_from_cam[:, :3, 3], None, folder / "trajectory.png",
-                      title=f"camera path ({len(names)} keyframes)", unit="scene units",
+        tum_lines([indices[k] for k in main], world, "time = source frame number (not seconds: see trajectory.tum)"))
+    title = f"camera path ({len(main)} keyframes)" + (f", sparse/0 of {len(pieces)} models" if len(pieces) > 1 else "")
+    plot_trajectories(world[:, :3, 3], None, folder / "trajectory.png", title=title, unit="scene units",
                       labels=("estimated camera centres", ""))
     return written
 

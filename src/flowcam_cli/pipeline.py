@@ -512,7 +512,8 @@ def _estimate(folder, inference_key, flow_key, keyframes, flows, inference, name
                                        folder.partial / "depth", rescale_to_points=adjusted, reporter=reporter,
                                        flows=flows, world_from_cam=reconstruction.world_from_cam,
                                        camera=colmap.read_camera(model),
-                                       dense=adjusted and options.depth_method == "dense")
+                                       dense=adjusted and options.depth_method == "dense",
+                                       pieces=reconstruction.pieces)
         write_json_atomic(path / "depth.json", asdict(maps))
         return maps
 
@@ -548,7 +549,9 @@ def _summary(keyframes: KeyframeSet, options, inference, scene: Scene, names, si
         },
         "images": names,
         "frames_total": len(keyframes),
-        "frames_registered": len(keyframes) - len(recon.weak_keyframes),
+        "frames_registered": sum(1 for i in recon.main_piece() if i not in set(recon.weak_keyframes)),
+        "models": [{"folder": f"sparse/{n}", "keyframes": len(piece), "frames": [keyframes.indices[i] for i in piece]}
+                   for n, piece in enumerate(recon.pieces or [recon.main_piece()])],
         "working_size": list(keyframes.working_size),
         "written_image_size": list(size_out),
         "intrinsics": inference.intrinsics_info,
@@ -594,15 +597,17 @@ def _export(folder: OutputFolder, keyframes: KeyframeSet, names, scene: Scene, s
         how = None if images is None else export.write_images(folder.partial, names, images, files, size_out,
                                                               on_image=lambda: advance(1))
         depth_files = [depth_stage.depth_names(n)[1] for n in names]
+        pieces = recon.pieces or [recon.main_piece()]
         written = export.write_scene(
             folder.partial, names=names, indices=keyframes.indices,
             times=export.trajectory_times(keyframes.indices, keyframes.timestamps, keyframes.source.get("fps")),
             model_working=model, size_out=size_out, world_from_cam=world, depth_files=depth_files,
-            text=options.text, undistort=options.undistort)
-        if options.dense_depth:
+            text=options.text, undistort=options.undistort, pieces=pieces)
+        if options.dense_depth:  # of sparse/0
+            main = pieces[0]
             summary["dense_workspace"] = {"folder": "dense", "fused_points": export.write_dense_workspace(
-                folder.partial, model, (keyframes.images[k] for k in range(len(keyframes))), names,
-                folder.partial / "depth")}
+                folder.partial, colmap.piece_model(model, main) if len(pieces) > 1 else model,
+                (keyframes.images[k] for k in main), [names[k] for k in main], folder.partial / "depth")}
     work = folder.partial / "work"
     work.mkdir(exist_ok=True)
     summary["intrinsics_written"] = written
@@ -848,13 +853,15 @@ class RenderCommand:
 RENDER = "render"  # the kind of result `render` writes
 
 
-def scene_cameras(folder: Path, summary: dict) -> np.ndarray:
-    """The keyframe cameras of a result in scene units, in keyframe order."""
+def scene_cameras(folder: Path, summary: dict) -> tuple[np.ndarray, list[int]]:
+    """The keyframe cameras of a result in scene units, in keyframe order, and the keyframes
+    (positions) of its main model, sparse/0."""
     from .reconstruction import Reconstruction
 
-    world = Reconstruction.load(folder / "work" / "reconstruction").world_from_cam.copy()
+    recon = Reconstruction.load(folder / "work" / "reconstruction")
+    world = recon.world_from_cam.copy()
     world[:, :3, 3] *= summary["scale"]["scene_scale"]
-    return world
+    return world, recon.main_piece()
 
 
 def run_render(folder: Path, command: RenderCommand, reporter: Reporter = Reporter()) -> dict:
@@ -876,7 +883,8 @@ def run_render(folder: Path, command: RenderCommand, reporter: Reporter = Report
                           f"choose one of {', '.join(render.TRAJECTORIES)} or give a TUM file")
     name = command.trajectory if named else Path(command.trajectory).stem
     out = Path(command.out) if command.out else folder / "render" / (name if command.renderer == "nerf" else f"{name}_{command.renderer}")
-    world = scene_cameras(folder, summary)
+    world_all, piece = scene_cameras(folder, summary)
+    world = world_all[piece]  # the path follows sparse/0's cameras (the only ones in one frame)
     warnings: list[str] = []
     degrees = command.degrees
     if command.trajectory == "orbit":
@@ -917,14 +925,14 @@ def run_render(folder: Path, command: RenderCommand, reporter: Reporter = Report
         frames_rgb, frames_depth, contexts = [], [], []
         tick = time.perf_counter()
         if command.renderer == "points":
-            files = [folder / "depth" / depth_stage.depth_names(n)[0] for n in names]
+            files = [folder / "depth" / depth_stage.depth_names(names[k])[0] for k in piece]
             missing = [p.name for p in files if not p.is_file()]
             if missing:
                 raise InputError(f"{folder}/depth lacks {missing[0]} (and {len(missing) - 1} more)",
                                  "the point renderer needs the depth maps 'flowcam poses' writes")
             stride = max(1, math.ceil(math.sqrt(len(files) * size[0] * size[1] / 400_000)))  # ~400k points
             points, colors = render.depth_point_cloud(
-                (keyframes.images[k] for k in range(len(keyframes))), (np.load(p) for p in files), world,
+                (keyframes.images[k] for k in piece), (np.load(p) for p in files), world,
                 intrinsics, stride=stride)
             with reporter.stage("render (points)", total=len(path)) as advance:
                 for camera in path:
@@ -945,10 +953,10 @@ def run_render(folder: Path, command: RenderCommand, reporter: Reporter = Report
             checkpoint = load_checkpoint(model_path, device=device)
             model = checkpoint.model
             clips = inference_stage.NetworkClips(keyframes.images, flows, checkpoint, device)
-            contexts = _context_positions(command.context, indices)
+            contexts = _context_positions(command.context, indices, piece)
             # the radiance field works in the network's depth units: undo the scene's scale
             unit = float(summary["scale"]["network_to_scene"]) or 1.0
-            world_net = world.copy()
+            world_net = world_all.copy()
             world_net[:, :3, 3] /= unit
             path_net = path.copy()
             path_net[:, :3, 3] /= unit
@@ -1008,16 +1016,18 @@ def run_render(folder: Path, command: RenderCommand, reporter: Reporter = Report
     return record
 
 
-def _context_positions(text: str | None, indices: list[int]) -> list[int]:
-    """Positions of the context keyframes: given source frame numbers, or first, middle, last."""
+def _context_positions(text: str | None, indices: list[int], piece: list[int]) -> list[int]:
+    """Positions of the context keyframes: given source frame numbers, or the first, middle and
+    last of `piece` (sparse/0's keyframes: the others are in frames of their own)."""
     if text is None:
-        return sorted({0, len(indices) // 2, len(indices) - 1})
+        return sorted({piece[0], piece[len(piece) // 2], piece[-1]})
     try:
         wanted = [int(v) for v in text.split(",") if v.strip()]
     except ValueError:
         raise ConfigError(f"--context {text!r}: give source frame numbers separated by commas") from None
-    missing = [w for w in wanted if w not in indices]
+    allowed = [indices[k] for k in piece]
+    missing = [w for w in wanted if w not in allowed]
     if missing or not wanted:
-        raise ConfigError(f"--context: {missing or text} not among the keyframes",
-                          f"keyframes are {indices[:8]}{'…' if len(indices) > 8 else ''}")
+        raise ConfigError(f"--context: {missing or text} not among the keyframes of sparse/0",
+                          f"they are {allowed[:8]}{'…' if len(allowed) > 8 else ''}")
     return [indices.index(w) for w in wanted]

@@ -32,10 +32,10 @@ import numpy as np
 from . import colmap, video
 from .errors import GeometryError, InputError
 from .flow import pose_from_matches
-from .tracks import Tracks, add_links, split_by_span, split_unconfident, track_colors
+from .tracks import Tracks, add_links, connected_pieces, split_at_pairs, split_by_span, split_unconfident, track_colors
 from .workspace import DiskArray
 
-VERSION = 2  # 2: the focal length's uncertainty
+VERSION = 3  # 2: the focal length's uncertainty; 3: pieces
 OUTLIER_PX = 4.0  # observations reprojecting worse than this after the first pass are dropped
 MIN_FRAME_OBSERVATIONS = 10  # a keyframe seen by fewer point tracks counts as not registered
 DEFAULT_MAX_OBSERVATIONS = 2_000_000  # about 3.5 GB of bundle adjustment; --max-memory scales it
@@ -105,6 +105,8 @@ def triangulate(tracks: Tracks, world_from_cam: np.ndarray, intrinsics: np.ndarr
             p = projections[frame[idx]]  # (track, length, 3, 4)
             u, v = xy[idx][..., 0:1], xy[idx][..., 1:2]
             rows = np.concatenate([u * p[..., 2, :] - p[..., 0, :], v * p[..., 2, :] - p[..., 1, :]], axis=1)
+            finite = np.isfinite(rows).all((1, 2))  # a camera the adjustment lost (NaN) sees nothing
+            rows[~finite] = 0.0
             homogeneous = np.linalg.svd(rows, full_matrices=False)[2][:, -1]  # (track, 4); no (2L, 2L) U
             w = homogeneous[:, 3:4]
             good = np.abs(w[:, 0]) > 1e-12
@@ -119,7 +121,7 @@ def triangulate(tracks: Tracks, world_from_cam: np.ndarray, intrinsics: np.ndarr
             cos = np.clip(np.einsum("ti,ti->t", rays[:, 0], rays[:, -1]), -1, 1)
             parallax = np.degrees(np.arccos(cos))
             points[ids] = x
-            ok[ids] = good & in_front & (error.max(1) <= max_error_px) & (parallax >= min_angle_deg)
+            ok[ids] = finite & good & in_front & (error.max(1) <= max_error_px) & (parallax >= min_angle_deg)
     return points, ok
 
 
@@ -206,6 +208,11 @@ class Reconstruction:
     pose_source: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     weak_keyframes: list[int] = field(default_factory=list)  # positions
+    pieces: list[list[int]] = field(default_factory=list)  # positions of each model's keyframes, largest first
+
+    def main_piece(self) -> list[int]:
+        """The keyframes (positions) of sparse/0: the largest piece."""
+        return self.pieces[0] if self.pieces else list(range(len(self.world_from_cam)))
 
     def model(self):
         return colmap.read_reconstruction(self.model_dir)
@@ -214,7 +221,8 @@ class Reconstruction:
         np.save(folder / "world_from_cam.npy", self.world_from_cam)
         (folder / "reconstruction.json").write_text(json.dumps({
             "version": VERSION, "intrinsics": self.intrinsics.tolist(), "stats": self.stats,
-            "pose_source": self.pose_source, "warnings": self.warnings, "weak_keyframes": self.weak_keyframes},
+            "pose_source": self.pose_source, "warnings": self.warnings, "weak_keyframes": self.weak_keyframes,
+            "pieces": self.pieces},
             indent=1, default=float))
 
     @staticmethod
@@ -227,7 +235,7 @@ class Reconstruction:
         if record.get("version") != VERSION:
             raise InputError(f"{folder} was written by another flowcam version", "rerun 'flowcam poses'")
         return Reconstruction(world, np.array(record["intrinsics"]), folder / "model", record["stats"],
-                              record["pose_source"], record["warnings"], record["weak_keyframes"])
+                              record["pose_source"], record["warnings"], record["weak_keyframes"], record["pieces"])
 
 
 MAX_GLOBAL_KEYFRAMES = 800  # longer videos skip the global mapper (its adjustment is not bounded)
@@ -364,6 +372,9 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
         refine_focal = refine_extra = False
     feed_forward = world_from_cam.copy()
     steps_cut = dropped = 0
+    observations = len(tracks.point)
+    tracks = split_at_pairs(tracks, broken)  # flow through a broken pair is chance, not evidence
+    cut_at_breaks = observations - len(tracks.point)
     if flow_confidence_share > 0 and flow_confidence is not None and len(flow_confidence):
         observations = len(tracks.point)
         tracks, steps_cut = split_unconfident(tracks, flow_confidence, size, flow_confidence_share)
@@ -387,7 +398,8 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
     stats: dict = {"bridges": bridges, "observations_before_cap": uncapped, "observation_cap": max_observations,
                    "feature_tracks": features.tracks.count if features is not None else 0,
                    "flow_confidence_share": flow_confidence_share, "flow_steps_cut_by_confidence": steps_cut,
-                   "flow_observations_dropped_by_confidence": dropped, "track_span": track_span}
+                   "flow_observations_dropped_by_confidence": dropped, "track_span": track_span,
+                   "flow_observations_dropped_at_breaks": cut_at_breaks}
     if share < 1:
         stats["observations_share"] = share
         warnings.append(f"the bundle adjustment used {100 * share:.0f} % of the {uncapped} track observations, to "
@@ -441,11 +453,6 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
     stats["starts"] = {name: {"observations_kept": r[1]["observations_kept"],
                               "reprojection_error_px": r[1]["reprojection_error_px_after"]}
                        for name, r in starts.items()}
-    if failed and chosen != "global":
-        named = ", ".join(f"{indices[a]}→{indices[b]}" for a, b in failed[:5]) + ("…" if len(failed) > 5 else "")
-        warnings.append(
-            f"optical flow failed between keyframes {named} and no verified feature match re-localised the next "
-            "keyframe: the path may be wrong there — a cut in the video? split it there, or lower --flow-target")
     if stats["points3D"] == 0:
         raise GeometryError("no 3D points could be triangulated from the flow tracks",
                             "the video may be too short, too blurry or without texture")
@@ -453,6 +460,29 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
     counts = colmap.observation_counts(rec, frames)
     stats["observations_per_frame"] = counts.tolist()
     weak = [] if static else [int(i) for i in np.flatnonzero(counts < MIN_FRAME_OBSERVATIONS)]
+    pieces = [list(range(frames))] if static else find_pieces(rec, frames)
+    stats["pieces"] = [[indices[i] for i in piece] for piece in pieces]  # source frame numbers
+    registered = {i for piece in pieces for i in piece}
+    unregistered = [i for i in range(frames) if i not in registered]
+    if len(pieces) > 1:
+        described = "; ".join(f"sparse/{n}: {len(p)} keyframes, frames {indices[p[0]]}–{indices[p[-1]]}"
+                              for n, p in enumerate(pieces[:6])) + ("; …" if len(pieces) > 6 else "")
+        warnings.append(f"the video came apart into {len(pieces)} pieces that no verified point joins ({described}); "
+                        "each is its own model with its own scale and frame — transforms.json and the trajectories "
+                        "hold sparse/0 only. A cut in the video? Otherwise try --stride 1 or a lower --flow-target")
+    piece_of = {i: n for n, piece in enumerate(pieces) for i in piece}
+    guessed = [(a, b) for a, b in failed if a in piece_of and piece_of[a] == piece_of.get(b) and not adjust]
+    if guessed:  # without the adjustment, nothing but the network's chained poses joins them
+        named = ", ".join(f"{indices[a]}→{indices[b]}" for a, b in guessed[:5]) + ("…" if len(guessed) > 5 else "")
+        warnings.append(f"optical flow failed between keyframes {named} and no verified feature match re-localised "
+                        "the next keyframe: the path may be wrong there — a cut in the video? split it there, or "
+                        "lower --flow-target")
+    if unregistered:
+        for i in unregistered:
+            pose_source[i] = "not registered (it shares no points with another keyframe)"
+        shown = [indices[i] for i in unregistered]
+        warnings.append(f"{len(unregistered)} keyframe(s) share no points with any other and are left out of the "
+                        f"model: {shown[:8]}{'…' if len(shown) > 8 else ''}")
     if len(weak) > frames / 2:
         raise GeometryError(
             f"the estimate is unusable: {len(weak)} of {frames} keyframes are seen by fewer than "
@@ -468,17 +498,27 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
         stats["focal_uncertainty"] = colmap.focal_uncertainty(rec, refine_extra=refine_extra)
     stats["verdict"] = assess(stats, rec, refined, refined_k, feed_forward, size,
                               focal_prior=intrinsics[0, 0] if refine_focal else None, indices=indices, weak=weak,
-                              static=static, depth=depth)
+                              static=static, depth=depth, pieces=pieces)
     if stats["mode"] == "ba":
         if chosen == "global":
-            pose_source = ["global mapper over flow and feature matches, then bundle adjustment"] * frames
+            pose_source = [s if s.startswith("not registered") else
+                           "global mapper over flow and feature matches, then bundle adjustment" for s in pose_source]
         else:
-            pose_source = [s if s == "static" else f"bundle adjustment (started from: {s})" for s in pose_source]
+            pose_source = [s if s == "static" or s.startswith("not registered") else
+                           f"bundle adjustment (started from: {s})" for s in pose_source]
     model_dir = folder / "model"
     colmap.write_model(rec, model_dir)
-    result = Reconstruction(refined, refined_k, model_dir, stats, pose_source, warnings, weak)
+    result = Reconstruction(refined, refined_k, model_dir, stats, pose_source, warnings, weak, pieces)
     result.save(folder)
     return result
+
+
+def find_pieces(rec, frames: int) -> list[list[int]]:
+    """The model's keyframes (positions) grouped into the pieces that its points hold together
+    (see `tracks.connected_pieces`: keyframes joined by at least MIN_COVISIBLE[1] points),
+    largest first; keyframes joined to no other are in none."""
+    point, frame = colmap.track_elements(rec)
+    return [p for p in connected_pieces(point, frame, frames, MIN_COVISIBLE[1]) if len(p) >= 2] or [list(range(frames))]
 
 
 def _doubts(result, frames: int) -> list[str]:
@@ -536,11 +576,12 @@ MIN_DEPTH_AGREEMENT = 0.35  # below it, the network's depth maps do not describe
 
 def assess(stats: dict, rec, world_from_cam: np.ndarray, intrinsics: np.ndarray, feed_forward: np.ndarray,
            size: tuple[int, int], *, focal_prior: float | None, indices: list[int], weak: list[int],
-           static: bool, depth: np.ndarray | None = None) -> dict:
+           static: bool, depth: np.ndarray | None = None, pieces: list[list[int]] | None = None) -> dict:
     """The verdict on a reconstruction: "good", "weak" (it warns and names what) or "failed" (the
     run stops with the reason), from the adjustment's convergence, the reprojection error and
     the share of observations removed as outliers, the focal length's plausibility, how well
-    each keyframe is seen and joined to the next, and whether the network's own poses agree."""
+    each keyframe is seen and joined to the next within its piece, whether the video came apart
+    into pieces, and whether the network's own poses agree."""
     checks: list[tuple[str, str]] = []
     frames = len(world_from_cam)
     runs = stats.get("bundle_adjustment") or []
@@ -567,16 +608,22 @@ def assess(stats: dict, rec, world_from_cam: np.ndarray, intrinsics: np.ndarray,
     if weak:
         checks.append(("weak", f"{len(weak)} keyframe(s) seen by fewer than {MIN_FRAME_OBSERVATIONS} tracks: "
                                f"{[indices[i] for i in weak][:8]}"))
+    pieces = pieces or [list(range(frames))]
+    if len(pieces) > 1:
+        checks.append(("weak", f"the video came apart into {len(pieces)} separate models (sparse/0 … "
+                               f"sparse/{len(pieces) - 1}); sparse/0 holds {len(pieces[0])} of {frames} keyframes"))
     if not static and frames > 1:
-        shared = colmap.spanning_points(rec, frames)
-        stats["spanning_points_min"] = int(shared.min())
-        thin = np.flatnonzero(shared < MIN_COVISIBLE[0])
-        if len(thin):
-            worst = int(np.argmin(shared))
-            checks.append(("failed" if shared[worst] < MIN_COVISIBLE[1] else "weak",
-                           f"the video's two sides of {len(thin)} keyframe cut(s) share fewer than {MIN_COVISIBLE[0]} "
-                           f"points (fewest: {int(shared[worst])}, between {indices[worst]} and {indices[worst + 1]}): "
-                           "the parts may not fit together"))
+        cuts = [(int(n), piece[k], piece[k + 1]) for piece in pieces
+                for k, n in enumerate(colmap.spanning_points(rec, piece))]
+        if cuts:
+            stats["spanning_points_min"] = min(n for n, _, _ in cuts)
+            thin = [c for c in cuts if c[0] < MIN_COVISIBLE[0]]
+            if thin:
+                fewest, a, b = min(thin)
+                checks.append(("failed" if fewest < MIN_COVISIBLE[1] else "weak",
+                               f"the video's two sides of {len(thin)} keyframe cut(s) share fewer than "
+                               f"{MIN_COVISIBLE[0]} points (fewest: {fewest}, between {indices[a]} and {indices[b]}): "
+                               "the parts may not fit together"))
         gap = _rotation_gap_deg(feed_forward, world_from_cam)
         stats["network_rotation_gap_deg"] = gap
         if depth is not None:

@@ -163,6 +163,53 @@ def split_by_span(tracks: Tracks, span: int) -> Tracks:
     return _pieces(piece, frame, xy)
 
 
+def split_at_pairs(tracks: Tracks, pairs: list[int]) -> Tracks:
+    """Tracks cut where they step from keyframe i to i + 1 for each i in `pairs` (the broken
+    pairs: the few flow pixels that pass the consistency test across a cut are chance, and a track
+    through them would join two unrelated parts of the video). Pieces shorter than
+    MIN_TRACK_LENGTH are dropped."""
+    if not len(pairs):
+        return tracks
+    order = np.lexsort((tracks.frame, tracks.point))
+    point, frame, xy = tracks.point[order], tracks.frame[order], tracks.xy[order]
+    broken_before = np.zeros(int(max(frame.max(initial=0), max(pairs))) + 2, np.int64)  # broken pairs i < k
+    broken_before[np.asarray(pairs) + 1] = 1
+    broken_before = np.cumsum(broken_before)
+    starts = np.ones(len(point), bool)
+    starts[1:] = (point[1:] != point[:-1]) | (broken_before[frame[1:]] > broken_before[frame[:-1]])
+    return _pieces(starts, frame, xy)
+
+
+def connected_pieces(point: np.ndarray, frame: np.ndarray, frames: int, min_shared: int) -> list[list[int]]:
+    """The keyframes (0..frames-1) grouped into pieces that hold together: two keyframes are
+    joined when at least `min_shared` points are seen in both, consecutively along the points'
+    observations (point (obs,), frame (obs,)), and joins are transitive. Pieces are sorted by
+    size, largest first (ties: the earlier first); keyframes that no point joins to another form
+    pieces of their own."""
+    order = np.lexsort((frame, point))
+    point, frame = point[order], frame[order]
+    step = (point[1:] == point[:-1]) & (frame[1:] != frame[:-1])
+    edges = np.stack([frame[:-1][step], frame[1:][step]], 1)
+    parent = np.arange(frames)
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    if len(edges):
+        pair_ids, counts = np.unique(edges[:, 0] * frames + edges[:, 1], return_counts=True)
+        for key in pair_ids[counts >= min_shared]:
+            a, b = root(int(key // frames)), root(int(key % frames))
+            if a != b:
+                parent[max(a, b)] = min(a, b)
+    groups: dict[int, list[int]] = {}
+    for i in range(frames):
+        groups.setdefault(root(i), []).append(i)
+    return sorted(groups.values(), key=lambda g: (-len(g), g[0]))
+
+
 def _pieces(starts: np.ndarray, frame: np.ndarray, xy: np.ndarray) -> Tracks:
     """Observations sorted by track and frame, a new track at each `starts`; those shorter than
     MIN_TRACK_LENGTH dropped."""
