@@ -319,7 +319,8 @@ NETWORK_FREE_STARTS = {"constant-velocity": constant_velocity_start, "essential"
 
 
 def _global_start(names, size, camera, tracks, features, *, intrinsics_known, folder):
-    """The keyframes placed by the global mapper over flow and feature correspondences, or None."""
+    """The keyframes placed by the global mapper over flow and feature correspondences (all its
+    models, each in its own frame; NaN where none placed one), or None."""
     frames = len(names)
     flow_keypoints, pairs, matches = flow_view_graph(tracks, frames)
     all_keypoints = flow_keypoints
@@ -341,8 +342,9 @@ def _global_start(names, size, camera, tracks, features, *, intrinsics_known, fo
     if not models:
         return None, None, report
     world = np.full((frames, 4, 4), np.nan)
-    for frame, matrix in models[0].items():
-        world[frame] = matrix
+    for model in models:  # each in a frame of its own: the adjustment keeps unjoined pieces apart
+        for frame, matrix in model.items():
+            world[frame] = matrix
     return world, (camera if intrinsics_known else mapped_camera), report
 
 
@@ -420,6 +422,8 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
                                                  refine_focal=refine_focal, refine_extra=refine_extra,
                                                  advance=advance, init="triangulate")
             reasons = _doubts(starts["global"], frames)
+            if len(report.get("models", [])) > 1:  # our tracks may join what it left apart
+                reasons.append(f"the global mapper placed the keyframes in {len(report['models'])} pieces")
         else:
             reasons = [f"the global mapper registered {registered} of {frames} keyframes"
                        + (f" in {len(report['models'])} pieces" if len(report.get("models", [])) > 1 else "")]
