@@ -35,7 +35,7 @@ from .errors import ConfigError, FlowcamError, Interrupted
 from .flow import default_workers
 from .workspace import MAGIC, is_complete, read_marker, write_json_atomic
 
-REPORT_FIELDS = ("name", "input", "status", "frames", "keyframes", "registered", "verdict", "seconds",
+REPORT_FIELDS = ("name", "input", "status", "frames", "keyframes", "registered", "models", "verdict", "seconds",
                  "peak_memory_mb", "error")
 BATCH = "batch"  # the kind of the ROOT marker
 MANIFEST_SUFFIXES = (".txt", ".lst", ".csv")
@@ -246,7 +246,7 @@ def run_job(job: dict, root: str, options: dict) -> dict:
     root_path = Path(root)
     out = root_path / job.name
     row = {"name": job.name, "input": job.input, "status": "failed", "frames": None, "keyframes": None,
-           "registered": None, "verdict": None, "seconds": None, "peak_memory_mb": None, "error": job.error}
+           "registered": None, "models": None, "verdict": None, "seconds": None, "peak_memory_mb": None, "error": job.error}
     if job.error:
         return row
     (root_path / "logs").mkdir(exist_ok=True)
@@ -260,7 +260,8 @@ def run_job(job: dict, root: str, options: dict) -> dict:
         poses_options = PosesOptions(**values)
         summary = run_poses(Path(job.input), out, replace(poses_options, overwrite=True, resume=True), log)
         row.update(status="done", frames=summary["input"]["frames_in_range"], keyframes=summary["frames_total"],
-                   registered=summary["frames_registered"], verdict=_verdict(summary), error=None)
+                   registered=summary["frames_registered"], models=len(summary.get("models") or [None]),
+                   verdict=_verdict(summary), error=None)
         log.line("done")
     except Interrupted as exc:
         row.update(status="interrupted", error=f"stopped by {signal.Signals(exc.signum).name}")

@@ -317,7 +317,8 @@ def poses(
     verbose: Verbose = False,
 ) -> None:
     """Estimate camera poses, intrinsics and depth for VIDEO and write them to --out: the COLMAP
-    model in sparse/0, images, depth maps, transforms.json, trajectory.tum and summary.json.
+    model in sparse/0 (and sparse/1, … if the video comes apart into pieces that nothing joins),
+    images, depth maps, transforms.json, trajectory.tum and summary.json.
 
     Stages: decode and keyframes, optical flow, the network (intrinsics, feed-forward poses and
     depth), flow tracks, bundle adjustment, depth maps, export. Each stage's result is kept in
