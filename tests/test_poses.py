@@ -166,6 +166,27 @@ def test_depth_maps_agree_with_cameras_and_flow(result):
     assert rec.num_points3D() > 0
 
 
+def test_the_network_fills_in_at_the_scale_of_the_measured_depth_around_it():
+    """A network depth whose scale drifts across the image (right about shapes, not about
+    distances across the image) fills the unmeasured pixels at the measured depth's local
+    scale: far closer to the truth there than one scale for the whole keyframe."""
+    from flowcam_cli.depth import network_fill
+
+    rng = np.random.default_rng(0)
+    height, width = 120, 160
+    ys, xs = np.mgrid[0:height, 0:width]
+    truth = 2.0 + np.sin(xs / 17.0) + 0.5 * np.cos(ys / 11.0)
+    network = truth * (0.5 + xs / width)  # its scale drifts from 0.5 to 1.5 across the image
+    measured = np.where(rng.random((height, width)) < 0.3, truth, 0.0)
+    measured[40:80, 60:100] = 0.0  # a hole: nothing measured there
+    unmeasured = measured == 0
+    local = network_fill(network, measured, 1.0)
+    one = network_fill(network, measured, 1.0, rows=1)  # a single cell: one scale per keyframe
+    error = lambda d: float(np.mean(np.abs(d[unmeasured] - truth[unmeasured]) / truth[unmeasured]))  # noqa: E731
+    assert error(local) < 0.03 and error(one) > 0.2, (error(local), error(one))
+    assert network_fill(network, np.zeros_like(truth), 0.7) == pytest.approx(network * 0.7)  # nothing measured
+
+
 def test_dense_depth_is_a_colmap_workspace_that_fuses(result, sequence):
     """--dense-depth: COLMAP's own reader takes the depth and normal maps, and its stereo fusion
     puts points on the synthetic surfaces (checked against the exact depth of a view)."""

@@ -73,6 +73,8 @@ def test_two_unrelated_shots_become_two_models(tmp_path):
     transforms = json.loads((out / "transforms.json").read_text())
     assert len(transforms["frames"]) == models[0]["keyframes"]  # nerfstudio gets sparse/0, one frame
     assert sorted(read_trajectory(out)) == models[0]["frames"]
+    _, piece = pipeline.scene_cameras(out, summary)  # render's camera path follows sparse/0
+    assert [summary["keyframes"]["indices"][k] for k in piece] == models[0]["frames"]
 
 
 def test_tracks_are_cut_at_broken_pairs_and_keyframes_group_into_pieces():
