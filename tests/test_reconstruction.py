@@ -77,6 +77,39 @@ def test_two_unrelated_shots_become_two_models(tmp_path):
     assert [summary["keyframes"]["indices"][k] for k in piece] == models[0]["frames"]
 
 
+def test_pieces_and_unregistered_keyframes_are_written_as_separate_models(tmp_path):
+    """Keyframes 0-1 share points, 2-3 share others, 4 shares none: sparse/0 and sparse/1 hold
+    two images each, keyframe 4 is in neither, and transforms.json and the trajectory hold
+    sparse/0's; with one piece and keyframe 4 left out, sparse/0 still leaves it out."""
+    from flowcam_cli import export
+
+    rng = np.random.default_rng(1)
+    k = np.array([[100.0, 0, 80], [0, 100, 60], [0, 0, 1]])
+    world = np.repeat(np.eye(4)[None], 5, 0)
+    world[:, 0, 3] = np.arange(5) * 0.2
+    points = rng.uniform([-1, -1, 4], [1, 1, 6], (60, 3))
+    observed = [(p, f) for p in range(30) for f in (0, 1)] + [(p, f) for p in range(30, 60) for f in (2, 3)]
+    point_of, frame_of = np.array(observed).T
+    centres = points[point_of] - world[frame_of, :3, 3]
+    xy = (centres @ k.T)[:, :2] / centres[:, 2:] + 0.0
+    camera = colmap.make_camera("pinhole", (160, 120), k)
+    model = colmap.build_reconstruction(world, [f"frame_{i:06d}.png" for i in range(5)], camera,
+                                        (point_of, frame_of, xy), points, np.zeros((60, 3), np.uint8))
+    names = [f"frame_{i:06d}.png" for i in range(5)]
+    for pieces, expected in (([[0, 1], [2, 3]], [[0, 1], [2, 3]]), ([[0, 1, 2, 3]], [[0, 1, 2, 3]])):
+        out = tmp_path / str(len(pieces))
+        export.write_scene(out, names=names, indices=list(range(5)), times=([0.0, 1, 2, 3, 4], "t"),
+                           model_working=model, size_out=(160, 120), world_from_cam=world,
+                           depth_files=[f"{n}.png" for n in names], pieces=pieces)
+        for n, frames in enumerate(expected):
+            rec = pycolmap.Reconstruction(str(out / "sparse" / str(n)))
+            assert sorted(image.name for image in rec.images.values()) == [names[i] for i in frames]
+        assert not (out / "sparse" / str(len(expected))).exists()
+        transforms = json.loads((out / "transforms.json").read_text())
+        assert [f["file_path"] for f in transforms["frames"]] == [f"images/{names[i]}" for i in expected[0]]
+        assert sorted(read_trajectory(out)) == expected[0]
+
+
 def test_tracks_are_cut_at_broken_pairs_and_keyframes_group_into_pieces():
     # track 0 over keyframes 0-3, track 1 over 2-4; the pair 1→2 is broken
     tracks = Tracks(np.repeat([0, 1], [4, 3]), np.r_[np.arange(4), np.arange(2, 5)], np.zeros((7, 2)), 2)

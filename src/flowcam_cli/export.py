@@ -164,7 +164,8 @@ def write_scene(folder: Path, *, names: list[str], indices: list[int], times: tu
         model = colmap.rescaled(model, size_out)
     pieces = pieces or [list(range(len(names)))]
     main = pieces[0]
-    models = [colmap.piece_model(model, piece) for piece in pieces] if len(pieces) > 1 else [model]
+    whole = len(pieces) == 1 and len(pieces[0]) == len(names)  # else some keyframes are in no model
+    models = [model] if whole else [colmap.piece_model(model, piece) for piece in pieces]
     for n, piece_model in enumerate(models):
         colmap.write_model(piece_model, folder / "sparse" / str(n), text=text)
     model_main = models[0]

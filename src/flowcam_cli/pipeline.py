@@ -606,7 +606,7 @@ def _export(folder: OutputFolder, keyframes: KeyframeSet, names, scene: Scene, s
         if options.dense_depth:  # of sparse/0
             main = pieces[0]
             summary["dense_workspace"] = {"folder": "dense", "fused_points": export.write_dense_workspace(
-                folder.partial, colmap.piece_model(model, main) if len(pieces) > 1 else model,
+                folder.partial, colmap.piece_model(model, main) if len(main) < len(names) else model,
                 (keyframes.images[k] for k in main), [names[k] for k in main], folder.partial / "depth")}
     work = folder.partial / "work"
     work.mkdir(exist_ok=True)
