@@ -260,7 +260,7 @@ def run_job(job: dict, root: str, options: dict) -> dict:
         poses_options = PosesOptions(**values)
         summary = run_poses(Path(job.input), out, replace(poses_options, overwrite=True, resume=True), log)
         row.update(status="done", frames=summary["input"]["frames_in_range"], keyframes=summary["frames_total"],
-                   registered=summary["frames_registered"], models=len(summary.get("models") or [None]),
+                   registered=summary["frames_registered"], models=len(summary["models"]),
                    verdict=_verdict(summary), error=None)
         log.line("done")
     except Interrupted as exc:

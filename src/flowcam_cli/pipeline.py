@@ -549,9 +549,9 @@ def _summary(keyframes: KeyframeSet, options, inference, scene: Scene, names, si
         },
         "images": names,
         "frames_total": len(keyframes),
-        "frames_registered": sum(1 for i in recon.main_piece() if i not in set(recon.weak_keyframes)),
+        "frames_registered": len(set(recon.main_piece()) - set(recon.weak_keyframes)),
         "models": [{"folder": f"sparse/{n}", "keyframes": len(piece), "frames": [keyframes.indices[i] for i in piece]}
-                   for n, piece in enumerate(recon.pieces or [recon.main_piece()])],
+                   for n, piece in enumerate(recon.pieces)],
         "working_size": list(keyframes.working_size),
         "written_image_size": list(size_out),
         "intrinsics": inference.intrinsics_info,
@@ -597,7 +597,7 @@ def _export(folder: OutputFolder, keyframes: KeyframeSet, names, scene: Scene, s
         how = None if images is None else export.write_images(folder.partial, names, images, files, size_out,
                                                               on_image=lambda: advance(1))
         depth_files = [depth_stage.depth_names(n)[1] for n in names]
-        pieces = recon.pieces or [recon.main_piece()]
+        pieces = recon.pieces
         written = export.write_scene(
             folder.partial, names=names, indices=keyframes.indices,
             times=export.trajectory_times(keyframes.indices, keyframes.timestamps, keyframes.source.get("fps")),

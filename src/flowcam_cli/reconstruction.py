@@ -209,10 +209,11 @@ class Reconstruction:
     warnings: list[str] = field(default_factory=list)
     weak_keyframes: list[int] = field(default_factory=list)  # positions
     pieces: list[list[int]] = field(default_factory=list)  # positions of each model's keyframes, largest first
+    # (always set by `reconstruct`: one piece of every keyframe when the video held together)
 
     def main_piece(self) -> list[int]:
         """The keyframes (positions) of sparse/0: the largest piece."""
-        return self.pieces[0] if self.pieces else list(range(len(self.world_from_cam)))
+        return self.pieces[0]
 
     def model(self):
         return colmap.read_reconstruction(self.model_dir)

@@ -121,6 +121,16 @@ def build_tracks(flows: FlowSet, *, spacing_px: float, min_length: int = MIN_TRA
     return Tracks(remap[point[keep]], frame[keep], xy[keep], int((lengths >= min_length).sum()))
 
 
+def _by_track(tracks: Tracks) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The observations sorted by track, then frame: point, frame, xy and whether each is its
+    track's first."""
+    order = np.lexsort((tracks.frame, tracks.point))
+    point, frame, xy = tracks.point[order], tracks.frame[order], tracks.xy[order]
+    first = np.ones(len(point), bool)
+    first[1:] = point[1:] != point[:-1]
+    return point, frame, xy, first
+
+
 def split_unconfident(tracks: Tracks, confidence: np.ndarray, size: tuple[int, int],
                       share: float) -> tuple[Tracks, int]:
     """Flow tracks cut where the network trusts the flow least: `confidence` (pair, rows, cols)
@@ -129,10 +139,9 @@ def split_unconfident(tracks: Tracks, confidence: np.ndarray, size: tuple[int, i
     least trusted cells are cut (the track ends at i, a new one starts at i + 1): the weights
     rank matches within a pair (the pose solve normalises them), so the cut is relative too.
     Returns the tracks (those left shorter than MIN_TRACK_LENGTH dropped) and the steps cut."""
-    order = np.lexsort((tracks.frame, tracks.point))
-    point, frame, xy = tracks.point[order], tracks.frame[order], tracks.xy[order]
+    point, frame, xy, first = _by_track(tracks)
     step = np.zeros(len(point), bool)
-    step[1:] = (point[1:] == point[:-1]) & (frame[1:] == frame[:-1] + 1)
+    step[1:] = ~first[1:] & (frame[1:] == frame[:-1] + 1)
     at = np.flatnonzero(step)
     rows, cols = confidence.shape[1:]
     col = np.clip((xy[at, 0] * cols / size[0]).astype(int), 0, cols - 1)
@@ -144,23 +153,18 @@ def split_unconfident(tracks: Tracks, confidence: np.ndarray, size: tuple[int, i
         bar[p] = np.quantile(trust[pair == p], share)
     cut = np.zeros(len(point), bool)
     cut[at] = trust < bar[pair]
-    starts = np.ones(len(point), bool)
-    starts[1:] = point[1:] != point[:-1]
-    return _pieces(starts | cut, frame, xy), int(cut.sum())
+    return _pieces(first | cut, frame, xy), int(cut.sum())
 
 
 def split_by_span(tracks: Tracks, span: int) -> Tracks:
     """Tracks cut into pieces of at most `span` consecutive keyframes, counted from each track's
     first keyframe (pieces shorter than MIN_TRACK_LENGTH dropped). Chained flow drifts a little
     with every step, so a long track's late observations need not be the same scene point."""
-    order = np.lexsort((tracks.frame, tracks.point))
-    point, frame, xy = tracks.point[order], tracks.frame[order], tracks.xy[order]
-    first = np.ones(len(point), bool)
-    first[1:] = point[1:] != point[:-1]
+    _, frame, xy, first = _by_track(tracks)
     since = frame - frame[first][np.cumsum(first) - 1]
-    piece = np.ones(len(point), bool)
-    piece[1:] = first[1:] | (since[1:] // span != since[:-1] // span)
-    return _pieces(piece, frame, xy)
+    crossed = np.zeros(len(frame), bool)
+    crossed[1:] = since[1:] // span != since[:-1] // span
+    return _pieces(first | crossed, frame, xy)
 
 
 def split_at_pairs(tracks: Tracks, pairs: list[int]) -> Tracks:
@@ -170,14 +174,13 @@ def split_at_pairs(tracks: Tracks, pairs: list[int]) -> Tracks:
     MIN_TRACK_LENGTH are dropped."""
     if not len(pairs):
         return tracks
-    order = np.lexsort((tracks.frame, tracks.point))
-    point, frame, xy = tracks.point[order], tracks.frame[order], tracks.xy[order]
+    _, frame, xy, first = _by_track(tracks)
     broken_before = np.zeros(int(max(frame.max(initial=0), max(pairs))) + 2, np.int64)  # broken pairs i < k
     broken_before[np.asarray(pairs) + 1] = 1
     broken_before = np.cumsum(broken_before)
-    starts = np.ones(len(point), bool)
-    starts[1:] = (point[1:] != point[:-1]) | (broken_before[frame[1:]] > broken_before[frame[:-1]])
-    return _pieces(starts, frame, xy)
+    crossed = np.zeros(len(frame), bool)
+    crossed[1:] = broken_before[frame[1:]] > broken_before[frame[:-1]]
+    return _pieces(first | crossed, frame, xy)
 
 
 def connected_pieces(point: np.ndarray, frame: np.ndarray, frames: int, min_shared: int) -> list[list[int]]:
