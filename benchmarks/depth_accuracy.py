@@ -1,15 +1,16 @@
 """Depth-map accuracy against ground truth: the dense multi-view depth against the network's.
 
     python benchmarks/depth_accuracy.py [--sequences orbit forward pan shake 7scenes] [--finetune 0 50]
-        [--work DIR] [--json rows.json]
+        [--methods dense network] [--camera-model auto] [--work DIR] [--json rows.json]
 
 For every sequence — synthetic "room" scenes of the trajectory kinds forward, orbit, pan and shake
 (60 frames at 320x240 rendered by flowcam_cli.training.synthetic, exact z-depth), and 7scenes'
 first 300 frames with its Kinect depth (`../shared/data/7scenes_redkitchen_f0000-0299/depth/`,
 uint16 mm; the depth camera is not registered to the colour camera, a few cm apart with other
 intrinsics, so read those rows at the 5-10 % level) — it runs `flowcam poses` with the true
-intrinsics twice, `--depth-method dense` (the default) and `--depth-method network`, and, for
-each `--finetune` budget above 0, `flowcam finetune` on both results.
+intrinsics twice, `--depth-method dense` (the default) and `--depth-method network` (`--methods`
+picks), with `--camera-model` passed on, and, for each `--finetune` budget above 0, `flowcam
+finetune` on both results.
 
 Scores every keyframe's depth map (depth/STEM.npy; pixels where both are valid) against the
 ground truth resized to the map's size by nearest neighbour, with
@@ -18,7 +19,10 @@ ground truth resized to the map's size by nearest neighbour, with
 - per-frame median scaling (the shape alone);
 absolute relative error, RMSE (GT units) and the share of pixels within 1.25x (δ < 1.25), the
 means over keyframes, and the share of pixels the dense depth measured (the rest is the
-network's depth, scaled). Time per keyframe is the depth stage's, from summary.json.
+network's depth, scaled). Time per keyframe is the depth stage's, from summary.json. The scale
+gap is the median over keyframes of the per-frame median scale divided by the global one: 1 where
+the depth agrees in scale with the trajectory, above 1 where the reconstruction's depth is
+compressed against its own camera path (which no per-frame shape can show).
 """
 
 from __future__ import annotations
@@ -54,6 +58,7 @@ def scores(out: Path, sequence: Path) -> dict:
     summary = json.loads((out / "summary.json").read_text())
     alignment = evaluate_trajectory(read_trajectory(out), read_trajectory(sequence))
     rows = {"global": [], "median": []}
+    gaps = []
     for name, index in zip(summary["images"], summary["keyframes"]["indices"]):
         estimate = np.load(out / "depth" / f"{Path(name).stem}.npy")
         truth_file = sequence / "depth" / f"{index:06d}.npy"
@@ -67,6 +72,7 @@ def scores(out: Path, sequence: Path) -> dict:
         ok = (estimate > 0) & (truth > 0)
         if ok.sum() < 100:
             continue
+        gaps.append(float(np.median(truth[ok] / estimate[ok])) / alignment["sim3_scale"])
         for kind in rows:
             factor = alignment["sim3_scale"] if kind == "global" else float(np.median(truth[ok] / estimate[ok]))
             e, g = estimate[ok] * factor, truth[ok]
@@ -75,7 +81,8 @@ def scores(out: Path, sequence: Path) -> dict:
     out_scores = {kind: dict(zip(("abs_rel", "rmse", "delta_125"), np.mean(r, axis=0).tolist())) for kind, r in rows.items()}
     depth = summary["depth"]
     out_scores.update(seconds_per_keyframe=depth.get("seconds_per_keyframe"), measured_share=depth.get("measured_share"),
-                      ate_pct=alignment["ate_pct_path"], keyframes=summary["frames_total"])
+                      ate_pct=alignment["ate_pct_path"], keyframes=summary["frames_total"],
+                      scale_gap=float(np.median(gaps)))
     return out_scores
 
 
@@ -89,6 +96,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--sequences", nargs="+", default=[*SYNTHETIC, "7scenes"])
     parser.add_argument("--finetune", type=int, nargs="+", default=[0])
+    parser.add_argument("--methods", nargs="+", choices=("dense", "network"), default=["dense", "network"])
+    parser.add_argument("--camera-model", default="auto", help="passed to flowcam poses")
     add_output_options(parser)
     args = parser.parse_args()
     work = work_folder(args.work, "flowcam-depth-")
@@ -104,23 +113,25 @@ def main() -> None:
             sequence = synthetic_sequence(name, work)
             source = sequence / "video.mp4"
         k = (sequence / "intrinsics.txt").read_text().split()
-        for method in ("dense", "network"):
+        for method in args.methods:
             out = work / f"{name}_{method}"
             shutil.rmtree(out, ignore_errors=True)
-            flowcam("poses", str(source), "--out", str(out), "--intrinsics", ",".join(k[:4]), "--depth-method", method)
+            flowcam("poses", str(source), "--out", str(out), "--intrinsics", ",".join(k[:4]), "--depth-method", method,
+                    "--camera-model", args.camera_model)
             for budget in args.finetune:
                 if budget:
                     flowcam("finetune", str(out), "--steps", str(budget))
-                row = {"sequence": name, "depth": method, "finetune_steps": budget, **scores(out, sequence)}
+                row = {"sequence": name, "depth": method, "camera_model": args.camera_model, "finetune_steps": budget,
+                       **scores(out, sequence)}
                 rows.add(row)
     print("\n| sequence | depth | fine-tune steps | abs-rel (global scale) | RMSE | δ<1.25 | abs-rel (median scale) | "
-          "δ<1.25 | measured pixels | s per keyframe |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "δ<1.25 | scale gap | measured pixels | s per keyframe |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         g, m = r["global"], r["median"]
         measured = f"{100 * r['measured_share']:.0f} %" if r.get("measured_share") is not None else "–"
         print(f"| {r['sequence']} | {r['depth']} | {r['finetune_steps']} | {g['abs_rel']:.3f} | {g['rmse']:.3f} | "
-              f"{g['delta_125']:.3f} | {m['abs_rel']:.3f} | {m['delta_125']:.3f} | {measured} | "
+              f"{g['delta_125']:.3f} | {m['abs_rel']:.3f} | {m['delta_125']:.3f} | {r['scale_gap']:.3f} | {measured} | "
               f"{r['seconds_per_keyframe']:.2f} |")
 
 

@@ -187,15 +187,22 @@ def _distort(images: np.ndarray, intrinsics: np.ndarray, k1: float) -> list[np.n
     return [cv2.remap(im, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT) for im in images]
 
 
-def test_radial_distortion_is_recovered(tmp_path):
+@pytest.mark.parametrize("known", [False, True], ids=["intrinsics unknown", "nominal intrinsics"])
+def test_radial_distortion_is_recovered(tmp_path, known):
     seq = synthetic.render_sequence("orbit", "room", n_frames=48, width=256, height=192, seed=14, motion_scale=1.5)
     k1 = -0.12
     path = write_video(tmp_path / "lens.mp4", _distort(seq.images, seq.intrinsics, k1), fps=15.0)
-    summary = pipeline.run_poses(path, tmp_path / "out", pipeline.PosesOptions())
+    k = seq.intrinsics
+    options = pipeline.PosesOptions(intrinsics=(k[0, 0], k[1, 1], k[0, 2], k[1, 2]), camera_model="simple_radial") \
+        if known else pipeline.PosesOptions()
+    summary = pipeline.run_poses(path, tmp_path / "out", options)
     camera = pycolmap.Reconstruction(str(tmp_path / "out" / "sparse" / "0")).cameras[1]
     assert camera.model.name == "SIMPLE_RADIAL"
     assert camera.params[3] == pytest.approx(k1, abs=0.03)  # measured: within 0.01
-    assert camera.params[0] == pytest.approx(seq.intrinsics[0, 0], rel=0.05)
+    if known:  # the given intrinsics are held, only the distortion is refined beside them
+        assert camera.params[:3] == pytest.approx([k[0, 0], k[0, 2], k[1, 2]], rel=1e-9)
+    else:
+        assert camera.params[0] == pytest.approx(seq.intrinsics[0, 0], rel=0.05)
     transforms = json.loads((tmp_path / "out" / "transforms.json").read_text())
     assert transforms["k1"] == pytest.approx(camera.params[3])
 

@@ -253,7 +253,8 @@ def poses(
     camera_model: Annotated[
         str, typer.Option(help="'auto' (unknown intrinsics: one focal length and radial distortion k1 are "
                                "estimated; known: held), 'pinhole', 'simple_radial' or 'opencv' (fx, fy, k1, k2, "
-                               "p1, p2).")
+                               "p1, p2). With known intrinsics, 'simple_radial' and 'opencv' hold them and refine "
+                               "the distortion only: for nominal, uncalibrated intrinsics.")
     ] = "auto",
     undistort: Annotated[bool, typer.Option("--undistort", help="Also write undistorted images and a PINHOLE model "
                                                                 "to DIR/undistorted (for 3D Gaussian Splatting).")] = False,

@@ -1,0 +1,189 @@
+"""The reconstruction stage's variants on the same stages: which flow-track steps to cut before
+the bundle adjustment, and which camera model to fit beside known intrinsics.
+
+    python benchmarks/reconstruction_variants.py [--sequences NAME ...] [--shares 0.1 0.25] [--seeds 3]
+        [--spans 8 4 3] [--camera-models simple_radial opencv] [--work DIR] [--json rows.json]
+
+For every sequence (default: the shared sequences in ../shared/data but the static one, and the
+synthetic kinds forward, orbit, pan and shake of benchmarks/ablation.py), `flowcam poses` runs
+once with the true intrinsics; then the reconstruction stage runs again in this process on
+that run's stages (keyframes, flow tracks, feature matches, the network's poses and confidence)
+with each variant, and the final ATE (% of the GT path, Sim(3)) and rotation error are scored.
+Variants, each against "no cut" (the default stage):
+- the flow tracks cut at each keyframe pair's least trusted steps (`--flow-confidence SHARE`:
+  does the network's flow confidence help?), and the same share of steps cut at random (drawn
+  uniformly per grid cell, `--seeds` times: median and spread; a gain counts only where the
+  network's cut beats no cut and every random draw);
+- the flow tracks cut into pieces of at most N keyframes (`--track-span N`: do long
+  chained-flow tracks carry drift?);
+- `--camera-model M` with the intrinsics held: radial distortion refined beside them
+  (`simple_radial`: k1; `opencv`: k1, k2, p1, p2), for intrinsics that are nominal rather than
+  calibrated for the lens; and, for a sequence with a distortion.txt (ingp_fox), its known
+  distortion held beside the intrinsics (`--distortion`), which the other variants leave out.
+
+The structure column checks the depth against the camera path: every sampled point's track is
+triangulated again with the ground-truth poses (and the variant's camera), and the median of
+that depth over the variant's own (Sim(3)-scaled) depth is printed: 1 where the points agree in
+scale with the trajectory, above 1 where the reconstruction's depth is compressed against its own
+camera path (a global-scale depth error that the ATE does not show).
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from ablation import default_sequences, intrinsics_option, sequence
+from common import parse_with_output
+
+
+class _Quiet:
+    """A reporter that ignores progress and warnings."""
+
+    import contextlib
+
+    @contextlib.contextmanager
+    def stage(self, name, total=None):
+        yield lambda n=1: None
+
+    def warn(self, message):
+        pass
+
+
+def variants(shares: list[float], seeds: int, spans: list[int], camera_models: list[str]):
+    """(label, confidence share, random seed or None, track span, camera model)."""
+    yield "no cut", 0.0, None, 0, "auto"
+    for share in shares:
+        yield f"network {share:g}", share, None, 0, "auto"
+        for seed in range(seeds):
+            yield f"random {share:g}", share, seed, 0, "auto"
+    for span in spans:
+        yield f"span {span}", 0.0, None, span, "auto"
+    for model in camera_models:
+        yield f"camera {model}", 0.0, None, 0, model
+    yield "distortion.txt", 0.0, None, 0, "auto"
+
+
+def structure_scale(model, names: list[str], indices: list[int], truth: dict, sim3_scale: float,
+                    points: int = 2000) -> float:
+    """Median over sampled points of (depth triangulated with the GT poses) / (own depth × Sim(3) scale)."""
+    frame_of = dict(zip(names, indices))
+    camera = next(iter(model.cameras.values()))
+    ids = list(model.points3D)
+    ids = [ids[i] for i in np.random.default_rng(0).choice(len(ids), min(points, len(ids)), replace=False)]
+    ratios = []
+    for point_id in ids:
+        point = model.points3D[point_id]
+        elements = list(point.track.elements)
+        if len(elements) < 3 or any(frame_of[model.images[e.image_id].name] not in truth for e in elements):
+            continue
+        rows = []
+        for e in elements:
+            image = model.images[e.image_id]
+            x, y = camera.cam_from_img(image.points2D[e.point2D_idx].xy)
+            cam_from_world = np.linalg.inv(truth[frame_of[image.name]])[:3]
+            rows += [x * cam_from_world[2] - cam_from_world[0], y * cam_from_world[2] - cam_from_world[1]]
+        homogeneous = np.linalg.svd(np.array(rows))[2][-1]
+        first = model.images[elements[0].image_id]
+        z_truth = (np.linalg.inv(truth[frame_of[first.name]]) @ (homogeneous / homogeneous[3]))[2]
+        z_own = (first.cam_from_world() * point.xyz)[2] * sim3_scale
+        if z_truth > 0 and z_own > 0:
+            ratios.append(z_truth / z_own)
+    return float(np.median(ratios)) if ratios else float("nan")
+
+
+def main() -> None:
+    from flowcam_cli import reconstruction
+    from flowcam_cli.evaluation import evaluate_trajectory, read_tum
+    from flowcam_cli.flow import FlowSet
+    from flowcam_cli.inference import Inference
+    from flowcam_cli.keyframes import KeyframeSet
+    from flowcam_cli.matching import FeatureMatches
+    from flowcam_cli.tracks import broken_pairs, load_tracks
+
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--sequences", nargs="+", default=default_sequences())
+    parser.add_argument("--shares", type=float, nargs="*", default=[0.1, 0.25])
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--spans", type=int, nargs="*", default=[8, 4, 3])
+    parser.add_argument("--camera-models", nargs="*", default=[], choices=("pinhole", "simple_radial", "opencv"))
+    args, work, rows = parse_with_output(parser, "flowcam-variants-")
+    for name in args.sequences:
+        source, folder = sequence(name, work)
+        out = work / f"{name}_run"
+        if not (out / "summary.json").exists():
+            shutil.rmtree(out, ignore_errors=True)
+            subprocess.run([sys.executable, "-m", "flowcam_cli", "poses", str(source), "--out", str(out),
+                            "--intrinsics", intrinsics_option(folder), "--quiet"], check=True)
+        stages = out / "work"
+        keyframes = KeyframeSet.load(stages / "keyframes")
+        inference = Inference.load(stages / "inference")
+        tracks = load_tracks(stages / "tracks")
+        features = FeatureMatches.load(stages / "matches") if (stages / "matches").is_dir() else None
+        broken = broken_pairs(FlowSet.load(stages / "flow"))
+        names = [f"frame_{i:06d}.png" for i in keyframes.indices]
+        truth = read_tum(folder / "gt_poses.txt")
+        results: dict[str, list] = {}
+        known = folder / "distortion.txt"
+        for label, share, seed, span, camera_model in variants(args.shares, args.seeds, args.spans,
+                                                               args.camera_models):
+            if label == "distortion.txt" and not known.exists():
+                continue
+            distortion = None
+            if label == "distortion.txt":  # its first line is a comment
+                distortion = tuple(float(v) for line in known.read_text().splitlines()
+                                   if not line.startswith("#") for v in line.split())
+            confidence = inference.flow_confidence
+            if seed is not None:
+                confidence = np.random.default_rng(seed).random(confidence.shape).astype(np.float16)
+            scratch = work / f"{name}_variant"
+            shutil.rmtree(scratch, ignore_errors=True)
+            scratch.mkdir()
+            try:
+                rec = reconstruction.reconstruct(
+                    inference.world_from_cam, inference.intrinsics, inference.depth, keyframes.images, tracks, broken,
+                    features, names, keyframes.indices, inference.pose_source, adjust=True, refine_focal=False,
+                    static=False, folder=scratch, reporter=_Quiet(), flow_confidence=confidence,
+                    flow_confidence_share=share, track_span=span, camera_model=camera_model,
+                    distortion=distortion)
+            except Exception as exc:  # a variant that fails is a result too
+                results.setdefault(label, []).append({"error": str(exc)[:120]})
+                continue
+            estimate = {i: rec.world_from_cam[n] for n, i in enumerate(keyframes.indices)}
+            metrics = evaluate_trajectory(estimate, truth)
+            camera = rec.stats["camera"]
+            results.setdefault(label, []).append({
+                "ate_pct": metrics["ate_pct_path"], "rot_deg": metrics["rot_err_deg_mean"],
+                "structure": structure_scale(rec.model(), names, keyframes.indices, truth, metrics["sim3_scale"]),
+                "k1": camera.get("k1", 0.0), "rms_px": rec.stats.get("rms_px"),
+                "verdict": rec.stats["verdict"]["overall"], "steps_cut": rec.stats["flow_steps_cut_by_confidence"]})
+        for label, runs in results.items():
+            good = [r for r in runs if "error" not in r]
+            row = {"sequence": name, "variant": label, "runs": len(runs), "failed": len(runs) - len(good)}
+            if good:
+                for key in ("ate_pct", "rot_deg", "structure"):
+                    values = [r[key] for r in good]
+                    row[key] = float(np.median(values))
+                    row[key + "_spread"] = [float(min(values)), float(max(values))]
+                for key in ("steps_cut", "k1", "rms_px", "verdict"):
+                    row[key] = good[0][key]
+            rows.add(row)
+    print("\n| sequence | variant | ATE % (median, spread) | rotation error ° | structure | k1 | RMS px | steps cut | "
+          "verdict |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        if "ate_pct" not in r:
+            print(f"| {r['sequence']} | {r['variant']} | failed |||||||")
+            continue
+        spread = f" ({r['ate_pct_spread'][0]:.3f}–{r['ate_pct_spread'][1]:.3f})" if r["runs"] > 1 else ""
+        print(f"| {r['sequence']} | {r['variant']} | {r['ate_pct']:.3f}{spread} | {r['rot_deg']:.3f} | "
+              f"{r['structure']:.3f} | {r['k1']:+.4f} | {r['rms_px']:.3f} | {r['steps_cut']} | {r['verdict']} |")
+
+
+if __name__ == "__main__":
+    main()
