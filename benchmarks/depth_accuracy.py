@@ -1,7 +1,7 @@
 """Depth-map accuracy against ground truth: the dense multi-view depth against the network's.
 
     python benchmarks/depth_accuracy.py [--sequences orbit forward pan shake 7scenes] [--finetune 0 50]
-        [--methods dense network] [--camera-model auto] [--work DIR] [--json rows.json]
+        [--methods dense network] [--camera-model auto] [--angles 1 0.5] [--work DIR] [--json rows.json]
 
 For every sequence — synthetic "room" scenes of the trajectory kinds forward, orbit, pan and shake
 (60 frames at 320x240 rendered by flowcam_cli.training.synthetic, exact z-depth), and 7scenes'
@@ -22,7 +22,9 @@ means over keyframes, and the share of pixels the dense depth measured (the rest
 network's depth, scaled). Time per keyframe is the depth stage's, from summary.json. The scale
 gap is the median over keyframes of the per-frame median scale divided by the global one: 1 where
 the depth agrees in scale with the trajectory, above 1 where the reconstruction's depth is
-compressed against its own camera path (which no per-frame shape can show).
+compressed against its own camera path (which no per-frame shape can show). `--angles` computes
+each dense run's depth again in this process with other minimum triangulation angles (how the
+default was chosen), scored the same way.
 """
 
 from __future__ import annotations
@@ -54,36 +56,83 @@ def synthetic_sequence(kind: str, work: Path) -> Path:
     return folder
 
 
-def scores(out: Path, sequence: Path) -> dict:
-    summary = json.loads((out / "summary.json").read_text())
-    alignment = evaluate_trajectory(read_trajectory(out), read_trajectory(sequence))
+def truth_depth(sequence: Path, index: int, shape: tuple[int, int]) -> np.ndarray:
+    """The ground-truth z-depth of a frame, resized to `shape` by nearest neighbour."""
+    truth_file = sequence / "depth" / f"{index:06d}.npy"
+    if truth_file.exists():
+        truth = np.load(truth_file).astype(np.float32)
+    else:
+        import cv2
+
+        truth = cv2.imread(str(sequence / "depth" / f"{index:06d}.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000
+    return video.resize_nearest(truth, (shape[1], shape[0]))
+
+
+def score_maps(maps, sequence: Path, sim3_scale: float) -> dict:
+    """maps: (frame index, estimated depth) pairs -> the global/median-scale scores and the scale gap."""
     rows = {"global": [], "median": []}
     gaps = []
-    for name, index in zip(summary["images"], summary["keyframes"]["indices"]):
-        estimate = np.load(out / "depth" / f"{Path(name).stem}.npy")
-        truth_file = sequence / "depth" / f"{index:06d}.npy"
-        if truth_file.exists():
-            truth = np.load(truth_file).astype(np.float32)
-        else:
-            import cv2
-
-            truth = cv2.imread(str(sequence / "depth" / f"{index:06d}.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000
-        truth = video.resize_nearest(truth, (estimate.shape[1], estimate.shape[0]))
+    for index, estimate in maps:
+        truth = truth_depth(sequence, index, estimate.shape)
         ok = (estimate > 0) & (truth > 0)
         if ok.sum() < 100:
             continue
-        gaps.append(float(np.median(truth[ok] / estimate[ok])) / alignment["sim3_scale"])
+        gaps.append(float(np.median(truth[ok] / estimate[ok])) / sim3_scale)
         for kind in rows:
-            factor = alignment["sim3_scale"] if kind == "global" else float(np.median(truth[ok] / estimate[ok]))
+            factor = sim3_scale if kind == "global" else float(np.median(truth[ok] / estimate[ok]))
             e, g = estimate[ok] * factor, truth[ok]
             rows[kind].append((float(np.mean(np.abs(e - g) / g)), float(np.sqrt(np.mean((e - g) ** 2))),
                                float(np.mean(np.maximum(e / g, g / e) < 1.25))))
-    out_scores = {kind: dict(zip(("abs_rel", "rmse", "delta_125"), np.mean(r, axis=0).tolist())) for kind, r in rows.items()}
+    result = {kind: dict(zip(("abs_rel", "rmse", "delta_125"), np.mean(r, axis=0).tolist())) for kind, r in rows.items()}
+    return {**result, "scale_gap": float(np.median(gaps))}
+
+
+def scores(out: Path, sequence: Path) -> dict:
+    summary = json.loads((out / "summary.json").read_text())
+    alignment = evaluate_trajectory(read_trajectory(out), read_trajectory(sequence))
+    maps = ((index, np.load(out / "depth" / f"{Path(name).stem}.npy"))
+            for name, index in zip(summary["images"], summary["keyframes"]["indices"]))
     depth = summary["depth"]
-    out_scores.update(seconds_per_keyframe=depth.get("seconds_per_keyframe"), measured_share=depth.get("measured_share"),
-                      ate_pct=alignment["ate_pct_path"], keyframes=summary["frames_total"],
-                      scale_gap=float(np.median(gaps)))
-    return out_scores
+    return {**score_maps(maps, sequence, alignment["sim3_scale"]),
+            "seconds_per_keyframe": depth.get("seconds_per_keyframe"), "measured_share": depth.get("measured_share"),
+            "ate_pct": alignment["ate_pct_path"], "keyframes": summary["frames_total"]}
+
+
+def angle_variant(out: Path, sequence: Path, angle: float) -> dict:
+    """The dense depth computed again in this process on the run's own stages with another
+    minimum triangulation angle (depth.MIN_ANGLE_DEG), scored like `scores`; the run's files
+    are left as they are."""
+    from flowcam_cli import colmap, depth
+    from flowcam_cli.flow import FlowSet
+    from flowcam_cli.inference import Inference
+    from flowcam_cli.keyframes import KeyframeSet
+    from flowcam_cli.reconstruction import Reconstruction
+
+    work = out / "work"
+    keyframes, flows = KeyframeSet.load(work / "keyframes"), FlowSet.load(work / "flow")
+    inference, rec = Inference.load(work / "inference"), Reconstruction.load(work / "reconstruction")
+    model = rec.model()
+    size = keyframes.working_size
+    factors = [depth.point_scale(d, xy, z, size)
+               for d, (xy, z) in zip(inference.depth, colmap.point_observations(model, len(keyframes.indices)))]
+    piece = None
+    if len(rec.pieces) > 1:
+        piece = np.full(len(keyframes.indices), -1)
+        for n, members in enumerate(rec.pieces):
+            piece[members] = n
+    default, depth.MIN_ANGLE_DEG = depth.MIN_ANGLE_DEG, angle
+    try:
+        maps = [(measured, filled) for measured, filled, _ in
+                depth.dense_depth(flows, rec.world_from_cam, colmap.read_camera(model), inference.depth, size, factors,
+                                  piece=piece)]
+    finally:
+        depth.MIN_ANGLE_DEG = default
+    estimate = {index: rec.world_from_cam[n] for n, index in enumerate(keyframes.indices)}
+    alignment = evaluate_trajectory(estimate, read_trajectory(sequence))
+    return {**score_maps(((index, filled) for index, (_, filled) in zip(keyframes.indices, maps)), sequence,
+                         alignment["sim3_scale"]),
+            "seconds_per_keyframe": None, "measured_share": float(np.mean([(m > 0).mean() for m, _ in maps])),
+            "ate_pct": alignment["ate_pct_path"], "keyframes": len(keyframes.indices)}
 
 
 def flowcam(*args: str) -> None:
@@ -98,6 +147,9 @@ def main() -> None:
     parser.add_argument("--finetune", type=int, nargs="+", default=[0])
     parser.add_argument("--methods", nargs="+", choices=("dense", "network"), default=["dense", "network"])
     parser.add_argument("--camera-model", default="auto", help="passed to flowcam poses")
+    parser.add_argument("--angles", type=float, nargs="*", default=[],
+                        help="also compute the dense depth again on each dense run's stages with these minimum "
+                             "triangulation angles (degrees), before any fine-tuning")
     add_output_options(parser)
     args = parser.parse_args()
     work = work_folder(args.work, "flowcam-depth-")
@@ -118,6 +170,10 @@ def main() -> None:
             shutil.rmtree(out, ignore_errors=True)
             flowcam("poses", str(source), "--out", str(out), "--intrinsics", ",".join(k[:4]), "--depth-method", method,
                     "--camera-model", args.camera_model)
+            if method == "dense":
+                for angle in args.angles:
+                    rows.add({"sequence": name, "depth": f"dense, {angle:g}°", "camera_model": args.camera_model,
+                              "finetune_steps": 0, **angle_variant(out, sequence, angle)})
             for budget in args.finetune:
                 if budget:
                     flowcam("finetune", str(out), "--steps", str(budget))
@@ -130,9 +186,10 @@ def main() -> None:
     for r in rows:
         g, m = r["global"], r["median"]
         measured = f"{100 * r['measured_share']:.0f} %" if r.get("measured_share") is not None else "–"
+        seconds = f"{r['seconds_per_keyframe']:.2f}" if r.get("seconds_per_keyframe") is not None else "–"
         print(f"| {r['sequence']} | {r['depth']} | {r['finetune_steps']} | {g['abs_rel']:.3f} | {g['rmse']:.3f} | "
               f"{g['delta_125']:.3f} | {m['abs_rel']:.3f} | {m['delta_125']:.3f} | {r['scale_gap']:.3f} | {measured} | "
-              f"{r['seconds_per_keyframe']:.2f} |")
+              f"{seconds} |")
 
 
 if __name__ == "__main__":

@@ -35,11 +35,11 @@ import numpy as np
 
 from . import video
 
-VERSION = 3  # 3: the network's depth scaled locally where it fills in
+VERSION = 4  # 3: the network's depth scaled locally where it fills in; 4: measured from 0.5° of triangulation angle
 DEPTH_UNIT_TARGET = 20.0  # the 99th percentile of the depth, in scene units
 PNG_UNIT = 1e-3  # a 16-bit depth PNG counts thousandths of a scene unit
 NEIGHBOURS = 2  # keyframes on each side the flow is chained to
-MIN_ANGLE_DEG = 1.0  # below, a triangulated depth is too ill-conditioned to count as measured
+MIN_ANGLE_DEG = 0.5  # below, a triangulated depth is too ill-conditioned to count as measured
 GOOD_ANGLE_DEG = 5.0  # at and above, the angle no longer lowers the confidence
 MAX_REPROJECTION_PX = 1.5
 CONSISTENCY = 0.02  # relative depth difference a neighbour's measured depth may have
