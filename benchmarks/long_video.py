@@ -10,8 +10,8 @@ peak resident memory come from os.wait4, its stage times and keyframe count from
 
 Prints a table with frames, keyframes, wall time, time per 1 000 frames, peak memory and the
 stage times; the issue's targets are a flat peak (36 000 frames under 4 GB) and a time per 1 000
-frames constant within 20 %. Run it on an idle machine. The 36 000-frame run takes about half
-an hour on 2 cores; --work keeps the video for the next run.
+frames constant within 20 %. Run it on an idle machine. The 36 000-frame run takes over two
+hours on 2 cores and 12 GB of disk; --work keeps the video for the next run.
 """
 
 from __future__ import annotations
