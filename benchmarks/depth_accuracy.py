@@ -77,9 +77,10 @@ def score_maps(maps, sequence: Path, sim3_scale: float) -> dict:
         ok = (estimate > 0) & (truth > 0)
         if ok.sum() < 100:
             continue
-        gaps.append(float(np.median(truth[ok] / estimate[ok])) / sim3_scale)
+        median_scale = float(np.median(truth[ok] / estimate[ok]))
+        gaps.append(median_scale / sim3_scale)
         for kind in rows:
-            factor = sim3_scale if kind == "global" else float(np.median(truth[ok] / estimate[ok]))
+            factor = sim3_scale if kind == "global" else median_scale
             e, g = estimate[ok] * factor, truth[ok]
             rows[kind].append((float(np.mean(np.abs(e - g) / g)), float(np.sqrt(np.mean((e - g) ** 2))),
                                float(np.mean(np.maximum(e / g, g / e) < 1.25))))
@@ -115,16 +116,11 @@ def angle_variant(out: Path, sequence: Path, angle: float) -> dict:
     size = keyframes.working_size
     factors = [depth.point_scale(d, xy, z, size)
                for d, (xy, z) in zip(inference.depth, colmap.point_observations(model, len(keyframes.indices)))]
-    piece = None
-    if len(rec.pieces) > 1:
-        piece = np.full(len(keyframes.indices), -1)
-        for n, members in enumerate(rec.pieces):
-            piece[members] = n
     default, depth.MIN_ANGLE_DEG = depth.MIN_ANGLE_DEG, angle
     try:
         maps = [(measured, filled) for measured, filled, _ in
                 depth.dense_depth(flows, rec.world_from_cam, colmap.read_camera(model), inference.depth, size, factors,
-                                  piece=piece)]
+                                  piece=depth.piece_of_frames(rec.pieces, len(keyframes.indices)))]
     finally:
         depth.MIN_ANGLE_DEG = default
     estimate = {index: rec.world_from_cam[n] for n, index in enumerate(keyframes.indices)}

@@ -298,6 +298,16 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
         yield depth.astype(np.float32), filled, confidence
 
 
+def piece_of_frames(pieces: list[list[int]] | None, frames: int) -> np.ndarray | None:
+    """(frame,) the model each keyframe is in, for `dense_depth`; None when the video held together."""
+    if not pieces or len(pieces) < 2:
+        return None
+    piece = np.full(frames, -1)
+    for n, members in enumerate(pieces):
+        piece[members] = n
+    return piece
+
+
 def write_depth(depth_low: np.ndarray, observations: list[tuple[np.ndarray, np.ndarray]], size: tuple[int, int],
                 image_names: list[str], out: Path, *, rescale_to_points: bool, reporter, flows=None,
                 world_from_cam: np.ndarray | None = None, camera=None, dense: bool = True,
@@ -319,12 +329,8 @@ def write_depth(depth_low: np.ndarray, observations: list[tuple[np.ndarray, np.n
     clipped = 0
     with reporter.stage("depth", total=frames) as advance:
         if dense:
-            piece = None
-            if pieces and len(pieces) > 1:
-                piece = np.full(frames, -1)
-                for n, members in enumerate(pieces):
-                    piece[members] = n
-            maps = dense_depth(flows, world_from_cam, camera, depth_low, size, factors, piece=piece)
+            maps = dense_depth(flows, world_from_cam, camera, depth_low, size, factors,
+                               piece=piece_of_frames(pieces, frames))
         else:
             maps = ((None, upsample_depth(low, size) * factor, None) for low, factor in zip(depth_low, factors))
         for name, (measured, filled, confidence) in zip(image_names, maps):
