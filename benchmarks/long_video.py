@@ -10,7 +10,10 @@ peak resident memory come from os.wait4, its stage times and keyframe count from
 
 Prints a table with frames, keyframes, wall time, time per 1 000 frames, peak memory and the
 stage times; the issue's targets are a flat peak (36 000 frames under 4 GB) and a time per 1 000
-frames constant within 20 %. Run it on an idle machine. The 36 000-frame run takes over two
+frames constant within 20 %. And whether the result holds: the models written, the keyframes in
+sparse/0, the verdict, and sparse/0's ATE against the orbit's true poses (Sim(3)-aligned), as a
+percentage of one sweep's path (the ping-pong revisits the same arc, so the whole path's length
+would hide the error). Run it on an idle machine. The 36 000-frame run takes over two
 hours on 2 cores and 12 GB of disk; --work keeps the video for the next run.
 """
 
@@ -29,19 +32,37 @@ import numpy as np
 
 from common import Rows, add_output_options, work_folder
 from flowcam_cli import video
+from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
 from flowcam_cli.training import synthetic
 
 BASE_FRAMES = 240
+SCENE = dict(kind="orbit", scene="room", seed=31, motion_scale=0.25)
+
+
+def ping_pong(frames: int):
+    """The base frame shown at each of `frames` video frames."""
+    period = list(range(BASE_FRAMES)) + list(range(BASE_FRAMES - 2, 0, -1))
+    return (period[i % len(period)] for i in range(frames))
+
+
+def accuracy(out: Path) -> dict:
+    """sparse/0's ATE against the true poses, in % of one sweep's path, and its rotation error."""
+    truth = synthetic.make_trajectory(synthetic.make_scene(SCENE["scene"], SCENE["seed"]), SCENE["kind"],
+                                      n_frames=BASE_FRAMES, motion_scale=SCENE["motion_scale"], seed=SCENE["seed"])
+    sweep = float(np.linalg.norm(np.diff(truth[:, :3, 3], axis=0), axis=1).sum())
+    estimate = read_trajectory(out)
+    shown = dict(enumerate(ping_pong(max(estimate) + 1)))
+    metrics = evaluate_trajectory(estimate, {i: truth[shown[i]] for i in estimate})
+    return {"ate_pct_sweep": round(100 * metrics["ate_rmse"] / sweep, 3),
+            "rot_err_deg": round(metrics["rot_err_deg_mean"], 3), "sparse0_keyframes": len(estimate)}
 
 
 def make_video(path: Path, frames: int) -> None:
-    seq = synthetic.render_sequence("orbit", "room", n_frames=BASE_FRAMES, width=640, height=360, seed=31,
-                                    motion_scale=0.25)
+    seq = synthetic.render_sequence(SCENE["kind"], SCENE["scene"], n_frames=BASE_FRAMES, width=640, height=360,
+                                    seed=SCENE["seed"], motion_scale=SCENE["motion_scale"])
     big = [video.resize(im, (1280, 720)) for im in seq.images]
-    period = list(range(BASE_FRAMES)) + list(range(BASE_FRAMES - 2, 0, -1))
-    order = (period[i % len(period)] for i in range(frames))
     tmp = path.with_suffix(".tmp.mp4")
-    written = video.write_video(tmp, (big[k] for k in order), 30.0)
+    written = video.write_video(tmp, (big[k] for k in ping_pong(frames)), 30.0)
     assert written == frames
     tmp.rename(path)
 
@@ -86,12 +107,14 @@ def main() -> None:
                "observations": summary["refinement"]["observations"],
                "observations_before_cap": summary["refinement"].get("observations_before_cap"),
                "stages_s": summary["timings_s"], "output_mb": round(sum(p.stat().st_size for p in out.rglob("*")
-                                                                        if p.is_file()) / 2**20)}
+                                                                        if p.is_file()) / 2**20),
+               "models": len(summary["models"]), "verdict": summary["verdict"]["overall"], **accuracy(out)}
         shutil.rmtree(out / "work", ignore_errors=True)  # keep the exports, free the disk
         rows.add(row)
     print("\n| frames | keyframes | wall time | per 1 000 frames | peak memory | adjusted observations | "
-          "decode+keyframes / flow / network / BA / depth+export (s) |")
-    print("|---|---|---|---|---|---|---|")
+          "decode+keyframes / flow / network / BA / depth+export (s) | models | sparse/0 keyframes | verdict | "
+          "ATE % of a sweep | rotation error ° |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         s = r["stages_s"]
         stages = " / ".join(f"{v:.0f}" for v in (s["keyframes"], s["flow"], s["inference"], s["reconstruction"],
@@ -99,7 +122,8 @@ def main() -> None:
         capped = f"{r['observations']}" + (f" of {r['observations_before_cap']}"
                                            if r["observations_before_cap"] != r["observations"] else "")
         print(f"| {r['frames']} | {r['keyframes']} | {r['seconds']:.0f} s | {r['seconds_per_1000_frames']:.1f} s | "
-              f"{r['peak_mb'] / 1024:.2f} GB | {capped} | {stages} |")
+              f"{r['peak_mb'] / 1024:.2f} GB | {capped} | {stages} | {r['models']} | {r['sparse0_keyframes']} | "
+              f"{r['verdict']} | {r['ate_pct_sweep']:.3f} | {r['rot_err_deg']:.3f} |")
     per = np.array([r["seconds_per_1000_frames"] for r in rows])
     print(f"\ntime per 1 000 frames: {per.min():.1f}-{per.max():.1f} s (spread {100 * (per.max() / per.min() - 1):.0f} %); "
           f"peak memory {min(r['peak_mb'] for r in rows) / 1024:.2f}-{max(r['peak_mb'] for r in rows) / 1024:.2f} GB")

@@ -14,7 +14,10 @@ into pieces of at most that many keyframes.
 
 Memory stays bounded on long videos: the adjustment runs on at most `max_observations`
 observations (whole tracks, chosen evenly by a fixed hash of their id; every keyframe keeps its
-share), which bounds the model that is written too.
+share), which bounds the model that is written too. Past MAX_GLOBAL_KEYFRAMES keyframes the
+global mapper (whose memory grows with its view graph) runs on overlapping windows of keyframes
+whose models are chained by the Sim(3) of the keyframes they share, and that one start goes
+into the same bounded adjustment (local solutions, then one global pass over bounded tracks).
 
 The result (`Reconstruction`, in work/reconstruction/) holds the cameras, the intrinsics, the
 COLMAP model at the working size and the statistics.
@@ -23,6 +26,7 @@ COLMAP model at the working size and the statistics.
 from __future__ import annotations
 
 import json
+import math
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,7 +39,7 @@ from .flow import pose_from_matches
 from .tracks import Tracks, add_links, connected_pieces, split_at_pairs, split_by_span, split_unconfident, track_colors
 from .workspace import DiskArray
 
-VERSION = 3  # 2: the focal length's uncertainty; 3: pieces
+VERSION = 4  # 2: the focal length's uncertainty; 3: pieces; 4: the global mapper on windows of long videos
 OUTLIER_PX = 4.0  # observations reprojecting worse than this after the first pass are dropped
 MIN_FRAME_OBSERVATIONS = 10  # a keyframe seen by fewer point tracks counts as not registered
 DEFAULT_MAX_OBSERVATIONS = 2_000_000  # about 3.5 GB of bundle adjustment; --max-memory scales it
@@ -239,7 +243,7 @@ class Reconstruction:
                               record["pose_source"], record["warnings"], record["weak_keyframes"], record["pieces"])
 
 
-MAX_GLOBAL_KEYFRAMES = 800  # longer videos skip the global mapper (its adjustment is not bounded)
+MAX_GLOBAL_KEYFRAMES = 800  # longer videos run the global mapper on overlapping windows (its memory is not bounded)
 FLOW_PAIR_SPAN = 5  # flow tracks give the view graph the pairs up to this many keyframes apart
 MIN_PAIR_TRACKS = 30
 
@@ -319,9 +323,9 @@ def essential_start(tracks: Tracks, camera, frames: int) -> np.ndarray:
 NETWORK_FREE_STARTS = {"constant-velocity": constant_velocity_start, "essential": essential_start}
 
 
-def _global_start(names, size, camera, tracks, features, *, intrinsics_known, folder):
-    """The keyframes placed by the global mapper over flow and feature correspondences (all its
-    models, each in its own frame; NaN where none placed one), or None."""
+def _global_models(names, camera, tracks, features, *, intrinsics_known, folder):
+    """The global mapper over flow and feature correspondences: its models (largest first, each
+    {frame: world_from_cam} in a frame of its own), the refined camera and a report."""
     frames = len(names)
     flow_keypoints, pairs, matches = flow_view_graph(tracks, frames)
     all_keypoints = flow_keypoints
@@ -340,13 +344,196 @@ def _global_start(names, size, camera, tracks, features, *, intrinsics_known, fo
     models, mapped_camera, report = colmap.global_mapping(names, camera, all_keypoints, pairs, matches,
                                                           intrinsics_known=intrinsics_known, work=folder / "global")
     shutil.rmtree(folder / "global", ignore_errors=True)
+    return models, (camera if intrinsics_known else mapped_camera), report
+
+
+def _global_start(names, camera, tracks, features, *, intrinsics_known, folder):
+    """The keyframes placed by the global mapper (all its models, each in its own frame; NaN
+    where none placed one), the camera and a report; None for the poses where it placed none."""
+    models, mapped, report = _global_models(names, camera, tracks, features, intrinsics_known=intrinsics_known,
+                                            folder=folder)
     if not models:
         return None, None, report
-    world = np.full((frames, 4, 4), np.nan)
+    world = np.full((len(names), 4, 4), np.nan)
     for model in models:  # each in a frame of its own: the adjustment keeps unjoined pieces apart
         for frame, matrix in model.items():
             world[frame] = matrix
-    return world, (camera if intrinsics_known else mapped_camera), report
+    return world, mapped, report
+
+
+GLOBAL_WINDOW = 400  # keyframes per global-mapper window on long videos
+GLOBAL_WINDOW_OVERLAP = 100  # keyframes shared by consecutive windows
+MIN_SHARED_KEYFRAMES = 8  # a window's model joins the path placed so far through at least this many
+MAX_JOIN_ROTATION_DEG = 3.0  # the shared keyframes' median rotation gap after the Sim(3) join, at most
+MAX_JOIN_RESIDUAL = 0.1  # and their centres' median gap, relative to their spread
+
+
+def windows(frames: int, size: int | None = None, overlap: int | None = None) -> list[tuple[int, int]]:
+    """Overlapping keyframe windows [start, end) covering `frames`: as few as fit windows of at
+    most `size` keyframes (GLOBAL_WINDOW) with consecutive ones sharing at least `overlap`
+    (GLOBAL_WINDOW_OVERLAP), all of one length and spread evenly."""
+    size = GLOBAL_WINDOW if size is None else size
+    overlap = GLOBAL_WINDOW_OVERLAP if overlap is None else overlap
+    if frames <= size:
+        return [(0, frames)]
+    count = math.ceil((frames - overlap) / (size - overlap))
+    length = math.ceil((frames + (count - 1) * overlap) / count)
+    starts = np.round(np.linspace(0, frames - length, count)).astype(int)
+    return [(int(s), int(s) + length) for s in starts]
+
+
+def _window_input(tracks: Tracks, features, start: int, end: int):
+    """The tracks' observations and the verified feature matches within keyframes [start, end),
+    renumbered from 0."""
+    from .matching import FeatureMatches
+
+    inside = (tracks.frame >= start) & (tracks.frame < end)
+    local = Tracks(tracks.point[inside], tracks.frame[inside] - start, tracks.xy[inside], tracks.count)
+    if features is None:
+        return local, None
+    kept = [(a - start, b - start, m) for (a, b), m in zip(features.pairs, features.matches)
+            if start <= a and b < end]
+    return local, FeatureMatches(features.keypoints[start:end], [(a, b) for a, b, _ in kept],
+                                 [m for _, _, m in kept], features.tracks)
+
+
+def join_sim3(placed: np.ndarray, model: np.ndarray) -> tuple[np.ndarray | None, float, float]:
+    """The Sim(3) that carries `model`'s cameras (k, 4, 4) onto the same keyframes already
+    `placed` (k, 4, 4), and how well it fits: the median rotation gap (degrees) and the median
+    centre gap relative to the centres' spread. None where the centres do not determine it."""
+    import torch
+
+    from . import geometry
+    from .evaluation import rotation_angle_deg
+
+    a, b = torch.from_numpy(placed), torch.from_numpy(model)
+    try:
+        sim = geometry.sim3_from_shared_frames(a, b)
+    except GeometryError:
+        return None, float("inf"), float("inf")
+    moved = geometry.apply_sim3(sim, b).numpy()
+    rotation = float(np.median(rotation_angle_deg(np.einsum("nji,njk->nik", placed[:, :3, :3], moved[:, :3, :3]))))
+    centres = placed[:, :3, 3]
+    spread = float(np.sqrt(((centres - centres.mean(0)) ** 2).sum(1).mean()))
+    residual = float(np.median(np.linalg.norm(moved[:, :3, 3] - centres, axis=1))) / max(spread, 1e-12)
+    return sim.numpy(), rotation, residual
+
+
+def _apply(sim: np.ndarray, world: np.ndarray) -> np.ndarray:
+    import torch
+
+    from . import geometry
+
+    return geometry.apply_sim3(torch.from_numpy(sim), torch.from_numpy(world)).numpy()
+
+
+def chain_models(frames: int, models: list[dict[int, np.ndarray]]) -> tuple[np.ndarray, np.ndarray, list[dict]]:
+    """Models of overlapping windows (in order; each {frame: world_from_cam} in a frame of its
+    own) joined into paths: each model is carried by the Sim(3) of the keyframes it shares with
+    a path placed so far (at least MIN_SHARED_KEYFRAMES of them, fitting within
+    MAX_JOIN_ROTATION_DEG and MAX_JOIN_RESIDUAL) and adds its other keyframes to it; a model that
+    also shares enough with a second path joins the two; one that joins none starts a path of
+    its own (never glued by a guess). Returns the cameras (frame, 4, 4; NaN where no model
+    placed one), the path of each keyframe (-1: none) and a report per model."""
+    world = np.full((frames, 4, 4), np.nan)
+    path = np.full(frames, -1)
+    paths = 0
+    report = []
+    for model in models:
+        keys = np.array(sorted(model))
+        cams = np.stack([model[k] for k in keys])
+        entry = {"keyframes": len(keys)}
+        report.append(entry)
+        shared_paths = [int(p) for p in np.unique(path[keys]) if p >= 0]
+        joined = None
+        for p in sorted(shared_paths, key=lambda q: -int((path[keys] == q).sum())):
+            shared = path[keys] == p
+            if shared.sum() < MIN_SHARED_KEYFRAMES:
+                continue
+            sim, rotation, residual = join_sim3(world[keys[shared]], cams[shared])
+            entry.setdefault("joins", []).append({"path": p, "shared": int(shared.sum()),
+                                                  "rotation_gap_deg": rotation, "centre_gap": residual})
+            if sim is None or rotation > MAX_JOIN_ROTATION_DEG or residual > MAX_JOIN_RESIDUAL:
+                continue
+            moved = _apply(sim, cams)
+            if joined is None:  # the model joins path p: its new keyframes placed in p's frame
+                joined = p
+                new = path[keys] < 0
+                world[keys[new]] = moved[new]
+                path[keys[new]] = p
+                cams = moved
+            else:  # it also joins path p: carry all of p onto the joined path through it
+                back, _, _ = join_sim3(cams[shared], world[keys[shared]])
+                if back is not None:
+                    members = np.flatnonzero(path == p)
+                    world[members] = _apply(back, world[members])
+                    path[members] = joined
+        if joined is None:
+            new = path[keys] < 0
+            if new.sum() >= 2:
+                world[keys[new]] = cams[new]
+                path[keys[new]] = joined = paths
+                paths += 1
+        entry["path"] = joined
+    return world, path, report
+
+
+def fill_from_network(world: np.ndarray, path: np.ndarray, network: np.ndarray) -> list[int]:
+    """Give the keyframes no model placed (NaN in `world`, in place) a start: the network's
+    motion from the nearest placed keyframe, its steps scaled to the path's (the median ratio of
+    consecutive placed keyframes' steps). The bundle adjustment then decides; returns them."""
+    placed = np.flatnonzero(path >= 0)
+    filled = [int(f) for f in np.flatnonzero(path < 0)]
+    if not len(placed) or not filled:
+        return filled if len(placed) else []
+    scales = {}
+    for p in np.unique(path[placed]):
+        same = placed[path[placed] == p]
+        steps = [(a, b) for a, b in zip(same[:-1], same[1:]) if b == a + 1]
+        ratios = [np.linalg.norm(world[b, :3, 3] - world[a, :3, 3]) /
+                  max(np.linalg.norm(network[b, :3, 3] - network[a, :3, 3]), 1e-12) for a, b in steps]
+        scales[int(p)] = float(np.median(ratios)) if ratios else 1.0
+    for f in filled:
+        anchor = int(placed[np.argmin(np.abs(placed - f))])
+        relative = np.linalg.inv(network[anchor]) @ network[f]
+        relative[:3, 3] *= scales[int(path[anchor])]
+        world[f] = world[anchor] @ relative
+        path[f] = path[anchor]
+    return filled
+
+
+def _windowed_global_start(names, camera, tracks, features, network, *, intrinsics_known, folder,
+                           max_observations, reporter):
+    """The global mapper on overlapping windows of keyframes (each bounded), chained by the
+    keyframes they share (see `chain_models`); keyframes no window placed start from the
+    network's motion (`fill_from_network`). Returns the cameras, the camera and a report."""
+    frames = len(names)
+    spans = windows(frames)
+    models, cameras, reports = [], [], []
+    with reporter.stage("global mapper (windows)", total=len(spans)) as advance:
+        for start, end in spans:
+            local_tracks, local_features = _window_input(tracks, features, start, end)
+            found, mapped, report = _global_models(names[start:end], camera, bounded(local_tracks, max_observations)[0],
+                                                   local_features, intrinsics_known=intrinsics_known, folder=folder)
+            report["window"] = [start, end]
+            reports.append(report)
+            models.extend({start + f: m for f, m in model.items()} for model in found)
+            if mapped is not None:
+                cameras.append(mapped)
+            advance(1)
+    world, path, joins = chain_models(frames, models)
+    report = {"windows": reports, "joins": joins, "paths": int(path.max() + 1) if (path >= 0).any() else 0,
+              "placed": int((path >= 0).sum())}
+    report["models"] = [int((path == p).sum()) for p in range(report["paths"])]
+    if not (path >= 0).any():
+        return None, None, report
+    report["filled_from_network"] = fill_from_network(world, path, network)
+    if not intrinsics_known and cameras:  # the windows' calibrations: their median, refined by the adjustment
+        mapped = colmap.copy_camera(cameras[0])
+        same = [c.params for c in cameras if c.model == mapped.model]
+        mapped.params = np.median(np.stack(same), 0)
+        camera = mapped
+    return world, camera, report
 
 
 def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.ndarray, images: DiskArray,
@@ -361,8 +548,9 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
     `start`: "network" — the network's chained poses (re-localised across breaks); "global" —
     the global mapper over flow and feature correspondences; "auto" — the global mapper, and the
     network's poses too where it fails or leaves doubts (then the one that keeps more
-    observations within the outlier bound, and then the lower error, wins). Videos of more than
-    MAX_GLOBAL_KEYFRAMES keyframes start from the network's poses (a bounded adjustment)."""
+    observations within the outlier bound, and then the lower error, wins). On videos of more
+    than MAX_GLOBAL_KEYFRAMES keyframes the global mapper runs on overlapping windows of
+    GLOBAL_WINDOW keyframes, chained by the keyframes they share (`chain_models`)."""
     frames = len(names)
     size = (images.frame_shape[1], images.frame_shape[0])
     warnings: list[str] = []
@@ -409,11 +597,17 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
                         f"stay within the memory bound (--max-memory)")
     starts: dict = {}
     reasons: list[str] = []
-    if adjust and start in ("auto", "global") and 3 <= frames <= MAX_GLOBAL_KEYFRAMES:
-        with reporter.stage("global mapper", total=None):
-            # its input bounded like the adjustment's: its memory grows with the correspondences
-            world, mapped, report = _global_start(names, size, camera, bounded(tracks, max_observations)[0],
-                                                  features, intrinsics_known=not refine_focal, folder=folder)
+    windowed = frames > MAX_GLOBAL_KEYFRAMES
+    if adjust and start in ("auto", "global") and frames >= 3:
+        # the mapper's input bounded like the adjustment's: its memory grows with the correspondences
+        if windowed:
+            world, mapped, report = _windowed_global_start(names, camera, tracks, features, world_from_cam,
+                                                           intrinsics_known=not refine_focal, folder=folder,
+                                                           max_observations=max_observations, reporter=reporter)
+        else:
+            with reporter.stage("global mapper", total=None):
+                world, mapped, report = _global_start(names, camera, bounded(tracks, max_observations)[0],
+                                                      features, intrinsics_known=not refine_focal, folder=folder)
         stats["global_mapper"] = report
         registered = 0 if world is None else int(np.isfinite(world[:, 0, 0]).sum())
         report["registered"] = registered
@@ -425,6 +619,9 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
             reasons = _doubts(starts["global"], frames)
             if len(report.get("models", [])) > 1:  # our tracks may join what it left apart
                 reasons.append(f"the global mapper placed the keyframes in {len(report['models'])} pieces")
+            if report.get("filled_from_network"):
+                reasons.append(f"{len(report['filled_from_network'])} keyframe(s) no window of the global mapper "
+                               "placed started from the network's motion")
         else:
             reasons = [f"the global mapper registered {registered} of {frames} keyframes"
                        + (f" in {len(report['models'])} pieces" if len(report.get("models", [])) > 1 else "")]
@@ -506,8 +703,12 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
                               static=static, depth=depth, pieces=pieces)
     if stats["mode"] == "ba":
         if chosen == "global":
+            filled = set(stats["global_mapper"].get("filled_from_network", []))
             pose_source = [s if s.startswith("not registered") else
-                           "global mapper over flow and feature matches, then bundle adjustment" for s in pose_source]
+                           ("the network's motion from the nearest keyframe the global mapper placed, then bundle "
+                            "adjustment" if i in filled else
+                            "global mapper over flow and feature matches, then bundle adjustment")
+                           for i, s in enumerate(pose_source)]
         else:
             pose_source = [s if s == "static" or s.startswith("not registered") else
                            f"bundle adjustment (started from: {s})" for s in pose_source]
