@@ -220,3 +220,30 @@ def test_the_ray_engine_gives_the_same_results(videos, reference, tmp_path):
     assert report["counts"] == {"done": 2}, report
     for name in ("orbit", "forward"):
         assert same_cameras(reference / name, root / name)
+
+
+def _report_threads(job: dict, root: str, options: dict) -> dict:
+    """A stand-in batch worker (run in a spawned process): what its BLAS and OpenMP were told."""
+    import numpy  # noqa: F401  (loaded, as in a real worker, before anything could set a count)
+
+    return {"name": job["name"], "input": job["input"], "status": "done",
+            "env": {name: os.environ.get(name) for name in batch.BLAS_THREAD_VARIABLES}}
+
+
+def test_batch_workers_size_blas_and_openmp_to_their_share_of_the_cores(tmp_path, monkeypatch):
+    """numpy's BLAS and OpenMP size their thread pools on load, before the worker's initializer
+    runs, so without the environment each of two workers used every core (measured: --jobs 2
+    1.06x over --jobs 1, Ray, whose workers get it, 1.31x). A count the user set is kept, and the
+    driver's environment is left as it was."""
+    for name in batch.BLAS_THREAD_VARIABLES:
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("MKL_NUM_THREADS", "7")
+    monkeypatch.setattr(batch, "_local_worker", _report_threads)
+    rows = []
+    jobs = [batch.Job(name=f"v{i}", input=f"v{i}.mp4") for i in range(2)]
+    batch._run_local(jobs, tmp_path, {}, 2, 1, rows.append)
+    assert len(rows) == 2
+    for row in rows:
+        assert row["env"] == {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "7"}
+    assert "OMP_NUM_THREADS" not in os.environ and "OPENBLAS_NUM_THREADS" not in os.environ
+    assert os.environ["MKL_NUM_THREADS"] == "7"

@@ -297,6 +297,9 @@ def _verdict(summary: dict) -> str:
 # -- engines ----------------------------------------------------------------------------------
 
 
+BLAS_THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
 def _worker_init(threads: int) -> None:
     """A batch worker: Ctrl-C goes to the driver (which stops the workers with SIGTERM)."""
     from .cli import install_signal_handlers
@@ -326,6 +329,11 @@ def _run_local(jobs: list[Job], root: Path, options: dict, workers: int, threads
     import multiprocessing
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
+    # numpy's BLAS and OpenMP size their thread pools when they load, before the initializer
+    # runs: the workers inherit the count from the environment (as Ray's workers do), unless
+    # the user set it
+    unset = [name for name in BLAS_THREAD_VARIABLES if name not in os.environ]
+    os.environ.update({name: str(threads) for name in unset})
     pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init,
                                initargs=(threads,))
     pending = {}
@@ -352,6 +360,8 @@ def _run_local(jobs: list[Job], root: Path, options: dict, workers: int, threads
         raise
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
+        for name in unset:
+            os.environ.pop(name, None)
 
 
 def _run_ray(jobs: list[Job], root: Path, options: dict, threads: int, address: str | None, on_row) -> None:
