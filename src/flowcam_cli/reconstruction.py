@@ -406,17 +406,16 @@ def join_sim3(placed: np.ndarray, model: np.ndarray) -> tuple[np.ndarray | None,
     from . import geometry
     from .evaluation import rotation_angle_deg
 
-    a, b = torch.from_numpy(placed), torch.from_numpy(model)
     try:
-        sim = geometry.sim3_from_shared_frames(a, b)
+        sim = geometry.sim3_from_shared_frames(torch.from_numpy(placed), torch.from_numpy(model)).numpy()
     except GeometryError:
         return None, float("inf"), float("inf")
-    moved = geometry.apply_sim3(sim, b).numpy()
+    moved = _apply(sim, model)
     rotation = float(np.median(rotation_angle_deg(np.einsum("nji,njk->nik", placed[:, :3, :3], moved[:, :3, :3]))))
     centres = placed[:, :3, 3]
     spread = float(np.sqrt(((centres - centres.mean(0)) ** 2).sum(1).mean()))
     residual = float(np.median(np.linalg.norm(moved[:, :3, 3] - centres, axis=1))) / max(spread, 1e-12)
-    return sim.numpy(), rotation, residual
+    return sim, rotation, residual
 
 
 def _apply(sim: np.ndarray, world: np.ndarray) -> np.ndarray:
@@ -463,11 +462,9 @@ def chain_models(frames: int, models: list[dict[int, np.ndarray]]) -> tuple[np.n
                 path[keys[new]] = p
                 cams = moved
             else:  # it also joins path p: carry all of p onto the joined path through it
-                back, _, _ = join_sim3(cams[shared], world[keys[shared]])
-                if back is not None:
-                    members = np.flatnonzero(path == p)
-                    world[members] = _apply(back, world[members])
-                    path[members] = joined
+                members = np.flatnonzero(path == p)
+                world[members] = _apply(np.linalg.inv(sim), world[members])
+                path[members] = joined
         if joined is None:
             new = path[keys] < 0
             if new.sum() >= 2:
@@ -484,8 +481,8 @@ def fill_from_network(world: np.ndarray, path: np.ndarray, network: np.ndarray) 
     consecutive placed keyframes' steps). The bundle adjustment then decides; returns them."""
     placed = np.flatnonzero(path >= 0)
     filled = [int(f) for f in np.flatnonzero(path < 0)]
-    if not len(placed) or not filled:
-        return filled if len(placed) else []
+    if not filled or not len(placed):
+        return []
     scales = {}
     for p in np.unique(path[placed]):
         same = placed[path[placed] == p]
@@ -522,8 +519,7 @@ def _windowed_global_start(names, camera, tracks, features, network, *, intrinsi
                 cameras.append(mapped)
             advance(1)
     world, path, joins = chain_models(frames, models)
-    report = {"windows": reports, "joins": joins, "paths": int(path.max() + 1) if (path >= 0).any() else 0,
-              "placed": int((path >= 0).sum())}
+    report = {"windows": reports, "joins": joins, "paths": int(path.max()) + 1, "placed": int((path >= 0).sum())}
     report["models"] = [int((path == p).sum()) for p in range(report["paths"])]
     if not (path >= 0).any():
         return None, None, report
@@ -597,10 +593,9 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
                         f"stay within the memory bound (--max-memory)")
     starts: dict = {}
     reasons: list[str] = []
-    windowed = frames > MAX_GLOBAL_KEYFRAMES
     if adjust and start in ("auto", "global") and frames >= 3:
         # the mapper's input bounded like the adjustment's: its memory grows with the correspondences
-        if windowed:
+        if frames > MAX_GLOBAL_KEYFRAMES:
             world, mapped, report = _windowed_global_start(names, camera, tracks, features, world_from_cam,
                                                            intrinsics_known=not refine_focal, folder=folder,
                                                            max_observations=max_observations, reporter=reporter)
