@@ -174,15 +174,22 @@ def input_intrinsics(options: PosesOptions, info: video.SourceInfo) -> np.ndarra
 
 
 def configure_threads(threads: int | None) -> int:
-    """CPU threads for OpenCV, torch (when it loads) and Ceres; returns the count. Also keeps
-    the threads' allocations in one heap (see `workspace.single_heap`)."""
+    """CPU threads for OpenCV, numpy's BLAS and the OpenMP pools loaded so far, torch (when it
+    loads) and Ceres; returns the count. Also keeps the threads' allocations in one heap (see
+    `workspace.single_heap`)."""
     import cv2
+    from threadpoolctl import threadpool_info, threadpool_limits
 
     from . import colmap
 
     single_heap()
     count = threads or default_workers()
     cv2.setNumThreads(count)
+    # BLAS sized its pool when numpy loaded: --threads sets it, the default only caps it (a
+    # smaller OPENBLAS_NUM_THREADS or OMP_NUM_THREADS of the user's stands); process-wide
+    limits = {pool["prefix"]: count for pool in threadpool_info() if threads or pool["num_threads"] > count}
+    if limits:
+        threadpool_limits(limits=limits)
     colmap.set_threads(count)
     THREADS["count"] = count
     return count
