@@ -173,3 +173,19 @@ def test_sift_matches_and_pnp_recover_a_wide_baseline_pose():
     assert np.linalg.norm(b_from_a[:3, 3] - truth[:3, 3]) < 0.05 * np.linalg.norm(truth[:3, 3]) + 0.02
     empty = _verified_matches(np.zeros((64, 64, 3), np.uint8), np.zeros((64, 64, 3), np.uint8), seq.intrinsics)
     assert len(empty[0]) == 0
+
+
+def test_retrieval_pairs_revisits_and_does_not_depend_on_how_many_rows_are_scored_at_once(monkeypatch):
+    """Candidate pairs: the quadratic overlap (i, i + 2^k) and each keyframe's most similar ones
+    beyond LOCAL; a revisit (keyframe 29 looks like 1) is found, scored in blocks or at once."""
+    from flowcam_cli import matching
+
+    rng = np.random.default_rng(3)
+    bow = rng.random((30, 16)).astype(np.float32)
+    bow[29] = bow[1] + 1e-3
+    bow /= np.linalg.norm(bow, axis=1, keepdims=True)
+    at_once = matching.candidate_pairs(30, bow, retrieved=2)
+    monkeypatch.setattr(matching, "SIMILARITY_ROWS", 7)
+    assert matching.candidate_pairs(30, bow, retrieved=2) == at_once
+    assert (1, 29) in at_once and (0, 2) in at_once and (0, 16) in at_once and (0, 1) not in at_once
+    assert all(b - a >= matching.LOCAL for a, b in set(at_once) - set(matching.candidate_pairs(30, None)))

@@ -40,6 +40,7 @@ MIN_INLIERS = 20
 MIN_INLIER_RATIO = 0.25
 VOCABULARY_WORDS = 256
 RETRIEVED = 4  # most similar keyframes (beyond the sequential ones) matched per keyframe
+SIMILARITY_ROWS = 512  # retrieval scores this many keyframes against all at once
 LOCAL = 3  # keyframes closer than this in the sequence are left to the flow (and quadratic overlap)
 
 
@@ -97,13 +98,14 @@ def candidate_pairs(frames: int, bow: np.ndarray | None, retrieved: int = RETRIE
             pairs.add((i, i + k))
             k *= 2
     if bow is not None and retrieved > 0 and frames > LOCAL + 1:
-        similarity = bow @ bow.T
         index = np.arange(frames)
-        for i in range(frames):
-            scores = np.where(np.abs(index - i) >= LOCAL, similarity[i], -np.inf)
-            for j in np.argsort(-scores)[:retrieved]:
-                if np.isfinite(scores[j]) and scores[j] > 0:
-                    pairs.add((min(i, int(j)), max(i, int(j))))
+        for first in range(0, frames, SIMILARITY_ROWS):  # rows at a time: memory linear in the keyframes
+            similarity = bow[first:first + SIMILARITY_ROWS] @ bow.T
+            for i, row in enumerate(similarity, first):
+                scores = np.where(np.abs(index - i) >= LOCAL, row, -np.inf)
+                for j in np.argsort(-scores)[:retrieved]:
+                    if np.isfinite(scores[j]) and scores[j] > 0:
+                        pairs.add((min(i, int(j)), max(i, int(j))))
     return sorted(pairs)
 
 
