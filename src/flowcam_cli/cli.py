@@ -183,12 +183,18 @@ FlowWeights = Annotated[
 ]
 Threads = Annotated[
     Optional[int], typer.Option(min=1, show_default=False,
-                                help="CPU threads for flow, the network and bundle adjustment. Default: the cores "
-                                     "this process may use (its CPU affinity).")
+                                help="CPU threads for flow, the network, numpy and bundle adjustment. Default: the "
+                                     "cores this process may use (its CPU affinity).")
+]
+BatchThreads = Annotated[
+    Optional[int], typer.Option(min=1, show_default=False,
+                                help="CPU threads per job (flow, the network, numpy, bundle adjustment). Default: "
+                                     "the cores this process may use (its CPU affinity) shared out over --jobs.")
 ]
 MaxMemory = Annotated[
     Optional[str], typer.Option(help="Memory bound, e.g. 4G or 1500M: the bundle adjustment is sized to stay "
-                                     "within it (other stages stream). Default: about 2 GB at most.")
+                                     "within it (other stages stream). Default: at most 2 million observations in the adjustment "
+                                     "(within about 5 GB).")
 ]
 Verbose = Annotated[bool, typer.Option("--verbose", "-v", help="Show tracebacks and more detail.")]
 Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars or warnings on stderr.")]
@@ -392,7 +398,7 @@ def batch(
                                                           "the report batch.json + batch.csv.")],
     jobs: Annotated[int, typer.Option(min=1, help="Videos processed at once (worker processes, each loading the "
                                                   "model once).")] = 1,
-    threads: Threads = None,
+    threads: BatchThreads = None,
     shard: Annotated[Optional[str], typer.Option(help="Only shard i of N ('i/N', 1-based: every N-th input from "
                                                       "the i-th), for job arrays; each shard writes its own report.")] = None,
     engine: Annotated[str, typer.Option(help="'local' (processes on this machine) or 'ray' (a local Ray, or the "
