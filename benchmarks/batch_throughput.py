@@ -10,7 +10,9 @@ and in its own child process (so interpreter start-up and model loading count):
 - `flowcam batch --jobs 2` (two worker processes, the cores shared out: one thread each on 2 cores),
 - `flowcam batch --jobs 2 --engine ray` (a local Ray on 127.0.0.1, when ray is installed).
 
-Prints wall time, videos per minute and the speed-up over --jobs 1, and checks that every run
+Prints wall time, videos per minute, the speed-up over --jobs 1 and the cores kept busy (CPU
+time of the command and the workers it waited for, over the wall time: --jobs 1 keeping c of N
+cores busy leaves room for about N / c, its work being the same), and checks that every run
 gives the same keyframes and (to 1e-6 of the scene size) the same cameras as --jobs 1. The
 memory column is the largest process the command waited for (os.wait4): Ray's workers are
 children of its own daemons, so for Ray it is the driver alone.
@@ -49,8 +51,8 @@ def render_clips(folder: Path, count: int, frames: int) -> list[Path]:
     return paths
 
 
-def run(args: list[str]) -> tuple[float, float]:
-    """Wall time and peak memory (MB, the largest child) of one batch command."""
+def run(args: list[str]) -> tuple[float, float, float]:
+    """Wall time, peak memory (MB, the largest child) and CPU seconds of one batch command."""
     tick = time.perf_counter()
     process = subprocess.Popen([sys.executable, "-m", "flowcam_cli", *args], stdout=subprocess.DEVNULL,
                                stderr=subprocess.PIPE, text=True)
@@ -59,7 +61,7 @@ def run(args: list[str]) -> tuple[float, float]:
     stderr = process.stderr.read()
     if os.waitstatus_to_exitcode(status) != 0:
         raise SystemExit(f"flowcam {' '.join(args)} failed:\n{stderr[-2000:]}")
-    return seconds, usage.ru_maxrss / 1024
+    return seconds, usage.ru_maxrss / 1024, usage.ru_utime + usage.ru_stime
 
 
 def same(a: Path, b: Path) -> bool:
@@ -92,18 +94,21 @@ def main() -> None:
     for label, extra in configs:
         root = work / ("root_" + label.replace("--", "").replace(" ", "_"))
         shutil.rmtree(root, ignore_errors=True)
-        seconds, peak = run(["batch", *map(str, clips), "--out", str(root), "--quiet", *extra])
+        seconds, peak, cpu = run(["batch", *map(str, clips), "--out", str(root), "--quiet", *extra])
         report = json.loads((root / "batch.json").read_text())
-        rows.append((label, root, seconds, peak, report))
+        rows.append((label, root, seconds, peak, cpu, report))
     base = rows[0]
     print(f"\n{len(clips)} videos of {args.frames} frames at 320x240, {os.cpu_count()} CPU cores\n")
-    print("| engine | wall time | videos / min | speed-up | largest process | same results as --jobs 1 |")
-    print("|---|---|---|---|---|---|")
-    for label, root, seconds, peak, report in rows:
+    print("| engine | wall time | videos / min | speed-up | cores busy | largest process | same results as --jobs 1 |")
+    print("|---|---|---|---|---|---|---|")
+    for label, root, seconds, peak, cpu, report in rows:
         agree = all(same(base[1] / f"clip{k:02d}", root / f"clip{k:02d}") for k in range(len(clips)))
-        print(f"| {label} | {seconds:.1f} s | {60 * len(clips) / seconds:.1f} | {base[2] / seconds:.2f}x | "
+        busy = "–" if "ray" in label else f"{cpu / seconds:.2f}"  # Ray's workers are not the driver's children
+        print(f"| {label} | {seconds:.1f} s | {60 * len(clips) / seconds:.1f} | {base[2] / seconds:.2f}x | {busy} | "
               f"{peak:.0f} MB | {'yes' if agree else 'NO'} |")
-    print("\nper-video times (--jobs 1):", ", ".join(f"{r['seconds']:.1f}" for r in base[4]["videos"]), "s")
+    print(f"\n--jobs 1 kept {base[4] / base[2]:.2f} of {os.cpu_count()} cores busy: about "
+          f"{os.cpu_count() * base[2] / base[4]:.2f}x is the most that sharing them out can give")
+    print("per-video times (--jobs 1):", ", ".join(f"{r['seconds']:.1f}" for r in base[5]["videos"]), "s")
 
 
 if __name__ == "__main__":

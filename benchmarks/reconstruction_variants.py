@@ -3,6 +3,7 @@ the bundle adjustment, and which camera model to fit beside known intrinsics.
 
     python benchmarks/reconstruction_variants.py [--sequences NAME ...] [--shares 0.1 0.25] [--seeds 3]
         [--spans 8 4 3] [--camera-models simple_radial opencv] [--work DIR] [--json rows.json]
+    python benchmarks/reconstruction_variants.py --unknown-intrinsics [--sequences NAME ...]
 
 For every sequence (default: the shared sequences in ../shared/data but the static one, and the
 synthetic kinds forward, orbit, pan and shake of benchmarks/ablation.py), `flowcam poses` runs
@@ -20,6 +21,10 @@ Variants, each against "no cut" (the default stage):
   (`simple_radial`: k1; `opencv`: k1, k2, p1, p2), for intrinsics that are nominal rather than
   calibrated for the lens; and, for a sequence with a distortion.txt (ingp_fox), its known
   distortion held beside the intrinsics (`--distortion`), which the other variants leave out.
+
+With `--unknown-intrinsics` the run is made without intrinsics and the variants are the focal
+length's sources: refined by all tracks (the default) and set by the feature tracks alone, then
+held (`--focal-from features`); the focal column is the error against the truth.
 
 The structure column checks the depth against the camera path: every sampled point's track is
 triangulated again with the ground-truth poses (and the variant's camera), and the median of
@@ -55,9 +60,12 @@ class _Quiet:
         pass
 
 
-def variants(shares: list[float], seeds: int, spans: list[int], camera_models: list[str]):
+def variants(shares: list[float], seeds: int, spans: list[int], camera_models: list[str], unknown: bool = False):
     """(label, confidence share, random seed or None, track span, camera model)."""
     yield "no cut", 0.0, None, 0, "auto"
+    if unknown:
+        yield "focal from features", 0.0, None, 0, "auto"
+        return
     for share in shares:
         yield f"network {share:g}", share, None, 0, "auto"
         for seed in range(seeds):
@@ -112,14 +120,19 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--spans", type=int, nargs="*", default=[8, 4, 3])
     parser.add_argument("--camera-models", nargs="*", default=[], choices=("pinhole", "simple_radial", "opencv"))
+    parser.add_argument("--unknown-intrinsics", action="store_true",
+                        help="run without intrinsics; compare the focal length's sources (see above)")
     args, work, rows = parse_with_output(parser, "flowcam-variants-")
     for name in args.sequences:
         source, folder = sequence(name, work)
-        out = work / f"{name}_run"
+        unknown = args.unknown_intrinsics
+        out = work / f"{name}_{'unknown_' if unknown else ''}run"
         if not (out / "summary.json").exists():
             shutil.rmtree(out, ignore_errors=True)
-            subprocess.run([sys.executable, "-m", "flowcam_cli", "poses", str(source), "--out", str(out),
-                            "--intrinsics", intrinsics_option(folder), "--quiet"], check=True)
+            given = [] if unknown else ["--intrinsics", intrinsics_option(folder)]
+            subprocess.run([sys.executable, "-m", "flowcam_cli", "poses", str(source), "--out", str(out), *given,
+                            "--quiet"], check=True)
+        true_focal, true_width = (float(v) for v in np.array((folder / "intrinsics.txt").read_text().split())[[0, 4]])
         stages = out / "work"
         keyframes = KeyframeSet.load(stages / "keyframes")
         inference = Inference.load(stages / "inference")
@@ -131,7 +144,7 @@ def main() -> None:
         results: dict[str, list] = {}
         known = folder / "distortion.txt"
         for label, share, seed, span, camera_model in variants(args.shares, args.seeds, args.spans,
-                                                               args.camera_models):
+                                                               args.camera_models, unknown):
             if label == "distortion.txt" and not known.exists():
                 continue
             distortion = None
@@ -147,10 +160,10 @@ def main() -> None:
             try:
                 rec = reconstruction.reconstruct(
                     inference.world_from_cam, inference.intrinsics, inference.depth, keyframes.images, tracks, broken,
-                    features, names, keyframes.indices, inference.pose_source, adjust=True, refine_focal=False,
+                    features, names, keyframes.indices, inference.pose_source, adjust=True, refine_focal=unknown,
                     static=False, folder=scratch, reporter=_Quiet(), flow_confidence=confidence,
                     flow_confidence_share=share, track_span=span, camera_model=camera_model,
-                    distortion=distortion)
+                    distortion=distortion, focal_from="features" if label == "focal from features" else "all")
             except Exception as exc:  # a variant that fails is a result too
                 results.setdefault(label, []).append({"error": str(exc)[:120]})
                 continue
@@ -161,6 +174,7 @@ def main() -> None:
                 "ate_pct": metrics["ate_pct_path"], "rot_deg": metrics["rot_err_deg_mean"],
                 "structure": structure_scale(rec.model(), names, keyframes.indices, truth, metrics["sim3_scale"]),
                 "k1": camera.get("k1", 0.0), "rms_px": rec.stats.get("rms_px"),
+                "focal_pct": 100 * (camera["fx"] * true_width / keyframes.images.frame_shape[1] / true_focal - 1),
                 "verdict": rec.stats["verdict"]["overall"], "steps_cut": rec.stats["flow_steps_cut_by_confidence"]})
         for label, runs in results.items():
             good = [r for r in runs if "error" not in r]
@@ -170,19 +184,20 @@ def main() -> None:
                     values = [r[key] for r in good]
                     row[key] = float(np.median(values))
                     row[key + "_spread"] = [float(min(values)), float(max(values))]
-                for key in ("steps_cut", "k1", "rms_px", "verdict"):
+                for key in ("steps_cut", "k1", "rms_px", "verdict", "focal_pct"):
                     row[key] = good[0][key]
             rows.add(row)
-    print("\n| sequence | variant | ATE % (median, spread) | rotation error ° | structure | k1 | RMS px | steps cut | "
-          "verdict |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("\n| sequence | variant | ATE % (median, spread) | rotation error ° | structure | focal error % | k1 | "
+          "RMS px | steps cut | verdict |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         if "ate_pct" not in r:
-            print(f"| {r['sequence']} | {r['variant']} | failed |||||||")
+            print(f"| {r['sequence']} | {r['variant']} | failed ||||||||")
             continue
         spread = f" ({r['ate_pct_spread'][0]:.3f}–{r['ate_pct_spread'][1]:.3f})" if r["runs"] > 1 else ""
         print(f"| {r['sequence']} | {r['variant']} | {r['ate_pct']:.3f}{spread} | {r['rot_deg']:.3f} | "
-              f"{r['structure']:.3f} | {r['k1']:+.4f} | {r['rms_px']:.3f} | {r['steps_cut']} | {r['verdict']} |")
+              f"{r['structure']:.3f} | {r['focal_pct']:+.2f} | {r['k1']:+.4f} | {r['rms_px']:.3f} | {r['steps_cut']} | "
+              f"{r['verdict']} |")
 
 
 if __name__ == "__main__":

@@ -396,3 +396,41 @@ def test_a_long_video_runs_the_global_mapper_on_chained_windows(tmp_path, monkey
     assert len(summary["models"]) == 1 and summary["frames_registered"] == summary["frames_total"]
     metrics = evaluate_trajectory(read_trajectory(tmp_path / "out"), _gt(seq))
     assert metrics["ate_pct_path"] < 0.5, metrics["ate_pct_path"]  # measured: 0.07 %
+
+
+def test_the_focal_length_comes_from_the_feature_tracks_and_is_held(tmp_path, monkeypatch):
+    """Unknown intrinsics, --focal-from features: chained flow pulls the focal length short, so
+    the feature tracks alone set it and the adjustment of all tracks holds it; where they cannot,
+    all tracks refine it, and summary.json says which."""
+    from flowcam_cli import reconstruction
+
+    seq = synthetic.render_sequence("orbit", "room", n_frames=30, width=192, height=144, seed=21, motion_scale=1.5)
+    path = write_video(tmp_path / "orbit.mp4", list(seq.images), fps=15.0)
+    summary = pipeline.run_poses(path, tmp_path / "out", pipeline.PosesOptions(focal_from="features"))
+    ref = summary["refinement"]
+    assert ref["focal_source"].startswith("feature tracks")
+    assert ref["camera"]["fx"] == pytest.approx(ref["calibration"]["camera"]["fx"], rel=1e-12)  # held
+    assert ref["focal_uncertainty"] == ref["calibration"]["focal_uncertainty"]
+    error = summary["intrinsics_written"]["fx"] / seq.intrinsics[0, 0] - 1
+    assert abs(error) < 0.03  # measured: -0.7 %
+
+    # where the feature tracks cannot set it (here: made to ask for more points than there are),
+    # all tracks refine it: the reconstruction stage again on the same stages
+    from flowcam_cli.flow import FlowSet
+    from flowcam_cli.inference import Inference
+    from flowcam_cli.keyframes import KeyframeSet
+    from flowcam_cli.matching import FeatureMatches
+    from flowcam_cli.tracks import broken_pairs, load_tracks
+
+    monkeypatch.setattr(reconstruction, "MIN_CALIBRATION_POINTS", 10**9)
+    work = tmp_path / "out" / "work"
+    keyframes, inference = KeyframeSet.load(work / "keyframes"), Inference.load(work / "inference")
+    (tmp_path / "again").mkdir()
+    again = reconstruction.reconstruct(
+        inference.world_from_cam, inference.intrinsics, inference.depth, keyframes.images, load_tracks(work / "tracks"),
+        broken_pairs(FlowSet.load(work / "flow")), FeatureMatches.load(work / "matches"),
+        [f"{i}.png" for i in keyframes.indices], keyframes.indices, inference.pose_source, adjust=True,
+        refine_focal=True, static=False, folder=tmp_path / "again", reporter=pipeline.Reporter(), focal_from="features")
+    assert again.stats["focal_source"].startswith("all tracks (the feature tracks alone gave no usable adjustment")
+    assert again.stats["camera"]["fx"] != pytest.approx(again.stats["calibration"]["camera"]["fx"], rel=1e-6)
+    assert again.stats["focal_uncertainty"]["focal_std_pct"] > 0

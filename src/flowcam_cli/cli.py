@@ -292,6 +292,11 @@ def poses(
         int, typer.Option(min=0, help="Cut flow tracks into pieces of at most this many keyframes before the "
                                       "adjustment (chained flow drifts; 0 = whole tracks).")
     ] = 0,
+    focal_from: Annotated[
+        str, typer.Option(help="Unknown intrinsics: 'all' tracks refine the focal length and distortion, or "
+                               "'features': an adjustment of the SIFT feature tracks alone sets them (chained flow "
+                               "pulls the focal length short) and all tracks adjust with them held.")
+    ] = "all",
     finetune_steps: Annotated[int, typer.Option(min=0, help="Test-time fine-tuning steps before estimating (0 = off).")] = 0,
     image_size: Annotated[
         str, typer.Option(help="Size of the written images and camera: 'original' (input size) or 'working'.")
@@ -341,7 +346,7 @@ def poses(
             intrinsics=intrinsics, distortion=distortion, camera_model=camera_model, undistort=undistort,
             model=model, device=device, window=window, overlap=overlap,
             refine=refine, init=init, feature_matches=feature_matches,
-            flow_confidence=flow_confidence, track_span=track_span, finetune_steps=finetune_steps, image_size=image_size, image_names=image_names,
+            flow_confidence=flow_confidence, track_span=track_span, focal_from=focal_from, finetune_steps=finetune_steps, image_size=image_size, image_names=image_names,
             depth_method=depth_method, depth_size=depth_size, text=text, dense_depth=dense_depth, overwrite=overwrite, resume=resume,
             threads=threads, max_memory=max_memory,
         )
@@ -365,7 +370,8 @@ def poses_report(out: Path, summary: dict) -> str:
            + (", …" if len(summary['models']) > 4 else "") + ")" if len(summary.get("models") or []) > 1 else ""),
         f"  intrinsics     fx {written['fx']:.1f}  fy {written['fy']:.1f}  "
         f"({summary['fov_deg']:.1f}° horizontal; {summary['intrinsics']['method'].split(':')[0]}"
-        + (f", ± {ref['focal_uncertainty']['focal_std_pct']:.2f} % from the adjustment"
+        + (f", ± {ref['focal_uncertainty']['focal_std_pct']:.2f} % from the "
+           + ("feature tracks' adjustment" if str(ref.get("focal_source")).startswith("feature") else "adjustment")
            if ref.get("focal_uncertainty") else "") + ")",
         f"  sparse model   {ref['points3D']} points from {ref['tracks']} flow tracks; reprojection error "
         f"{ref['reprojection_error_px_before']:.2f} px → {ref['reprojection_error_px_after']:.2f} px"

@@ -72,6 +72,7 @@ class PosesOptions(KeyframeOptions):
     feature_matches: bool = True  # SIFT matches between non-adjacent keyframes (jumps, loops); off: flow only
     flow_confidence: float = 0.0  # the share of each pair's flow-track steps the network trusts least, cut (0: off)
     track_span: int = 0  # flow tracks cut into pieces of at most this many keyframes (0: whole tracks)
+    focal_from: str = "all"  # unknown intrinsics: "all" tracks refine the focal length, or "features" set and hold it
     camera_model: str = "auto"  # auto (radial distortion estimated when the intrinsics are unknown), pinhole, simple_radial, opencv
     distortion: tuple[float, ...] | None = None  # k1, k2[, p1, p2] with the given intrinsics
     undistort: bool = False  # also write undistorted images with a PINHOLE model (DIR/undistorted)
@@ -90,7 +91,7 @@ class PosesOptions(KeyframeOptions):
 
 RESULT_SETTINGS = ("start", "end", "max_frames", "resolution", "stride", "flow_target", "flow", "flow_weights",
                    "flow_preset", "focal", "fov", "intrinsics", "model", "window", "overlap", "refine", "init",
-                   "feature_matches", "flow_confidence", "track_span", "camera_model", "distortion", "undistort", "depth_method",
+                   "feature_matches", "flow_confidence", "track_span", "focal_from", "camera_model", "distortion", "undistort", "depth_method",
                    "depth_size",
                    "image_size", "image_names", "text", "dense_depth", "finetune_steps", "max_memory")
 
@@ -104,7 +105,7 @@ def check_poses_options(options: PosesOptions) -> None:
     """Every option checked before anything is decoded or loaded (torch is not imported)."""
     choices = {"refine": ("ba", "none"), "init": ("auto", "network", "global", "constant-velocity", "essential"),
                "camera_model": ("auto", "pinhole", "simple_radial", "opencv"), "depth_method": ("dense", "network"),
-               "image_size": ("original", "working"),
+               "image_size": ("original", "working"), "focal_from": ("all", "features"),
                "image_names": ("auto", "source", "frame"), "flow": FLOW_METHODS, "flow_preset": tuple(DIS_PRESETS)}
     for name, allowed in choices.items():
         if getattr(options, name) not in allowed:
@@ -482,7 +483,7 @@ def _estimate(folder, inference_key, flow_key, keyframes, flows, inference, name
     broken = [] if keyframes.static else tracks_stage.broken_pairs(flows)
     recon_key = settings_hash("reconstruction", recon.VERSION, inference_key, tracks_key, matches_key, options.refine,
                               refine_focal, max_observations, names, options.init, options.camera_model,
-                              options.distortion, options.flow_confidence, options.track_span)
+                              options.distortion, options.flow_confidence, options.track_span, options.focal_from)
     reconstruction = _stage(
         folder, "reconstruction", recon_key,
         lambda path: recon.reconstruct(inference.world_from_cam, inference.intrinsics, inference.depth,
@@ -494,7 +495,7 @@ def _estimate(folder, inference_key, flow_key, keyframes, flows, inference, name
                                        distortion=tuple(options.distortion) if options.distortion else None,
                                        flow_confidence=inference.flow_confidence,
                                        flow_confidence_share=options.flow_confidence,
-                                       track_span=options.track_span),
+                                       track_span=options.track_span, focal_from=options.focal_from),
         recon.Reconstruction.load, timings, resumed)
     for message in reconstruction.warnings:
         reporter.warn(message)

@@ -7,6 +7,10 @@ then refines all poses and points (and the focal length when it was estimated) t
 track is re-triangulated from the adjusted cameras (so the result hinges little on the network's
 depth), adjusted again, observations that still reproject badly are dropped, and a last pass
 runs. Keyframes seen by fewer than `MIN_FRAME_OBSERVATIONS` tracks count as weakly constrained.
+With unknown intrinsics and `focal_from="features"`, the camera (focal length and distortion)
+comes from an adjustment of the feature tracks alone where those determine it
+(`_feature_calibration`) and is held while all tracks adjust: chained flow pulls the focal
+length short. Off by default: holding it costs pose accuracy on some clips (see the README).
 With `flow_confidence_share`, flow tracks are first cut at that share of each keyframe pair's
 steps that the network's confidence MLP trusts least (the paper's weights, used to reject,
 since the adjustment takes no weight per observation). With `track_span`, flow tracks are cut
@@ -39,7 +43,8 @@ from .flow import pose_from_matches
 from .tracks import Tracks, add_links, connected_pieces, split_at_pairs, split_by_span, split_unconfident, track_colors
 from .workspace import DiskArray
 
-VERSION = 4  # 2: the focal length's uncertainty; 3: pieces; 4: the global mapper on windows of long videos
+VERSION = 5  # 2: the focal length's uncertainty; 3: pieces; 4: the global mapper on windows of long videos;
+# 5: the focal length from the feature tracks
 OUTLIER_PX = 4.0  # observations reprojecting worse than this after the first pass are dropped
 MIN_FRAME_OBSERVATIONS = 10  # a keyframe seen by fewer point tracks counts as not registered
 DEFAULT_MAX_OBSERVATIONS = 2_000_000  # about 3.5 GB of bundle adjustment; --max-memory scales it
@@ -538,7 +543,7 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
                 max_observations: int | None = DEFAULT_MAX_OBSERVATIONS, start: str = "auto",
                 camera_model: str = "auto", distortion: tuple[float, ...] | None = None,
                 flow_confidence: np.ndarray | None = None, flow_confidence_share: float = 0.0,
-                track_span: int = 0) -> Reconstruction:
+                track_span: int = 0, focal_from: str = "all") -> Reconstruction:
     """The stage (see the module docstring); the model is written to folder/model.
 
     `start`: "network" — the network's chained poses (re-localised across breaks); "global" —
@@ -582,6 +587,31 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
     all_tracks = add_links(merge_tracks(parts), links)
     uncapped = len(all_tracks.point)
     all_tracks, share = bounded(all_tracks, max_observations)
+    calibration_tracks = None  # the feature tracks that set the focal length: at most CALIBRATION_OBSERVATIONS
+    if refine_focal and focal_from == "features" and len(parts) > 1:
+        calibration_tracks = bounded(parts[1], min(max_observations or CALIBRATION_OBSERVATIONS,
+                                                   CALIBRATION_OBSERVATIONS))[0]
+    ba_total = BA_ITERATIONS * (2 if calibration_tracks is not None else 1)
+
+    def adjusted(world, cam, advance, init="depth"):
+        """One start's adjustment (see `_sparse_model`); with unknown intrinsics, the camera from
+        the feature tracks alone where they determine it, held while all tracks adjust."""
+        calibration = None
+        if calibration_tracks is not None:
+            held, calibration = _feature_calibration(world, cam, size, names, images, depth, calibration_tracks,
+                                                     refine_extra=refine_extra, advance=advance, init=init)
+            if held is not None:  # from the features' cameras, which agree with it
+                result = _sparse_model(held[0], held[1], size, names, images, depth, all_tracks, adjust=True,
+                                       refine_focal=False, refine_extra=False, advance=advance, init="triangulate")
+                result[1]["calibration"] = calibration
+                return result
+        result = _sparse_model(world, cam, size, names, images, depth, all_tracks, adjust=True,
+                               refine_focal=refine_focal, refine_extra=refine_extra, advance=advance, init=init)
+        if refine_focal:
+            result[1]["calibration"] = {**(calibration or {}), "source": "all tracks" + (
+                f" ({calibration['rejected']})" if calibration else "")}
+        return result
+
     stats: dict = {"bridges": bridges, "observations_before_cap": uncapped, "observation_cap": max_observations,
                    "feature_tracks": features.tracks.count if features is not None else 0,
                    "flow_confidence_share": flow_confidence_share, "flow_steps_cut_by_confidence": steps_cut,
@@ -607,10 +637,8 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
         registered = 0 if world is None else int(np.isfinite(world[:, 0, 0]).sum())
         report["registered"] = registered
         if registered == frames:
-            with reporter.stage("bundle adjustment", total=BA_ITERATIONS) as advance:
-                starts["global"] = _sparse_model(world, mapped, size, names, images, depth, all_tracks, adjust=True,
-                                                 refine_focal=refine_focal, refine_extra=refine_extra,
-                                                 advance=advance, init="triangulate")
+            with reporter.stage("bundle adjustment", total=ba_total) as advance:
+                starts["global"] = adjusted(world, mapped, advance, init="triangulate")
             reasons = _doubts(starts["global"], frames)
             if len(report.get("models", [])) > 1:  # our tracks may join what it left apart
                 reasons.append(f"the global mapper placed the keyframes in {len(report['models'])} pieces")
@@ -621,18 +649,16 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
             reasons = [f"the global mapper registered {registered} of {frames} keyframes"
                        + (f" in {len(report['models'])} pieces" if len(report.get("models", [])) > 1 else "")]
     if start == "network" or not adjust or (start == "auto" and (reasons or not starts)):
-        total = BA_ITERATIONS if adjust else None
+        total = ba_total if adjust else None
         with reporter.stage("bundle adjustment (network start)" if adjust else "sparse points", total=total) as advance:
-            starts["network"] = _sparse_model(world_from_cam, camera, size, names, images, depth, all_tracks,
-                                              adjust=adjust, refine_focal=refine_focal, refine_extra=refine_extra,
-                                              advance=advance)
+            starts["network"] = adjusted(world_from_cam, camera, advance) if adjust else _sparse_model(
+                world_from_cam, camera, size, names, images, depth, all_tracks, adjust=False, refine_focal=False,
+                refine_extra=False, advance=advance)
     stats["network_start_because"] = reasons
     if adjust and start in NETWORK_FREE_STARTS:  # for measuring what the network's start is worth
         world = NETWORK_FREE_STARTS[start](tracks, camera, frames)
-        with reporter.stage(f"bundle adjustment ({start} start)", total=BA_ITERATIONS) as advance:
-            starts[start] = _sparse_model(world, camera, size, names, images, depth, all_tracks, adjust=True,
-                                          refine_focal=refine_focal, refine_extra=refine_extra, advance=advance,
-                                          init="triangulate")
+        with reporter.stage(f"bundle adjustment ({start} start)", total=ba_total) as advance:
+            starts[start] = adjusted(world, camera, advance, init="triangulate")
     usable = {name: result for name, result in starts.items() if result[2] or not adjust}
     if not usable:
         warnings.append("bundle adjustment did not give a usable solution (or had too few tracks to run); "
@@ -692,7 +718,11 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
                         f"point tracks): {shown[:8]}{'…' if len(shown) > 8 else ''}")
     stats["mode"] = "ba" if adjust else ("none (fallback)" if requested else "none")
     if adjust and refine_focal:
-        stats["focal_uncertainty"] = colmap.focal_uncertainty(rec, refine_extra=refine_extra)
+        calibration = stats.get("calibration", {})
+        stats["focal_source"] = calibration.get("source")
+        stats["focal_uncertainty"] = (calibration["focal_uncertainty"] if "rejected" not in calibration
+                                      and calibration.get("focal_uncertainty") else
+                                      colmap.focal_uncertainty(rec, refine_extra=refine_extra))
     stats["verdict"] = assess(stats, rec, refined, refined_k, feed_forward, size,
                               focal_prior=intrinsics[0, 0] if refine_focal else None, indices=indices, weak=weak,
                               static=static, depth=depth, pieces=pieces)
@@ -857,6 +887,37 @@ def _pinhole(tracks: Tracks, camera) -> tuple[Tracks, np.ndarray]:
     """The tracks with their pixels undistorted (as the camera's pinhole sees them), and that K."""
     k = np.array(camera.calibration_matrix(), np.float64)
     return Tracks(tracks.point, tracks.frame, colmap.pinhole_pixels(camera, tracks.xy), tracks.count), k
+
+
+CALIBRATION_OBSERVATIONS = 300_000  # feature observations at most in the focal length's own adjustment
+MIN_CALIBRATION_POINTS = 100  # feature points the focal length's own adjustment must keep
+MAX_CALIBRATION_STD_PCT = 5.0  # and the most uncertainty (1 sigma, % of the focal length) it may leave
+
+
+def _feature_calibration(world, camera, size, names, images, depth, feature_tracks, *, refine_extra, advance, init):
+    """The cameras (frame, 4, 4) and the camera (focal length, and distortion where refined) of
+    an adjustment of the feature tracks alone from the same start, and a report; None (the
+    report says why: `rejected`) where they do not determine the focal length: an adjustment
+    that is not usable, fewer than MIN_CALIBRATION_POINTS points, or more than
+    MAX_CALIBRATION_STD_PCT uncertainty. SIFT keypoints are found in each keyframe afresh, while
+    chained flow drifts, and its drift pulls the focal length short."""
+    rec, stats, usable = _sparse_model(world, camera, size, names, images, depth, feature_tracks, adjust=True,
+                                       refine_focal=True, refine_extra=refine_extra, advance=advance, init=init)
+    report = {"points3D": stats["points3D"], "rms_px": stats["rms_px"], "camera": stats["camera"]}
+    if not usable or stats["points3D"] < MIN_CALIBRATION_POINTS:
+        report["rejected"] = f"the feature tracks alone gave no usable adjustment ({stats['points3D']} points)"
+        return None, report
+    uncertainty = colmap.focal_uncertainty(rec, refine_extra=refine_extra)
+    report["focal_uncertainty"] = uncertainty
+    if uncertainty is None and rec.num_reg_images() <= colmap.MAX_COVARIANCE_IMAGES:
+        report["rejected"] = "the feature tracks alone leave the focal length undetermined"
+        return None, report
+    if uncertainty is not None and uncertainty["focal_std_pct"] > MAX_CALIBRATION_STD_PCT:
+        report["rejected"] = (f"the feature tracks alone leave the focal length uncertain by "
+                              f"{uncertainty['focal_std_pct']:.1f} %")
+        return None, report
+    report["source"] = "feature tracks (held while all tracks adjust)"
+    return (colmap.read_model(rec, len(names))[0], colmap.read_camera(rec)), report
 
 
 def _sparse_model(world_from_cam, camera, size, names, images, depth, all_tracks, *, adjust, refine_focal,
