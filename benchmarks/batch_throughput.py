@@ -11,8 +11,10 @@ and in its own child process (so interpreter start-up and model loading count):
 - `flowcam batch --jobs 2 --engine ray` (a local Ray on 127.0.0.1, when ray is installed).
 
 Prints wall time, videos per minute, the speed-up over --jobs 1 and the cores kept busy (CPU
-time of the command and the workers it waited for, over the wall time: --jobs 1 keeping c of N
-cores busy leaves room for about N / c, its work being the same), and checks that every run
+time of the command and the workers it waited for, over the wall time), and the speed-up each
+local configuration would reach with every core busy on its own CPU time (single-threaded jobs
+waste less CPU in thread synchronisation than one multi-threaded job, so their CPU time is
+smaller: the ceiling is not N / busy cores of --jobs 1), and checks that every run
 gives the same keyframes and (to 1e-6 of the scene size) the same cameras as --jobs 1. The
 memory column is the largest process the command waited for (os.wait4): Ray's workers are
 children of its own daemons, so for Ray it is the driver alone.
@@ -106,8 +108,11 @@ def main() -> None:
         busy = "–" if "ray" in label else f"{cpu / seconds:.2f}"  # Ray's workers are not the driver's children
         print(f"| {label} | {seconds:.1f} s | {60 * len(clips) / seconds:.1f} | {base[2] / seconds:.2f}x | {busy} | "
               f"{peak:.0f} MB | {'yes' if agree else 'NO'} |")
-    print(f"\n--jobs 1 kept {base[4] / base[2]:.2f} of {os.cpu_count()} cores busy: about "
-          f"{os.cpu_count() * base[2] / base[4]:.2f}x is the most that sharing them out can give")
+    print()
+    for label, root, seconds, peak, cpu, report in rows:
+        if "ray" not in label:
+            print(f"{label}: {cpu:.0f} CPU s; with all {os.cpu_count()} cores busy it would take "
+                  f"{cpu / os.cpu_count():.1f} s, {base[2] * os.cpu_count() / cpu:.2f}x over --jobs 1")
     print("per-video times (--jobs 1):", ", ".join(f"{r['seconds']:.1f}" for r in base[5]["videos"]), "s")
 
 
