@@ -132,7 +132,8 @@ def main() -> None:
             given = [] if unknown else ["--intrinsics", intrinsics_option(folder)]
             subprocess.run([sys.executable, "-m", "flowcam_cli", "poses", str(source), "--out", str(out), *given,
                             "--quiet"], check=True)
-        true_focal, true_width = (float(v) for v in np.array((folder / "intrinsics.txt").read_text().split())[[0, 4]])
+        given_k = (folder / "intrinsics.txt").read_text().split()  # fx fy cx cy width height
+        true_focal, true_width = float(given_k[0]), float(given_k[4])
         stages = out / "work"
         keyframes = KeyframeSet.load(stages / "keyframes")
         inference = Inference.load(stages / "inference")

@@ -603,13 +603,15 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
             if held is not None:  # from the features' cameras, which agree with it
                 result = _sparse_model(held[0], held[1], size, names, images, depth, all_tracks, adjust=True,
                                        refine_focal=False, refine_extra=False, advance=advance, init="triangulate")
-                result[1]["calibration"] = calibration
+                result[1].update(calibration=calibration, focal_source="feature tracks (held while all tracks adjust)",
+                                 focal_uncertainty=calibration["focal_uncertainty"])
                 return result
         result = _sparse_model(world, cam, size, names, images, depth, all_tracks, adjust=True,
                                refine_focal=refine_focal, refine_extra=refine_extra, advance=advance, init=init)
-        if refine_focal:
-            result[1]["calibration"] = {**(calibration or {}), "source": "all tracks" + (
-                f" ({calibration['rejected']})" if calibration else "")}
+        if calibration is not None:
+            result[1].update(calibration=calibration, focal_source=f"all tracks ({calibration['rejected']})")
+        elif refine_focal:
+            result[1]["focal_source"] = "all tracks"
         return result
 
     stats: dict = {"bridges": bridges, "observations_before_cap": uncapped, "observation_cap": max_observations,
@@ -717,12 +719,8 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
         warnings.append(f"{len(weak)} keyframe(s) are weakly constrained (fewer than {MIN_FRAME_OBSERVATIONS} "
                         f"point tracks): {shown[:8]}{'…' if len(shown) > 8 else ''}")
     stats["mode"] = "ba" if adjust else ("none (fallback)" if requested else "none")
-    if adjust and refine_focal:
-        calibration = stats.get("calibration", {})
-        stats["focal_source"] = calibration.get("source")
-        stats["focal_uncertainty"] = (calibration["focal_uncertainty"] if "rejected" not in calibration
-                                      and calibration.get("focal_uncertainty") else
-                                      colmap.focal_uncertainty(rec, refine_extra=refine_extra))
+    if adjust and refine_focal and "focal_uncertainty" not in stats:  # (a held focal length has its own)
+        stats["focal_uncertainty"] = colmap.focal_uncertainty(rec, refine_extra=refine_extra)
     stats["verdict"] = assess(stats, rec, refined, refined_k, feed_forward, size,
                               focal_prior=intrinsics[0, 0] if refine_focal else None, indices=indices, weak=weak,
                               static=static, depth=depth, pieces=pieces)
@@ -916,7 +914,6 @@ def _feature_calibration(world, camera, size, names, images, depth, feature_trac
         report["rejected"] = (f"the feature tracks alone leave the focal length uncertain by "
                               f"{uncertainty['focal_std_pct']:.1f} %")
         return None, report
-    report["source"] = "feature tracks (held while all tracks adjust)"
     return (colmap.read_model(rec, len(names))[0], colmap.read_camera(rec)), report
 
 
