@@ -23,8 +23,9 @@ Variants, each against "no cut" (the default stage):
   distortion held beside the intrinsics (`--distortion`), which the other variants leave out.
 
 With `--unknown-intrinsics` the run is made without intrinsics and the variants are the focal
-length's sources: refined by all tracks (the default) and set by the feature tracks alone, then
-held (`--focal-from features`); the focal column is the error against the truth.
+length's sources: set by the feature tracks alone, then held (the default; k1 only where those
+tracks determine it), the same with k1 always estimated (`--camera-model simple_radial`), and
+refined by all tracks (`--focal-from all`); the focal column is the error against the truth.
 
 The structure column checks the depth against the camera path: every sampled point's track is
 triangulated again with the ground-truth poses (and the variant's camera), and the median of
@@ -60,12 +61,17 @@ class _Quiet:
         pass
 
 
+FOCAL_FROM_ALL = "focal from all tracks"
+
+
 def variants(shares: list[float], seeds: int, spans: list[int], camera_models: list[str], unknown: bool = False):
     """(label, confidence share, random seed or None, track span, camera model)."""
-    yield "no cut", 0.0, None, 0, "auto"
     if unknown:
-        yield "focal from features", 0.0, None, 0, "auto"
+        yield "focal from features (default)", 0.0, None, 0, "auto"
+        yield "features, k1 always", 0.0, None, 0, "simple_radial"
+        yield FOCAL_FROM_ALL, 0.0, None, 0, "auto"
         return
+    yield "no cut", 0.0, None, 0, "auto"
     for share in shares:
         yield f"network {share:g}", share, None, 0, "auto"
         for seed in range(seeds):
@@ -164,7 +170,7 @@ def main() -> None:
                     features, names, keyframes.indices, inference.pose_source, adjust=True, refine_focal=unknown,
                     static=False, folder=scratch, reporter=_Quiet(), flow_confidence=confidence,
                     flow_confidence_share=share, track_span=span, camera_model=camera_model,
-                    distortion=distortion, focal_from="features" if label == "focal from features" else "all")
+                    distortion=distortion, focal_from="all" if label == FOCAL_FROM_ALL else "features")
             except Exception as exc:  # a variant that fails is a result too
                 results.setdefault(label, []).append({"error": str(exc)[:120]})
                 continue
@@ -176,6 +182,8 @@ def main() -> None:
                 "structure": structure_scale(rec.model(), names, keyframes.indices, truth, metrics["sim3_scale"]),
                 "k1": camera.get("k1", 0.0), "rms_px": rec.stats.get("rms_px"),
                 "focal_pct": 100 * (camera["fx"] * true_width / keyframes.images.frame_shape[1] / true_focal - 1),
+                "focal_std_pct": (rec.stats.get("focal_uncertainty") or {}).get("focal_std_pct", float("nan")),
+                "focal_source": rec.stats.get("focal_source", "given"),
                 "verdict": rec.stats["verdict"]["overall"], "steps_cut": rec.stats["flow_steps_cut_by_confidence"]})
         for label, runs in results.items():
             good = [r for r in runs if "error" not in r]
@@ -185,19 +193,19 @@ def main() -> None:
                     values = [r[key] for r in good]
                     row[key] = float(np.median(values))
                     row[key + "_spread"] = [float(min(values)), float(max(values))]
-                for key in ("steps_cut", "k1", "rms_px", "verdict", "focal_pct"):
+                for key in ("steps_cut", "k1", "rms_px", "verdict", "focal_pct", "focal_std_pct", "focal_source"):
                     row[key] = good[0][key]
             rows.add(row)
-    print("\n| sequence | variant | ATE % (median, spread) | rotation error ° | structure | focal error % | k1 | "
-          "RMS px | steps cut | verdict |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("\n| sequence | variant | ATE % (median, spread) | rotation error ° | structure | focal error % | "
+          "focal σ % | k1 | RMS px | steps cut | verdict |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         if "ate_pct" not in r:
-            print(f"| {r['sequence']} | {r['variant']} | failed ||||||||")
+            print(f"| {r['sequence']} | {r['variant']} | failed |||||||||")
             continue
         spread = f" ({r['ate_pct_spread'][0]:.3f}–{r['ate_pct_spread'][1]:.3f})" if r["runs"] > 1 else ""
         print(f"| {r['sequence']} | {r['variant']} | {r['ate_pct']:.3f}{spread} | {r['rot_deg']:.3f} | "
-              f"{r['structure']:.3f} | {r['focal_pct']:+.2f} | {r['k1']:+.4f} | {r['rms_px']:.3f} | {r['steps_cut']} | "
+              f"{r['structure']:.3f} | {r['focal_pct']:+.2f} | {r.get('focal_std_pct', float('nan')):.2f} | {r['k1']:+.4f} | {r['rms_px']:.3f} | {r['steps_cut']} | "
               f"{r['verdict']} |")
 
 

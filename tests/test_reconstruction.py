@@ -12,7 +12,7 @@ import pycolmap
 import pytest
 
 from conftest import write_video
-from flowcam_cli import colmap, pipeline
+from flowcam_cli import colmap, pipeline, reconstruction
 from flowcam_cli.errors import GeometryError
 from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
 from flowcam_cli.model import FlowCamModel, ModelConfig, save_checkpoint
@@ -201,8 +201,9 @@ def test_radial_distortion_is_recovered(tmp_path, known):
     assert camera.params[3] == pytest.approx(k1, abs=0.03)  # measured: within 0.01
     if known:  # the given intrinsics are held, only the distortion is refined beside them
         assert camera.params[:3] == pytest.approx([k[0, 0], k[0, 2], k[1, 2]], rel=1e-9)
-    else:
+    else:  # the feature tracks' adjustment found the distortion significant and kept it
         assert camera.params[0] == pytest.approx(seq.intrinsics[0, 0], rel=0.05)
+        assert summary["refinement"]["calibration"]["distortion_test"]["kept"]
     transforms = json.loads((tmp_path / "out" / "transforms.json").read_text())
     assert transforms["k1"] == pytest.approx(camera.params[3])
 
@@ -241,15 +242,16 @@ def test_a_broken_focal_is_never_called_good(tmp_path):
     assert summary["verdict"]["overall"] in ("weak", "failed"), summary["verdict"]
 
 
-def _noisy_scene(rng, noise_px: float, frames: int = 8, points: int = 400):
+def _noisy_scene(rng, noise_px: float, frames: int = 8, points: int = 400, sideways: float = 0.25,
+                 turn_deg: float = 3.0):
     """A sideways-moving, turning camera over random points, observations with Gaussian noise;
-    the model starts at the truth (focal 200 px at 320x240)."""
+    the model starts at the truth (focal 200 px at 320x240). sideways=turn_deg=0: straight ahead."""
     k = np.array([[200.0, 0, 160], [0, 200, 120], [0, 0, 1]])
     xyz = rng.uniform([-3, -2, 4], [3, 2, 9], size=(points, 3))
     world = np.stack([np.eye(4)] * frames)
     for f in range(frames):
-        world[f, :3, :3] = cv2.Rodrigues(np.array([0.0, math.radians(3 * f), 0.0]))[0]
-        world[f, :3, 3] = [0.25 * f, 0.0, 0.05 * f]
+        world[f, :3, :3] = cv2.Rodrigues(np.array([0.0, math.radians(turn_deg * f), 0.0]))[0]
+        world[f, :3, 3] = [sideways * f, 0.0, 0.05 * f]
     pix = []
     for f in range(frames):
         cam = (np.linalg.inv(world[f]) @ np.c_[xyz, np.ones(points)].T)[:3].T
@@ -280,6 +282,25 @@ def test_the_focal_uncertainty_matches_the_spread_of_repeated_adjustments():
     louder = _noisy_scene(np.random.default_rng(4), 3.0)
     colmap.bundle_adjust(louder, refine_focal=True, loss_scale_px=10.0, max_iterations=50)
     assert colmap.focal_uncertainty(louder, refine_extra=False)["focal_std_px"] > 2 * sigma
+
+
+def test_a_focal_length_the_motion_does_not_determine_is_called_weak():
+    """Straight-ahead motion hardly constrains the focal length (its covariance says so): the
+    verdict is weak and says why; a sideways, turning camera with the same noise is not; with
+    known intrinsics (no focal estimated) the check does not apply."""
+    reasons = {}
+    for name, motion in {"sideways": {}, "ahead": {"sideways": 0.0, "turn_deg": 0.0}}.items():
+        rec = _noisy_scene(np.random.default_rng(5), 0.2, **motion)
+        colmap.bundle_adjust(rec, refine_focal=True, loss_scale_px=10.0, max_iterations=50)
+        world, k, _, _ = colmap.read_model(rec, 8)
+        for prior in (k[0, 0], None):
+            stats = {"mode": "ba", "rms_px": 0.2, "focal_uncertainty": colmap.focal_uncertainty(rec, refine_extra=False)}
+            verdict = reconstruction.assess(stats, rec, world, k, world, (320, 240), focal_prior=prior,
+                                            indices=list(range(8)), weak=[], static=False)
+            reasons[name, prior is None] = [c["reason"] for c in verdict["checks"]]
+    undetermined = "determines the focal length only"
+    assert any(undetermined in r for r in reasons["ahead", False]), reasons
+    assert not any(undetermined in r for r in reasons["sideways", False] + reasons["ahead", True]), reasons
 
 
 def test_flow_tracks_are_cut_where_the_network_trusts_the_flow_least():
@@ -331,7 +352,6 @@ def test_window_models_are_chained_by_their_shared_keyframes():
     """Overlapping windows, each in a frame of its own (scale, rotation, shift), become one path
     equal to the truth up to one Sim(3); a model that shares nothing starts a path of its own, one
     whose shared keyframes do not fit is not glued on, and one that overlaps two paths joins them."""
-    from flowcam_cli import reconstruction
 
     truth = _curved_path(100)
     rng = np.random.default_rng(0)
@@ -363,7 +383,6 @@ def test_window_models_are_chained_by_their_shared_keyframes():
 
 
 def test_keyframes_no_window_placed_start_from_the_networks_motion():
-    from flowcam_cli import reconstruction
 
     truth = _curved_path(30)
     world = _moved(truth, 3.0, _rotation([0.3, -0.2, 0.1]), np.array([1.0, 2.0, 3.0]))
@@ -381,7 +400,6 @@ def test_a_long_video_runs_the_global_mapper_on_chained_windows(tmp_path, monkey
     """Past MAX_GLOBAL_KEYFRAMES (set low here) the global mapper runs on overlapping windows
     whose models are chained into one start: one model, every keyframe registered, close to the
     truth. Before, such videos started from the network's chained poses alone."""
-    from flowcam_cli import reconstruction
 
     monkeypatch.setattr(reconstruction, "MAX_GLOBAL_KEYFRAMES", 12)
     monkeypatch.setattr(reconstruction, "GLOBAL_WINDOW", 14)
@@ -399,18 +417,21 @@ def test_a_long_video_runs_the_global_mapper_on_chained_windows(tmp_path, monkey
 
 
 def test_the_focal_length_comes_from_the_feature_tracks_and_is_held(tmp_path, monkeypatch):
-    """Unknown intrinsics, --focal-from features: chained flow pulls the focal length short, so
-    the feature tracks alone set it and the adjustment of all tracks holds it; where they cannot,
-    all tracks refine it, and summary.json says which."""
-    from flowcam_cli import reconstruction
+    """Unknown intrinsics, by default: chained flow pulls the focal length short, so the feature
+    tracks alone set it and the adjustment of all tracks holds it; a lens without distortion
+    keeps k1 at 0 (the data do not support it); where the feature tracks cannot set it, all
+    tracks refine it, and summary.json says which."""
 
     seq = synthetic.render_sequence("orbit", "room", n_frames=30, width=192, height=144, seed=21, motion_scale=1.5)
     path = write_video(tmp_path / "orbit.mp4", list(seq.images), fps=15.0)
-    summary = pipeline.run_poses(path, tmp_path / "out", pipeline.PosesOptions(focal_from="features"))
+    summary = pipeline.run_poses(path, tmp_path / "out", pipeline.PosesOptions())
     ref = summary["refinement"]
     assert ref["focal_source"].startswith("feature tracks")
     assert ref["camera"]["fx"] == pytest.approx(ref["calibration"]["camera"]["fx"], rel=1e-12)  # held
     assert ref["focal_uncertainty"] == ref["calibration"]["focal_uncertainty"]
+    test = ref["calibration"]["distortion_test"]
+    assert not test["kept"] and (test["k1_std"] is None or abs(test["k1"]) < 3 * test["k1_std"])
+    assert ref["camera"]["k1"] == 0.0 and summary["intrinsics_written"]["k1"] == 0.0  # held at 0, not refined
     error = summary["intrinsics_written"]["fx"] / seq.intrinsics[0, 0] - 1
     assert abs(error) < 0.03  # measured: -0.7 %
 

@@ -293,10 +293,11 @@ def poses(
                                       "adjustment (chained flow drifts; 0 = whole tracks).")
     ] = 0,
     focal_from: Annotated[
-        str, typer.Option(help="Unknown intrinsics: 'all' tracks refine the focal length and distortion, or "
-                               "'features': an adjustment of the SIFT feature tracks alone sets them (chained flow "
-                               "pulls the focal length short) and all tracks adjust with them held.")
-    ] = "all",
+        str, typer.Option(help="Unknown intrinsics: 'features' (default): an adjustment of the SIFT feature "
+                               "tracks alone sets the focal length and distortion (chained flow pulls the focal "
+                               "length short; with --camera-model auto, k1 only where it is 3 sigma from 0) and all "
+                               "tracks adjust with them held; 'all': all tracks refine them.")
+    ] = "features",
     finetune_steps: Annotated[int, typer.Option(min=0, help="Test-time fine-tuning steps before estimating (0 = off).")] = 0,
     image_size: Annotated[
         str, typer.Option(help="Size of the written images and camera: 'original' (input size) or 'working'.")

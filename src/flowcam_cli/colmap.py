@@ -282,9 +282,15 @@ def focal_uncertainty(rec: pycolmap.Reconstruction, *, refine_extra: bool) -> di
     rms = reprojection_rms(rec)
     std = np.sqrt(np.clip(np.diag(block), 0, None)) * rms
     focal = [float(std[variable.index(i)]) for i in camera.focal_length_idxs()]
-    return {"focal_std_px": max(focal), "focal_std_pct": 100 * float(max(f / camera.params[i] for f, i in
-                                                                           zip(focal, camera.focal_length_idxs()))),
-            "method": "bundle-adjustment covariance, scaled by the reprojection RMS (a lower bound)"}
+    if not np.all(np.isfinite(focal)):
+        return None
+    result = {"focal_std_px": max(focal), "focal_std_pct": 100 * float(max(f / camera.params[i] for f, i in
+                                                                             zip(focal, camera.focal_length_idxs()))),
+              "method": "bundle-adjustment covariance, scaled by the reprojection RMS (a lower bound)"}
+    if refine_extra:  # the distortion coefficients' own (k1, k2, p1, p2 as the model has them)
+        result["distortion_std"] = [float(std[variable.index(i)]) if np.isfinite(std[variable.index(i)]) else None
+                                    for i in camera.extra_params_idxs()]  # None: undetermined
+    return result
 
 
 def point_observations(rec: pycolmap.Reconstruction, frame_count: int) -> list[tuple[np.ndarray, np.ndarray]]:

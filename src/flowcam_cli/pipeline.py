@@ -72,7 +72,7 @@ class PosesOptions(KeyframeOptions):
     feature_matches: bool = True  # SIFT matches between non-adjacent keyframes (jumps, loops); off: flow only
     flow_confidence: float = 0.0  # the share of each pair's flow-track steps the network trusts least, cut (0: off)
     track_span: int = 0  # flow tracks cut into pieces of at most this many keyframes (0: whole tracks)
-    focal_from: str = "all"  # unknown intrinsics: "all" tracks refine the focal length, or "features" set and hold it
+    focal_from: str = "features"  # unknown intrinsics: the "features" set and hold the focal length, or "all" tracks refine it
     camera_model: str = "auto"  # auto (radial distortion estimated when the intrinsics are unknown), pinhole, simple_radial, opencv
     distortion: tuple[float, ...] | None = None  # k1, k2[, p1, p2] with the given intrinsics
     undistort: bool = False  # also write undistorted images with a PINHOLE model (DIR/undistorted)

@@ -7,10 +7,11 @@ then refines all poses and points (and the focal length when it was estimated) t
 track is re-triangulated from the adjusted cameras (so the result hinges little on the network's
 depth), adjusted again, observations that still reproject badly are dropped, and a last pass
 runs. Keyframes seen by fewer than `MIN_FRAME_OBSERVATIONS` tracks count as weakly constrained.
-With unknown intrinsics and `focal_from="features"`, the camera (focal length and distortion)
-comes from an adjustment of the feature tracks alone where those determine it
-(`_feature_calibration`) and is held while all tracks adjust: chained flow pulls the focal
-length short. Off by default: holding it costs pose accuracy on some clips (see the README).
+With unknown intrinsics (and `focal_from="features"`, the default), the camera (focal length and
+distortion) comes from an adjustment of the feature tracks alone where those determine it
+(`_feature_calibration`; with camera model auto, k1 only where they determine it too) and is
+held while all tracks adjust: chained flow pulls the focal length short. `focal_from="all"`
+lets all tracks refine it instead.
 With `flow_confidence_share`, flow tracks are first cut at that share of each keyframe pair's
 steps that the network's confidence MLP trusts least (the paper's weights, used to reject,
 since the adjustment takes no weight per observation). With `track_span`, flow tracks are cut
@@ -43,8 +44,8 @@ from .flow import pose_from_matches
 from .tracks import Tracks, add_links, connected_pieces, split_at_pairs, split_by_span, split_unconfident, track_colors
 from .workspace import DiskArray
 
-VERSION = 5  # 2: the focal length's uncertainty; 3: pieces; 4: the global mapper on windows of long videos;
-# 5: the focal length from the feature tracks
+VERSION = 6  # 2: the focal length's uncertainty; 3: pieces; 4: the global mapper on windows of long videos;
+# 5: the focal length from the feature tracks; 6: from them by default, k1 only where the data support it
 OUTLIER_PX = 4.0  # observations reprojecting worse than this after the first pass are dropped
 MIN_FRAME_OBSERVATIONS = 10  # a keyframe seen by fewer point tracks counts as not registered
 DEFAULT_MAX_OBSERVATIONS = 2_000_000  # about 3.5 GB of bundle adjustment; --max-memory scales it
@@ -543,7 +544,7 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
                 max_observations: int | None = DEFAULT_MAX_OBSERVATIONS, start: str = "auto",
                 camera_model: str = "auto", distortion: tuple[float, ...] | None = None,
                 flow_confidence: np.ndarray | None = None, flow_confidence_share: float = 0.0,
-                track_span: int = 0, focal_from: str = "all") -> Reconstruction:
+                track_span: int = 0, focal_from: str = "features") -> Reconstruction:
     """The stage (see the module docstring); the model is written to folder/model.
 
     `start`: "network" — the network's chained poses (re-localised across breaks); "global" —
@@ -591,7 +592,7 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
     if refine_focal and focal_from == "features" and len(parts) > 1:
         calibration_tracks = bounded(parts[1], min(max_observations or CALIBRATION_OBSERVATIONS,
                                                    CALIBRATION_OBSERVATIONS))[0]
-    ba_total = BA_ITERATIONS * (2 if calibration_tracks is not None else 1)
+    ba_total = BA_ITERATIONS * (1 if calibration_tracks is None else 3 if camera_model == "auto" and refine_extra else 2)
 
     def adjusted(world, cam, advance, init="depth"):
         """One start's adjustment (see `_sparse_model`); with unknown intrinsics, the camera from
@@ -599,7 +600,8 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
         calibration = None
         if calibration_tracks is not None:
             held, calibration = _feature_calibration(world, cam, size, names, images, depth, calibration_tracks,
-                                                     refine_extra=refine_extra, advance=advance, init=init)
+                                                     refine_extra=refine_extra, select_distortion=camera_model == "auto",
+                                                     advance=advance, init=init)
             if held is not None:  # from the features' cameras, which agree with it
                 result = _sparse_model(held[0], held[1], size, names, images, depth, all_tracks, adjust=True,
                                        refine_focal=False, refine_extra=False, advance=advance, init="triangulate")
@@ -767,6 +769,7 @@ MAX_OUTLIER_SHARE = (0.15, 0.35)
 MIN_COVISIBLE = (20, 5)  # 3D points seen across a cut between keyframes: below the first weak, the second failed
 FOV_RANGE_DEG = (8.0, 150.0)  # a horizontal field of view outside it is not a camera's
 MAX_FOCAL_CHANGE = 0.3  # bundle adjustment moving an estimated focal length further is doubtful
+MAX_FOCAL_STD_PCT = 2.0  # an estimated focal length more uncertain than this (1 sigma, %) is weakly determined
 MAX_NETWORK_DISAGREEMENT_DEG = 3.0  # median relative-rotation gap between the network and the result
 
 
@@ -834,6 +837,11 @@ def assess(stats: dict, rec, world_from_cam: np.ndarray, intrinsics: np.ndarray,
     elif focal_prior is not None and abs(intrinsics[0, 0] / focal_prior - 1) > MAX_FOCAL_CHANGE:
         checks.append(("weak", f"bundle adjustment moved the focal length {100 * (intrinsics[0, 0] / focal_prior - 1):+.0f} % "
                                "from the sweep's estimate: give --fov or --focal if you know it"))
+    spread = (stats.get("focal_uncertainty") or {}).get("focal_std_pct") if focal_prior is not None else None
+    if spread is not None and spread > MAX_FOCAL_STD_PCT:
+        checks.append(("weak", f"the video's motion determines the focal length only to ±{spread:.1f} % (1 sigma, a "
+                               "lower bound; forward motion with little turning hardly constrains it): give --fov or "
+                               "--focal if you know it"))
     if weak:
         checks.append(("weak", f"{len(weak)} keyframe(s) seen by fewer than {MIN_FRAME_OBSERVATIONS} tracks: "
                                f"{[indices[i] for i in weak][:8]}"))
@@ -890,22 +898,47 @@ def _pinhole(tracks: Tracks, camera) -> tuple[Tracks, np.ndarray]:
 CALIBRATION_OBSERVATIONS = 300_000  # feature observations at most in the focal length's own adjustment
 MIN_CALIBRATION_POINTS = 100  # feature points the focal length's own adjustment must keep
 MAX_CALIBRATION_STD_PCT = 5.0  # and the most uncertainty (1 sigma, % of the focal length) it may leave
+DISTORTION_SIGMAS = 3.0  # camera model auto: k1 is kept where it lies this many sigmas from 0, else held at 0
 
 
-def _feature_calibration(world, camera, size, names, images, depth, feature_tracks, *, refine_extra, advance, init):
+def _feature_calibration(world, camera, size, names, images, depth, feature_tracks, *, refine_extra,
+                         select_distortion, advance, init):
     """The cameras (frame, 4, 4) and the camera (focal length, and distortion where refined) of
     an adjustment of the feature tracks alone from the same start, and a report; None (the
     report says why: `rejected`) where they do not determine the focal length: an adjustment
     that is not usable, fewer than MIN_CALIBRATION_POINTS points, or more than
     MAX_CALIBRATION_STD_PCT uncertainty. SIFT keypoints are found in each keyframe afresh, while
-    chained flow drifts, and its drift pulls the focal length short."""
+    chained flow drifts, and its drift pulls the focal length short. With `select_distortion`
+    (camera model auto), a k1 within DISTORTION_SIGMAS of its uncertainty from 0 is not supported
+    by the data: it is held at 0 and the focal length adjusted again without it (a free k1 the
+    data do not determine trades against the focal length and bends the poses)."""
     rec, stats, usable = _sparse_model(world, camera, size, names, images, depth, feature_tracks, adjust=True,
                                        refine_focal=True, refine_extra=refine_extra, advance=advance, init=init)
-    report = {"points3D": stats["points3D"], "rms_px": stats["rms_px"], "camera": stats["camera"]}
+    report: dict = {}
+    uncertainty = None
+    if usable and stats["points3D"] >= MIN_CALIBRATION_POINTS:
+        uncertainty = colmap.focal_uncertainty(rec, refine_extra=refine_extra)
+    if select_distortion and refine_extra and uncertainty is not None and uncertainty.get("distortion_std"):
+        k1, sigma = stats["camera"]["k1"], uncertainty["distortion_std"][0]
+        kept = sigma is not None and abs(k1) >= DISTORTION_SIGMAS * sigma
+        report["distortion_test"] = {"k1": k1, "k1_std": sigma, "kept": bool(kept),
+                                     "rule": f"k1 kept where |k1| >= {DISTORTION_SIGMAS:g} sigma"}
+        if not kept:
+            pinhole = colmap.copy_camera(colmap.read_camera(rec))
+            params = list(pinhole.params)
+            for i in pinhole.extra_params_idxs():
+                params[i] = 0.0
+            pinhole.params = params
+            rec, stats, usable = _sparse_model(colmap.read_model(rec, len(names))[0], pinhole, size, names, images,
+                                               depth, feature_tracks, adjust=True, refine_focal=True,
+                                               refine_extra=False, advance=advance, init="triangulate")
+            uncertainty = None
+            if usable and stats["points3D"] >= MIN_CALIBRATION_POINTS:
+                uncertainty = colmap.focal_uncertainty(rec, refine_extra=False)
+    report.update({"points3D": stats["points3D"], "rms_px": stats["rms_px"], "camera": stats["camera"]})
     if not usable or stats["points3D"] < MIN_CALIBRATION_POINTS:
         report["rejected"] = f"the feature tracks alone gave no usable adjustment ({stats['points3D']} points)"
         return None, report
-    uncertainty = colmap.focal_uncertainty(rec, refine_extra=refine_extra)
     report["focal_uncertainty"] = uncertainty
     if uncertainty is None and rec.num_reg_images() <= colmap.MAX_COVARIANCE_IMAGES:
         report["rejected"] = "the feature tracks alone leave the focal length undetermined"
