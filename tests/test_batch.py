@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -121,15 +122,18 @@ def test_a_run_under_max_memory_stays_under_it(tmp_path):
     peaks under the bound."""
     clip = _clip(tmp_path, "long", "orbit", 9, frames=160)
     limit = "1G"
-    log = tmp_path / "stderr.txt"
+    log, status = tmp_path / "stderr.txt", tmp_path / "status.txt"
+    # the child's own peak (VmHWM of its process image, written as it exits): os.wait4's
+    # ru_maxrss would also hold this test process's peak, which a vforked child inherits at exec
+    own_peak = (f"import atexit, pathlib, runpy, sys; atexit.register(lambda: pathlib.Path({str(status)!r})"
+                ".write_text(pathlib.Path('/proc/self/status').read_text())); sys.argv[0] = 'flowcam'; "
+                "runpy.run_module('flowcam_cli', run_name='__main__')")
     with log.open("w") as stderr:
-        child = subprocess.Popen([sys.executable, "-m", "flowcam_cli", "poses", str(clip), "--out",
-                                  str(tmp_path / "out"), "--stride", "1", "--max-memory", limit, "--quiet"],
-                                 stdout=subprocess.DEVNULL, stderr=stderr)
-        _, status, usage = os.wait4(child.pid, 0)  # this child's own peak, not the largest of all earlier children
-        child.returncode = os.waitstatus_to_exitcode(status)
+        child = subprocess.run([sys.executable, "-c", own_peak, "poses", str(clip), "--out", str(tmp_path / "out"),
+                                "--stride", "1", "--max-memory", limit, "--quiet"],
+                               stdout=subprocess.DEVNULL, stderr=stderr)
     assert child.returncode == 0, log.read_text()
-    peak = usage.ru_maxrss * 1024
+    peak = int(re.search(r"VmHWM:\s+(\d+) kB", status.read_text()).group(1)) * 1024
     refinement = json.loads((tmp_path / "out" / "summary.json").read_text())["refinement"]
     cap = pipeline.max_observations(limit)
     assert refinement["observations_before_cap"] > cap >= refinement["observations"]
