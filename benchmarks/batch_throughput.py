@@ -16,7 +16,7 @@ local configuration would reach with every core busy on its own CPU time (single
 waste less CPU in thread synchronisation than one multi-threaded job, so their CPU time is
 smaller: the ceiling is not N / busy cores of --jobs 1), and checks that every run
 gives the same keyframes and (to 1e-6 of the scene size) the same cameras as --jobs 1. The
-memory column is the largest process the command waited for (os.wait4): Ray's workers are
+memory column is the largest process the command waited for (`common.run_child`): Ray's workers are
 children of its own daemons, so for Ray it is the driver alone.
 Run it on an idle machine: the numbers are wall-clock times.
 """
@@ -30,11 +30,11 @@ import shutil
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
+from common import run_child
 from flowcam_cli import video
 from flowcam_cli.evaluation import read_trajectory
 from flowcam_cli.training import synthetic
@@ -55,15 +55,11 @@ def render_clips(folder: Path, count: int, frames: int) -> list[Path]:
 
 def run(args: list[str]) -> tuple[float, float, float]:
     """Wall time, peak memory (MB, the largest child) and CPU seconds of one batch command."""
-    tick = time.perf_counter()
-    process = subprocess.Popen([sys.executable, "-m", "flowcam_cli", *args], stdout=subprocess.DEVNULL,
-                               stderr=subprocess.PIPE, text=True)
-    _, status, usage = os.wait4(process.pid, 0)
-    seconds = time.perf_counter() - tick
-    stderr = process.stderr.read()
-    if os.waitstatus_to_exitcode(status) != 0:
-        raise SystemExit(f"flowcam {' '.join(args)} failed:\n{stderr[-2000:]}")
-    return seconds, usage.ru_maxrss / 1024, usage.ru_utime + usage.ru_stime
+    done = run_child([sys.executable, "-m", "flowcam_cli", *args], stdout=subprocess.DEVNULL,
+                     stderr=subprocess.PIPE, text=True)
+    if done["rc"] != 0:
+        raise SystemExit(f"flowcam {' '.join(args)} failed:\n{done['stderr'][-2000:]}")
+    return done["wall_s"], done["peak_mb"], done["cpu_s"]
 
 
 def same(a: Path, b: Path) -> bool:

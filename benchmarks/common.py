@@ -1,11 +1,15 @@
 """What the benchmark scripts share: where the shared data and the referee are, the scratch
-folder and JSON options, and result rows printed as they come and kept as JSON."""
+folder and JSON options, result rows printed as they come and kept as JSON, and a child
+process's own time and peak memory."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import subprocess
+import sys
 import tempfile
+import time
 from pathlib import Path
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -44,3 +48,28 @@ def parse_with_output(parser: argparse.ArgumentParser, prefix: str):
     args = parser.parse_args()
     return args, work_folder(args.work, prefix), Rows(args.json)
 
+
+
+# waits for the command and writes its exit code, peak resident size (KiB on Linux, bytes on
+# macOS) and CPU seconds, with those of the descendants it waited for
+_LAUNCHER = ("import json, os, subprocess, sys; child = subprocess.Popen(sys.argv[2:]); "
+             "_, status, usage = os.wait4(child.pid, 0); open(sys.argv[1], 'w').write(json.dumps("
+             "[os.waitstatus_to_exitcode(status), usage.ru_maxrss, usage.ru_utime + usage.ru_stime]))")
+
+
+def run_child(cmd: list[str], **popen) -> dict:
+    """Run `cmd` to the end (`popen`: stdout, stderr, env, text as for subprocess.Popen) and return
+    its exit code, wall time, peak memory (MB: the largest of it and the descendants it waited
+    for) and CPU seconds, with "stdout"/"stderr" where piped. It runs under a small launcher:
+    os.wait4 on a direct child would not do for the memory, since a child that subprocess starts
+    (by vfork) carries its parent's peak resident size through exec, and this script's own peak
+    would be a floor under every number; the launcher's (about 10 MB) is the floor instead."""
+    with tempfile.TemporaryDirectory() as tmp:
+        report = Path(tmp) / "usage.json"
+        tick = time.perf_counter()
+        process = subprocess.Popen([sys.executable, "-c", _LAUNCHER, str(report), *cmd], **popen)
+        stdout, stderr = process.communicate()
+        wall = time.perf_counter() - tick
+        code, rss, cpu = json.loads(report.read_text()) if report.exists() else (process.returncode, 0, 0.0)
+    peak_mb = rss / 2**20 if sys.platform == "darwin" else rss / 1024
+    return {"rc": code, "wall_s": wall, "peak_mb": peak_mb, "cpu_s": cpu, "stdout": stdout, "stderr": stderr}

@@ -22,7 +22,7 @@ flowcam_cli.synthetic) it runs
   "every frame registered", and it scores all frames beside the keyframe-only default).
 
 Each method runs in its own child process (COLMAP too: `--_colmap-child`), so its wall time and
-peak memory (the child's maximum resident set size, from os.wait4) are end to end: for COLMAP
+peak memory (the child's own maximum resident set size, `common.run_child`) are end to end: for COLMAP
 the image resize, feature extraction, matching and mapping; for flowcam the whole command,
 interpreter start-up included. Both use every CPU core. Every estimate is scored by the
 referee, ../shared/tools/trajeval.py (Sim(3)-aligned ATE as % of the GT path length, mean
@@ -58,7 +58,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import re
 import shlex
 import shutil
@@ -67,6 +66,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from common import run_child
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
@@ -186,17 +187,12 @@ def prepare_sequence(name: str, work: Path) -> dict:
 
 
 def run_measured(cmd: list[str], log_path: Path, env: dict | None = None) -> dict:
-    """Run cmd with stdout+stderr to log_path. Wall time around the child, and its own peak
-    memory: ru_maxrss from os.wait4 (that child and the descendants it waited for)."""
+    """Run cmd with stdout+stderr to log_path: wall time around the child and its own peak memory
+    (`common.run_child`)."""
     log_path.parent.mkdir(parents=True, exist_ok=True)
     with open(log_path, "wb") as out:
-        start = time.perf_counter()
-        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env)
-        _, status, usage = os.wait4(proc.pid, 0)
-        wall = time.perf_counter() - start
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    kib = usage.ru_maxrss / (1024 if sys.platform == "darwin" else 1)  # bytes on macOS, KiB on Linux
-    return {"rc": proc.returncode, "wall_s": wall, "peak_mb": kib / 1024, "log": str(log_path)}
+        done = run_child(cmd, stdout=out, stderr=subprocess.STDOUT, env=env)
+    return {"rc": done["rc"], "wall_s": done["wall_s"], "peak_mb": done["peak_mb"], "log": str(log_path)}
 
 
 def log_tail(path: str, lines: int = 15) -> str:
