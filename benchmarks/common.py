@@ -49,7 +49,6 @@ def parse_with_output(parser: argparse.ArgumentParser, prefix: str):
     return args, work_folder(args.work, prefix), Rows(args.json)
 
 
-
 # waits for the command and writes its exit code, peak resident size (KiB on Linux, bytes on
 # macOS) and CPU seconds, with those of the descendants it waited for
 _LAUNCHER = ("import json, os, subprocess, sys; child = subprocess.Popen(sys.argv[2:]); "

@@ -592,7 +592,8 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
     if refine_focal and focal_from == "features" and len(parts) > 1:
         calibration_tracks = bounded(parts[1], min(max_observations or CALIBRATION_OBSERVATIONS,
                                                    CALIBRATION_OBSERVATIONS))[0]
-    ba_total = BA_ITERATIONS * (1 if calibration_tracks is None else 3 if camera_model == "auto" and refine_extra else 2)
+    select_distortion = camera_model == "auto"  # k1 only where the feature tracks determine it
+    ba_total = BA_ITERATIONS * (1 if calibration_tracks is None else 3 if select_distortion and refine_extra else 2)
 
     def adjusted(world, cam, advance, init="depth"):
         """One start's adjustment (see `_sparse_model`); with unknown intrinsics, the camera from
@@ -600,7 +601,7 @@ def reconstruct(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.nd
         calibration = None
         if calibration_tracks is not None:
             held, calibration = _feature_calibration(world, cam, size, names, images, depth, calibration_tracks,
-                                                     refine_extra=refine_extra, select_distortion=camera_model == "auto",
+                                                     refine_extra=refine_extra, select_distortion=select_distortion,
                                                      advance=advance, init=init)
             if held is not None:  # from the features' cameras, which agree with it
                 result = _sparse_model(held[0], held[1], size, names, images, depth, all_tracks, adjust=True,
@@ -912,12 +913,14 @@ def _feature_calibration(world, camera, size, names, images, depth, feature_trac
     (camera model auto), a k1 within DISTORTION_SIGMAS of its uncertainty from 0 is not supported
     by the data: it is held at 0 and the focal length adjusted again without it (a free k1 the
     data do not determine trades against the focal length and bends the poses)."""
-    rec, stats, usable = _sparse_model(world, camera, size, names, images, depth, feature_tracks, adjust=True,
-                                       refine_focal=True, refine_extra=refine_extra, advance=advance, init=init)
+    def fit(start, cam, extra, how):  # the adjustment and, where it kept enough points, its uncertainty
+        rec, stats, usable = _sparse_model(start, cam, size, names, images, depth, feature_tracks, adjust=True,
+                                           refine_focal=True, refine_extra=extra, advance=advance, init=how)
+        determined = usable and stats["points3D"] >= MIN_CALIBRATION_POINTS
+        return rec, stats, usable, colmap.focal_uncertainty(rec, refine_extra=extra) if determined else None
+
+    rec, stats, usable, uncertainty = fit(world, camera, refine_extra, init)
     report: dict = {}
-    uncertainty = None
-    if usable and stats["points3D"] >= MIN_CALIBRATION_POINTS:
-        uncertainty = colmap.focal_uncertainty(rec, refine_extra=refine_extra)
     if select_distortion and refine_extra and uncertainty is not None and uncertainty.get("distortion_std"):
         k1, sigma = stats["camera"]["k1"], uncertainty["distortion_std"][0]
         kept = sigma is not None and abs(k1) >= DISTORTION_SIGMAS * sigma
@@ -929,12 +932,7 @@ def _feature_calibration(world, camera, size, names, images, depth, feature_trac
             for i in pinhole.extra_params_idxs():
                 params[i] = 0.0
             pinhole.params = params
-            rec, stats, usable = _sparse_model(colmap.read_model(rec, len(names))[0], pinhole, size, names, images,
-                                               depth, feature_tracks, adjust=True, refine_focal=True,
-                                               refine_extra=False, advance=advance, init="triangulate")
-            uncertainty = None
-            if usable and stats["points3D"] >= MIN_CALIBRATION_POINTS:
-                uncertainty = colmap.focal_uncertainty(rec, refine_extra=False)
+            rec, stats, usable, uncertainty = fit(colmap.read_model(rec, len(names))[0], pinhole, False, "triangulate")
     report.update({"points3D": stats["points3D"], "rms_px": stats["rms_px"], "camera": stats["camera"]})
     if not usable or stats["points3D"] < MIN_CALIBRATION_POINTS:
         report["rejected"] = f"the feature tracks alone gave no usable adjustment ({stats['points3D']} points)"
