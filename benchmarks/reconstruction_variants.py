@@ -3,7 +3,7 @@ the bundle adjustment, and which camera model to fit beside known intrinsics.
 
     python benchmarks/reconstruction_variants.py [--sequences NAME ...] [--shares 0.1 0.25] [--seeds 3]
         [--spans 8 4 3] [--camera-models simple_radial opencv] [--work DIR] [--json rows.json]
-    python benchmarks/reconstruction_variants.py --unknown-intrinsics [--sequences NAME ...]
+    python benchmarks/reconstruction_variants.py --unknown-intrinsics [--sequences NAME ...] [--loss-scales 2 1]
 
 For every sequence (default: the shared sequences in ../shared/data but the static one, and the
 synthetic kinds forward, orbit, pan and shake of benchmarks/ablation.py), `flowcam poses` runs
@@ -17,6 +17,8 @@ Variants, each against "no cut" (the default stage):
   network's cut beats no cut and every random draw);
 - the flow tracks cut into pieces of at most N keyframes (`--track-span N`: do long
   chained-flow tracks carry drift?);
+- the scale of the adjustments' Cauchy loss (`--loss-scales`: how much should the residuals
+  beyond a pixel count?);
 - `--camera-model M` with the intrinsics held: radial distortion refined beside them
   (`simple_radial`: k1; `opencv`: k1, k2, p1, p2), for intrinsics that are nominal rather than
   calibrated for the lens; and, for a sequence with a distortion.txt (ingp_fox), its known
@@ -64,23 +66,26 @@ class _Quiet:
 FOCAL_FROM_ALL = "focal from all tracks"
 
 
-def variants(shares: list[float], seeds: int, spans: list[int], camera_models: list[str], unknown: bool = False):
-    """(label, confidence share, random seed or None, track span, camera model)."""
+def variants(shares: list[float], seeds: int, spans: list[int], camera_models: list[str], unknown: bool = False,
+             loss_scales: list[float] = ()):
+    """(label, confidence share, random seed or None, track span, camera model, loss scale px)."""
+    for scale in loss_scales:
+        yield f"loss scale {scale:g} px", 0.0, None, 0, "auto", scale
     if unknown:
-        yield "focal from features (default)", 0.0, None, 0, "auto"
-        yield "features, k1 always", 0.0, None, 0, "simple_radial"
-        yield FOCAL_FROM_ALL, 0.0, None, 0, "auto"
+        yield "focal from features (default)", 0.0, None, 0, "auto", None
+        yield "features, k1 always", 0.0, None, 0, "simple_radial", None
+        yield FOCAL_FROM_ALL, 0.0, None, 0, "auto", None
         return
-    yield "no cut", 0.0, None, 0, "auto"
+    yield "no cut", 0.0, None, 0, "auto", None
     for share in shares:
-        yield f"network {share:g}", share, None, 0, "auto"
+        yield f"network {share:g}", share, None, 0, "auto", None
         for seed in range(seeds):
-            yield f"random {share:g}", share, seed, 0, "auto"
+            yield f"random {share:g}", share, seed, 0, "auto", None
     for span in spans:
-        yield f"span {span}", 0.0, None, span, "auto"
+        yield f"span {span}", 0.0, None, span, "auto", None
     for model in camera_models:
-        yield f"camera {model}", 0.0, None, 0, model
-    yield "distortion.txt", 0.0, None, 0, "auto"
+        yield f"camera {model}", 0.0, None, 0, model, None
+    yield "distortion.txt", 0.0, None, 0, "auto", None
 
 
 def structure_scale(model, names: list[str], indices: list[int], truth: dict, sim3_scale: float,
@@ -126,9 +131,13 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--spans", type=int, nargs="*", default=[8, 4, 3])
     parser.add_argument("--camera-models", nargs="*", default=[], choices=("pinhole", "simple_radial", "opencv"))
+    parser.add_argument("--loss-scales", type=float, nargs="*", default=[],
+                        help="also adjust with these scales (px) of the Cauchy loss, the default's being "
+                             "reconstruction.LOSS_SCALE_PX")
     parser.add_argument("--unknown-intrinsics", action="store_true",
                         help="run without intrinsics; compare the focal length's sources (see above)")
     args, work, rows = parse_with_output(parser, "flowcam-variants-")
+    default_loss = reconstruction.LOSS_SCALE_PX
     for name in args.sequences:
         source, folder = sequence(name, work)
         unknown = args.unknown_intrinsics
@@ -150,8 +159,8 @@ def main() -> None:
         truth = read_tum(folder / "gt_poses.txt")
         results: dict[str, list] = {}
         known = folder / "distortion.txt"
-        for label, share, seed, span, camera_model in variants(args.shares, args.seeds, args.spans,
-                                                               args.camera_models, unknown):
+        for label, share, seed, span, camera_model, loss_scale in variants(
+                args.shares, args.seeds, args.spans, args.camera_models, unknown, args.loss_scales):
             if label == "distortion.txt" and not known.exists():
                 continue
             distortion = None
@@ -164,6 +173,7 @@ def main() -> None:
             scratch = work / f"{name}_variant"
             shutil.rmtree(scratch, ignore_errors=True)
             scratch.mkdir()
+            reconstruction.LOSS_SCALE_PX = default_loss if loss_scale is None else loss_scale
             try:
                 rec = reconstruction.reconstruct(
                     inference.world_from_cam, inference.intrinsics, inference.depth, keyframes.images, tracks, broken,

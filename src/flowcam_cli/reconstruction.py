@@ -44,9 +44,11 @@ from .flow import pose_from_matches
 from .tracks import Tracks, add_links, connected_pieces, split_at_pairs, split_by_span, split_unconfident, track_colors
 from .workspace import DiskArray
 
-VERSION = 6  # 2: the focal length's uncertainty; 3: pieces; 4: the global mapper on windows of long videos;
-# 5: the focal length from the feature tracks; 6: from them by default, k1 only where the data support it
+VERSION = 7  # 2: the focal length's uncertainty; 3: pieces; 4: the global mapper on windows of long videos;
+# 5: the focal length from the feature tracks; 6: from them by default, k1 only where the data support it;
+# 7: the Cauchy loss's scale 2 -> 0.5 px
 OUTLIER_PX = 4.0  # observations reprojecting worse than this after the first pass are dropped
+LOSS_SCALE_PX = 0.5  # the adjustments' Cauchy loss: a residual of this many px counts half as much as a small one
 MIN_FRAME_OBSERVATIONS = 10  # a keyframe seen by fewer point tracks counts as not registered
 DEFAULT_MAX_OBSERVATIONS = 2_000_000  # about 3.5 GB of bundle adjustment; --max-memory scales it
 BYTES_PER_OBSERVATION = 2000  # measured: 1.5-1.7 kB of peak memory per adjusted observation (global mapper, Ceres, covariance)
@@ -973,7 +975,7 @@ def _sparse_model(world_from_cam, camera, size, names, images, depth, all_tracks
         "reprojection_error_px_before": colmap.mean_reprojection_error(rec),
     }
     usable = False
-    flags = {"refine_focal": refine_focal, "refine_extra": refine_extra}
+    flags = {"refine_focal": refine_focal, "refine_extra": refine_extra, "loss_scale_px": LOSS_SCALE_PX}
     if adjust and tracks.count >= 10:
         runs = [colmap.bundle_adjust(rec, **flags, max_iterations=BA_PASSES[0], on_iterations=advance)]
         cameras, _, _, _ = colmap.read_model(rec, frames)
