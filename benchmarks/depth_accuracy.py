@@ -1,14 +1,15 @@
 """Depth-map accuracy against ground truth: the dense multi-view depth against the network's.
 
     python benchmarks/depth_accuracy.py [--sequences orbit forward pan shake 7scenes] [--finetune 0 50]
-        [--methods dense network] [--camera-model auto] [--angles 1 0.5] [--work DIR] [--json rows.json]
+        [--methods dense network] [--camera-model auto] [--unknown-intrinsics] [--angles 1 0.5]
+        [--work DIR] [--json rows.json]
 
 For every sequence — synthetic "room" scenes of the trajectory kinds forward, orbit, pan and shake
 (60 frames at 320x240 rendered by flowcam_cli.training.synthetic, exact z-depth), and 7scenes'
 first 300 frames with its Kinect depth (`../shared/data/7scenes_redkitchen_f0000-0299/depth/`,
 uint16 mm; the depth camera is not registered to the colour camera, a few cm apart with other
 intrinsics, so read those rows at the 5-10 % level) — it runs `flowcam poses` with the true
-intrinsics twice, `--depth-method dense` (the default) and `--depth-method network` (`--methods`
+intrinsics (or, with `--unknown-intrinsics`, without any) twice, `--depth-method dense` (the default) and `--depth-method network` (`--methods`
 picks), with `--camera-model` passed on, and, for each `--finetune` budget above 0, `flowcam
 finetune` on both results.
 
@@ -143,6 +144,9 @@ def main() -> None:
     parser.add_argument("--finetune", type=int, nargs="+", default=[0])
     parser.add_argument("--methods", nargs="+", choices=("dense", "network"), default=["dense", "network"])
     parser.add_argument("--camera-model", default="auto", help="passed to flowcam poses")
+    parser.add_argument("--unknown-intrinsics", action="store_true",
+                        help="run flowcam without the sequence's intrinsics (a nominal calibration held as given "
+                             "can leave the depth out of scale with the camera path; estimated, it need not)")
     parser.add_argument("--angles", type=float, nargs="*", default=[],
                         help="also compute the dense depth again on each dense run's stages with these minimum "
                              "triangulation angles (degrees), before any fine-tuning")
@@ -162,10 +166,12 @@ def main() -> None:
             source = sequence / "video.mp4"
         k = (sequence / "intrinsics.txt").read_text().split()
         for method in args.methods:
-            out = work / f"{name}_{method}"
+            out = work / f"{name}_{method}{'_unknown' if args.unknown_intrinsics else ''}"
             shutil.rmtree(out, ignore_errors=True)
-            flowcam("poses", str(source), "--out", str(out), "--intrinsics", ",".join(k[:4]), "--depth-method", method,
+            given = [] if args.unknown_intrinsics else ["--intrinsics", ",".join(k[:4])]
+            flowcam("poses", str(source), "--out", str(out), *given, "--depth-method", method,
                     "--camera-model", args.camera_model)
+            label = f"{method}, no intrinsics" if args.unknown_intrinsics else method
             if method == "dense":
                 for angle in args.angles:
                     rows.add({"sequence": name, "depth": f"dense, {angle:g}°", "camera_model": args.camera_model,
@@ -173,7 +179,7 @@ def main() -> None:
             for budget in args.finetune:
                 if budget:
                     flowcam("finetune", str(out), "--steps", str(budget))
-                row = {"sequence": name, "depth": method, "camera_model": args.camera_model, "finetune_steps": budget,
+                row = {"sequence": name, "depth": label, "camera_model": args.camera_model, "finetune_steps": budget,
                        **scores(out, sequence)}
                 rows.add(row)
     print("\n| sequence | depth | fine-tune steps | abs-rel (global scale) | RMSE | δ<1.25 | abs-rel (median scale) | "
