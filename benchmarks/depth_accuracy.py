@@ -9,9 +9,9 @@ For every sequence — synthetic "room" scenes of the trajectory kinds forward, 
 first 300 frames with its Kinect depth (`../shared/data/7scenes_redkitchen_f0000-0299/depth/`,
 uint16 mm; the depth camera is not registered to the colour camera, a few cm apart with other
 intrinsics, so read those rows at the 5-10 % level) — it runs `flowcam poses` with the true
-intrinsics (or, with `--unknown-intrinsics`, without any) twice, `--depth-method dense` (the default) and `--depth-method network` (`--methods`
-picks), with `--camera-model` passed on, and, for each `--finetune` budget above 0, `flowcam
-finetune` on both results.
+intrinsics (or, with `--unknown-intrinsics`, without any) twice, `--depth-method dense` (the
+default) and `--depth-method network` (`--methods` picks), with `--camera-model` passed on, and,
+for each `--finetune` budget above 0, `flowcam finetune` on both results.
 
 Scores every keyframe's depth map (depth/STEM.npy; pixels where both are valid) against the
 ground truth resized to the map's size by nearest neighbour, with
