@@ -217,10 +217,10 @@ def _adjustment(rec: pycolmap.Reconstruction, *, refine_focal: bool,
     return options, config
 
 
-def bundle_adjust(rec: pycolmap.Reconstruction, *, refine_focal: bool, refine_extra: bool = False,
-                  loss_scale_px: float = 2.0, max_iterations: int = 50, on_iterations=None) -> dict:
+def bundle_adjust(rec: pycolmap.Reconstruction, *, refine_focal: bool, loss_scale_px: float,
+                  refine_extra: bool = False, max_iterations: int = 50, on_iterations=None) -> dict:
     """Refine poses and points (and the focal length, the distortion coefficients when asked)
-    with a robust (Cauchy) loss.
+    with a robust (Cauchy) loss of scale `loss_scale_px` (the reconstruction's is LOSS_SCALE_PX).
     The first two cameras fix the gauge (the first pose, and the scale by the second's position).
     Solved in chunks of ITERATION_CHUNK iterations until converged or `max_iterations` ran, so
     that `on_iterations(n)` reports progress."""
