@@ -2,7 +2,7 @@
 
     python benchmarks/compare_colmap.py [--sequences NAME ...] [--colmap-size 640]
         [--colmap-mappers incremental global] [--skip-colmap] [--skip-flowcam] [--json rows.json]
-        [--work DIR] [--flowcam-args "..."]
+        [--work DIR] [--flowcam-args "..."] [--flowcam-input frames|video]
 
 For every sequence (default: each real sequence in ../shared/data, then synthetic "room" scenes
 of the trajectory kinds forward, orbit, pan and shake, 60 frames at 320x240 rendered by
@@ -14,8 +14,11 @@ flowcam_cli.synthetic) it runs
   (PINHOLE, held fixed in bundle adjustment) and once without (SIMPLE_RADIAL, refined). The
   images are the sequence's frames resized to --colmap-size on the long side, named by frame
   index; the best (most registered images) of the returned models is scored;
-- `flowcam poses` on an mp4 encoded from the same frames (mp4v, at the sequence's rate, so a
-  decoded frame number equals its frames/ index): --refine ba with the true intrinsics
+- `flowcam poses` on the same frames (the sequence's image folder, the files COLMAP's images are
+  resized from; with `--flowcam-input video`, an mp4 encoded from them instead: mp4v at the
+  sequence's rate, so a decoded frame number equals its frames/ index — a lossy encoding, about
+  32 dB PSNR on the synthetic clips, which costs flowcam accuracy COLMAP is not charged; the
+  synthetic clips' own video.mp4 is that encoding): --refine ba with the true intrinsics
   (--intrinsics fx,fy,cx,cy) and without, each run 3 times (the median run is shown, with the
   spread), --refine none with them, and --refine ba with them and --stride 1, which writes
   every frame (the dynamic keyframe choice writes only keyframes, so only that run can show
@@ -140,8 +143,9 @@ def encode_video(frames: list[Path], path: Path, fps: float) -> Path:
     return path
 
 
-def prepare_sequence(name: str, work: Path) -> dict:
-    """Sequence folder, the frames to use, the video for flowcam, intrinsics and notes."""
+def prepare_sequence(name: str, work: Path, flowcam_input: str = "frames") -> dict:
+    """Sequence folder, the frames to use, flowcam's input (the frames folder, or the video
+    encoded from it: `flowcam_input`), intrinsics and notes."""
     kind = name[len("synthetic_"):] if name.startswith("synthetic_") else name
     notes = []
     if (SHARED / name / "gt_poses.txt").exists():
@@ -150,8 +154,10 @@ def prepare_sequence(name: str, work: Path) -> dict:
         frames_dir = undist if undist.is_dir() and any(undist.iterdir()) else seq_dir / "frames"
         fps = next((v for k, v in FPS_BY_PREFIX.items() if name.startswith(k)), 10.0)
         frames = frame_files(frames_dir)
-        log(f"[{name}] encoding {len(frames)} frames from {frames_dir.name}/ at {fps:g} fps")
-        video_path = encode_video(frames, work / "videos" / f"{name}.mp4", fps)
+        video_path = None
+        if flowcam_input == "video":
+            log(f"[{name}] encoding {len(frames)} frames from {frames_dir.name}/ at {fps:g} fps")
+            video_path = encode_video(frames, work / "videos" / f"{name}.mp4", fps)
         if (seq_dir / "distortion.txt").exists() and frames_dir.name == "frames":
             notes.append("frames mildly distorted; both tools get pinhole K")
     elif kind in SYNTHETIC_KINDS or kind == "static":
@@ -178,7 +184,8 @@ def prepare_sequence(name: str, work: Path) -> dict:
     in_range = {int(re.findall(r"\d+", f.stem)[-1]) for f in frames}
     return {"name": name, "seq_dir": seq_dir, "frames_dir": frames_dir, "frames": frames,
             "n_frames": len(frames), "n_gt": len(gt_indices(seq_dir) & in_range), "fps": fps,
-            "video": video_path, "K": (fx, fy, cx, cy), "size": (w, h), "static": static, "notes": notes}
+            "flowcam_input": video_path if flowcam_input == "video" else frames_dir, "K": (fx, fy, cx, cy),
+            "size": (w, h), "static": static, "notes": notes}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -376,7 +383,7 @@ def run_flowcam(seq: dict, settings: dict, extra: list[str], out: Path) -> dict:
 
 
 def _run_flowcam_once(seq: dict, settings: dict, extra: list[str], out: Path) -> dict:
-    cmd = [*flowcam_command(), "poses", str(seq["video"]), "--out", str(out), "--quiet", "--overwrite"]
+    cmd = [*flowcam_command(), "poses", str(seq["flowcam_input"]), "--out", str(out), "--quiet", "--overwrite"]
     if settings["known"]:
         cmd += ["--intrinsics", ",".join(f"{v:.6f}" for v in seq["K"])]
     cmd += ["--refine", settings["refine"]]
@@ -617,6 +624,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--work", type=Path, metavar="DIR", help="scratch folder (kept); default a temporary one")
     parser.add_argument("--flowcam-args", default="", metavar='"..."', help="extra args for every flowcam run, e.g. --flowcam-args \"--resolution 256\" "
                              "(a single option without a value: --flowcam-args=--text)")
+    parser.add_argument("--flowcam-input", choices=["frames", "video"], default="frames",
+                        help="what flowcam reads: the frames COLMAP reads (default) or an mp4v video encoded from "
+                             "them (lossy)")
     parser.add_argument("--_colmap-child", dest="colmap_child", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
 
@@ -645,7 +655,7 @@ def main(argv: list[str] | None = None) -> int:
     all_rows, results = [], []
     try:
         for name in names:
-            seq = prepare_sequence(name, work)
+            seq = prepare_sequence(name, work, args.flowcam_input)
             rows = {}
             for key, label, kind, settings in METHODS:
                 row = {"sequence": seq["name"], "method": key, "label": label, "kind": kind, "settings": settings}
@@ -684,7 +694,7 @@ def main(argv: list[str] | None = None) -> int:
         print(overall(results))
 
         if args.json:
-            payload = {"colmap_size": args.colmap_size, "flowcam_args": extra, "rows": all_rows,
+            payload = {"colmap_size": args.colmap_size, "flowcam_args": extra, "flowcam_input": args.flowcam_input, "rows": all_rows,
                        "verdicts": {s["name"]: v for s, _, v in results}}
             args.json.parent.mkdir(parents=True, exist_ok=True)
             args.json.write_text(json.dumps(payload, indent=2, default=str))
