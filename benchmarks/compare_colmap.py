@@ -2,7 +2,7 @@
 
     python benchmarks/compare_colmap.py [--sequences NAME ...] [--colmap-size 640]
         [--colmap-mappers incremental global] [--skip-colmap] [--skip-flowcam] [--json rows.json]
-        [--work DIR] [--flowcam-args "..."] [--flowcam-input frames|video]
+        [--work DIR] [--flowcam-args "..."] [--input frames|video]
 
 For every sequence (default: each real sequence in ../shared/data, then synthetic "room" scenes
 of the trajectory kinds forward, orbit, pan and shake, 60 frames at 320x240 rendered by
@@ -15,14 +15,17 @@ flowcam_cli.synthetic) it runs
   images are the sequence's frames resized to --colmap-size on the long side, named by frame
   index; the best (most registered images) of the returned models is scored;
 - `flowcam poses` on the same frames (the sequence's image folder, the files COLMAP's images are
-  resized from; with `--flowcam-input video`, an mp4 encoded from them instead: mp4v at the
-  sequence's rate, so a decoded frame number equals its frames/ index — a lossy encoding, about
-  32 dB PSNR on the synthetic clips, which costs flowcam accuracy COLMAP is not charged; the
-  synthetic clips' own video.mp4 is that encoding): --refine ba with the true intrinsics
+  resized from): --refine ba with the true intrinsics
   (--intrinsics fx,fy,cx,cy) and without, each run 3 times (the median run is shown, with the
   spread), --refine none with them, and --refine ba with them and --stride 1, which writes
   every frame (the dynamic keyframe choice writes only keyframes, so only that run can show
   "every frame registered", and it scores all frames beside the keyframe-only default).
+
+With `--input video` both read a lossy video instead: an mp4 encoded from the frames (mp4v at
+the sequence's rate, so a decoded frame number equals its frames/ index; the synthetic clips'
+own video.mp4 is that encoding, about 32 dB PSNR), which flowcam reads as a video and COLMAP as
+its decoded frames. Compression costs both tools accuracy; the default gives both the same
+lossless frames.
 
 Each method runs in its own child process (COLMAP too: `--_colmap-child`), so its wall time and
 peak memory (the child's own maximum resident set size, `common.run_child`) are end to end: for COLMAP
@@ -143,9 +146,10 @@ def encode_video(frames: list[Path], path: Path, fps: float) -> Path:
     return path
 
 
-def prepare_sequence(name: str, work: Path, flowcam_input: str = "frames") -> dict:
-    """Sequence folder, the frames to use, flowcam's input (the frames folder, or the video
-    encoded from it: `flowcam_input`), intrinsics and notes."""
+def prepare_sequence(name: str, work: Path, source: str = "frames") -> dict:
+    """Sequence folder, the frames COLMAP reads and flowcam's input (`source` "frames": the
+    sequence's frames folder; "video": the mp4 encoded from it and, for COLMAP, its decoded
+    frames), intrinsics and notes."""
     kind = name[len("synthetic_"):] if name.startswith("synthetic_") else name
     notes = []
     if (SHARED / name / "gt_poses.txt").exists():
@@ -155,7 +159,7 @@ def prepare_sequence(name: str, work: Path, flowcam_input: str = "frames") -> di
         fps = next((v for k, v in FPS_BY_PREFIX.items() if name.startswith(k)), 10.0)
         frames = frame_files(frames_dir)
         video_path = None
-        if flowcam_input == "video":
+        if source == "video":
             log(f"[{name}] encoding {len(frames)} frames from {frames_dir.name}/ at {fps:g} fps")
             video_path = encode_video(frames, work / "videos" / f"{name}.mp4", fps)
         if (seq_dir / "distortion.txt").exists() and frames_dir.name == "frames":
@@ -182,9 +186,12 @@ def prepare_sequence(name: str, work: Path, flowcam_input: str = "frames") -> di
         notes.append("static")
     fx, fy, cx, cy, w, h = read_intrinsics(seq_dir)
     in_range = {int(re.findall(r"\d+", f.stem)[-1]) for f in frames}
+    if source == "video":
+        frames = decode_video(video_path, frames, work / "decoded" / name)
+        notes.append("both read the mp4v video")
     return {"name": name, "seq_dir": seq_dir, "frames_dir": frames_dir, "frames": frames,
             "n_frames": len(frames), "n_gt": len(gt_indices(seq_dir) & in_range), "fps": fps,
-            "flowcam_input": video_path if flowcam_input == "video" else frames_dir, "K": (fx, fy, cx, cy),
+            "flowcam_input": video_path if source == "video" else frames_dir, "K": (fx, fy, cx, cy),
             "size": (w, h), "static": static, "notes": notes}
 
 
@@ -604,6 +611,25 @@ def overall(results: list[tuple[dict, dict, dict]]) -> str:
 # ----------------------------------------------------------------------------------------------
 
 
+def decode_video(path: Path, frames: list[Path], folder: Path) -> list[Path]:
+    """The video's frames as PNGs named like `frames` (the k-th decoded frame is frames[k])."""
+    from flowcam_cli import video
+
+    folder.mkdir(parents=True, exist_ok=True)
+    out = [folder / f"{f.stem}.png" for f in frames]
+    if all(p.exists() and p.stat().st_mtime > path.stat().st_mtime for p in out):
+        return out
+    count = 0
+    for frame in video.FrameSource(path).frames():
+        if count == len(out):
+            break
+        video.write_image(out[count], frame.image)
+        count += 1
+    if count < len(out):
+        raise SystemExit(f"{path} decoded to {count} frames, not {len(out)}")
+    return out
+
+
 def default_sequences() -> list[str]:
     shared = sorted(p.name for p in SHARED.iterdir() if (p / "gt_poses.txt").exists() and (p / "frames").is_dir())
     return shared + [f"synthetic_{k}" for k in SYNTHETIC_KINDS]
@@ -624,9 +650,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--work", type=Path, metavar="DIR", help="scratch folder (kept); default a temporary one")
     parser.add_argument("--flowcam-args", default="", metavar='"..."', help="extra args for every flowcam run, e.g. --flowcam-args \"--resolution 256\" "
                              "(a single option without a value: --flowcam-args=--text)")
-    parser.add_argument("--flowcam-input", choices=["frames", "video"], default="frames",
-                        help="what flowcam reads: the frames COLMAP reads (default) or an mp4v video encoded from "
-                             "them (lossy)")
+    parser.add_argument("--input", choices=["frames", "video"], default="frames",
+                        help="what both tools read: the sequence's frames (default) or an mp4v video encoded "
+                             "from them (lossy; COLMAP reads its decoded frames)")
     parser.add_argument("--_colmap-child", dest="colmap_child", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
 
@@ -655,7 +681,7 @@ def main(argv: list[str] | None = None) -> int:
     all_rows, results = [], []
     try:
         for name in names:
-            seq = prepare_sequence(name, work, args.flowcam_input)
+            seq = prepare_sequence(name, work, args.input)
             rows = {}
             for key, label, kind, settings in METHODS:
                 row = {"sequence": seq["name"], "method": key, "label": label, "kind": kind, "settings": settings}
@@ -694,7 +720,7 @@ def main(argv: list[str] | None = None) -> int:
         print(overall(results))
 
         if args.json:
-            payload = {"colmap_size": args.colmap_size, "flowcam_args": extra, "flowcam_input": args.flowcam_input, "rows": all_rows,
+            payload = {"colmap_size": args.colmap_size, "flowcam_args": extra, "input": args.input, "rows": all_rows,
                        "verdicts": {s["name"]: v for s, _, v in results}}
             args.json.parent.mkdir(parents=True, exist_ok=True)
             args.json.write_text(json.dumps(payload, indent=2, default=str))
