@@ -2,13 +2,14 @@
 
     python benchmarks/depth_accuracy.py [--sequences orbit forward pan shake 7scenes] [--finetune 0 50]
         [--methods dense network] [--camera-model auto] [--unknown-intrinsics] [--angles 1 0.5]
-        [--work DIR] [--json rows.json]
+        [--input video|frames] [--work DIR] [--json rows.json]
 
 For every sequence — synthetic "room" scenes of the trajectory kinds forward, orbit, pan and shake
 (60 frames at 320x240 rendered by flowcam_cli.training.synthetic, exact z-depth), and 7scenes'
 first 300 frames with its Kinect depth (`../shared/data/7scenes_redkitchen_f0000-0299/depth/`,
 uint16 mm; the depth camera is not registered to the colour camera, a few cm apart with other
-intrinsics, so read those rows at the 5-10 % level) — it runs `flowcam poses` with the true
+intrinsics, so read those rows at the 5-10 % level) — it runs `flowcam poses` (on the synthetic
+clip's mp4v video, lossy, or with `--input frames` its lossless frames) with the true
 intrinsics (or, with `--unknown-intrinsics`, without any) twice, `--depth-method dense` (the
 default) and `--depth-method network` (`--methods` picks), with `--camera-model` passed on, and,
 for each `--finetune` budget above 0, `flowcam finetune` on both results.
@@ -150,6 +151,9 @@ def main() -> None:
     parser.add_argument("--angles", type=float, nargs="*", default=[],
                         help="also compute the dense depth again on each dense run's stages with these minimum "
                              "triangulation angles (degrees), before any fine-tuning")
+    parser.add_argument("--input", choices=("video", "frames"), default="video",
+                        help="what flowcam reads of a synthetic sequence: its mp4v video (default, lossy) or its "
+                             "frames")
     add_output_options(parser)
     args = parser.parse_args()
     work = work_folder(args.work, "flowcam-depth-")
@@ -163,15 +167,18 @@ def main() -> None:
             source = sequence / "frames"
         else:
             sequence = synthetic_sequence(name, work)
-            source = sequence / "video.mp4"
+            source = sequence / ("video.mp4" if args.input == "video" else "frames")
         k = (sequence / "intrinsics.txt").read_text().split()
         for method in args.methods:
-            out = work / f"{name}_{method}{'_unknown' if args.unknown_intrinsics else ''}"
+            suffix = ("_unknown" if args.unknown_intrinsics else "") + ("_frames" if args.input == "frames" else "")
+            out = work / f"{name}_{method}{suffix}"
             shutil.rmtree(out, ignore_errors=True)
             given = [] if args.unknown_intrinsics else ["--intrinsics", ",".join(k[:4])]
             flowcam("poses", str(source), "--out", str(out), *given, "--depth-method", method,
                     "--camera-model", args.camera_model)
             label = f"{method}, no intrinsics" if args.unknown_intrinsics else method
+            if args.input == "frames" and name != "7scenes":
+                label += ", frames"
             if method == "dense":
                 for angle in args.angles:
                     rows.add({"sequence": name, "depth": f"dense, {angle:g}°", "camera_model": args.camera_model,
