@@ -2,10 +2,11 @@
 network-free starts, with and without known intrinsics, and what fine-tuning changes.
 
     python benchmarks/ablation.py [--sequences NAME ...] [--runs 1] [--finetune 50 200]
-        [--work DIR] [--json rows.json]
+        [--input video|frames] [--work DIR] [--json rows.json]
 
 For every sequence (default: the shared sequences in ../shared/data but the static one, and the
-synthetic kinds forward, orbit, pan and shake: 60 frames at 320x240 of flowcam_cli.training.synthetic),
+synthetic kinds forward, orbit, pan and shake: 60 frames at 320x240 of flowcam_cli.training.synthetic,
+read from their mp4v video or, with `--input frames`, their lossless frames),
 with the true intrinsics and without, `flowcam poses` runs with each start of its bundle
 adjustment (`--init`):
 
@@ -45,8 +46,9 @@ CONFIGS = [("auto", []), ("global", ["--init", "global"]), ("network", ["--init"
            ("essential", ["--init", "essential"]), ("constant-velocity", ["--init", "constant-velocity"])]
 
 
-def sequence(name: str, work: Path) -> tuple[Path, Path]:
-    """(input for flowcam, sequence folder with gt_poses.txt and intrinsics.txt)."""
+def sequence(name: str, work: Path, source: str = "video") -> tuple[Path, Path]:
+    """(input for flowcam, sequence folder with gt_poses.txt and intrinsics.txt). A synthetic
+    kind is read from its mp4v video (`source` "video", lossy) or its lossless frames."""
     if (SHARED / name).is_dir():
         return SHARED / name / "frames", SHARED / name
     from flowcam_cli.training import synthetic
@@ -55,7 +57,7 @@ def sequence(name: str, work: Path) -> tuple[Path, Path]:
     if not (folder / "video.mp4").exists():
         seq = synthetic.render_sequence(name, "room", n_frames=60, width=320, height=240, seed=1)
         synthetic.write_sequence(seq, folder, overwrite=True)
-    return folder / "video.mp4", folder
+    return folder / ("video.mp4" if source == "video" else "frames"), folder
 
 
 def default_sequences() -> list[str]:
@@ -92,9 +94,12 @@ def main() -> None:
     parser.add_argument("--sequences", nargs="+", default=default_sequences())
     parser.add_argument("--runs", type=int, default=1)
     parser.add_argument("--finetune", type=int, nargs="*", default=[50, 200])
+    parser.add_argument("--input", choices=("video", "frames"), default="video",
+                        help="what flowcam reads of a synthetic kind: its mp4v video (default, lossy) or its frames "
+                             "(the shared sequences are always read from their frames)")
     args, work, rows = parse_with_output(parser, "flowcam-ablation-")
     for name in args.sequences:
-        source, folder = sequence(name, work)
+        source, folder = sequence(name, work, args.input)
         for known in (True, False):
             for label, extra in CONFIGS:
                 runs = []
