@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common import SHARED, TRAJEVAL, parse_with_output
+from common import SHARED, TRAJEVAL, add_input_option, parse_with_output, synthetic_input
 
 CONFIGS = [("auto", []), ("global", ["--init", "global"]), ("network", ["--init", "network"]),
            ("network, flow only", ["--init", "network", "--no-feature-matches"]),
@@ -57,7 +57,7 @@ def sequence(name: str, work: Path, source: str = "video") -> tuple[Path, Path]:
     if not (folder / "video.mp4").exists():
         seq = synthetic.render_sequence(name, "room", n_frames=60, width=320, height=240, seed=1)
         synthetic.write_sequence(seq, folder, overwrite=True)
-    return folder / ("video.mp4" if source == "video" else "frames"), folder
+    return synthetic_input(folder, source), folder
 
 
 def default_sequences() -> list[str]:
@@ -94,9 +94,7 @@ def main() -> None:
     parser.add_argument("--sequences", nargs="+", default=default_sequences())
     parser.add_argument("--runs", type=int, default=1)
     parser.add_argument("--finetune", type=int, nargs="*", default=[50, 200])
-    parser.add_argument("--input", choices=("video", "frames"), default="video",
-                        help="what flowcam reads of a synthetic kind: its mp4v video (default, lossy) or its frames "
-                             "(the shared sequences are always read from their frames)")
+    add_input_option(parser)
     args, work, rows = parse_with_output(parser, "flowcam-ablation-")
     for name in args.sequences:
         source, folder = sequence(name, work, args.input)

@@ -21,6 +21,18 @@ def add_output_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", type=Path, default=None, help="also write the rows here")
 
 
+def add_input_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--input", choices=("video", "frames"), default="video",
+                        help="what flowcam reads of a synthetic sequence: its mp4v video (default, lossy) or its "
+                             "frames (a shared sequence is always read from its frames)")
+
+
+def synthetic_input(folder: Path, source: str) -> Path:
+    """What flowcam reads of a synthetic sequence written by `write_sequence`: its video.mp4
+    (`source` "video") or its frames folder."""
+    return folder / ("video.mp4" if source == "video" else "frames")
+
+
 def work_folder(path: Path | None, prefix: str) -> Path:
     work = path or Path(tempfile.mkdtemp(prefix=prefix))
     work.mkdir(parents=True, exist_ok=True)

@@ -43,7 +43,7 @@ import numpy as np
 from flowcam_cli import video
 from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
 
-from common import SHARED, Rows, add_output_options, work_folder
+from common import SHARED, Rows, add_input_option, add_output_options, synthetic_input, work_folder
 
 SYNTHETIC = ("orbit", "forward", "pan", "shake")
 
@@ -151,9 +151,7 @@ def main() -> None:
     parser.add_argument("--angles", type=float, nargs="*", default=[],
                         help="also compute the dense depth again on each dense run's stages with these minimum "
                              "triangulation angles (degrees), before any fine-tuning")
-    parser.add_argument("--input", choices=("video", "frames"), default="video",
-                        help="what flowcam reads of a synthetic sequence: its mp4v video (default, lossy) or its "
-                             "frames")
+    add_input_option(parser)
     add_output_options(parser)
     args = parser.parse_args()
     work = work_folder(args.work, "flowcam-depth-")
@@ -167,7 +165,7 @@ def main() -> None:
             source = sequence / "frames"
         else:
             sequence = synthetic_sequence(name, work)
-            source = sequence / ("video.mp4" if args.input == "video" else "frames")
+            source = synthetic_input(sequence, args.input)
         k = (sequence / "intrinsics.txt").read_text().split()
         for method in args.methods:
             suffix = ("_unknown" if args.unknown_intrinsics else "") + ("_frames" if args.input == "frames" else "")
