@@ -187,6 +187,19 @@ def test_the_network_fills_in_at_the_scale_of_the_measured_depth_around_it():
     assert network_fill(network, np.zeros_like(truth), 0.7) == pytest.approx(network * 0.7)  # nothing measured
 
 
+def test_depth_edges_are_steps_not_slopes():
+    from flowcam_cli.depth import EDGE_SPAN, depth_edges
+
+    columns = np.arange(60, dtype=np.float32)
+    slope = np.tile(2.0 + 0.01 * columns, (20, 1))  # a wall seen obliquely: 0.5 % per pixel
+    step = slope.copy()
+    step[:, 30:] *= 1.5  # an object's silhouette against the wall behind it
+    assert not depth_edges(slope).any()
+    band = np.flatnonzero(depth_edges(step)[10])
+    assert band.min() >= 30 - 3 * EDGE_SPAN and band.max() < 30 + 3 * EDGE_SPAN, band
+    assert not depth_edges(np.where(columns < 30, 0.0, slope)).any()  # the edge of the valid depth is not one
+
+
 def test_dense_depth_is_a_colmap_workspace_that_fuses(result, sequence):
     """--dense-depth: COLMAP's own reader takes the depth and normal maps, and its stereo fusion
     puts points on the synthetic surfaces (checked against the exact depth of a view)."""
@@ -227,6 +240,53 @@ def test_dense_depth_is_a_colmap_workspace_that_fuses(result, sequence):
     visible = z[seen] <= true_z * 1.03  # in front of the visible surface or on it, not behind it
     on_surface = np.abs(z[seen][visible] / true_z[visible] - 1) < 0.03
     assert seen.sum() > 200 and on_surface.mean() > 0.8, (seen.sum(), on_surface.mean())
+
+
+def test_dense_depth_matches_the_exact_depth_at_the_trajectorys_scale(result, sequence):
+    """Each keyframe's depth map, times the scale of the trajectory's Sim(3) alignment to the
+    ground truth (the one scale a user gets), against the renderer's exact z-depth: the
+    triangulated (confident) pixels within a few per cent, the map as a whole too, and the
+    confidence map lower where the depth is worse."""
+    out, summary = result
+    seq, _ = sequence
+    scale = evaluate_trajectory(read_trajectory(out), {i: p for i, p in enumerate(seq.world_from_cam)})["sim3_scale"]
+    measured, overall, confident_better = [], [], []
+    for name, index in zip(summary["images"], summary["keyframes"]["indices"]):
+        stem = name.rsplit(".", 1)[0]
+        estimate = np.load(out / "depth" / f"{stem}.npy") * scale
+        confidence = cv2.imread(str(out / "depth" / f"{stem}.confidence.png"), cv2.IMREAD_UNCHANGED) / 255
+        truth = video.resize_nearest(seq.depth[index].astype(np.float32), estimate.shape[::-1])
+        error = np.abs(estimate - truth) / truth
+        ok = estimate > 0
+        high = ok & (confidence > 0.5)
+        measured.append(np.median(error[high]))
+        overall.append(error[ok].mean())
+        confident_better.append(error[high].mean() < error[ok & (confidence <= 0.5)].mean())
+    # measured: median 1.0-1.6 % on the confident pixels, mean abs-rel 3.2-6.5 % per map
+    assert np.median(measured) < 0.03 and np.mean(overall) < 0.08, (measured, overall)
+    assert np.mean(confident_better) >= 0.8, confident_better
+
+
+def test_the_confidence_map_flags_occlusion_borders(result, sequence):
+    """Where the exact depth jumps (an object's silhouette against the wall behind it: one side
+    is hidden in the neighbouring views), the confidence is lower than on the surfaces."""
+    out, summary = result
+    seq, _ = sequence
+    border_conf, surface_conf = [], []
+    for name, index in zip(summary["images"], summary["keyframes"]["indices"]):
+        confidence = cv2.imread(str(out / "depth" / f"{name.rsplit('.', 1)[0]}.confidence.png"),
+                                cv2.IMREAD_UNCHANGED) / 255
+        truth = np.log(video.resize_nearest(seq.depth[index].astype(np.float32), confidence.shape[::-1]))
+        jump = np.zeros(truth.shape, bool)
+        jump[:, 1:] |= np.abs(np.diff(truth, axis=1)) > 0.1  # a 10 % step in depth between neighbours
+        jump[1:, :] |= np.abs(np.diff(truth, axis=0)) > 0.1
+        near = cv2.dilate(jump.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+        far = cv2.dilate(jump.astype(np.uint8), np.ones((31, 31), np.uint8)) == 0
+        if near.sum() > 100:
+            border_conf.append(confidence[near].mean())
+            surface_conf.append(confidence[far].mean())
+    # measured: 0.29 against 0.43 (0.46 against 0.44 before depth edges lowered the confidence)
+    assert len(border_conf) >= 3 and np.mean(border_conf) < 0.8 * np.mean(surface_conf), (border_conf, surface_conf)
 
 
 def test_depth_png_reads_as_the_npy_with_nerfstudios_rule(result):

@@ -7,14 +7,18 @@ forward-backward consistent only), by linear least squares in its depth, with th
 cameras (undistorted). A pixel's depth counts as measured where it reprojects within
 MAX_REPROJECTION_PX into at least one neighbour under a triangulation angle of MIN_ANGLE_DEG,
 and where the neighbours' own measured depth agrees with it (COLMAP's geometric consistency:
-the point moved into a neighbour must land at that neighbour's depth within CONSISTENCY).
+the point moved into a neighbour must land at that neighbour's depth within CONSISTENCY). The
+consistency check, not the angle, is what rejects ill-conditioned depth: pixels of small angle
+that pass it are still far better triangulated than the network fills them in, so the angle
+floor is only a guard against degenerate rays; small angles lower the confidence instead.
 Where it is not measured (little parallax, occlusion, no texture, a single view), the network's
 depth fills in, scaled to the measured pixels of that keyframe around it (a scale per cell of a
 coarse grid, `network_fill`) — never the other way round.
 
 Each keyframe gets a confidence in [0, 1]: for measured pixels the share of neighbours that
 agree, scaled by how well the triangulation angle conditions the depth; FILL_CONFIDENCE for
-filled pixels; 0 where there is no depth.
+filled pixels; either lowered by EDGE_CONFIDENCE near a depth discontinuity (`depth_edges`:
+occlusion borders, where flow blends the two surfaces); 0 where there is no depth.
 
 The scene unit is chosen here: poses, points and depth are all multiplied by `scene_scale` so
 that the 99th percentile of the depth is DEPTH_UNIT_TARGET units. Then depth in thousandths of a
@@ -35,15 +39,20 @@ import numpy as np
 
 from . import video
 
-VERSION = 4  # 3: the network's depth scaled locally where it fills in; 4: measured from 0.5° of triangulation angle
+VERSION = 5  # 3: the network's depth scaled locally where it fills in; 4: measured from 0.5° of triangulation angle;
+# 5: from 0.02°, confidence lowered at depth edges
 DEPTH_UNIT_TARGET = 20.0  # the 99th percentile of the depth, in scene units
 PNG_UNIT = 1e-3  # a 16-bit depth PNG counts thousandths of a scene unit
 NEIGHBOURS = 2  # keyframes on each side the flow is chained to
-MIN_ANGLE_DEG = 0.5  # below, a triangulated depth is too ill-conditioned to count as measured
+MIN_ANGLE_DEG = 0.02  # below, a triangulated depth is too ill-conditioned to count as measured (at 640 px, its
+# reprojection moves by about 0.1 px when its depth doubles: no flow resolves that)
 GOOD_ANGLE_DEG = 5.0  # at and above, the angle no longer lowers the confidence
 MAX_REPROJECTION_PX = 1.5
 CONSISTENCY = 0.02  # relative depth difference a neighbour's measured depth may have
 FILL_CONFIDENCE = 0.2
+EDGE_SPAN = 2  # px: a depth edge is a step of EDGE_STEP in log depth across 2 * EDGE_SPAN pixels
+EDGE_STEP = 0.15
+EDGE_CONFIDENCE = 0.25  # the confidence within EDGE_SPAN of a depth edge is multiplied by this
 SCALE_ROWS = 24  # the network's depth is scaled to the measured depth on a grid of this many rows
 MIN_CELL_PIXELS = 20  # measured pixels a grid cell needs for a scale of its own
 MIN_CELL_SIZE = 8  # px: fewer rows on small images
@@ -199,8 +208,7 @@ def network_fill(network: np.ndarray, measured: np.ndarray, fallback_scale: floa
     median ratio measured / network of its measured pixels (where it has `min_pixels`), cells
     without take the nearest cell's, and the scale field is interpolated bilinearly. The
     network's depth is right about shapes more than about relative distances across the image,
-    so a local scale fills far better than one per keyframe (measured: the filled pixels of a
-    synthetic forward clip 0.149 → 0.068 abs-rel, of an orbit 0.184 → 0.072). Without enough
+    so a local scale fills far better than one per keyframe (see the README's depth notes). Without enough
     measured pixels, one scale: `fallback_scale`."""
     import cv2
 
@@ -292,10 +300,30 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
         conditioning = np.clip((angle - MIN_ANGLE_DEG) / (GOOD_ANGLE_DEG - MIN_ANGLE_DEG), 0.25, 1.0)
         share = consistent / max(len(near), 1)
         confidence = np.where(keep, np.clip(share, 0, 1) * conditioning, 0.0).reshape(height, width)
-        confidence = np.where((depth <= 0) & (fill > 0), FILL_CONFIDENCE, confidence).astype(np.float32)
+        confidence = np.where((depth <= 0) & (fill > 0), FILL_CONFIDENCE, confidence)
+        confidence = np.where(depth_edges(filled), confidence * EDGE_CONFIDENCE, confidence).astype(np.float32)
         if on_frame is not None:
             on_frame()
         yield depth.astype(np.float32), filled, confidence
+
+
+def depth_edges(depth: np.ndarray, span: int = EDGE_SPAN, step: float = EDGE_STEP) -> np.ndarray:
+    """(h, w) bool: the pixels within `span` of a depth discontinuity — where the log depth
+    changes by more than `step` across 2 * span pixels, along a row or a column. Flow is smooth
+    across an object's silhouette, so the depth there is a blend of the two surfaces, many times
+    less accurate than elsewhere (see the README's depth notes); a ramp that steep is also where
+    a surface is seen so obliquely that its depth is poorly conditioned."""
+    import cv2
+
+    valid = depth > 0
+    log = np.log(np.where(valid, depth, 1.0))
+    edge = np.zeros(depth.shape, bool)
+    both = valid[:, 2 * span:] & valid[:, :-2 * span]
+    edge[:, span:-span] |= both & (np.abs(log[:, 2 * span:] - log[:, :-2 * span]) > step)
+    both = valid[2 * span:] & valid[:-2 * span]
+    edge[span:-span] |= both & (np.abs(log[2 * span:] - log[:-2 * span]) > step)
+    size = 2 * span + 1
+    return cv2.dilate(edge.astype(np.uint8), np.ones((size, size), np.uint8)) > 0
 
 
 def piece_of_frames(pieces: list[list[int]] | None, frames: int) -> np.ndarray | None:
