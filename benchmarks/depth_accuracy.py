@@ -2,13 +2,14 @@
 
     python benchmarks/depth_accuracy.py [--sequences orbit forward pan shake 7scenes] [--finetune 0 50]
         [--methods dense network] [--camera-model auto] [--unknown-intrinsics] [--angles 1 0.5]
-        [--input video|frames] [--work DIR] [--json rows.json]
+        [--input video|frames] [--seed 7] [--work DIR] [--json rows.json]
 
 For every sequence — synthetic "room" scenes of the trajectory kinds forward, orbit, pan and shake
-(60 frames at 320x240 rendered by flowcam_cli.training.synthetic, exact z-depth), and 7scenes'
+(60 frames at 320x240 rendered by flowcam_cli.training.synthetic, seed `--seed`, exact z-depth), and 7scenes'
 first 300 frames with its Kinect depth (`../shared/data/7scenes_redkitchen_f0000-0299/depth/`,
-uint16 mm; the depth camera is not registered to the colour camera, a few cm apart with other
-intrinsics, so read those rows at the 5-10 % level) — it runs `flowcam poses` (on the synthetic
+uint16 mm; the depth camera is not registered to the colour camera: its depth is looked up
+along each colour pixel's ray through the depth camera's intrinsics, the few-cm baseline between
+them is left, so read those rows at the 5-10 % level) — it runs `flowcam poses` (on the synthetic
 clip's mp4v video, lossy, or with `--input frames` its lossless frames) with the true
 intrinsics (or, with `--unknown-intrinsics`, without any) twice, `--depth-method dense` (the
 default) and `--depth-method network` (`--methods` picks), with `--camera-model` passed on, and,
@@ -48,26 +49,44 @@ from common import SHARED, Rows, add_input_option, add_output_options, synthetic
 SYNTHETIC = ("orbit", "forward", "pan", "shake")
 
 
-def synthetic_sequence(kind: str, work: Path) -> Path:
+SEED = 7
+
+
+def synthetic_sequence(kind: str, work: Path, seed: int = SEED) -> Path:
     from flowcam_cli.training import synthetic
 
-    folder = work / f"seq_{kind}"
+    folder = work / f"seq_{kind}_seed{seed}"
     if not (folder / "gt_poses.txt").exists():
-        seq = synthetic.render_sequence(kind, "room", n_frames=60, width=320, height=240, seed=7, motion_scale=1.0)
+        seq = synthetic.render_sequence(kind, "room", n_frames=60, width=320, height=240, seed=seed, motion_scale=1.0)
         synthetic.write_sequence(seq, folder)
     return folder
 
 
 def truth_depth(sequence: Path, index: int, shape: tuple[int, int]) -> np.ndarray:
-    """The ground-truth z-depth of a frame, resized to `shape` by nearest neighbour."""
+    """The ground-truth z-depth of a frame at `shape` (height, width), by nearest neighbour. A
+    sequence whose depth comes from another camera than its colour frames (7scenes: the Kinect's
+    depth camera, intrinsics in original/camera-intrinsics.txt, 585 px, against the colour
+    camera's nominal 525 px in intrinsics.txt) has its depth looked up along each colour pixel's
+    ray, through the depth camera's intrinsics; the few-centimetre baseline between the two
+    cameras is left (see the sequence's SOURCE.md)."""
+    import cv2
+
     truth_file = sequence / "depth" / f"{index:06d}.npy"
     if truth_file.exists():
         truth = np.load(truth_file).astype(np.float32)
     else:
-        import cv2
-
         truth = cv2.imread(str(sequence / "depth" / f"{index:06d}.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000
-    return video.resize_nearest(truth, (shape[1], shape[0]))
+    depth_camera = sequence / "original" / "camera-intrinsics.txt"
+    if not depth_camera.exists():
+        return video.resize_nearest(truth, (shape[1], shape[0]))
+    fd, _, cxd, _, _, cyd = np.loadtxt(depth_camera)[:2].ravel()
+    fx, fy, cx, cy, width, height = np.loadtxt(sequence / "intrinsics.txt")[:6]
+    rows, cols = np.mgrid[0:shape[0], 0:shape[1]].astype(np.float32)
+    u = (cols + 0.5) * width / shape[1] - 0.5  # the colour camera's pixel (full size) of each map pixel
+    v = (rows + 0.5) * height / shape[0] - 0.5
+    map_x = (cxd + fd * (u - cx) / fx).astype(np.float32)
+    map_y = (cyd + fd * (v - cy) / fy).astype(np.float32)
+    return cv2.remap(truth, map_x, map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
 def score_maps(maps, sequence: Path, sim3_scale: float) -> dict:
@@ -148,6 +167,9 @@ def main() -> None:
     parser.add_argument("--unknown-intrinsics", action="store_true",
                         help="run flowcam without the sequence's intrinsics (a nominal calibration held as given "
                              "can leave the depth out of scale with the camera path; estimated, it need not)")
+    parser.add_argument("--seed", type=int, default=SEED,
+                        help=f"the synthetic clips' seed (default {SEED}, the clips the README reports; the depth "
+                             "settings were chosen on seed 1, compare_colmap.py's clips)")
     parser.add_argument("--angles", type=float, nargs="*", default=[],
                         help="also compute the dense depth again on each dense run's stages with these minimum "
                              "triangulation angles (degrees), before any fine-tuning")
@@ -164,7 +186,7 @@ def main() -> None:
                 continue
             source = sequence / "frames"
         else:
-            sequence = synthetic_sequence(name, work)
+            sequence = synthetic_sequence(name, work, args.seed)
             source = synthetic_input(sequence, args.input)
         k = (sequence / "intrinsics.txt").read_text().split()
         for method in args.methods:

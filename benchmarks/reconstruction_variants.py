@@ -4,6 +4,7 @@ the bundle adjustment, and which camera model to fit beside known intrinsics.
     python benchmarks/reconstruction_variants.py [--sequences NAME ...] [--shares 0.1 0.25] [--seeds 3]
         [--spans 8 4 3] [--camera-models simple_radial opencv] [--work DIR] [--json rows.json]
     python benchmarks/reconstruction_variants.py --unknown-intrinsics [--sequences NAME ...] [--loss-scales 2 1]
+    python benchmarks/reconstruction_variants.py --sequences shake --input frames --stride 1 --truth-start --shares --spans
 
 For every sequence (default: the shared sequences in ../shared/data but the static one, and the
 synthetic kinds forward, orbit, pan and shake of benchmarks/ablation.py), `flowcam poses` runs
@@ -22,7 +23,11 @@ Variants, each against "no cut" (the default stage):
 - `--camera-model M` with the intrinsics held: radial distortion refined beside them
   (`simple_radial`: k1; `opencv`: k1, k2, p1, p2), for intrinsics that are nominal rather than
   calibrated for the lens; and, for a sequence with a distortion.txt (ingp_fox), its known
-  distortion held beside the intrinsics (`--distortion`), which the other variants leave out.
+  distortion held beside the intrinsics (`--distortion`), which the other variants leave out;
+- `--truth-start`: the adjustment started from the ground-truth poses (scaled to the network's
+  path length, so that its depth still fits) instead of the global mapper's: where it ends at
+  the default's error, the error is in the observations, not in the start.
+`--input` picks a synthetic sequence's video or frames, `--stride` is passed to `flowcam poses`.
 
 With `--unknown-intrinsics` the run is made without intrinsics and the variants are the focal
 length's sources: set by the feature tracks alone, then held (the default; k1 only where those
@@ -47,7 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from ablation import default_sequences, intrinsics_option, sequence
-from common import parse_with_output
+from common import add_input_option, parse_with_output
 
 
 class _Quiet:
@@ -64,11 +69,14 @@ class _Quiet:
 
 
 FOCAL_FROM_ALL = "focal from all tracks"
+TRUTH_START = "truth start"
 
 
 def variants(shares: list[float], seeds: int, spans: list[int], camera_models: list[str], unknown: bool = False,
-             loss_scales: list[float] = ()):
+             loss_scales: list[float] = (), truth_start: bool = False):
     """(label, confidence share, random seed or None, track span, camera model, loss scale px)."""
+    if truth_start and not unknown:
+        yield TRUTH_START, 0.0, None, 0, "auto", None
     for scale in loss_scales:
         yield f"loss scale {scale:g} px", 0.0, None, 0, "auto", scale
     if unknown:
@@ -86,6 +94,16 @@ def variants(shares: list[float], seeds: int, spans: list[int], camera_models: l
     for model in camera_models:
         yield f"camera {model}", 0.0, None, 0, model, None
     yield "distortion.txt", 0.0, None, 0, "auto", None
+
+
+def truth_start(truth: dict, indices: list[int], network: np.ndarray) -> np.ndarray:
+    """The keyframes' ground-truth world_from_cam, scaled to the network's path length (the
+    adjustment's first points come from the network's depth, in the network's scale)."""
+    poses = np.stack([truth[i] for i in indices]).astype(np.float64)
+    length = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum()
+    own = np.linalg.norm(np.diff(network[:, :3, 3], axis=0), axis=1).sum()
+    poses[:, :3, 3] *= own / max(length, 1e-12)
+    return poses
 
 
 def structure_scale(model, names: list[str], indices: list[int], truth: dict, sim3_scale: float,
@@ -136,17 +154,23 @@ def main() -> None:
                              "reconstruction.LOSS_SCALE_PX")
     parser.add_argument("--unknown-intrinsics", action="store_true",
                         help="run without intrinsics; compare the focal length's sources (see above)")
+    parser.add_argument("--truth-start", action="store_true",
+                        help="also adjust from the ground-truth poses (is the error the start's or the observations'?)")
+    parser.add_argument("--stride", type=int, default=None, help="passed to flowcam poses (default: its keyframes)")
+    add_input_option(parser)
     args, work, rows = parse_with_output(parser, "flowcam-variants-")
     default_loss = reconstruction.LOSS_SCALE_PX
     for name in args.sequences:
-        source, folder = sequence(name, work)
+        source, folder = sequence(name, work, args.input)
         unknown = args.unknown_intrinsics
-        out = work / f"{name}_{'unknown_' if unknown else ''}run"
+        out = work / (f"{name}_{'unknown_' if unknown else ''}run" + (f"_stride{args.stride}" if args.stride else "")
+                      + ("_frames" if args.input == "frames" else ""))
         if not (out / "summary.json").exists():
             shutil.rmtree(out, ignore_errors=True)
             given = [] if unknown else ["--intrinsics", intrinsics_option(folder)]
+            stride = ["--stride", str(args.stride)] if args.stride else []
             subprocess.run([sys.executable, "-m", "flowcam_cli", "poses", str(source), "--out", str(out), *given,
-                            "--quiet"], check=True)
+                            *stride, "--quiet"], check=True)
         given_k = (folder / "intrinsics.txt").read_text().split()  # fx fy cx cy width height
         true_focal, true_width = float(given_k[0]), float(given_k[4])
         stages = out / "work"
@@ -160,7 +184,7 @@ def main() -> None:
         results: dict[str, list] = {}
         known = folder / "distortion.txt"
         for label, share, seed, span, camera_model, loss_scale in variants(
-                args.shares, args.seeds, args.spans, args.camera_models, unknown, args.loss_scales):
+                args.shares, args.seeds, args.spans, args.camera_models, unknown, args.loss_scales, args.truth_start):
             if label == "distortion.txt" and not known.exists():
                 continue
             distortion = None
@@ -174,13 +198,16 @@ def main() -> None:
             shutil.rmtree(scratch, ignore_errors=True)
             scratch.mkdir()
             reconstruction.LOSS_SCALE_PX = default_loss if loss_scale is None else loss_scale
+            start, world = "auto", inference.world_from_cam
+            if label == TRUTH_START:
+                start, world = "network", truth_start(truth, keyframes.indices, inference.world_from_cam)
             try:
                 rec = reconstruction.reconstruct(
-                    inference.world_from_cam, inference.intrinsics, inference.depth, keyframes.images, tracks, broken,
+                    world, inference.intrinsics, inference.depth, keyframes.images, tracks, broken,
                     features, names, keyframes.indices, inference.pose_source, adjust=True, refine_focal=unknown,
                     static=False, folder=scratch, reporter=_Quiet(), flow_confidence=confidence,
                     flow_confidence_share=share, track_span=span, camera_model=camera_model,
-                    distortion=distortion, focal_from="all" if label == FOCAL_FROM_ALL else "features")
+                    distortion=distortion, focal_from="all" if label == FOCAL_FROM_ALL else "features", start=start)
             except Exception as exc:  # a variant that fails is a result too
                 results.setdefault(label, []).append({"error": str(exc)[:120]})
                 continue
