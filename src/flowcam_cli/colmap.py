@@ -494,9 +494,9 @@ def global_mapping(names: list[str], camera: pycolmap.Camera, keypoints: list[np
     keyframes `names` with `keypoints` (frame → (n, 2) pixels of `camera`) and matches between
     keyframe `pairs` (keypoint indices, (m, 2)). One shared camera, held fixed when the
     intrinsics are known; otherwise calibrated over the view graph from the fundamental
-    matrices first (its focal length only a starting value, unless `trust_prior`: measured on a
-    synthetic orbit with true FOV 60°, starting values of 40°, 81° and 120° gave 59.8°, 59.8° and
-    58.3° untrusted, but 59.9°, 57.4° and 116° trusted), then refined with its distortion. Returns the models found (largest first), each
+    matrices first (its focal length only a starting value, unless `trust_prior`: an untrusted
+    start far from the truth is corrected by the calibration, a trusted one is largely kept),
+    then refined with its distortion. Returns the models found (largest first), each
     {frame: world_from_cam}, the refined camera of the largest, and a report."""
     work.mkdir(parents=True, exist_ok=True)
     database = work / "database.db"

@@ -49,8 +49,7 @@ def working_size_for(width: int, height: int, resolution: int | None) -> tuple[i
     default about DEFAULT_PIXELS pixels whatever the aspect ratio: 640x480 for 4:3, 739x416 for
     16:9, 1007x305 for KITTI (where a 640 px long side would leave 40 % of the pixels and double
     the drift). By default smaller inputs are upscaled, at most MAX_UPSCALE times: DIS flow on
-    them tracks better (the 320x240 synthetic mp4s at 640x480: ATE 0.052 -> 0.027 % orbit,
-    0.10 -> 0.076 % forward, 0.26 -> 0.25 % shake, 4.7 -> 4.0 % pan)."""
+    them tracks better (measured in the README, pipeline step 2)."""
     if resolution is not None:
         return video.working_size(width, height, resolution)
     scale = min(MAX_UPSCALE, math.sqrt(DEFAULT_PIXELS / (width * height)))
