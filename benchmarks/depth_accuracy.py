@@ -79,13 +79,13 @@ def truth_depth(sequence: Path, index: int, shape: tuple[int, int]) -> np.ndarra
     depth_camera = sequence / "original" / "camera-intrinsics.txt"
     if not depth_camera.exists():
         return video.resize_nearest(truth, (shape[1], shape[0]))
-    fd, _, cxd, _, _, cyd = np.loadtxt(depth_camera)[:2].ravel()
+    fxd, _, cxd, _, fyd, cyd = np.loadtxt(depth_camera)[:2].ravel()
     fx, fy, cx, cy, width, height = np.loadtxt(sequence / "intrinsics.txt")[:6]
     rows, cols = np.mgrid[0:shape[0], 0:shape[1]].astype(np.float32)
     u = (cols + 0.5) * width / shape[1] - 0.5  # the colour camera's pixel (full size) of each map pixel
     v = (rows + 0.5) * height / shape[0] - 0.5
-    map_x = (cxd + fd * (u - cx) / fx).astype(np.float32)
-    map_y = (cyd + fd * (v - cy) / fy).astype(np.float32)
+    map_x = (cxd + fxd * (u - cx) / fx).astype(np.float32)
+    map_y = (cyd + fyd * (v - cy) / fy).astype(np.float32)
     return cv2.remap(truth, map_x, map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
