@@ -242,6 +242,16 @@ def test_dense_depth_is_a_colmap_workspace_that_fuses(result, sequence):
     assert seen.sum() > 200 and on_surface.mean() > 0.8, (seen.sum(), on_surface.mean())
 
 
+def keyframe_depth(out, summary, seq):
+    """Per keyframe of a run: its written depth map, its confidence in [0, 1] and the exact
+    depth at the map's size."""
+    for name, index in zip(summary["images"], summary["keyframes"]["indices"]):
+        stem = name.rsplit(".", 1)[0]
+        estimate = np.load(out / "depth" / f"{stem}.npy")
+        confidence = cv2.imread(str(out / "depth" / f"{stem}.confidence.png"), cv2.IMREAD_UNCHANGED) / 255
+        yield estimate, confidence, video.resize_nearest(seq.depth[index].astype(np.float32), estimate.shape[::-1])
+
+
 def test_dense_depth_matches_the_exact_depth_at_the_trajectorys_scale(result, sequence):
     """Each keyframe's depth map, times the scale of the trajectory's Sim(3) alignment to the
     ground truth (the one scale a user gets), against the renderer's exact z-depth: the
@@ -251,11 +261,8 @@ def test_dense_depth_matches_the_exact_depth_at_the_trajectorys_scale(result, se
     seq, _ = sequence
     scale = evaluate_trajectory(read_trajectory(out), {i: p for i, p in enumerate(seq.world_from_cam)})["sim3_scale"]
     measured, overall, confident_better = [], [], []
-    for name, index in zip(summary["images"], summary["keyframes"]["indices"]):
-        stem = name.rsplit(".", 1)[0]
-        estimate = np.load(out / "depth" / f"{stem}.npy") * scale
-        confidence = cv2.imread(str(out / "depth" / f"{stem}.confidence.png"), cv2.IMREAD_UNCHANGED) / 255
-        truth = video.resize_nearest(seq.depth[index].astype(np.float32), estimate.shape[::-1])
+    for estimate, confidence, truth in keyframe_depth(out, summary, seq):
+        estimate = estimate * scale
         error = np.abs(estimate - truth) / truth
         ok = estimate > 0
         high = ok & (confidence > 0.5)
@@ -273,10 +280,8 @@ def test_the_confidence_map_flags_occlusion_borders(result, sequence):
     out, summary = result
     seq, _ = sequence
     border_conf, surface_conf = [], []
-    for name, index in zip(summary["images"], summary["keyframes"]["indices"]):
-        confidence = cv2.imread(str(out / "depth" / f"{name.rsplit('.', 1)[0]}.confidence.png"),
-                                cv2.IMREAD_UNCHANGED) / 255
-        truth = np.log(video.resize_nearest(seq.depth[index].astype(np.float32), confidence.shape[::-1]))
+    for _, confidence, truth in keyframe_depth(out, summary, seq):
+        truth = np.log(truth)
         jump = np.zeros(truth.shape, bool)
         jump[:, 1:] |= np.abs(np.diff(truth, axis=1)) > 0.1  # a 10 % step in depth between neighbours
         jump[1:, :] |= np.abs(np.diff(truth, axis=0)) > 0.1
