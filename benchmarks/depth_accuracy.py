@@ -33,6 +33,7 @@ default was chosen), scored the same way.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import shutil
 import subprocess
@@ -62,13 +63,28 @@ def synthetic_sequence(kind: str, work: Path, seed: int = SEED) -> Path:
     return folder
 
 
+@functools.lru_cache(maxsize=4)
+def _depth_camera_lookup(sequence: Path, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray] | None:
+    """For a sequence whose depth comes from another camera than its colour frames (7scenes: the
+    Kinect's depth camera, intrinsics in original/camera-intrinsics.txt, 585 px, against the
+    colour camera's nominal 525 px in intrinsics.txt), the depth-image pixel (map_x, map_y) on
+    each colour pixel's ray at `shape` (height, width); None for one camera. The few-centimetre
+    baseline between the two cameras is left (see the sequence's SOURCE.md)."""
+    depth_camera = sequence / "original" / "camera-intrinsics.txt"
+    if not depth_camera.exists():
+        return None
+    fxd, _, cxd, _, fyd, cyd = np.loadtxt(depth_camera)[:2].ravel()
+    fx, fy, cx, cy, width, height = np.loadtxt(sequence / "intrinsics.txt")[:6]
+    rows, cols = np.mgrid[0:shape[0], 0:shape[1]].astype(np.float32)
+    u = (cols + 0.5) * width / shape[1] - 0.5  # the colour camera's pixel (full size) of each map pixel
+    v = (rows + 0.5) * height / shape[0] - 0.5
+    return (cxd + fxd * (u - cx) / fx).astype(np.float32), (cyd + fyd * (v - cy) / fy).astype(np.float32)
+
+
 def truth_depth(sequence: Path, index: int, shape: tuple[int, int]) -> np.ndarray:
-    """The ground-truth z-depth of a frame at `shape` (height, width), by nearest neighbour. A
-    sequence whose depth comes from another camera than its colour frames (7scenes: the Kinect's
-    depth camera, intrinsics in original/camera-intrinsics.txt, 585 px, against the colour
-    camera's nominal 525 px in intrinsics.txt) has its depth looked up along each colour pixel's
-    ray, through the depth camera's intrinsics; the few-centimetre baseline between the two
-    cameras is left (see the sequence's SOURCE.md)."""
+    """The ground-truth z-depth of a frame at `shape` (height, width), by nearest neighbour,
+    looked up along the colour camera's rays where the depth has a camera of its own
+    (`_depth_camera_lookup`)."""
     import cv2
 
     truth_file = sequence / "depth" / f"{index:06d}.npy"
@@ -76,17 +92,10 @@ def truth_depth(sequence: Path, index: int, shape: tuple[int, int]) -> np.ndarra
         truth = np.load(truth_file).astype(np.float32)
     else:
         truth = cv2.imread(str(sequence / "depth" / f"{index:06d}.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000
-    depth_camera = sequence / "original" / "camera-intrinsics.txt"
-    if not depth_camera.exists():
+    lookup = _depth_camera_lookup(sequence, tuple(shape))
+    if lookup is None:
         return video.resize_nearest(truth, (shape[1], shape[0]))
-    fxd, _, cxd, _, fyd, cyd = np.loadtxt(depth_camera)[:2].ravel()
-    fx, fy, cx, cy, width, height = np.loadtxt(sequence / "intrinsics.txt")[:6]
-    rows, cols = np.mgrid[0:shape[0], 0:shape[1]].astype(np.float32)
-    u = (cols + 0.5) * width / shape[1] - 0.5  # the colour camera's pixel (full size) of each map pixel
-    v = (rows + 0.5) * height / shape[0] - 0.5
-    map_x = (cxd + fxd * (u - cx) / fx).astype(np.float32)
-    map_y = (cyd + fyd * (v - cy) / fy).astype(np.float32)
-    return cv2.remap(truth, map_x, map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return cv2.remap(truth, *lookup, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
 def score_maps(maps, sequence: Path, sim3_scale: float) -> dict:
