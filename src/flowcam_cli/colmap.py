@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import re
 import signal
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -37,6 +38,7 @@ def _import_pycolmap():
 pycolmap = _import_pycolmap()
 
 from flowcam_cli.errors import InputError  # noqa: E402
+from flowcam_cli.flow import default_workers  # noqa: E402
 
 THREADS = {"ceres": -1}  # Ceres threads (-1: all cores); `set_threads` from --threads
 ITERATION_CHUNK = 10  # bundle adjustment runs in chunks of this many iterations, for progress
@@ -133,9 +135,17 @@ def camera_record(camera: pycolmap.Camera) -> dict:
     return record
 
 
+def _is_pinhole(camera: pycolmap.Camera) -> bool:
+    """A pinhole model, or a radial/OpenCV one whose coefficients are all zero (the same mapping)."""
+    if camera.model.name in ("PINHOLE", "SIMPLE_PINHOLE"):
+        return True
+    return camera.model.name in ("SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV") and not any(
+        camera.params[i] for i in camera.extra_params_idxs())
+
+
 def pinhole_pixels(camera: pycolmap.Camera, xy: np.ndarray) -> np.ndarray:
     """Pixels (m, 2) of a distorted camera as its undistorted pinhole (calibration_matrix) sees them."""
-    if camera.model.name in ("PINHOLE", "SIMPLE_PINHOLE") or not len(xy):
+    if _is_pinhole(camera) or not len(xy):
         return np.asarray(xy, np.float64)
     k = np.array(camera.calibration_matrix(), np.float64)
     normalized = camera.cam_from_img(np.asarray(xy, np.float64))
@@ -144,7 +154,7 @@ def pinhole_pixels(camera: pycolmap.Camera, xy: np.ndarray) -> np.ndarray:
 
 def distorted_pixels(camera: pycolmap.Camera, xy: np.ndarray) -> np.ndarray:
     """The inverse of `pinhole_pixels`: pinhole pixels (m, 2) back to the camera's own."""
-    if camera.model.name in ("PINHOLE", "SIMPLE_PINHOLE") or not len(xy):
+    if _is_pinhole(camera) or not len(xy):
         return np.asarray(xy, np.float64)
     k = np.array(camera.calibration_matrix(), np.float64)
     normalized = (np.asarray(xy, np.float64) - k[:2, 2]) / np.array([k[0, 0], k[1, 1]])
@@ -296,17 +306,8 @@ def focal_uncertainty(rec: pycolmap.Reconstruction, *, refine_extra: bool) -> di
 def point_observations(rec: pycolmap.Reconstruction, frame_count: int) -> list[tuple[np.ndarray, np.ndarray]]:
     """For each image (id = frame + 1): the pixels (obs, 2) of its observations of 3D points and
     those points' z-depth (obs,) in that camera."""
-    out = []
-    for frame in range(frame_count):
-        image = rec.images[frame + 1]
-        cam_from_world = image.cam_from_world()
-        xy, z = [], []
-        for point2d in image.points2D:
-            if point2d.has_point3D():
-                xy.append(point2d.xy)
-                z.append((cam_from_world * rec.points3D[point2d.point3D_id].xyz)[2])
-        out.append((np.array(xy, np.float64).reshape(-1, 2), np.array(z, np.float64)))
-    return out
+    found = {image.image_id: (xy, local[:, 2]) for image, _, _, xy, local in _observations(rec)}
+    return [found.get(frame + 1, (np.zeros((0, 2)), np.zeros(0))) for frame in range(frame_count)]
 
 
 def observation_counts(rec: pycolmap.Reconstruction, frame_count: int) -> np.ndarray:
@@ -325,25 +326,49 @@ def write_ply(rec: pycolmap.Reconstruction, path: Path) -> None:
     rec.export_PLY(str(path))
 
 
-def reprojection_rms(rec: pycolmap.Reconstruction) -> float:
-    """Root mean square reprojection error (px) over every observation of a 3D point."""
-    squares, count = 0.0, 0
+def _observations(rec: pycolmap.Reconstruction):
+    """Per posed image with observations of 3D points: (image, the observations' point2D indices
+    (m,), their points' ids (m,), their pixels (m, 2), their points in the camera's coordinates
+    (m, 3)), in the image's point2D order; every array at once (a Python call per observation
+    cost seconds per pass on a few thousand points)."""
+    items = list(rec.points3D.items())
+    ids = np.array([point_id for point_id, _ in items], np.int64)
+    xyz = np.array([point.xyz for _, point in items], np.float64).reshape(-1, 3)
+    order = np.argsort(ids)
+    ids, xyz = ids[order], xyz[order]
     for image in rec.images.values():
         if not image.has_pose:
             continue
-        camera = rec.cameras[image.camera_id]
-        cam_from_world = image.cam_from_world()
-        xy, xyz = [], []
-        for point2d in image.points2D:
-            if point2d.has_point3D():
-                xy.append(point2d.xy)
-                xyz.append(rec.points3D[point2d.point3D_id].xyz)
-        if not xy:
+        observed = image.get_observation_points2D()
+        if not len(observed):
             continue
-        local = np.array([cam_from_world * p for p in xyz])
-        front = local[:, 2] > 1e-9
-        projected = np.array([camera.img_from_cam(p) for p in local[front]]).reshape(-1, 2)
-        squares += float(((projected - np.array(xy)[front]) ** 2).sum())
+        index = np.array(image.get_observation_point2D_idxs(), np.int64)
+        point = np.array([p.point3D_id for p in observed], np.int64)
+        xy = np.array([p.xy for p in observed], np.float64).reshape(-1, 2)
+        matrix = np.array(image.cam_from_world().matrix(), np.float64)
+        local = xyz[np.searchsorted(ids, point)] @ matrix[:, :3].T + matrix[:, 3]
+        yield image, index, point, xy, local
+
+
+def _residuals(camera: pycolmap.Camera, xy: np.ndarray, local: np.ndarray,
+               min_z: float) -> tuple[np.ndarray, np.ndarray]:
+    """Whether each observation's point lies in front of the camera (z > min_z), and its
+    reprojection error in pixels (inf where it does not)."""
+    front = local[:, 2] > min_z
+    error = np.full(len(xy), np.inf)
+    if front.any():
+        projected = np.asarray(camera.img_from_cam(local[front]), np.float64).reshape(-1, 2)
+        error[front] = np.linalg.norm(projected - xy[front], axis=1)
+    return front, error
+
+
+def reprojection_rms(rec: pycolmap.Reconstruction) -> float:
+    """Root mean square reprojection error (px) over every observation of a 3D point (in front of
+    its camera)."""
+    squares, count = 0.0, 0
+    for image, _, _, xy, local in _observations(rec):
+        front, error = _residuals(rec.cameras[image.camera_id], xy, local, 1e-9)
+        squares += float((error[front] ** 2).sum())
         count += int(front.sum())
     return float(np.sqrt(squares / count)) if count else float("nan")
 
@@ -404,28 +429,30 @@ def mean_reprojection_error(rec: pycolmap.Reconstruction) -> float:
 def remove_outliers(rec: pycolmap.Reconstruction, max_error_px: float) -> int:
     """Delete observations that reproject worse than max_error_px, or lie behind their camera;
     points left with fewer than two observations go too. Returns the observations removed."""
+    bad_image, bad_index, bad_point = [], [], []
+    for image, index, point, xy, local in _observations(rec):
+        _, error = _residuals(rec.cameras[image.camera_id], xy, local, 1e-6)
+        bad = ~(error <= max_error_px)
+        bad_image.append(np.full(int(bad.sum()), image.image_id, np.int64))
+        bad_index.append(index[bad])
+        bad_point.append(point[bad])
+    if not bad_point or not sum(len(b) for b in bad_point):
+        return 0
+    bad_image, bad_index, bad_point = (np.concatenate(a) for a in (bad_image, bad_index, bad_point))
+    order = np.argsort(bad_point, kind="stable")
+    bad_image, bad_index, bad_point = bad_image[order], bad_index[order], bad_point[order]
+    points, starts, counts = np.unique(bad_point, return_index=True, return_counts=True)
     removed = 0
-    for point_id in list(rec.point3D_ids()):
-        point = rec.points3D[point_id]
-        # copy the ids: pycolmap hands out references into the track, which deletions shift
-        elements = [(e.image_id, e.point2D_idx) for e in point.track.elements]
-        bad = []
-        for image_id, point2d_idx in elements:
-            image = rec.images[image_id]
-            local = image.cam_from_world() * point.xyz
-            if local[2] <= 1e-6:
-                bad.append((image_id, point2d_idx))
-                continue
-            projected = rec.cameras[image.camera_id].img_from_cam(local)
-            if np.linalg.norm(projected - image.points2D[point2d_idx].xy) > max_error_px:
-                bad.append((image_id, point2d_idx))
-        if len(elements) - len(bad) < 2:
-            removed += len(elements)
+    for point_id, start, count in zip(points.tolist(), starts.tolist(), counts.tolist()):
+        length = rec.points3D[point_id].track.length()
+        if length - count < 2:
+            removed += length
             rec.delete_point3D(point_id)
             continue
-        for image_id, point2d_idx in bad:
+        for image_id, point2d_idx in zip(bad_image[start:start + count].tolist(),
+                                         bad_index[start:start + count].tolist()):
             rec.delete_observation(image_id, point2d_idx)
-            removed += 1
+        removed += count
     return removed
 
 
@@ -516,16 +543,22 @@ def global_mapping(names: list[str], camera: pycolmap.Camera, keypoints: list[np
                 image_id = db.write_image(pycolmap.Image(name=name, camera_id=camera_id))
                 db.write_keypoints(image_id, np.asarray(xy, np.float32).reshape(-1, 2))
                 image_ids.append(image_id)
+            estimate = (pycolmap.estimate_calibrated_two_view_geometry if intrinsics_known
+                        else pycolmap.estimate_two_view_geometry)
+
+            def geometry_of(k):  # pycolmap releases the GIL here, and each call seeds its own RANSAC
+                (a, b), m = pairs[k], np.asarray(matches[k], np.uint32).reshape(-1, 2)
+                return m, estimate(camera, np.asarray(keypoints[a], np.float64), camera,
+                                   np.asarray(keypoints[b], np.float64), m, verify)
+
             verified = 0
-            for (a, b), m in zip(pairs, matches):
-                m = np.asarray(m, np.uint32).reshape(-1, 2)
-                db.write_matches(image_ids[a], image_ids[b], m)
-                pa, pb = np.asarray(keypoints[a], np.float64), np.asarray(keypoints[b], np.float64)
-                if intrinsics_known:
-                    geometry = pycolmap.estimate_calibrated_two_view_geometry(camera, pa, camera, pb, m, verify)
-                else:
-                    geometry = pycolmap.estimate_two_view_geometry(camera, pa, camera, pb, m, verify)
-                if len(geometry.inlier_matches) >= 15:
+            workers = THREADS["ceres"] if THREADS["ceres"] > 0 else default_workers()
+            with ThreadPoolExecutor(workers, thread_name_prefix="two-view") as pool:
+                geometries = pool.map(geometry_of, range(len(pairs)))
+                for (a, b), (m, geometry) in zip(pairs, geometries):
+                    db.write_matches(image_ids[a], image_ids[b], m)
+                    if len(geometry.inlier_matches) < 15:
+                        continue
                     db.write_two_view_geometry(image_ids[a], image_ids[b], geometry)
                     verified += 1
             report["verified_pairs"] = verified

@@ -242,11 +242,16 @@ def network_fill(network: np.ndarray, measured: np.ndarray, fallback_scale: floa
 
 def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.ndarray, size: tuple[int, int],
                 point_scales: list[float], *, neighbours: int = NEIGHBOURS, on_frame=None,
-                piece: np.ndarray | None = None):
+                piece: np.ndarray | None = None, workers: int = 2):
     """Yield, per keyframe: (measured depth, the filled depth, confidence) at the working size
     (see the module docstring). Measured maps are kept for a sliding window only, for the
     geometric consistency check. `piece` (frame,): the model of each keyframe, when the video
-    came apart (neighbours only within a model)."""
+    came apart (neighbours only within a model). With `workers` > 1, `workers` - 1 threads
+    triangulate the keyframes after the window while this one checks and fills (numpy releases
+    the GIL; `write_depth` holds numpy's BLAS to one thread meanwhile, whose threads only spin on
+    these tall, thin products); the maps are the same either way."""
+    from concurrent.futures import ThreadPoolExecutor
+
     from . import colmap
 
     width, height = size
@@ -256,55 +261,71 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
     pinhole = colmap.pinhole_pixels(camera, grid)
     rays = np.concatenate([pinhole, np.ones((len(grid), 1))], 1) @ np.linalg.inv(k).T
     cam_from_world = np.linalg.inv(world_from_cam)
-    raw: dict[int, tuple] = {}
+
+    def triangulated(f: int):
+        matched, poses, valid, near = [], [], [], []
+        for j, flow, ok in neighbour_flows(flows, f, frames, neighbours, piece):
+            matched.append(colmap.pinhole_pixels(camera, grid + flow.reshape(-1, 2).astype(np.float64)))
+            poses.append(cam_from_world[j] @ world_from_cam[f])
+            valid.append(ok.ravel())
+            near.append(j)
+        if matched:
+            z, angle, agree = triangulate_pixels(rays, matched, poses, k, valid)
+        else:
+            z, angle, agree = np.zeros(len(grid)), np.zeros(len(grid)), np.zeros(len(grid), np.int64)
+        return z, angle, agree, near
+
+    pool = ThreadPoolExecutor(workers - 1, thread_name_prefix="depth") if workers > 1 else None
+    raw: dict = {}  # keyframe → its triangulation, or the future of it
+
+    def start(f: int):
+        if f not in raw:
+            raw[f] = pool.submit(triangulated, f) if pool is not None else triangulated(f)
 
     def measure(f: int):
-        if f not in raw:
-            matched, poses, valid, near = [], [], [], []
-            for j, flow, ok in neighbour_flows(flows, f, frames, neighbours, piece):
-                matched.append(colmap.pinhole_pixels(camera, grid + flow.reshape(-1, 2).astype(np.float64)))
-                poses.append(cam_from_world[j] @ world_from_cam[f])
-                valid.append(ok.ravel())
-                near.append(j)
-            if matched:
-                z, angle, agree = triangulate_pixels(rays, matched, poses, k, valid)
-            else:
-                z, angle, agree = np.zeros(len(grid)), np.zeros(len(grid)), np.zeros(len(grid), np.int64)
-            raw[f] = (z, angle, agree, near)
-        return raw[f]
+        start(f)
+        return raw[f].result() if pool is not None else raw[f]
 
-    for f in range(frames):
-        for stale in [key for key in raw if key < f - neighbours]:
-            del raw[stale]
-        z, angle, agree, near = measure(f)
-        measured = (z > 0) & (agree >= 1) & (angle >= MIN_ANGLE_DEG)
-        consistent = np.zeros(len(z), np.int64)
-        points = rays * z[:, None]
-        for j in near:
-            zj, angle_j, agree_j, _ = measure(j)
-            ok_j = (zj > 0) & (agree_j >= 1) & (angle_j >= MIN_ANGLE_DEG)
-            pose = cam_from_world[j] @ world_from_cam[f]
-            local, front, pixel = _project(points, pose, k)
-            distorted = colmap.distorted_pixels(camera, pixel)
-            col = np.floor(distorted[:, 0]).astype(np.int64)
-            row = np.floor(distorted[:, 1]).astype(np.int64)
-            inside = front & (col >= 0) & (col < width) & (row >= 0) & (row < height)
-            flat = np.where(inside, row * width + col, 0)
-            there = np.where(inside & ok_j[flat], zj[flat], 0.0)
-            consistent += (there > 0) & (np.abs(there - local[:, 2]) <= CONSISTENCY * np.maximum(local[:, 2], 1e-9))
-        keep = measured & (consistent >= 1)
-        depth = np.where(keep, z, 0.0).reshape(height, width)
-        network = upsample_depth(network_depth[f], size)
-        fill = network_fill(network, depth, point_scales[f] if f < len(point_scales) else 1.0)
-        filled = np.where(depth > 0, depth, fill).astype(np.float32)
-        conditioning = np.clip((angle - MIN_ANGLE_DEG) / (GOOD_ANGLE_DEG - MIN_ANGLE_DEG), 0.25, 1.0)
-        share = consistent / max(len(near), 1)
-        confidence = np.where(keep, np.clip(share, 0, 1) * conditioning, 0.0).reshape(height, width)
-        confidence = np.where((depth <= 0) & (fill > 0), FILL_CONFIDENCE, confidence)
-        confidence = np.where(depth_edges(filled), confidence * EDGE_CONFIDENCE, confidence).astype(np.float32)
-        if on_frame is not None:
-            on_frame()
-        yield depth.astype(np.float32), filled, confidence
+    try:
+        for f in range(frames):
+            for stale in [key for key in raw if key < f - neighbours]:
+                del raw[stale]
+            if pool is not None:
+                for ahead in range(f, min(frames, f + neighbours + workers)):
+                    start(ahead)
+            z, angle, agree, near = measure(f)
+            measured = (z > 0) & (agree >= 1) & (angle >= MIN_ANGLE_DEG)
+            consistent = np.zeros(len(z), np.int64)
+            points = rays * z[:, None]
+            for j in near:
+                zj, angle_j, agree_j, _ = measure(j)
+                ok_j = (zj > 0) & (agree_j >= 1) & (angle_j >= MIN_ANGLE_DEG)
+                pose = cam_from_world[j] @ world_from_cam[f]
+                local, front, pixel = _project(points, pose, k)
+                distorted = colmap.distorted_pixels(camera, pixel)
+                col = np.floor(distorted[:, 0]).astype(np.int64)
+                row = np.floor(distorted[:, 1]).astype(np.int64)
+                inside = front & (col >= 0) & (col < width) & (row >= 0) & (row < height)
+                flat = np.where(inside, row * width + col, 0)
+                there = np.where(inside & ok_j[flat], zj[flat], 0.0)
+                agrees = np.abs(there - local[:, 2]) <= CONSISTENCY * np.maximum(local[:, 2], 1e-9)
+                consistent += (there > 0) & agrees
+            keep = measured & (consistent >= 1)
+            depth = np.where(keep, z, 0.0).reshape(height, width)
+            network = upsample_depth(network_depth[f], size)
+            fill = network_fill(network, depth, point_scales[f] if f < len(point_scales) else 1.0)
+            filled = np.where(depth > 0, depth, fill).astype(np.float32)
+            conditioning = np.clip((angle - MIN_ANGLE_DEG) / (GOOD_ANGLE_DEG - MIN_ANGLE_DEG), 0.25, 1.0)
+            share = consistent / max(len(near), 1)
+            confidence = np.where(keep, np.clip(share, 0, 1) * conditioning, 0.0).reshape(height, width)
+            confidence = np.where((depth <= 0) & (fill > 0), FILL_CONFIDENCE, confidence)
+            confidence = np.where(depth_edges(filled), confidence * EDGE_CONFIDENCE, confidence).astype(np.float32)
+            if on_frame is not None:
+                on_frame()
+            yield depth.astype(np.float32), filled, confidence
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
 
 
 def depth_edges(depth: np.ndarray, span: int = EDGE_SPAN, step: float = EDGE_STEP) -> np.ndarray:
@@ -339,11 +360,14 @@ def piece_of_frames(pieces: list[list[int]] | None, frames: int) -> np.ndarray |
 def write_depth(depth_low: np.ndarray, observations: list[tuple[np.ndarray, np.ndarray]], size: tuple[int, int],
                 image_names: list[str], out: Path, *, rescale_to_points: bool, reporter, flows=None,
                 world_from_cam: np.ndarray | None = None, camera=None, dense: bool = True,
-                pieces: list[list[int]] | None = None) -> DepthMaps:
+                pieces: list[list[int]] | None = None, workers: int = 2) -> DepthMaps:
     """The stage: every keyframe's depth map and confidence (see the module docstring) into `out`.
     Without `dense` (or without cameras and flow: --refine none, a static camera), the network's
-    depth scaled per keyframe to the sparse points."""
+    depth scaled per keyframe to the sparse points. `workers`: threads for the dense depth."""
     import time
+    from contextlib import nullcontext
+
+    from threadpoolctl import threadpool_limits
 
     tick = time.perf_counter()
     factors = [point_scale(d, xy, z, size) if rescale_to_points else 1.0
@@ -355,10 +379,11 @@ def write_depth(depth_low: np.ndarray, observations: list[tuple[np.ndarray, np.n
     # the unit is chosen from a first, cheap look (the network's depth at the points' scale)
     scene_scale = choose_scene_scale([d * f for d, f in zip(depth_low, factors)])
     clipped = 0
-    with reporter.stage("depth", total=frames) as advance:
+    single_blas = threadpool_limits(1, user_api="blas") if dense and workers > 1 else nullcontext()
+    with reporter.stage("depth", total=frames) as advance, single_blas:
         if dense:
             maps = dense_depth(flows, world_from_cam, camera, depth_low, size, factors,
-                               piece=piece_of_frames(pieces, frames))
+                               piece=piece_of_frames(pieces, frames), workers=workers)
         else:
             maps = ((None, upsample_depth(low, size) * factor, None) for low, factor in zip(depth_low, factors))
         for name, (measured, filled, confidence) in zip(image_names, maps):

@@ -218,30 +218,30 @@ def run_matching(images: DiskArray, intrinsics: np.ndarray | None, folder: Path,
     frames = len(images)
     size = (images.frame_shape[1], images.frame_shape[0])
     keypoints, descriptors = [], []
-    with reporter.stage("features", total=frames) as advance:
-        for f in range(frames):
-            xy, desc = extract_features(images[f], max_features)
-            keypoints.append(xy)
-            descriptors.append(desc)
-            advance(1)
-    bow = bag_of_words(descriptors, vocabulary(descriptors)) if frames > LOCAL + 1 else None
-    candidates = candidate_pairs(frames, bow, retrieved)
-    def check(pair):
-        a, b = pair
-        cv2.setRNGSeed(a * 100_003 + b)  # OpenCV's RNG is per thread: seed per pair, whatever thread runs it
-        return verify(keypoints[a], keypoints[b], ratio_matches(descriptors[a], descriptors[b]), intrinsics, size)
+    pool = ThreadPoolExecutor(max(1, workers or default_workers()), thread_name_prefix="match")
+    try:  # OpenCV releases the GIL: one keyframe, then one pair, per thread
+        with reporter.stage("features", total=frames) as advance:
+            for xy, desc in pool.map(lambda f: extract_features(images[f], max_features), range(frames)):
+                keypoints.append(xy)
+                descriptors.append(desc)
+                advance(1)
+        bow = bag_of_words(descriptors, vocabulary(descriptors)) if frames > LOCAL + 1 else None
+        candidates = candidate_pairs(frames, bow, retrieved)
 
-    pairs, verified = [], []
-    with reporter.stage("matching", total=len(candidates)) as advance:
-        pool = ThreadPoolExecutor(max(1, workers or default_workers()), thread_name_prefix="match")
-        try:  # OpenCV releases the GIL: one pair per thread
+        def check(pair):
+            a, b = pair
+            cv2.setRNGSeed(a * 100_003 + b)  # OpenCV's RNG is per thread: seed per pair, whatever thread runs it
+            return verify(keypoints[a], keypoints[b], ratio_matches(descriptors[a], descriptors[b]), intrinsics, size)
+
+        pairs, verified = [], []
+        with reporter.stage("matching", total=len(candidates)) as advance:
             for pair, inliers in zip(candidates, pool.map(check, candidates)):
                 if len(inliers):
                     pairs.append(pair)
                     verified.append(inliers)
                 advance(1)
-        finally:
-            pool.shutdown(wait=True, cancel_futures=True)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
     tracks = feature_tracks(keypoints, pairs, verified)
     far = [(a, b) for a, b in pairs if b - a > 8]
     stats = {"keypoints_per_keyframe": float(np.mean([len(k) for k in keypoints])) if keypoints else 0.0,

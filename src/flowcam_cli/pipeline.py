@@ -521,7 +521,7 @@ def _estimate(folder, inference_key, flow_key, keyframes, flows, inference, name
                                        flows=flows, world_from_cam=reconstruction.world_from_cam,
                                        camera=colmap.read_camera(model),
                                        dense=adjusted and options.depth_method == "dense",
-                                       pieces=reconstruction.pieces)
+                                       pieces=reconstruction.pieces, workers=THREADS["count"] or default_workers())
         write_json_atomic(path / "depth.json", asdict(maps))
         return maps
 
