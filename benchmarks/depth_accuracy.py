@@ -2,7 +2,7 @@
 
     python benchmarks/depth_accuracy.py [--sequences orbit forward pan shake 7scenes] [--finetune 0 50]
         [--methods dense network] [--camera-model auto] [--unknown-intrinsics] [--angles 1 0.5]
-        [--input video|frames] [--seed 7] [--work DIR] [--json rows.json]
+        [--depth-sizes 0 320] [--input video|frames] [--seed 7] [--work DIR] [--json rows.json]
 
 For every sequence — synthetic "room" scenes of the trajectory kinds forward, orbit, pan and shake
 (60 frames at 320x240 rendered by flowcam_cli.training.synthetic, seed `--seed`, exact z-depth), and 7scenes'
@@ -27,7 +27,8 @@ gap is the median over keyframes of the per-frame median scale divided by the gl
 the depth agrees in scale with the trajectory, above 1 where the reconstruction's depth is
 compressed against its own camera path (which no per-frame shape can show). `--angles` computes
 each dense run's depth again in this process with other minimum triangulation angles (how the
-default was chosen), scored the same way.
+default was chosen), `--depth-sizes` at other map sizes (timed: the dense depth alone), scored
+the same way.
 """
 
 from __future__ import annotations
@@ -129,15 +130,19 @@ def scores(out: Path, sequence: Path) -> dict:
             "ate_pct": alignment["ate_pct_path"], "keyframes": summary["frames_total"]}
 
 
-def angle_variant(out: Path, sequence: Path, angle: float) -> dict:
+def variant(out: Path, sequence: Path, *, angle: float | None = None, long_side: int = 0) -> dict:
     """The dense depth computed again in this process on the run's own stages with another
-    minimum triangulation angle (depth.MIN_ANGLE_DEG), scored like `scores`; the run's files
-    are left as they are."""
+    minimum triangulation angle (depth.MIN_ANGLE_DEG) or map size (`--depth-size`), timed (the
+    dense depth alone, no files written, on every core) and scored like `scores`; the run's
+    files are left as they are."""
+    import time
+
     from flowcam_cli import colmap, depth
-    from flowcam_cli.flow import FlowSet
+    from flowcam_cli.flow import FlowSet, default_workers
     from flowcam_cli.inference import Inference
     from flowcam_cli.keyframes import KeyframeSet
     from flowcam_cli.reconstruction import Reconstruction
+    from threadpoolctl import threadpool_limits
 
     work = out / "work"
     keyframes, flows = KeyframeSet.load(work / "keyframes"), FlowSet.load(work / "flow")
@@ -146,18 +151,22 @@ def angle_variant(out: Path, sequence: Path, angle: float) -> dict:
     size = keyframes.working_size
     factors = [depth.point_scale(d, xy, z, size)
                for d, (xy, z) in zip(inference.depth, colmap.point_observations(model, len(keyframes.indices)))]
-    default, depth.MIN_ANGLE_DEG = depth.MIN_ANGLE_DEG, angle
+    default, depth.MIN_ANGLE_DEG = depth.MIN_ANGLE_DEG, depth.MIN_ANGLE_DEG if angle is None else angle
+    tick = time.perf_counter()
     try:
-        maps = [(measured, filled) for measured, filled, _ in
-                depth.dense_depth(flows, rec.world_from_cam, colmap.read_camera(model), inference.depth, size, factors,
-                                  piece=depth.piece_of_frames(rec.pieces, len(keyframes.indices)))]
+        with threadpool_limits(1, user_api="blas"):  # as the depth stage runs it
+            maps = [(measured, filled) for measured, filled, _ in
+                    depth.dense_depth(flows, rec.world_from_cam, colmap.read_camera(model), inference.depth, size,
+                                      factors, piece=depth.piece_of_frames(rec.pieces, len(keyframes.indices)),
+                                      workers=default_workers(), out_size=depth.map_size(size, long_side))]
     finally:
         depth.MIN_ANGLE_DEG = default
+    seconds = (time.perf_counter() - tick) / max(len(maps), 1)
     estimate = {index: rec.world_from_cam[n] for n, index in enumerate(keyframes.indices)}
     alignment = evaluate_trajectory(estimate, read_trajectory(sequence))
     return {**score_maps(((index, filled) for index, (_, filled) in zip(keyframes.indices, maps)), sequence,
                          alignment["sim3_scale"]),
-            "seconds_per_keyframe": None, "measured_share": float(np.mean([(m > 0).mean() for m, _ in maps])),
+            "seconds_per_keyframe": seconds, "measured_share": float(np.mean([(m > 0).mean() for m, _ in maps])),
             "ate_pct": alignment["ate_pct_path"], "keyframes": len(keyframes.indices)}
 
 
@@ -182,6 +191,9 @@ def main() -> None:
     parser.add_argument("--angles", type=float, nargs="*", default=[],
                         help="also compute the dense depth again on each dense run's stages with these minimum "
                              "triangulation angles (degrees), before any fine-tuning")
+    parser.add_argument("--depth-sizes", type=int, nargs="*", default=[],
+                        help="also compute the dense depth again on each dense run's stages at these --depth-size "
+                             "values (long side in pixels; 0: the working size), timed in this process")
     add_input_option(parser)
     add_output_options(parser)
     args = parser.parse_args()
@@ -211,7 +223,10 @@ def main() -> None:
             if method == "dense":
                 for angle in args.angles:
                     rows.add({"sequence": name, "depth": f"dense, {angle:g}°", "camera_model": args.camera_model,
-                              "finetune_steps": 0, **angle_variant(out, sequence, angle)})
+                              "finetune_steps": 0, **variant(out, sequence, angle=angle)})
+                for long_side in args.depth_sizes:
+                    rows.add({"sequence": name, "depth": f"dense, --depth-size {long_side}", "finetune_steps": 0,
+                              "camera_model": args.camera_model, **variant(out, sequence, long_side=long_side)})
             for budget in args.finetune:
                 if budget:
                     flowcam("finetune", str(out), "--steps", str(budget))

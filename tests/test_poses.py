@@ -274,6 +274,42 @@ def test_dense_depth_matches_the_exact_depth_at_the_trajectorys_scale(result, se
     assert np.mean(confident_better) >= 0.8, confident_better
 
 
+def test_a_smaller_depth_size_keeps_the_dense_depths_accuracy(result, sequence):
+    """`--depth-size` at half the working size: the dense depth from the run's own stages comes
+    at that size (the aspect ratio kept), as accurate against the exact depth as the full-size
+    maps (the bounds of the full-size test), and the same threads-or-not."""
+    from flowcam_cli import colmap, depth
+    from flowcam_cli.inference import Inference
+    from flowcam_cli.reconstruction import Reconstruction
+
+    out, summary = result
+    seq, _ = sequence
+    work = out / "work"
+    flows, inference = FlowSet.load(work / "flow"), Inference.load(work / "inference")
+    rec = Reconstruction.load(work / "reconstruction")
+    model = rec.model()
+    working = tuple(summary["working_size"])
+    half = depth.map_size(working, max(working) // 2)
+    assert half == (working[0] // 2, working[1] // 2) and depth.map_size(working, 10_000) == working
+    factors = [depth.point_scale(d, xy, z, working)
+               for d, (xy, z) in zip(inference.depth, colmap.point_observations(model, len(inference.depth)))]
+    maps = {workers: list(depth.dense_depth(flows, rec.world_from_cam, colmap.read_camera(model), inference.depth,
+                                            working, factors, out_size=half, workers=workers)) for workers in (1, 2)}
+    assert all(np.array_equal(a, b) for one, two in zip(maps[1], maps[2]) for a, b in zip(one, two))
+    scale = evaluate_trajectory(read_trajectory(out), {i: p for i, p in enumerate(seq.world_from_cam)})["sim3_scale"]
+    unit = summary["scale"]["scene_scale"]  # the run's maps are in scene units, these in the model's
+    measured, overall = [], []
+    for (_, filled, confidence), index in zip(maps[2], summary["keyframes"]["indices"]):
+        assert filled.shape == (half[1], half[0]) and confidence.shape == filled.shape
+        truth = video.resize_nearest(seq.depth[index].astype(np.float32), half)
+        estimate = filled * unit * scale
+        error = np.abs(estimate - truth) / truth
+        ok = estimate > 0
+        measured.append(np.median(error[ok & (confidence > 0.5)]))
+        overall.append(error[ok].mean())
+    assert np.median(measured) < 0.03 and np.mean(overall) < 0.08, (measured, overall)
+
+
 def test_the_confidence_map_flags_occlusion_borders(result, sequence):
     """Where the exact depth jumps (an object's silhouette against the wall behind it: one side
     is hidden in the neighbouring views), the confidence is lower than on the surfaces."""

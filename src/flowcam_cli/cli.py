@@ -312,9 +312,13 @@ def poses(
                                "refined cameras, checked across views, the network's depth where geometry cannot "
                                "tell; 'network': the network's depth alone, scaled to the sparse points.")
     ] = "dense",
-    depth_size: Annotated[int, typer.Option(min=16, help="Long side of the network's depth maps before upsampling "
-                                                         "(the network works at its training resolution, 128 px for "
-                                                         "the shipped model).")] = 64,
+    depth_size: Annotated[int, typer.Option(min=0, help="Long side of the written depth maps in pixels (0: the "
+                                                        "working size, never larger). Smaller is faster (half the long "
+                                                        "side: the dense depth in a third to a quarter of the time); "
+                                                        "each map pixel takes the mean flow of those it covers.")] = 0,
+    network_depth_size: Annotated[int, typer.Option(min=16, help="Long side of the network's depth maps before "
+                                                                 "upsampling (the network works at its training "
+                                                                 "resolution, 128 px for the shipped model).")] = 64,
     text: Annotated[bool, typer.Option("--text", help="Also write the COLMAP model as text files.")] = False,
     dense_depth: Annotated[
         bool, typer.Option("--dense-depth", help="Also write COLMAP dense depth maps (stereo/depth_maps/*.geometric.bin).")
@@ -348,7 +352,7 @@ def poses(
             model=model, device=device, window=window, overlap=overlap,
             refine=refine, init=init, feature_matches=feature_matches,
             flow_confidence=flow_confidence, track_span=track_span, focal_from=focal_from, finetune_steps=finetune_steps, image_size=image_size, image_names=image_names,
-            depth_method=depth_method, depth_size=depth_size, text=text, dense_depth=dense_depth, overwrite=overwrite, resume=resume,
+            depth_method=depth_method, depth_size=depth_size, network_depth_size=network_depth_size, text=text, dense_depth=dense_depth, overwrite=overwrite, resume=resume,
             threads=threads, max_memory=max_memory,
         )
         summary = run_poses(video_path, out, options, reporter)
@@ -427,6 +431,8 @@ def batch(
     image_size: Annotated[str, typer.Option(help="'original' or 'working', as for poses.")] = "original",
     image_names: Annotated[str, typer.Option(help="'auto', 'source' or 'frame', as for poses.")] = "auto",
     dense_depth: Annotated[bool, typer.Option("--dense-depth", help="Also write COLMAP dense depth maps.")] = False,
+    depth_size: Annotated[int, typer.Option(min=0, help="Long side of the written depth maps, as for poses "
+                                                        "(0: the working size).")] = 0,
     max_memory: MaxMemory = None,
     device: Device = "cpu",
     json_out: JsonOut = False,
@@ -445,7 +451,7 @@ def batch(
         options = poses_options(start=start, end=end, max_frames=max_frames, resolution=resolution, stride=stride,
                                 flow_target=flow_target, focal=focal, fov=fov, model=model, refine=refine,
                                 image_size=image_size, image_names=image_names, dense_depth=dense_depth,
-                                max_memory=max_memory, device=device)
+                                depth_size=depth_size, max_memory=max_memory, device=device)
         report = run_batch(inputs, out, options, BatchOptions(jobs=jobs, threads=threads, shard=shard, engine=engine,
                                                               ray_address=ray_address, retry_failed=retry_failed),
                            reporter)

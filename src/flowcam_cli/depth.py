@@ -1,5 +1,6 @@
-"""Stage 6, depth maps at the working size, in the scene's units: dense multi-view depth from the
-refined cameras, filled with the network's depth where geometry cannot tell.
+"""Stage 6, depth maps at the working size (or smaller, `--depth-size`: a map pixel then takes
+the mean flow of the working pixels it covers), in the scene's units: dense multi-view depth
+from the refined cameras, filled with the network's depth where geometry cannot tell.
 
 For each keyframe, every pixel is triangulated along its ray from its optical flow to up to
 NEIGHBOURS keyframes on each side (flow chained through the keyframes between, both directions,
@@ -62,6 +63,16 @@ def depth_names(image_name: str) -> tuple[str, str, str, str]:
     """The files of one keyframe's depth: data (.npy), 16-bit PNG, confidence PNG, colour preview."""
     stem = Path(image_name).stem
     return f"{stem}.npy", f"{stem}.png", f"{stem}.confidence.png", f"preview/{stem}.png"
+
+
+def map_size(working_size: tuple[int, int], long_side: int = 0) -> tuple[int, int]:
+    """(width, height) of the depth maps: the working size, or smaller with `long_side` pixels on
+    its long side (0, or at least the working size's: the working size; the aspect ratio kept)."""
+    width, height = working_size
+    if not long_side or long_side >= max(width, height):
+        return int(width), int(height)
+    scale = long_side / max(width, height)
+    return max(1, round(width * scale)), max(1, round(height * scale))
 
 
 def upsample_depth(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -198,6 +209,7 @@ class DepthMaps:
     point_scale_per_frame: list[float]  # network depth → reconstruction units, per keyframe
     names: list[str]  # image names, in keyframe order
     stats: dict = field(default_factory=dict)
+    size: list[int] = field(default_factory=list)  # (width, height) of the maps; empty: the working size
 
 
 def network_fill(network: np.ndarray, measured: np.ndarray, fallback_scale: float, *,
@@ -242,9 +254,11 @@ def network_fill(network: np.ndarray, measured: np.ndarray, fallback_scale: floa
 
 def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.ndarray, size: tuple[int, int],
                 point_scales: list[float], *, neighbours: int = NEIGHBOURS, on_frame=None,
-                piece: np.ndarray | None = None, workers: int = 2):
-    """Yield, per keyframe: (measured depth, the filled depth, confidence) at the working size
-    (see the module docstring). Measured maps are kept for a sliding window only, for the
+                piece: np.ndarray | None = None, workers: int = 2, out_size: tuple[int, int] | None = None):
+    """Yield, per keyframe: (measured depth, the filled depth, confidence) at `out_size` (default
+    the working size `size`, that of the flow and the camera; a smaller map's pixel takes the
+    mean flow of the working pixels it covers, where all of them are valid) (see the module
+    docstring). Measured maps are kept for a sliding window only, for the
     geometric consistency check. `piece` (frame,): the model of each keyframe, when the video
     came apart (neighbours only within a model). With `workers` > 1, `workers` - 1 threads
     triangulate the keyframes after the window while this one checks and fills (numpy releases
@@ -254,10 +268,11 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
 
     from . import colmap
 
-    width, height = size
+    width, height = out_size = tuple(out_size or size)
+    sx, sy = width / size[0], height / size[1]  # map pixels per working pixel
     frames = len(world_from_cam)
     k = np.array(camera.calibration_matrix(), np.float64)
-    grid = _grid((height, width)).astype(np.float64)
+    grid = _grid((height, width)).astype(np.float64) / [sx, sy]  # the map's pixel centres, in working pixels
     pinhole = colmap.pinhole_pixels(camera, grid)
     rays = np.concatenate([pinhole, np.ones((len(grid), 1))], 1) @ np.linalg.inv(k).T
     cam_from_world = np.linalg.inv(world_from_cam)
@@ -265,6 +280,8 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
     def triangulated(f: int):
         matched, poses, valid, near = [], [], [], []
         for j, flow, ok in neighbour_flows(flows, f, frames, neighbours, piece):
+            if out_size != tuple(size):
+                flow, ok = video.resize(flow, out_size), video.resize(ok.astype(np.float32), out_size) > 0.999
             matched.append(colmap.pinhole_pixels(camera, grid + flow.reshape(-1, 2).astype(np.float64)))
             poses.append(cam_from_world[j] @ world_from_cam[f])
             valid.append(ok.ravel())
@@ -303,8 +320,8 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
                 pose = cam_from_world[j] @ world_from_cam[f]
                 local, front, pixel = _project(points, pose, k)
                 distorted = colmap.distorted_pixels(camera, pixel)
-                col = np.floor(distorted[:, 0]).astype(np.int64)
-                row = np.floor(distorted[:, 1]).astype(np.int64)
+                col = np.floor(distorted[:, 0] * sx).astype(np.int64)
+                row = np.floor(distorted[:, 1] * sy).astype(np.int64)
                 inside = front & (col >= 0) & (col < width) & (row >= 0) & (row < height)
                 flat = np.where(inside, row * width + col, 0)
                 there = np.where(inside & ok_j[flat], zj[flat], 0.0)
@@ -312,7 +329,7 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
                 consistent += (there > 0) & agrees
             keep = measured & (consistent >= 1)
             depth = np.where(keep, z, 0.0).reshape(height, width)
-            network = upsample_depth(network_depth[f], size)
+            network = upsample_depth(network_depth[f], out_size)
             fill = network_fill(network, depth, point_scales[f] if f < len(point_scales) else 1.0)
             filled = np.where(depth > 0, depth, fill).astype(np.float32)
             conditioning = np.clip((angle - MIN_ANGLE_DEG) / (GOOD_ANGLE_DEG - MIN_ANGLE_DEG), 0.25, 1.0)
@@ -360,16 +377,18 @@ def piece_of_frames(pieces: list[list[int]] | None, frames: int) -> np.ndarray |
 def write_depth(depth_low: np.ndarray, observations: list[tuple[np.ndarray, np.ndarray]], size: tuple[int, int],
                 image_names: list[str], out: Path, *, rescale_to_points: bool, reporter, flows=None,
                 world_from_cam: np.ndarray | None = None, camera=None, dense: bool = True,
-                pieces: list[list[int]] | None = None, workers: int = 2) -> DepthMaps:
-    """The stage: every keyframe's depth map and confidence (see the module docstring) into `out`.
-    Without `dense` (or without cameras and flow: --refine none, a static camera), the network's
-    depth scaled per keyframe to the sparse points. `workers`: threads for the dense depth."""
+                pieces: list[list[int]] | None = None, workers: int = 2, long_side: int = 0) -> DepthMaps:
+    """The stage: every keyframe's depth map and confidence (see the module docstring) into `out`,
+    at the working size `size` or smaller (`long_side`, see `map_size`). Without `dense` (or
+    without cameras and flow: --refine none, a static camera), the network's depth scaled per
+    keyframe to the sparse points. `workers`: threads for the dense depth."""
     import time
     from contextlib import nullcontext
 
     from threadpoolctl import threadpool_limits
 
     tick = time.perf_counter()
+    out_size = map_size(size, long_side)
     factors = [point_scale(d, xy, z, size) if rescale_to_points else 1.0
                for d, (xy, z) in zip(depth_low, observations)]
     (out / "preview").mkdir(parents=True, exist_ok=True)
@@ -383,9 +402,9 @@ def write_depth(depth_low: np.ndarray, observations: list[tuple[np.ndarray, np.n
     with reporter.stage("depth", total=frames) as advance, single_blas:
         if dense:
             maps = dense_depth(flows, world_from_cam, camera, depth_low, size, factors,
-                               piece=piece_of_frames(pieces, frames), workers=workers)
+                               piece=piece_of_frames(pieces, frames), workers=workers, out_size=out_size)
         else:
-            maps = ((None, upsample_depth(low, size) * factor, None) for low, factor in zip(depth_low, factors))
+            maps = ((None, upsample_depth(low, out_size) * factor, None) for low, factor in zip(depth_low, factors))
         for name, (measured, filled, confidence) in zip(image_names, maps):
             depth = filled * scene_scale
             if confidence is None:
@@ -407,4 +426,4 @@ def write_depth(depth_low: np.ndarray, observations: list[tuple[np.ndarray, np.n
              "seconds_per_keyframe": round((time.perf_counter() - tick) / max(frames, 1), 3)}
     if measured_share:
         stats["measured_share"] = float(np.mean(measured_share))
-    return DepthMaps(scene_scale, factors, list(image_names), stats)
+    return DepthMaps(scene_scale, factors, list(image_names), stats, list(out_size))

@@ -141,11 +141,14 @@ def write_images(folder: Path, names: list[str], images, source_files: list[Path
 
 
 def write_dense_workspace(folder: Path, model_working, images, names: list[str], depth_folder: Path) -> int:
-    """DIR/dense: COLMAP's dense workspace at the working size with our depth and normal maps,
-    and COLMAP's stereo fusion of them (DIR/dense/fused.ply). Returns the fused points."""
+    """DIR/dense: COLMAP's dense workspace at the working size with our depth and normal maps
+    (maps of a smaller --depth-size enlarged to it, nearest pixel), and COLMAP's stereo fusion of
+    them (DIR/dense/fused.ply). Returns the fused points."""
     from .depth import depth_names
 
-    depth = [np.load(depth_folder / depth_names(n)[0]) for n in names]
+    camera = model_working.cameras[1]
+    size = (int(camera.width), int(camera.height))
+    depth = [video.resize_nearest(np.load(depth_folder / depth_names(n)[0]), size) for n in names]
     return colmap.dense_workspace(model_working, list(images), names, depth, folder / "dense")
 
 

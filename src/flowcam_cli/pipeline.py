@@ -77,7 +77,8 @@ class PosesOptions(KeyframeOptions):
     distortion: tuple[float, ...] | None = None  # k1, k2[, p1, p2] with the given intrinsics
     undistort: bool = False  # also write undistorted images with a PINHOLE model (DIR/undistorted)
     depth_method: str = "dense"  # "dense": multi-view depth from the refined cameras; "network": its depth, scaled
-    depth_size: int = 64  # long side of the rendered depth maps (upsampled to working size)
+    depth_size: int = 0  # long side of the written depth maps (0: the working size; never larger)
+    network_depth_size: int = 64  # long side of the network's rendered depth maps (upsampled)
     image_size: str = "original"  # written images: "original" input size or "working" size
     image_names: str = "auto"  # "source" file names (image folders), "frame" numbers, or auto
     text: bool = False  # also write the COLMAP model as text
@@ -92,7 +93,7 @@ class PosesOptions(KeyframeOptions):
 RESULT_SETTINGS = ("start", "end", "max_frames", "resolution", "stride", "flow_target", "flow", "flow_weights",
                    "flow_preset", "focal", "fov", "intrinsics", "model", "window", "overlap", "refine", "init",
                    "feature_matches", "flow_confidence", "track_span", "focal_from", "camera_model", "distortion", "undistort", "depth_method",
-                   "depth_size",
+                   "depth_size", "network_depth_size",
                    "image_size", "image_names", "text", "dense_depth", "finetune_steps", "max_memory")
 
 
@@ -131,8 +132,10 @@ def check_poses_options(options: PosesOptions) -> None:
         raise ConfigError(f"--threads {options.threads}: at least 1")
     if options.finetune_steps < 0:
         raise ConfigError("--finetune-steps cannot be negative")
-    if options.depth_size < 16:
-        raise ConfigError(f"--depth-size {options.depth_size}: at least 16")
+    if options.network_depth_size < 16:
+        raise ConfigError(f"--network-depth-size {options.network_depth_size}: at least 16")
+    if options.depth_size != 0 and options.depth_size < 16:
+        raise ConfigError(f"--depth-size {options.depth_size}: at least 16 (0: the working size)")
     max_observations(options.max_memory)
 
 
@@ -307,7 +310,7 @@ def run_poses(video_path: Path, out: Path, options: PosesOptions, reporter: Repo
         from .inference import VERSION as INFERENCE_VERSION
 
         inference_key = settings_hash("inference", INFERENCE_VERSION, flow_key, _model_identity(options.model),
-                                      options.window, options.overlap, options.depth_size, working_given,
+                                      options.window, options.overlap, options.network_depth_size, working_given,
                                       options.finetune_steps)
         inference, finetune_info = _inference_stage(folder, inference_key, keyframes, flows, options, working_given,
                                                     reporter, timings, resumed)
@@ -406,7 +409,7 @@ def _inference_stage(folder, key, keyframes, flows, options, working_given, repo
                                   "base_model": finetune_info["base_model"]})
     result = inference_stage.run_inference(
         model, clips, flows, given=result_k, static=static, window=options.window, overlap=options.overlap,
-        depth_size=options.depth_size, reporter=reporter)
+        depth_size=options.network_depth_size, reporter=reporter)
     if k_info is not None:
         result.intrinsics_info = k_info
     elif working_given is not None:
@@ -508,7 +511,7 @@ def _estimate(folder, inference_key, flow_key, keyframes, flows, inference, name
     for check in verdict["checks"]:
         reporter.warn(f"weak: {check['reason']}")
 
-    depth_key = settings_hash("depth", recon_key, depth_stage.VERSION, options.depth_method)
+    depth_key = settings_hash("depth", recon_key, depth_stage.VERSION, options.depth_method, options.depth_size)
 
     def compute_depth(path):
         from . import colmap
@@ -521,7 +524,8 @@ def _estimate(folder, inference_key, flow_key, keyframes, flows, inference, name
                                        flows=flows, world_from_cam=reconstruction.world_from_cam,
                                        camera=colmap.read_camera(model),
                                        dense=adjusted and options.depth_method == "dense",
-                                       pieces=reconstruction.pieces, workers=THREADS["count"] or default_workers())
+                                       pieces=reconstruction.pieces, workers=THREADS["count"] or default_workers(),
+                                       long_side=options.depth_size)
         write_json_atomic(path / "depth.json", asdict(maps))
         return maps
 
@@ -566,7 +570,7 @@ def _summary(keyframes: KeyframeSet, options, inference, scene: Scene, names, si
         "intrinsics_given": intrinsics_given,
         "intrinsics_working": {"fx": k[0, 0], "fy": k[1, 1], "cx": k[0, 2], "cy": k[1, 2]},
         "fov_deg": math.degrees(2 * math.atan(width / 2 / k[0, 0])),
-        "depth_size": list(keyframes.working_size),
+        "depth_size": list(maps.size or keyframes.working_size),
         "scale": {"unit": "arbitrary (monocular): poses, points3D and depth maps share it",
                   "scene_scale": maps.scene_scale,
                   "network_to_scene": maps.scene_scale * float(np.median(maps.point_scale_per_frame or [1.0])),
@@ -731,7 +735,10 @@ def run_finetune(folder: Path, command: FinetuneCommand, reporter: Reporter = Re
     started = time.perf_counter()
     folder = Path(folder)
     previous = read_result(folder)
-    options = PosesOptions(**{k: v for k, v in previous["settings"].items() if k in {f.name for f in fields(PosesOptions)}})
+    settings = dict(previous["settings"])
+    if "network_depth_size" not in settings:  # a result from before --depth-size sized the written maps
+        settings["network_depth_size"], settings["depth_size"] = settings.get("depth_size", 64), 0
+    options = PosesOptions(**{k: v for k, v in settings.items() if k in {f.name for f in fields(PosesOptions)}})
     if command.steps is None and command.time is None:
         raise ConfigError("give a fine-tuning budget: --steps and/or --time")
     budget = FinetuneOptions(steps=command.steps, time_s=parse_duration(command.time), lr=command.lr,
@@ -799,7 +806,7 @@ def run_finetune(folder: Path, command: FinetuneCommand, reporter: Reporter = Re
         inference_key = settings_hash("finetuned inference", state.step, time.time())
         inference = inference_stage.run_inference(
             model, clips, flows, given=intrinsics, static=keyframes.static, window=options.window,
-            overlap=options.overlap, depth_size=options.depth_size, reporter=reporter)
+            overlap=options.overlap, depth_size=options.network_depth_size, reporter=reporter)
         inference.intrinsics_info = {**previous["intrinsics"], "finetune": "kept from the result being fine-tuned"}
         inference.save(out.reset_stage("inference"))
         out.finish_stage("inference", inference_key)

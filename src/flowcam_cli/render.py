@@ -21,7 +21,7 @@ import math
 import numpy as np
 import torch
 
-from . import geometry
+from . import geometry, video
 from .errors import ConfigError, GeometryError
 
 TRAJECTORIES = ("orbit", "spiral", "interp", "input")
@@ -191,10 +191,13 @@ def splat_points(points: np.ndarray, colors: np.ndarray, world_from_cam: np.ndar
 def depth_point_cloud(images, depth, world_from_cam: np.ndarray, intrinsics: np.ndarray,
                       stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Every (stride-th) valid depth pixel of every keyframe as a coloured world point; images
-    and depth maps are iterables (one keyframe in memory at a time)."""
+    and depth maps are iterables (one keyframe in memory at a time); `intrinsics` are the images',
+    and a depth map of another size (`poses --depth-size`) is resized to its image (nearest pixel)."""
     k = torch.from_numpy(np.asarray(intrinsics, np.float64))
     points, colors = [], []
     for f, (image, z) in enumerate(zip(images, depth)):
+        if z.shape != image.shape[:2]:
+            z = video.resize_nearest(z, (image.shape[1], image.shape[0]))
         local = geometry.unproject_depth(torch.from_numpy(z.astype(np.float64)), k)[::stride, ::stride]
         valid = z[::stride, ::stride] > 0
         world = geometry.transform_points(torch.from_numpy(world_from_cam[f]), local[torch.from_numpy(valid)])
