@@ -69,10 +69,7 @@ def map_size(working_size: tuple[int, int], long_side: int = 0) -> tuple[int, in
     """(width, height) of the depth maps: the working size, or smaller with `long_side` pixels on
     its long side (0, or at least the working size's: the working size; the aspect ratio kept)."""
     width, height = working_size
-    if not long_side or long_side >= max(width, height):
-        return int(width), int(height)
-    scale = long_side / max(width, height)
-    return max(1, round(width * scale)), max(1, round(height * scale))
+    return tuple(int(v) for v in video.working_size(width, height, long_side or None))
 
 
 def upsample_depth(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
