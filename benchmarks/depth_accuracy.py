@@ -2,7 +2,8 @@
 
     python benchmarks/depth_accuracy.py [--sequences orbit forward pan shake 7scenes] [--finetune 0 50]
         [--methods dense network] [--camera-model auto] [--unknown-intrinsics] [--angles 1 0.5]
-        [--depth-sizes 0 320] [--input video|frames] [--seed 7] [--work DIR] [--json rows.json]
+        [--depth-sizes 0 320] [--points] [--colmap] [--input video|frames] [--seed 7] [--work DIR]
+        [--json rows.json]
 
 For every sequence — synthetic "room" scenes of the trajectory kinds forward, orbit, pan and shake
 (60 frames at 320x240 rendered by flowcam_cli.training.synthetic, seed `--seed`, exact z-depth), and 7scenes'
@@ -22,7 +23,11 @@ ground truth resized to the map's size by nearest neighbour, with
 - per-frame median scaling (the shape alone);
 absolute relative error, RMSE (GT units) and the share of pixels within 1.25x (δ < 1.25), the
 means over keyframes, and the share of pixels the dense depth measured (the rest is the
-network's depth, scaled). Time per keyframe is the depth stage's, from summary.json. The scale
+network's depth, scaled). `--points` also scores each run's sparse points (sparse/0, at the
+pixels they are observed in) the same way, and `--colmap` those of COLMAP's global mapper run on
+the same frames (compare_colmap.py's settings; with or without the intrinsics like flowcam):
+the reconstruction's own geometry against the ground truth, before any depth map, so that a
+scale gap shared by both tools shows as one. Time per keyframe is the depth stage's, from summary.json. The scale
 gap is the median over keyframes of the per-frame median scale divided by the global one: 1 where
 the depth agrees in scale with the trajectory, above 1 where the reconstruction's depth is
 compressed against its own camera path (which no per-frame shape can show). `--angles` computes
@@ -119,6 +124,58 @@ def score_maps(maps, sequence: Path, sim3_scale: float) -> dict:
     return {**result, "scale_gap": float(np.median(gaps))}
 
 
+def point_maps(model_dir: Path, frame_of: dict[str, int] | None = None):
+    """A COLMAP model's points as sparse depth maps: per registered image, (frame index, a map at
+    its camera's size holding each observed point's z-depth at the pixel it is observed in, 0
+    elsewhere); the frame index from `frame_of` (image name → frame) or from the name's digits."""
+    import pycolmap
+
+    from flowcam_cli.colmap import frame_index_from_name
+
+    model = pycolmap.Reconstruction(str(model_dir))
+    for image in sorted(model.images.values(), key=lambda im: im.name):
+        if not image.has_pose:
+            continue
+        camera = model.cameras[image.camera_id]
+        seen = [(p.xy, model.points3D[p.point3D_id].xyz) for p in image.points2D if p.has_point3D()]
+        if not seen:
+            continue
+        xy, xyz = (np.array(v, np.float64) for v in zip(*seen))
+        pose = image.cam_from_world().matrix()
+        z = xyz @ pose[:, :3].T[:, 2] + pose[2, 3]
+        col, row = np.floor(xy[:, 0]).astype(int), np.floor(xy[:, 1]).astype(int)  # COLMAP: pixel centres at +0.5
+        inside = (z > 0) & (col >= 0) & (col < camera.width) & (row >= 0) & (row < camera.height)
+        depth = np.zeros((camera.height, camera.width), np.float32)
+        depth[row[inside], col[inside]] = z[inside]
+        yield (frame_of[image.name] if frame_of and image.name in frame_of else frame_index_from_name(image.name)), depth
+
+
+def point_scores(model_dir: Path, sequence: Path, frame_of: dict[str, int] | None = None) -> dict:
+    """A model's sparse points scored as depth like `scores` (the pixels they are observed in),
+    with its own trajectory's Sim(3) scale: how far the reconstruction's geometry itself, before
+    any depth map, agrees with the depth ground truth in the scale a user gets."""
+    from flowcam_cli.colmap import read_world_from_cam
+
+    alignment = evaluate_trajectory(read_world_from_cam(model_dir, frame_of), read_trajectory(sequence))
+    return {**score_maps(point_maps(model_dir, frame_of), sequence, alignment["sim3_scale"]),
+            "ate_pct": alignment["ate_pct_path"]}
+
+
+def colmap_points(sequence: Path, work: Path, known: bool) -> dict:
+    """COLMAP's global mapper (compare_colmap.py's child: SIFT, sequential matching, 640 px) on
+    the sequence's frames, its points scored by `point_scores`: the depth the reference SfM's
+    geometry gives with its own trajectory's scale."""
+    from compare_colmap import frame_files, read_intrinsics, run_colmap
+
+    fx, fy, cx, cy, width, height = read_intrinsics(sequence)
+    row = run_colmap({"frames": frame_files(sequence / "frames"), "size": (width, height), "K": (fx, fy, cx, cy),
+                      "seq_dir": sequence}, known, 640, work, mapper="global")
+    if "error" in row:
+        raise SystemExit(f"COLMAP failed on {sequence.name}: {row['error']}")
+    return {**point_scores(Path(row["colmap"]["model"]), sequence), "seconds": row.get("wall_s"),
+            "keyframes": row["colmap"]["registered"]}
+
+
 def scores(out: Path, sequence: Path) -> dict:
     summary = json.loads((out / "summary.json").read_text())
     alignment = evaluate_trajectory(read_trajectory(out), read_trajectory(sequence))
@@ -194,6 +251,11 @@ def main() -> None:
     parser.add_argument("--depth-sizes", type=int, nargs="*", default=[],
                         help="also compute the dense depth again on each dense run's stages at these --depth-size "
                              "values (long side in pixels; 0: the working size), timed in this process")
+    parser.add_argument("--points", action="store_true",
+                        help="also score each run's sparse points (sparse/0) as depth, with its trajectory's scale")
+    parser.add_argument("--colmap", action="store_true",
+                        help="also run COLMAP's global mapper on each sequence's frames (with the intrinsics, or "
+                             "without them with --unknown-intrinsics) and score its points the same way")
     add_input_option(parser)
     add_output_options(parser)
     args = parser.parse_args()
@@ -210,6 +272,11 @@ def main() -> None:
             sequence = synthetic_sequence(name, work, args.seed)
             source = synthetic_input(sequence, args.input)
         k = (sequence / "intrinsics.txt").read_text().split()
+        if args.colmap:
+            colmap_label = "COLMAP global, points" + (", no intrinsics" if args.unknown_intrinsics else "")
+            rows.add({"sequence": name, "depth": colmap_label, "camera_model": "colmap", "finetune_steps": 0,
+                      **colmap_points(sequence, work / f"{name}_colmap{'_unknown' if args.unknown_intrinsics else ''}",
+                                      known=not args.unknown_intrinsics)})
         for method in args.methods:
             suffix = ("_unknown" if args.unknown_intrinsics else "") + ("_frames" if args.input == "frames" else "")
             out = work / f"{name}_{method}{suffix}"
@@ -227,6 +294,12 @@ def main() -> None:
                 for long_side in args.depth_sizes:
                     rows.add({"sequence": name, "depth": f"dense, --depth-size {long_side}", "finetune_steps": 0,
                               "camera_model": args.camera_model, **variant(out, sequence, long_side=long_side)})
+            if args.points and method == args.methods[0]:
+                frame_of = json.loads((out / "summary.json").read_text())
+                rows.add({"sequence": name, "depth": label.replace(method, "points", 1), "camera_model": args.camera_model,
+                          "finetune_steps": 0,
+                          **point_scores(out / "sparse" / "0", sequence,
+                                         dict(zip(frame_of["images"], frame_of["keyframes"]["indices"])))})
             for budget in args.finetune:
                 if budget:
                     flowcam("finetune", str(out), "--steps", str(budget))
