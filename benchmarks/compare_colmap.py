@@ -1,8 +1,8 @@
 """flowcam poses against COLMAP (pycolmap's incremental and global mappers): same frames, same machine.
 
     python benchmarks/compare_colmap.py [--sequences NAME ...] [--colmap-size 640]
-        [--colmap-mappers incremental global] [--skip-colmap] [--skip-flowcam] [--json rows.json]
-        [--work DIR] [--flowcam-args "..."] [--input frames|video]
+        [--colmap-mappers incremental global] [--skip-colmap] [--skip-flowcam] [--methods KEY ...]
+        [--json rows.json] [--work DIR] [--flowcam-args "..."] [--input frames|video]
 
 For every sequence (default: each real sequence in ../shared/data, then synthetic "room" scenes
 of the trajectory kinds forward, orbit, pan and shake, 60 frames at 320x240 rendered by
@@ -646,6 +646,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--colmap-mappers", nargs="+", default=["incremental", "global"],
                         choices=["incremental", "global"], help="which COLMAP mappers to run (default both)")
     parser.add_argument("--skip-flowcam", action="store_true")
+    parser.add_argument("--methods", nargs="+", metavar="KEY", choices=[m[0] for m in METHODS],
+                        help="run only these rows (default all): " + ", ".join(m[0] for m in METHODS))
     parser.add_argument("--json", type=Path, metavar="PATH", help="also write all rows as JSON")
     parser.add_argument("--work", type=Path, metavar="DIR", help="scratch folder (kept); default a temporary one")
     parser.add_argument("--flowcam-args", default="", metavar='"..."', help="extra args for every flowcam run, e.g. --flowcam-args \"--resolution 256\" "
@@ -685,7 +687,8 @@ def main(argv: list[str] | None = None) -> int:
             rows = {}
             for key, label, kind, settings in METHODS:
                 row = {"sequence": seq["name"], "method": key, "label": label, "kind": kind, "settings": settings}
-                if (kind == "colmap" and args.skip_colmap) or (kind == "flowcam" and args.skip_flowcam):
+                if ((kind == "colmap" and args.skip_colmap) or (kind == "flowcam" and args.skip_flowcam)
+                        or (args.methods and key not in args.methods)):
                     row["skipped"] = True
                     rows[key] = row
                     continue
