@@ -12,7 +12,7 @@ import torch
 from typer.testing import CliRunner
 
 from conftest import write_video
-from flowcam_cli import export, geometry, pipeline, video
+from flowcam_cli import export, geometry, pipeline, reconstruction, video
 from flowcam_cli.training import synthetic
 from flowcam_cli.cli import app
 from flowcam_cli.errors import ConfigError, InputError
@@ -94,6 +94,20 @@ def test_points_reproject_onto_their_observations(result):
     errors = np.array(errors)
     # measured: median 0.1-0.3 px after bundle adjustment on this sequence
     assert np.median(errors) < 1.0 and np.percentile(errors, 95) < 4.0
+
+
+def test_the_written_points_are_seen_under_a_real_triangulation_angle(result):
+    out, summary = result
+    rec = load_model(out)
+    written = summary["points_written"]
+    assert written["points3D"] == rec.num_points3D() > 0
+    assert written["points3D"] + written["left_out"] == summary["refinement"]["points3D"]
+    if written["left_out"]:
+        centres = {i: image.projection_center() for i, image in rec.images.items()}
+        for point in rec.points3D.values():
+            rays = np.array([point.xyz - centres[e.image_id] for e in point.track.elements])
+            rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+            assert np.degrees(np.arccos(np.clip(rays @ rays.T, -1, 1).min())) >= export.MIN_POINT_ANGLE_DEG - 1e-6
 
 
 def test_trajectory_is_accurate_on_synthetic_ground_truth(result, sequence):
@@ -351,6 +365,20 @@ def test_known_intrinsics_are_kept_and_working_size_export(sequence, tmp_path):
     assert (camera.width, camera.height) == (96, 72)
     assert camera.params[0] == pytest.approx(fx / 2, rel=1e-6)
     assert summary["refinement"]["mode"] == "none" and rec.num_points3D() > 0
+
+
+def test_a_doubtful_focal_sweep_warns_unless_the_adjustment_settles_the_focal_length(sequence, tmp_path,
+                                                                                      monkeypatch):
+    _, folder = sequence
+    doubt = "the focal-length sweep barely preferred any value (test)"
+    monkeypatch.setattr(pipeline, "focal_warnings", lambda *args: [doubt])
+    settled = pipeline.run_poses(folder / "video.mp4", tmp_path / "ba", pipeline.PosesOptions(resolution=96))
+    assert settled["refinement"]["focal_uncertainty"]["focal_std_pct"] <= reconstruction.MAX_FOCAL_STD_PCT
+    assert doubt not in settled["warnings"]  # the adjustment determined the focal length
+    assert settled["intrinsics"]["warnings"] == [doubt] and "warnings_settled" in settled["intrinsics"]
+    unsettled = pipeline.run_poses(folder / "video.mp4", tmp_path / "none",
+                                   pipeline.PosesOptions(resolution=96, refine="none"))
+    assert doubt in unsettled["warnings"] and "warnings_settled" not in unsettled["intrinsics"]
 
 
 def test_existing_output_is_refused_then_replaced_with_overwrite(sequence, tmp_path):

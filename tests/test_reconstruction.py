@@ -455,3 +455,29 @@ def test_the_focal_length_comes_from_the_feature_tracks_and_is_held(tmp_path, mo
     assert again.stats["focal_source"].startswith("all tracks (the feature tracks alone gave no usable adjustment")
     assert again.stats["camera"]["fx"] != pytest.approx(again.stats["calibration"]["camera"]["fx"], rel=1e-6)
     assert again.stats["focal_uncertainty"]["focal_std_pct"] > 0
+
+
+def test_points_seen_under_a_small_triangulation_angle_are_left_out_of_the_written_model():
+    """Two cameras 0.2 apart: a point at depth z is seen under about 0.2 / z rad. Those under
+    1.5° (z above 7.6) are left out; when most are that far, every point is kept."""
+    k = np.array([[100.0, 0, 80], [0, 100, 60], [0, 0, 1]])
+    world = np.repeat(np.eye(4)[None], 2, 0)
+    world[1, 0, 3] = 0.2
+    camera = colmap.make_camera("pinhole", (160, 120), k)
+
+    def model(depths):
+        points = np.c_[np.zeros((len(depths), 2)) + [0.1, 0.0], depths]
+        point_of, frame_of = np.repeat(np.arange(len(depths)), 2), np.tile([0, 1], len(depths))
+        centres = points[point_of] - world[frame_of, :3, 3]
+        xy = (centres @ k.T)[:, :2] / centres[:, 2:] + 0.5
+        return colmap.build_reconstruction(world, ["a.png", "b.png"], camera, (point_of, frame_of, xy), points,
+                                           np.zeros((len(depths), 3), np.uint8))
+
+    near_and_far = model(np.array([2.0, 4.0, 6.0, 7.0, 9.0, 20.0]))
+    kept, left_out = colmap.without_low_angle_points(near_and_far, 1.5, 0.5)
+    assert left_out == 2 and sorted(round(p.xyz[2]) for p in kept.points3D.values()) == [2, 4, 6, 7]
+    assert near_and_far.num_points3D() == 6  # a copy: the model itself is untouched
+    assert sum(im.num_points3D for im in kept.images.values()) == 8  # and no observation of a removed point
+    mostly_far = model(np.array([2.0, 9.0, 12.0, 20.0]))
+    kept, left_out = colmap.without_low_angle_points(mostly_far, 1.5, 0.5)
+    assert left_out == 0 and kept.num_points3D() == 4

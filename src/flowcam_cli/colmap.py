@@ -499,6 +499,22 @@ def scaled(rec: pycolmap.Reconstruction, scale: float) -> pycolmap.Reconstructio
     return out
 
 
+def without_low_angle_points(rec: pycolmap.Reconstruction, min_angle_deg: float,
+                             min_share: float) -> tuple[pycolmap.Reconstruction, int]:
+    """A copy without the points whose largest triangulation angle (between any two of their
+    observing rays) is below `min_angle_deg`, COLMAP's own filter; their depth along the rays is
+    hardly determined. Where fewer than `min_share` of the points would be left (a video with
+    little parallax: all its depth is weak), `rec` itself, every point kept. Returns the model
+    and the number of points left out; `rec` is never changed."""
+    out = pycolmap.Reconstruction(rec)
+    before = out.num_points3D()
+    pycolmap.ObservationManager(out).filter_points3D_with_small_triangulation_angle(
+        float(min_angle_deg), set(out.point3D_ids()))
+    if out.num_points3D() < min_share * before:
+        return rec, 0
+    return out, before - out.num_points3D()
+
+
 def write_model(rec: pycolmap.Reconstruction, folder: Path, *, text: bool = False) -> None:
     """cameras, images, points3D (+ rigs, frames) as .bin, and as .txt too when asked."""
     folder.mkdir(parents=True, exist_ok=True)

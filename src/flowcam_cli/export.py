@@ -33,6 +33,8 @@ from .evaluation import plot_trajectories
 from .workspace import write_json_atomic
 
 SUMMARY = "summary.json"
+MIN_POINT_ANGLE_DEG = 1.5  # points seen under a smaller triangulation angle are not written (COLMAP's mapper default)
+MIN_POINT_SHARE = 0.5  # unless fewer than this share of the points would be left (little parallax: all are kept)
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 

@@ -415,8 +415,8 @@ def _inference_stage(folder, key, keyframes, flows, options, working_given, repo
     elif working_given is not None:
         result.intrinsics_info = {"method": "given"}
     result.diagnostics["finetune"] = finetune_info
-    if k_info is not None:
-        result.diagnostics["warnings"] = k_info["warnings"] + result.diagnostics.get("warnings", [])
+    if k_info is not None:  # reported after the reconstruction, which may settle them (`focal_doubts`)
+        result.diagnostics["focal_warnings"] = list(k_info["warnings"])
     path = folder.reset_stage("inference")
     result.save(path)
     folder.finish_stage("inference", key)
@@ -430,6 +430,18 @@ def _inference_stage(folder, key, keyframes, flows, options, working_given, repo
 
 USABLE_SWEEP_PAIRS = 3  # fewer keyframe pairs with usable flow make the focal sweep unreliable
 FLAT_SWEEP = 0.05  # a sweep whose best score is within 5 % of the median barely chose
+
+
+def focal_doubts(warnings: list[str], reconstruction_stats: dict) -> list[str]:
+    """The focal-length estimate's warnings (`focal_warnings`, the network's sweep) that still
+    hold after the reconstruction: none where the bundle adjustment refined the focal length and
+    measured it to within reconstruction.MAX_FOCAL_STD_PCT (1 sigma); all of them otherwise
+    (--refine none, too many keyframes for the covariance, or a focal length the video hardly
+    determines, which the verdict flags too)."""
+    from .reconstruction import MAX_FOCAL_STD_PCT
+
+    spread = (reconstruction_stats.get("focal_uncertainty") or {}).get("focal_std_pct")
+    return [] if spread is not None and spread <= MAX_FOCAL_STD_PCT else list(warnings)
 
 
 def focal_warnings(info: dict, flows: FlowSet, start: int, end: int) -> list[str]:
@@ -500,7 +512,8 @@ def _estimate(folder, inference_key, flow_key, keyframes, flows, inference, name
                                        flow_confidence_share=options.flow_confidence,
                                        track_span=options.track_span, focal_from=options.focal_from),
         recon.Reconstruction.load, timings, resumed)
-    for message in reconstruction.warnings:
+    doubts = focal_doubts(inference.diagnostics.get("focal_warnings", []), reconstruction.stats)
+    for message in doubts + reconstruction.warnings:
         reporter.warn(message)
     verdict = reconstruction.stats.get("verdict", {"overall": "good", "checks": []})
     if verdict["overall"] == "failed":
@@ -538,7 +551,7 @@ def _estimate(folder, inference_key, flow_key, keyframes, flows, inference, name
         return depth_stage.DepthMaps(**record)
 
     maps = _stage(folder, "depth", depth_key, compute_depth, load_depth, timings, resumed)
-    return Scene(reconstruction, maps, list(inference.diagnostics.get("warnings", [])) + reconstruction.warnings,
+    return Scene(reconstruction, maps, doubts + list(inference.diagnostics.get("warnings", [])) + reconstruction.warnings,
                  features.stats if features is not None else None)
 
 
@@ -566,7 +579,11 @@ def _summary(keyframes: KeyframeSet, options, inference, scene: Scene, names, si
                    for n, piece in enumerate(recon.pieces)],
         "working_size": list(keyframes.working_size),
         "written_image_size": list(size_out),
-        "intrinsics": inference.intrinsics_info,
+        "intrinsics": {**inference.intrinsics_info, **(
+            {"warnings_settled": "the bundle adjustment determined the focal length "
+                                 "(refinement.focal_uncertainty)"}
+            if inference.intrinsics_info.get("warnings") and not focal_doubts(
+                inference.intrinsics_info["warnings"], recon.stats) else {})},
         "intrinsics_given": intrinsics_given,
         "intrinsics_working": {"fx": k[0, 0], "fy": k[1, 1], "cx": k[0, 2], "cy": k[1, 2]},
         "fov_deg": math.degrees(2 * math.atan(width / 2 / k[0, 0])),
@@ -594,7 +611,12 @@ def _export(folder: OutputFolder, keyframes: KeyframeSet, names, scene: Scene, s
     recon, maps = scene.reconstruction, scene.depth
     world = recon.world_from_cam.copy()
     world[:, :3, 3] *= maps.scene_scale
-    model = colmap.scaled(recon.model(), maps.scene_scale)
+    model, left_out = colmap.without_low_angle_points(colmap.scaled(recon.model(), maps.scene_scale),
+                                                      export.MIN_POINT_ANGLE_DEG, export.MIN_POINT_SHARE)
+    summary["points_written"] = {
+        "points3D": model.num_points3D(), "left_out": left_out,
+        "rule": f"points whose observing rays meet at under {export.MIN_POINT_ANGLE_DEG:g}° are left out (their "
+                f"depth is hardly determined), unless under {100 * export.MIN_POINT_SHARE:.0f} % would be left"}
     with reporter.stage("export", total=len(names)) as advance:
         if images_written:
             images = None
