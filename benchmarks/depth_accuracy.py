@@ -295,11 +295,11 @@ def main() -> None:
                     rows.add({"sequence": name, "depth": f"dense, --depth-size {long_side}", "finetune_steps": 0,
                               "camera_model": args.camera_model, **variant(out, sequence, long_side=long_side)})
             if args.points and method == args.methods[0]:
-                frame_of = json.loads((out / "summary.json").read_text())
+                run = json.loads((out / "summary.json").read_text())
                 rows.add({"sequence": name, "depth": label.replace(method, "points", 1), "camera_model": args.camera_model,
                           "finetune_steps": 0,
                           **point_scores(out / "sparse" / "0", sequence,
-                                         dict(zip(frame_of["images"], frame_of["keyframes"]["indices"])))})
+                                         dict(zip(run["images"], run["keyframes"]["indices"])))})
             for budget in args.finetune:
                 if budget:
                     flowcam("finetune", str(out), "--steps", str(budget))
