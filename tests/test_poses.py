@@ -100,7 +100,7 @@ def test_the_written_points_are_seen_under_a_real_triangulation_angle(result):
     out, summary = result
     rec = load_model(out)
     written = summary["points_written"]
-    assert written["points3D"] == rec.num_points3D() > 0
+    assert written["points3D"] == rec.num_points3D() > 0 and written["min_angle_deg"] == export.MIN_POINT_ANGLE_DEG
     assert written["points3D"] + written["left_out"] == summary["refinement"]["points3D"]
     if written["left_out"]:
         centres = {i: image.projection_center() for i, image in rec.images.items()}

@@ -366,7 +366,8 @@ def poses_report(out: Path, summary: dict) -> str:
     k = summary["keyframes"]
     written = summary["intrinsics_written"]
     ref = summary["refinement"]
-    left_out = (summary.get("points_written") or {}).get("left_out")
+    written_points = summary.get("points_written") or {}
+    left_out = written_points.get("left_out")
     lines = [
         f"wrote {out}/",
         f"  keyframes      {len(k['indices'])} of {summary['input']['frames_in_range']} frames ({k['method']}), "
@@ -382,7 +383,8 @@ def poses_report(out: Path, summary: dict) -> str:
         f"  sparse model   {ref['points3D']} points from {ref['tracks']} flow tracks; reprojection error "
         f"{ref['reprojection_error_px_before']:.2f} px → {ref['reprojection_error_px_after']:.2f} px"
         + (" (bundle adjusted)" if ref["mode"] == "ba" else "")
-        + (f"; {left_out} seen under a small angle not written" if left_out else ""),
+        + (f"; {left_out} under {written_points['min_angle_deg']:g}° of triangulation angle not written"
+           if left_out else ""),
         f"  images         {summary['written_image_size'][0]}x{summary['written_image_size'][1]}; depth maps "
         f"{summary['depth_size'][0]}x{summary['depth_size'][1]}",
         f"  time           {summary['timings_s']['total']:.1f} s ("

@@ -614,7 +614,7 @@ def _export(folder: OutputFolder, keyframes: KeyframeSet, names, scene: Scene, s
     model, left_out = colmap.without_low_angle_points(colmap.scaled(recon.model(), maps.scene_scale),
                                                       export.MIN_POINT_ANGLE_DEG, export.MIN_POINT_SHARE)
     summary["points_written"] = {
-        "points3D": model.num_points3D(), "left_out": left_out,
+        "points3D": model.num_points3D(), "left_out": left_out, "min_angle_deg": export.MIN_POINT_ANGLE_DEG,
         "rule": f"points whose observing rays meet at under {export.MIN_POINT_ANGLE_DEG:g}° are left out (their "
                 f"depth is hardly determined), unless under {100 * export.MIN_POINT_SHARE:.0f} % would be left"}
     with reporter.stage("export", total=len(names)) as advance:
