@@ -130,19 +130,11 @@ def point_maps(model_dir: Path, frame_of: dict[str, int] | None = None):
     elsewhere); the frame index from `frame_of` (image name → frame) or from the name's digits."""
     import pycolmap
 
-    from flowcam_cli.colmap import frame_index_from_name
+    from flowcam_cli.colmap import frame_index_from_name, observations_by_image
 
     model = pycolmap.Reconstruction(str(model_dir))
-    for image in sorted(model.images.values(), key=lambda im: im.name):
-        if not image.has_pose:
-            continue
-        camera = model.cameras[image.camera_id]
-        seen = [(p.xy, model.points3D[p.point3D_id].xyz) for p in image.points2D if p.has_point3D()]
-        if not seen:
-            continue
-        xy, xyz = (np.array(v, np.float64) for v in zip(*seen))
-        pose = image.cam_from_world().matrix()
-        z = xyz @ pose[:, :3].T[:, 2] + pose[2, 3]
+    for image, _, _, xy, local in observations_by_image(model):
+        camera, z = model.cameras[image.camera_id], local[:, 2]
         col, row = np.floor(xy[:, 0]).astype(int), np.floor(xy[:, 1]).astype(int)  # COLMAP: pixel centres at +0.5
         inside = (z > 0) & (col >= 0) & (col < camera.width) & (row >= 0) & (row < camera.height)
         depth = np.zeros((camera.height, camera.width), np.float32)

@@ -306,7 +306,7 @@ def focal_uncertainty(rec: pycolmap.Reconstruction, *, refine_extra: bool) -> di
 def point_observations(rec: pycolmap.Reconstruction, frame_count: int) -> list[tuple[np.ndarray, np.ndarray]]:
     """For each image (id = frame + 1): the pixels (obs, 2) of its observations of 3D points and
     those points' z-depth (obs,) in that camera."""
-    found = {image.image_id: (xy, local[:, 2]) for image, _, _, xy, local in _observations(rec)}
+    found = {image.image_id: (xy, local[:, 2]) for image, _, _, xy, local in observations_by_image(rec)}
     return [found.get(frame + 1, (np.zeros((0, 2)), np.zeros(0))) for frame in range(frame_count)]
 
 
@@ -326,7 +326,7 @@ def write_ply(rec: pycolmap.Reconstruction, path: Path) -> None:
     rec.export_PLY(str(path))
 
 
-def _observations(rec: pycolmap.Reconstruction):
+def observations_by_image(rec: pycolmap.Reconstruction):
     """Per posed image with observations of 3D points: (image, the observations' point2D indices
     (m,), their points' ids (m,), their pixels (m, 2), their points in the camera's coordinates
     (m, 3)), in the image's point2D order; every array at once (a Python call per observation
@@ -366,7 +366,7 @@ def reprojection_rms(rec: pycolmap.Reconstruction) -> float:
     """Root mean square reprojection error (px) over every observation of a 3D point (in front of
     its camera)."""
     squares, count = 0.0, 0
-    for image, _, _, xy, local in _observations(rec):
+    for image, _, _, xy, local in observations_by_image(rec):
         front, error = _residuals(rec.cameras[image.camera_id], xy, local, 1e-9)
         squares += float((error[front] ** 2).sum())
         count += int(front.sum())
@@ -430,7 +430,7 @@ def remove_outliers(rec: pycolmap.Reconstruction, max_error_px: float) -> int:
     """Delete observations that reproject worse than max_error_px, or lie behind their camera;
     points left with fewer than two observations go too. Returns the observations removed."""
     bad_image, bad_index, bad_point = [], [], []
-    for image, index, point, xy, local in _observations(rec):
+    for image, index, point, xy, local in observations_by_image(rec):
         _, error = _residuals(rec.cameras[image.camera_id], xy, local, 1e-6)
         bad = ~(error <= max_error_px)
         bad_image.append(np.full(int(bad.sum()), image.image_id, np.int64))
