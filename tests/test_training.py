@@ -38,6 +38,43 @@ def test_train_writes_checkpoints_and_resumes(tmp_path):
     assert load_checkpoint(out).step == 5
 
 
+def test_cosine_learning_rate_and_kept_checkpoints_survive_a_resume(tmp_path):
+    out = tmp_path / "model.pt"
+    config = tiny_config(steps=4, lr=1e-3, lr_final=1e-4, keep_every=2, checkpoint_every=100)
+    done = []
+    training.train(out, config, model_config=TINY, on_step=lambda step, parts: done.append(step),
+                   stop=lambda: len(done) >= 2)  # stopped half way ...
+    result = training.train(out, config, resume=True)  # ... and resumed to the end of the same curve
+    lrs = [h["lr"] for h in result.history]
+    expected = [1e-4 + 0.45e-3 * (1 + np.cos(np.pi * s / 4)) for s in range(4)]
+    assert np.allclose(lrs, expected), lrs  # 1e-3 at step 0, falling to the midpoint, not restarted
+    assert lrs[0] == pytest.approx(1e-3) and lrs[-1] < 3e-4
+    assert [load_checkpoint(training.loop.kept_checkpoint(out, s)).step for s in (2, 4)] == [2, 4]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model.pt", "model.step000002.pt", "model.step000004.pt"]
+    assert all(h["lr"] == pytest.approx(3e-4) for h in training.train(tmp_path / "c.pt", tiny_config(steps=2),
+                                                                       model_config=TINY).history)
+
+
+def test_photometric_augmentation_changes_colours_not_geometry():
+    import random
+
+    from flowcam_cli.training import synthetic
+    from flowcam_cli.training.loop import augment_photometric
+
+    seq = synthetic.render_sequence("orbit", "room", n_frames=4, width=64, height=48, seed=3)
+    a = augment_photometric(seq.images, random.Random(1))
+    assert a.shape == seq.images.shape and a.dtype == np.uint8
+    assert np.abs(a.astype(float) - seq.images).mean() > 2.0  # the colours did change
+    assert np.array_equal(a, augment_photometric(seq.images, random.Random(1)))  # reproducible from the seed
+    # the geometry did not: each frame's edges stay where they were (gradients correlate strongly)
+    for before, after in zip(seq.images, a):
+        g0, g1 = (np.abs(np.diff(x.astype(float).mean(-1), axis=1)).ravel() for x in (before, after))
+        assert np.corrcoef(g0, g1)[0, 1] > 0.6
+    clips = training.SyntheticClips(tiny_config(augment=True), seed=2)
+    plain = training.SyntheticClips(tiny_config(augment=False), seed=2)
+    assert not np.array_equal(clips.next().inputs.images.numpy(), plain.next().inputs.images.numpy())
+
+
 def test_resume_without_a_checkpoint_is_an_error(tmp_path):
     with pytest.raises(ConfigError, match="no checkpoint"):
         training.train(tmp_path / "none.pt", tiny_config(), model_config=TINY, resume=True)

@@ -485,6 +485,10 @@ def train(
     synthetic: Annotated[bool, typer.Option("--synthetic/--no-synthetic",
                                             help="Also draw clips from synthetic scenes generated on the fly.")] = True,
     lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 3e-4,
+    lr_final: Annotated[
+        Optional[float], typer.Option(min=0.0, show_default=False, help="Decay the learning rate along a cosine to "
+                                      "this value by the last of --steps (default: constant).")
+    ] = None,
     clip_frames: Annotated[int, typer.Option(min=3, help="Keyframes per training clip.")] = 6,
     width: Annotated[int, typer.Option(min=32, help="Training image width in pixels (the network later runs at this size).")] = 128,
     height: Annotated[int, typer.Option(min=24, help="Training image height in pixels.")] = 96,
@@ -496,6 +500,10 @@ def train(
         Optional[Path], typer.Option(help="Local torchvision resnet34 ImageNet weights for --encoder resnet34.")
     ] = None,
     checkpoint_every: Annotated[int, typer.Option(min=1, help="Save a checkpoint every N steps.")] = 100,
+    keep_every: Annotated[int, typer.Option(min=0, help="Also keep the checkpoint of every N-th step beside --out "
+                                            "(NAME.step001000.pt), to choose one afterwards (0 = keep only the latest).")] = 0,
+    augment: Annotated[bool, typer.Option("--augment/--no-augment", help="Photometric augmentation of synthetic "
+                                          "clips: per-clip camera response, drifting exposure, noise, JPEG.")] = False,
     validate_every: Annotated[int, typer.Option(min=0, help="Pose error on held-out synthetic clips every N steps (0 = never).")] = 250,
     seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
     device: Device = "auto",
@@ -512,7 +520,8 @@ def train(
 
     with _errors(verbose):
         config = training.TrainConfig(
-            steps=steps, lr=lr, clip_frames=clip_frames, width=width, height=height, synthetic=synthetic,
+            steps=steps, lr=lr, lr_final=lr_final, keep_every=keep_every, augment=augment, clip_frames=clip_frames,
+            width=width, height=height, synthetic=synthetic,
             checkpoint_every=checkpoint_every, validate_every=validate_every, seed=seed,
             losses=training.LossWeights(depth=depth_weight),
         )

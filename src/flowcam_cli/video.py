@@ -358,6 +358,14 @@ def sample_bilinear(field: np.ndarray, xy: np.ndarray) -> np.ndarray:
 # -- writing ---------------------------------------------------------------------------------
 
 
+def jpeg_roundtrip(image: np.ndarray, quality: int) -> np.ndarray:
+    """An RGB uint8 image as it comes back from JPEG compression at `quality` (1-100)."""
+    ok, data = cv2.imencode(".jpg", image, [int(cv2.IMWRITE_JPEG_QUALITY), int(quality)])
+    if not ok:
+        raise ValueError("JPEG encoding failed")
+    return cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+
+
 def write_image(path: Path, image: np.ndarray) -> None:
     """Write an RGB (or single-channel) uint8/uint16 image; the format follows the suffix."""
     data = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2BGR)

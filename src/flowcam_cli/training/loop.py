@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 import os
 import random
+import shutil
 import signal
 import time
 from collections.abc import Callable
@@ -32,6 +33,28 @@ def _choose_window(images_gray: list[np.ndarray], frames: int, target: float, rn
         return None
     start = rng.randrange(0, len(positions) - frames + 1)
     return positions[start : start + frames]
+
+
+def augment_photometric(images: np.ndarray, rng: random.Random) -> np.ndarray:
+    """A clip's (frame, height, width, 3) uint8 frames as a real camera might have taken them:
+    one response per clip (gamma, gain, offset, colour balance), an exposure that drifts from
+    frame to frame, sensor noise and, half the time, JPEG compression. The geometry is untouched,
+    so the ground truth still holds; the flow is computed on the augmented frames."""
+    x = images.astype(np.float32) / 255.0
+    gamma = rng.uniform(0.7, 1.4)
+    gain = rng.uniform(0.75, 1.25) * np.array([rng.uniform(0.9, 1.1) for _ in range(3)], np.float32)
+    offset = rng.uniform(-0.06, 0.06)
+    drift = np.cumsum([0.0] + [rng.gauss(0.0, 0.03) for _ in range(len(x) - 1)])
+    exposure = np.exp(drift - drift.mean()).astype(np.float32)[:, None, None, None]
+    x = np.clip(x, 0.0, 1.0) ** gamma * gain * exposure + offset
+    noise = rng.uniform(0.0, 0.02)
+    if noise > 0:
+        x = x + np.random.default_rng(rng.getrandbits(32)).normal(0.0, noise, x.shape).astype(np.float32)
+    out = (np.clip(x, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+    if rng.random() < 0.5:
+        quality = rng.randint(40, 95)
+        out = np.stack([video.jpeg_roundtrip(f, quality) for f in out])
+    return out
 
 
 class SyntheticClips:
@@ -59,8 +82,11 @@ class SyntheticClips:
                 window = _choose_window(gray, cfg.clip_frames, self.rng.uniform(*cfg.flow_target), self.rng)
                 if window is None:
                     continue
+                images = seq.images[window]
+                if cfg.augment:
+                    images = augment_photometric(images, self.rng)
                 self._queue.append(make_clip(
-                    seq.images[window], seq.intrinsics, depth=seq.depth[window],
+                    images, seq.intrinsics, depth=seq.depth[window],
                     world_from_cam=seq.world_from_cam[window], fov_deg=fov,
                 ))
             if self._queue:
@@ -210,6 +236,20 @@ def _distributed() -> tuple[int, int]:
     return rank, world
 
 
+def learning_rate(config: TrainConfig, step: int) -> float:
+    """Adam's learning rate at `step` (0-based) of a run of `config.steps`: constant, or a cosine
+    from `lr` down to `lr_final` (resumed runs continue the same curve)."""
+    if config.lr_final is None:
+        return config.lr
+    t = min(max(step / max(config.steps, 1), 0.0), 1.0)
+    return config.lr_final + 0.5 * (config.lr - config.lr_final) * (1.0 + math.cos(math.pi * t))
+
+
+def kept_checkpoint(out: Path, step: int) -> Path:
+    """Where `--keep-every` keeps the checkpoint of `step`: beside `out`, named by its step."""
+    return out.with_name(f"{out.stem}.step{step:06d}{out.suffix}")
+
+
 def train(out: Path, config: TrainConfig, *, data: Path | None = None, model_config: ModelConfig | None = None,
           resume: bool = False, init: Path | None = None, imagenet_weights: Path | None = None,
           device: str = "cpu",
@@ -282,6 +322,9 @@ def train(out: Path, config: TrainConfig, *, data: Path | None = None, model_con
 
     try:
         while step < config.steps and not interrupted["flag"] and not (stop and stop()):
+            lr = learning_rate(config, step)
+            for group in optimizer.param_groups:
+                group["lr"] = lr
             clip = sources[step % len(sources)].next()
             clip = _to_device(clip, torch_device)
             loss, parts = objective(clip, generator)
@@ -291,7 +334,7 @@ def train(out: Path, config: TrainConfig, *, data: Path | None = None, model_con
             if torch.isfinite(grad_norm):
                 optimizer.step()
             step += 1
-            parts.update(loss=float(loss.detach()), step=step, grad_norm=float(grad_norm))
+            parts.update(loss=float(loss.detach()), step=step, grad_norm=float(grad_norm), lr=lr)
             history.append(parts)
             if on_step is not None and rank == 0:
                 on_step(step, parts)
@@ -299,8 +342,10 @@ def train(out: Path, config: TrainConfig, *, data: Path | None = None, model_con
                 validation = validate(model, validation_clips)
                 if on_validate is not None:
                     on_validate(step, validation)
-            if step % config.checkpoint_every == 0:
+            if step % config.checkpoint_every == 0 or (config.keep_every and step % config.keep_every == 0):
                 save()
+                if rank == 0 and config.keep_every and step % config.keep_every == 0:
+                    shutil.copyfile(out, kept_checkpoint(out, step))
     finally:
         save()
         if previous_handler is not None:

@@ -46,6 +46,7 @@ class TrainConfig:
 
     steps: int = 2000
     lr: float = 3e-4
+    lr_final: float | None = None  # cosine decay from lr to this over `steps` (None: constant lr)
     clip_frames: int = 6  # keyframes per training clip
     width: int = 128  # training resolution (synthetic scenes are rendered at it; the network runs at it)
     height: int = 96
@@ -59,6 +60,8 @@ class TrainConfig:
     fov_range_deg: tuple[float, float] = (45.0, 90.0)  # synthetic cameras' horizontal FOV
     default_fov_deg: float = 60.0  # for real videos without intrinsics.txt
     checkpoint_every: int = 100
+    keep_every: int = 0  # also keep a copy of the checkpoint every N steps (0 = only the latest)
+    augment: bool = False  # photometric augmentation of synthetic clips (camera response, noise, JPEG)
     validate_every: int = 250
     seed: int = 0
     grad_clip: float = 1.0
