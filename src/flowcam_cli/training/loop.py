@@ -342,9 +342,10 @@ def train(out: Path, config: TrainConfig, *, data: Path | None = None, model_con
                 validation = validate(model, validation_clips)
                 if on_validate is not None:
                     on_validate(step, validation)
-            if step % config.checkpoint_every == 0 or (config.keep_every and step % config.keep_every == 0):
+            keep = config.keep_every > 0 and step % config.keep_every == 0
+            if keep or step % config.checkpoint_every == 0:
                 save()
-                if rank == 0 and config.keep_every and step % config.keep_every == 0:
+                if keep and rank == 0:
                     shutil.copyfile(out, kept_checkpoint(out, step))
     finally:
         save()
