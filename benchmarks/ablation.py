@@ -73,14 +73,16 @@ def intrinsics_option(folder: Path) -> str:
 
 
 def score(out: Path, folder: Path) -> dict:
+    from flowcam_cli.summary import Summary
+
     done = subprocess.run([sys.executable, str(TRAJEVAL), str(folder), str(out / "sparse" / "0")],
                           capture_output=True, text=True)
     metrics = json.loads([line for line in done.stdout.splitlines() if line.startswith("{")][-1])
-    summary = json.loads((out / "summary.json").read_text())
+    summary = Summary.read(out)
     fx = float((folder / "intrinsics.txt").read_text().split()[0])
     return {"ate_pct": metrics["ate_pct_path"], "rot_deg": metrics["rot_err_deg_mean"],
-            "focal_error_pct": 100 * (summary["intrinsics_written"]["fx"] / fx - 1),
-            "start": summary["refinement"].get("start"), "verdict": (summary.get("verdict") or {}).get("overall")}
+            "focal_error_pct": 100 * (summary.intrinsics_written["fx"] / fx - 1),
+            "start": summary.refinement.start, "verdict": summary.overall}
 
 
 def flowcam(args: list[str]) -> tuple[float, str]:

@@ -34,10 +34,11 @@ from pathlib import Path
 
 import numpy as np
 
-from common import run_child
 from flowcam_cli import video
 from flowcam_cli.evaluation import read_trajectory
 from flowcam_cli.training import synthetic
+
+from common import run_child
 
 
 def render_clips(folder: Path, count: int, frames: int) -> list[Path]:

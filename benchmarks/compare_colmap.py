@@ -402,18 +402,21 @@ def _run_flowcam_once(seq: dict, settings: dict, extra: list[str], out: Path) ->
     if row["rc"] != 0:
         row["error"] = f"flowcam failed (rc {row['rc']}): {log_tail(row['log'], 5)}"
         return row
+    from flowcam_cli.errors import InputError
+    from flowcam_cli.summary import Summary
+
     try:
-        summary = json.loads((out / "summary.json").read_text())
-    except (OSError, ValueError) as exc:
+        summary = Summary.read(out)
+    except InputError as exc:
         row["error"] = f"no summary.json: {exc}"
         return row
-    row["est_registered"] = summary.get("frames_registered")
-    row["keyframes"] = len(summary.get("keyframes", {}).get("indices", [])) or summary.get("frames_registered")
-    row["frames_in_range"] = summary.get("input", {}).get("frames_in_range")
-    row["flowcam_timings_s"] = summary.get("timings_s")
-    row["flowcam_warnings"] = summary.get("warnings")
-    row["verdict"] = (summary.get("verdict") or {}).get("overall")
-    written = summary.get("intrinsics_written") or {}
+    row["est_registered"] = summary.frames_registered
+    row["keyframes"] = len(summary.indices) or summary.frames_registered
+    row["frames_in_range"] = summary.input.get("frames_in_range")
+    row["flowcam_timings_s"] = summary.timings_s
+    row["flowcam_warnings"] = summary.warnings
+    row["verdict"] = summary.overall
+    written = summary.intrinsics_written or {}
     if written.get("fx"):  # in pixels of the written images: the video's (the benchmark's own frames)
         row["focal_rel_error"] = written["fx"] / seq["K"][0] - 1
     row["eval"] = trajeval(seq["seq_dir"], out)

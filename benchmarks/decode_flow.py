@@ -11,6 +11,7 @@ each preset, with the mean end-point error against the synthetic ground truth.
 
 from __future__ import annotations
 
+import argparse
 import sys
 import tempfile
 import time
@@ -19,9 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from flowcam_cli import flow, video
-
+from flowcam_cli.keyframes import working_size_for
 from flowcam_cli.training import synthetic
-from flowcam_cli.pipeline import working_size_for
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data"
@@ -70,9 +70,13 @@ def synthetic_epe(preset: str) -> float:
 
 
 def main(argv: list[str]) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("videos", nargs="*", type=Path,
+                        help="videos to measure (default: the bundled example and the shared sequences)")
+    args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
-        videos = [Path(a) for a in argv] or [REPO / "examples" / "orbit_room.mp4"]
-        if not argv and SHARED.is_dir():
+        videos = list(args.videos) or [REPO / "examples" / "orbit_room.mp4"]
+        if not args.videos and SHARED.is_dir():
             for name in sorted(p.name for p in SHARED.iterdir() if (p / "frames").is_dir()):
                 videos.append(encode_sequence(SHARED / name, Path(tmp) / f"{name}.mp4"))
         print("working resolution: the default of flowcam poses (about 640x480 pixels)")

@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import shutil
 import subprocess
 import sys
@@ -50,6 +49,7 @@ import numpy as np
 
 from flowcam_cli import video
 from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
+from flowcam_cli.summary import Summary
 
 from common import SHARED, Rows, add_input_option, add_output_options, synthetic_input, work_folder
 
@@ -169,29 +169,32 @@ def colmap_points(sequence: Path, work: Path, known: bool) -> dict:
 
 
 def scores(out: Path, sequence: Path) -> dict:
-    summary = json.loads((out / "summary.json").read_text())
+    summary = Summary.read(out)
     alignment = evaluate_trajectory(read_trajectory(out), read_trajectory(sequence))
     maps = ((index, np.load(out / "depth" / f"{Path(name).stem}.npy"))
-            for name, index in zip(summary["images"], summary["keyframes"]["indices"]))
-    depth = summary["depth"]
+            for name, index in zip(summary.images, summary.indices))
+    depth = summary.depth
     return {**score_maps(maps, sequence, alignment["sim3_scale"]),
             "seconds_per_keyframe": depth.get("seconds_per_keyframe"), "measured_share": depth.get("measured_share"),
-            "ate_pct": alignment["ate_pct_path"], "keyframes": summary["frames_total"]}
+            "ate_pct": alignment["ate_pct_path"], "keyframes": summary.frames_total}
 
 
 def variant(out: Path, sequence: Path, *, angle: float | None = None, long_side: int = 0) -> dict:
     """The dense depth computed again in this process on the run's own stages with another
-    minimum triangulation angle (depth.MIN_ANGLE_DEG) or map size (`--depth-size`), timed (the
-    dense depth alone, no files written, on every core) and scored like `scores`; the run's
+    minimum triangulation angle (`DepthOptions.min_angle_deg`) or map size (`--depth-size`), timed
+    (the dense depth alone, no files written, on every core) and scored like `scores`; the run's
     files are left as they are."""
     import time
+    from dataclasses import replace
+
+    from threadpoolctl import threadpool_limits
 
     from flowcam_cli import colmap, depth
-    from flowcam_cli.flow import FlowSet, default_workers
+    from flowcam_cli.flow import FlowSet
     from flowcam_cli.inference import Inference
     from flowcam_cli.keyframes import KeyframeSet
     from flowcam_cli.reconstruction import Reconstruction
-    from threadpoolctl import threadpool_limits
+    from flowcam_cli.runtime import available_cores
 
     work = out / "work"
     keyframes, flows = KeyframeSet.load(work / "keyframes"), FlowSet.load(work / "flow")
@@ -200,16 +203,15 @@ def variant(out: Path, sequence: Path, *, angle: float | None = None, long_side:
     size = keyframes.working_size
     factors = [depth.point_scale(d, xy, z, size)
                for d, (xy, z) in zip(inference.depth, colmap.point_observations(model, len(keyframes.indices)))]
-    default, depth.MIN_ANGLE_DEG = depth.MIN_ANGLE_DEG, depth.MIN_ANGLE_DEG if angle is None else angle
+    options = depth.DepthOptions(depth_size=long_side)
+    if angle is not None:
+        options = replace(options, min_angle_deg=angle)
     tick = time.perf_counter()
-    try:
-        with threadpool_limits(1, user_api="blas"):  # as the depth stage runs it
-            maps = [(measured, filled) for measured, filled, _ in
-                    depth.dense_depth(flows, rec.world_from_cam, colmap.read_camera(model), inference.depth, size,
-                                      factors, piece=depth.piece_of_frames(rec.pieces, len(keyframes.indices)),
-                                      workers=default_workers(), out_size=depth.map_size(size, long_side))]
-    finally:
-        depth.MIN_ANGLE_DEG = default
+    with threadpool_limits(1, user_api="blas"):  # as the depth stage runs it
+        maps = [(measured, filled) for measured, filled, _ in
+                depth.dense_depth(flows, rec.world_from_cam, colmap.read_camera(model), inference.depth, factors,
+                                  options, size=size, piece=depth.piece_of_frames(rec.pieces, len(keyframes.indices)),
+                                  workers=available_cores())]
     seconds = (time.perf_counter() - tick) / max(len(maps), 1)
     estimate = {index: rec.world_from_cam[n] for n, index in enumerate(keyframes.indices)}
     alignment = evaluate_trajectory(estimate, read_trajectory(sequence))
@@ -287,11 +289,10 @@ def main() -> None:
                     rows.add({"sequence": name, "depth": f"dense, --depth-size {long_side}", "finetune_steps": 0,
                               "camera_model": args.camera_model, **variant(out, sequence, long_side=long_side)})
             if args.points and method == args.methods[0]:
-                run = json.loads((out / "summary.json").read_text())
+                run = Summary.read(out)
                 rows.add({"sequence": name, "depth": label.replace(method, "points", 1), "camera_model": args.camera_model,
                           "finetune_steps": 0,
-                          **point_scores(out / "sparse" / "0", sequence,
-                                         dict(zip(run["images"], run["keyframes"]["indices"])))})
+                          **point_scores(out / "sparse" / "0", sequence, dict(zip(run.images, run.indices)))})
             for budget in args.finetune:
                 if budget:
                     flowcam("finetune", str(out), "--steps", str(budget))

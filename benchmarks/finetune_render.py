@@ -32,10 +32,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from flowcam_cli import pipeline, video
-
-from flowcam_cli.training import synthetic
+from flowcam_cli import video
+from flowcam_cli.commands.finetune import FinetuneCommand, run_finetune
+from flowcam_cli.commands.poses import PosesOptions, run_poses
+from flowcam_cli.commands.render import RenderCommand, run_render
 from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
+from flowcam_cli.summary import read_result
+from flowcam_cli.training import synthetic
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data"
@@ -82,9 +85,9 @@ def prepare(name: str, work: Path) -> tuple[Path, Path, str | None]:
 def depth_error(out: Path, gt_folder: Path) -> float | None:
     if not (gt_folder / "depth").is_dir():
         return None
-    summary = pipeline.read_result(out)
+    summary = read_result(out)
     ratios, pairs = [], []
-    for name, index in zip(summary["images"], summary["keyframes"]["indices"]):
+    for name, index in zip(summary.images, summary.indices):
         estimate = np.load(out / "depth" / f"{Path(name).stem}.npy")
         truth = np.load(gt_folder / "depth" / f"{index:06d}.npy")
         truth = video.resize_nearest(truth, estimate.shape[::-1])
@@ -102,19 +105,19 @@ def held_out(count: int) -> int:
 
 
 def render_quality(out: Path, resolution: int) -> tuple[float, float, float, float]:
-    summary = pipeline.read_result(out)
-    indices = summary["keyframes"]["indices"]
+    summary = read_result(out)
+    indices = summary.indices
     train = len(indices) - held_out(len(indices))
     contexts = sorted({0, train // 2, train - 1})
     timings = {}
     for renderer in ("nerf", "points"):
-        record = pipeline.run_render(out, pipeline.RenderCommand(
+        record = run_render(out, RenderCommand(
             trajectory="input", renderer=renderer, resolution=resolution, out=out / "render" / f"bench_{renderer}",
             overwrite=True, context=",".join(str(indices[c]) for c in contexts)))
         timings[renderer] = record["seconds_per_frame"]
         size = tuple(record["size"])
     scores = []
-    for i, (name, index) in enumerate(zip(summary["images"], indices)):
+    for i, (name, index) in enumerate(zip(summary.images, indices)):
         if i < train:
             continue
         truth = video.resize(video.read_image(out / "images" / name), size)
@@ -145,10 +148,10 @@ def main() -> None:
         base = {}
         for refine in ("ba", "none"):
             out = work / f"{name}_{refine}"
-            options = pipeline.PosesOptions(refine=refine, overwrite=True)
+            flags = {"refine": refine, "overwrite": True}
             if intrinsics:
-                options.intrinsics = tuple(float(v) for v in intrinsics.split(","))
-            pipeline.run_poses(video_path, out, options)
+                flags["intrinsics"] = tuple(float(v) for v in intrinsics.split(","))
+            run_poses(video_path, out, PosesOptions.from_flags(**flags))
             base[refine] = out
         for budget in args.budgets:
             current = {}
@@ -160,8 +163,8 @@ def main() -> None:
                 shutil.copytree(out, target)
                 if budget > 0:
                     tick = time.perf_counter()
-                    keyframes = len(pipeline.read_result(target)["keyframes"]["indices"])
-                    pipeline.run_finetune(target, pipeline.FinetuneCommand(
+                    keyframes = len(read_result(target).indices)
+                    run_finetune(target, FinetuneCommand(
                         steps=budget, checkpoint_every=max(budget, 1), hold_out=held_out(keyframes)))
                     seconds = time.perf_counter() - tick if refine == "ba" else seconds
                 current[refine] = target

@@ -20,7 +20,6 @@ hours on 2 cores and 12 GB of disk; --work keeps the video for the next run.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shutil
 import subprocess
@@ -30,10 +29,12 @@ from pathlib import Path
 
 import numpy as np
 
-from common import Rows, add_output_options, work_folder
 from flowcam_cli import video
 from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
+from flowcam_cli.summary import Summary
 from flowcam_cli.training import synthetic
+
+from common import Rows, add_output_options, work_folder
 
 BASE_FRAMES = 240
 SCENE = dict(kind="orbit", scene="room", seed=31, motion_scale=0.25)
@@ -101,14 +102,14 @@ def main() -> None:
         shutil.rmtree(out, ignore_errors=True)
         extra = ["--max-memory", args.max_memory] if args.max_memory else []
         seconds, peak, _ = run(["poses", str(clip), "--out", str(out), "--end", str(frames), "--quiet", *extra])
-        summary = json.loads((out / "summary.json").read_text())
-        row = {"frames": frames, "keyframes": summary["frames_total"], "seconds": round(seconds, 1),
+        summary = Summary.read(out)
+        row = {"frames": frames, "keyframes": summary.frames_total, "seconds": round(seconds, 1),
                "seconds_per_1000_frames": round(1000 * seconds / frames, 1), "peak_mb": round(peak),
-               "observations": summary["refinement"]["observations"],
-               "observations_before_cap": summary["refinement"].get("observations_before_cap"),
-               "stages_s": summary["timings_s"], "output_mb": round(sum(p.stat().st_size for p in out.rglob("*")
-                                                                        if p.is_file()) / 2**20),
-               "models": len(summary["models"]), "verdict": summary["verdict"]["overall"], **accuracy(out)}
+               "observations": summary.refinement.details["observations"],
+               "observations_before_cap": summary.refinement.details.get("observations_before_cap"),
+               "stages_s": summary.timings_s, "output_mb": round(sum(p.stat().st_size for p in out.rglob("*")
+                                                                    if p.is_file()) / 2**20),
+               "models": len(summary.models), "verdict": summary.overall, **accuracy(out)}
         shutil.rmtree(out / "work", ignore_errors=True)  # keep the exports, free the disk
         rows.add(row)
     print("\n| frames | keyframes | wall time | per 1 000 frames | peak memory | adjusted observations | "

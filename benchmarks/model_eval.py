@@ -24,10 +24,10 @@ import numpy as np
 import torch
 
 from flowcam_cli import video
-from flowcam_cli.training import synthetic
 from flowcam_cli.evaluation import evaluate_trajectory, read_tum
 from flowcam_cli.keyframes import select_keyframes
 from flowcam_cli.model import load_checkpoint
+from flowcam_cli.training import synthetic
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data"
@@ -56,10 +56,10 @@ def run(model, checkpoint, images, indices, intrinsics, gt, use_confidence):
     """The stages of `flowcam poses --refine none` up to the network, in a scratch folder."""
     import tempfile
 
-    from flowcam_cli import inference
+    from flowcam_cli import network
+    from flowcam_cli.arrays import DiskArray
     from flowcam_cli.flow import compute_flow_set, make_flow_estimator
     from flowcam_cli.keyframes import working_size_for
-    from flowcam_cli.workspace import DiskArray
 
     size = working_size_for(images[0].shape[1], images[0].shape[0], None)
     thumbs = [video.to_gray(video.resize(im, video.working_size(size[0], size[1], 160))) for im in images]
@@ -70,11 +70,11 @@ def run(model, checkpoint, images, indices, intrinsics, gt, use_confidence):
         for k, p in enumerate(choice.positions):
             stack.write(k, video.resize(images[p], size))
         flows = compute_flow_set(stack, make_flow_estimator("dis", preset="fine"), tmp)
-        k_working = inference.scale_intrinsics(intrinsics, (images[0].shape[1], images[0].shape[0]), size)
-        clips = inference.NetworkClips(stack, flows, checkpoint, "cpu")
+        k_working = video.scale_intrinsics(intrinsics, (images[0].shape[1], images[0].shape[0]), size)
+        clips = network.NetworkClips(stack, flows, checkpoint, "cpu")
         tick = time.perf_counter()
-        world, _, _, _, _ = inference.infer_windows(model, clips, k_working, window=15, overlap=3, depth_size=64,
-                                                 use_confidence=use_confidence)
+        world, _, _, _, _ = network.infer_windows(model, clips, k_working, window=15, overlap=3, depth_size=64,
+                                                  use_confidence=use_confidence)
         seconds = (time.perf_counter() - tick) / len(choice.positions)
     estimate = {indices[p]: m for p, m in zip(choice.positions, world)}
     metrics = evaluate_trajectory(estimate, gt)

@@ -47,11 +47,10 @@ import argparse
 import shutil
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
-
 from ablation import default_sequences, intrinsics_option, sequence
+
 from common import add_input_option, parse_with_output
 
 
@@ -135,13 +134,11 @@ def structure_scale(model, names: list[str], indices: list[int], truth: dict, si
 
 
 def main() -> None:
+    from dataclasses import replace
+
     from flowcam_cli import reconstruction
     from flowcam_cli.evaluation import evaluate_trajectory, read_tum
-    from flowcam_cli.flow import FlowSet
-    from flowcam_cli.inference import Inference
-    from flowcam_cli.keyframes import KeyframeSet
-    from flowcam_cli.matching import FeatureMatches
-    from flowcam_cli.tracks import broken_pairs, load_tracks
+    from flowcam_cli.summary import Summary
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--sequences", nargs="+", default=default_sequences())
@@ -151,7 +148,7 @@ def main() -> None:
     parser.add_argument("--camera-models", nargs="*", default=[], choices=("pinhole", "simple_radial", "opencv"))
     parser.add_argument("--loss-scales", type=float, nargs="*", default=[],
                         help="also adjust with these scales (px) of the Cauchy loss, the default's being "
-                             "reconstruction.LOSS_SCALE_PX")
+                             "ReconstructionOptions.loss_scale_px")
     parser.add_argument("--unknown-intrinsics", action="store_true",
                         help="run without intrinsics; compare the focal length's sources (see above)")
     parser.add_argument("--truth-start", action="store_true",
@@ -159,7 +156,6 @@ def main() -> None:
     parser.add_argument("--stride", type=int, default=None, help="passed to flowcam poses (default: its keyframes)")
     add_input_option(parser)
     args, work, rows = parse_with_output(parser, "flowcam-variants-")
-    default_loss = reconstruction.LOSS_SCALE_PX
     for name in args.sequences:
         source, folder = sequence(name, work, args.input)
         unknown = args.unknown_intrinsics
@@ -173,13 +169,8 @@ def main() -> None:
                             *stride, "--quiet"], check=True)
         given_k = (folder / "intrinsics.txt").read_text().split()  # fx fy cx cy width height
         true_focal, true_width = float(given_k[0]), float(given_k[4])
-        stages = out / "work"
-        keyframes = KeyframeSet.load(stages / "keyframes")
-        inference = Inference.load(stages / "inference")
-        tracks = load_tracks(stages / "tracks")
-        features = FeatureMatches.load(stages / "matches") if (stages / "matches").is_dir() else None
-        broken = broken_pairs(FlowSet.load(stages / "flow"))
-        names = [f"frame_{i:06d}.png" for i in keyframes.indices]
+        names = [f"frame_{i:06d}.png" for i in Summary.read(out).indices]
+        inputs = reconstruction.ReconstructionInputs.load(out / "work", names, intrinsics_known=not unknown)
         truth = read_tum(folder / "gt_poses.txt")
         results: dict[str, list] = {}
         known = folder / "distortion.txt"
@@ -191,37 +182,37 @@ def main() -> None:
             if label == "distortion.txt":  # its first line is a comment
                 distortion = tuple(float(v) for line in known.read_text().splitlines()
                                    if not line.startswith("#") for v in line.split())
-            confidence = inference.flow_confidence
+            variant_inputs = inputs
             if seed is not None:
-                confidence = np.random.default_rng(seed).random(confidence.shape).astype(np.float16)
+                confidence = np.random.default_rng(seed).random(inputs.flow_confidence.shape).astype(np.float16)
+                variant_inputs = replace(variant_inputs, flow_confidence=confidence)
             scratch = work / f"{name}_variant"
             shutil.rmtree(scratch, ignore_errors=True)
             scratch.mkdir()
-            reconstruction.LOSS_SCALE_PX = default_loss if loss_scale is None else loss_scale
-            start, world = "auto", inference.world_from_cam
+            options = reconstruction.ReconstructionOptions(
+                init="network" if label == TRUTH_START else "auto", camera_model=camera_model, distortion=distortion,
+                flow_confidence=share, track_span=span, focal_from="all" if label == FOCAL_FROM_ALL else "features")
+            if loss_scale is not None:
+                options = replace(options, loss_scale_px=loss_scale)
             if label == TRUTH_START:
-                start, world = "network", truth_start(truth, keyframes.indices, inference.world_from_cam)
+                variant_inputs = replace(variant_inputs, world_from_cam=truth_start(truth, inputs.indices,
+                                                                                     inputs.world_from_cam))
             try:
-                rec = reconstruction.reconstruct(
-                    world, inference.intrinsics, inference.depth, keyframes.images, tracks, broken,
-                    features, names, keyframes.indices, inference.pose_source, adjust=True, refine_focal=unknown,
-                    static=False, folder=scratch, reporter=_Quiet(), flow_confidence=confidence,
-                    flow_confidence_share=share, track_span=span, camera_model=camera_model,
-                    distortion=distortion, focal_from="all" if label == FOCAL_FROM_ALL else "features", start=start)
+                rec = reconstruction.reconstruct(variant_inputs, options, scratch, _Quiet())
             except Exception as exc:  # a variant that fails is a result too
                 results.setdefault(label, []).append({"error": str(exc)[:120]})
                 continue
-            estimate = {i: rec.world_from_cam[n] for n, i in enumerate(keyframes.indices)}
+            estimate = {i: rec.world_from_cam[n] for n, i in enumerate(inputs.indices)}
             metrics = evaluate_trajectory(estimate, truth)
-            camera = rec.stats["camera"]
+            camera, stats = rec.stats.camera, rec.stats
             results.setdefault(label, []).append({
                 "ate_pct": metrics["ate_pct_path"], "rot_deg": metrics["rot_err_deg_mean"],
-                "structure": structure_scale(rec.model(), names, keyframes.indices, truth, metrics["sim3_scale"]),
-                "k1": camera.get("k1", 0.0), "rms_px": rec.stats.get("rms_px"),
-                "focal_pct": 100 * (camera["fx"] * true_width / keyframes.images.frame_shape[1] / true_focal - 1),
-                "focal_std_pct": (rec.stats.get("focal_uncertainty") or {}).get("focal_std_pct", float("nan")),
-                "focal_source": rec.stats.get("focal_source", "given"),
-                "verdict": rec.stats["verdict"]["overall"], "steps_cut": rec.stats["flow_steps_cut_by_confidence"]})
+                "structure": structure_scale(rec.model(), names, inputs.indices, truth, metrics["sim3_scale"]),
+                "k1": camera.get("k1", 0.0), "rms_px": stats.rms_px,
+                "focal_pct": 100 * (camera["fx"] * true_width / inputs.size[0] / true_focal - 1),
+                "focal_std_pct": stats.focal_std_pct if stats.focal_std_pct is not None else float("nan"),
+                "focal_source": stats.focal_source or "given",
+                "verdict": stats.verdict.overall, "steps_cut": stats.details["flow_steps_cut_by_confidence"]})
         for label, runs in results.items():
             good = [r for r in runs if "error" not in r]
             row = {"sequence": name, "variant": label, "runs": len(runs), "failed": len(runs) - len(good)}

@@ -5,139 +5,39 @@ from __future__ import annotations
 
 import json
 import os
-import re
-import shutil
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from conftest import write_video
-from flowcam_cli import batch, pipeline
-from flowcam_cli.training import synthetic
 from flowcam_cli.cli import app
+from flowcam_cli.commands import batch
+from flowcam_cli.commands.poses import PosesOptions
 from flowcam_cli.errors import ConfigError
-from flowcam_cli.evaluation import read_trajectory
+from flowcam_cli.progress import Reporter
+
+from conftest import QUICK, same_cameras, synthetic_clip
 
 runner = CliRunner()
-
-
-def _clip(folder: Path, name: str, kind: str, seed: int, frames: int = 20) -> Path:
-    seq = synthetic.render_sequence(kind, "room", n_frames=frames, width=128, height=96, seed=seed, motion_scale=1.5)
-    return write_video(folder / f"{name}.mp4", list(seq.images), fps=12.0)
 
 
 @pytest.fixture(scope="module")
 def videos(tmp_path_factory) -> Path:
     folder = tmp_path_factory.mktemp("videos")
-    _clip(folder, "orbit", "orbit", 5)
-    _clip(folder, "forward", "forward", 6)
+    synthetic_clip(folder, "orbit", "orbit", 5)
+    synthetic_clip(folder, "forward", "forward", 6)
     (folder / "broken.mp4").write_bytes(b"this is not a video")
     return folder
 
 
-FAST = pipeline.PosesOptions(resolution=128)
-
-
-def same_cameras(a: Path, b: Path, tolerance: float = 1e-6) -> bool:
-    pa, pb = read_trajectory(a), read_trajectory(b)
-    if pa.keys() != pb.keys():
-        return False
-    ca = np.stack([pa[k][:3, 3] for k in sorted(pa)])
-    cb = np.stack([pb[k][:3, 3] for k in sorted(pb)])
-    return np.abs(ca - cb).max() <= tolerance * np.abs(ca).max()
+FAST = PosesOptions.from_flags(**QUICK)
+BATCH_FLAGS = ("--resolution", "64", "--focal", "110.85")  # QUICK, as far as `batch` takes its flags
 
 
 # -- stages that resume -----------------------------------------------------------------------
 
 
-def test_a_run_killed_between_stages_resumes_to_the_same_result(videos, tmp_path):
-    clip = videos / "orbit.mp4"
-    whole = tmp_path / "whole"
-    pipeline.run_poses(clip, whole, FAST)
-    out = tmp_path / "killed"
-    process = subprocess.Popen([sys.executable, "-m", "flowcam_cli", "poses", str(clip), "--out", str(out),
-                                "--resolution", "128", "--quiet"], stderr=subprocess.PIPE)
-    flow_done = out / ".flowcam-partial" / "work" / "flow" / "stage.json"
-    deadline = time.monotonic() + 240
-    while not flow_done.exists():
-        assert process.poll() is None, process.stderr.read()
-        assert time.monotonic() < deadline
-        time.sleep(0.02)
-    process.send_signal(signal.SIGKILL)
-    process.wait()
-    assert not (out / ".flowcam.json").exists() or json.loads((out / ".flowcam.json").read_text())["status"] != "complete"
-    summary = pipeline.run_poses(clip, out, pipeline.PosesOptions(resolution=128, resume=True))
-    assert {"keyframes", "flow"} <= set(summary["resumed_stages"])
-    assert same_cameras(whole, out)
-    assert json.loads((out / "summary.json").read_text())["keyframes"] == \
-        json.loads((whole / "summary.json").read_text())["keyframes"]
-    for name in ("depth", "images"):  # the exports are the same files
-        assert sorted(p.name for p in (out / name).iterdir()) == sorted(p.name for p in (whole / name).iterdir())
-
-
-def test_resume_with_other_settings_starts_again(videos, tmp_path):
-    clip = videos / "orbit.mp4"
-    out = tmp_path / "out"
-    partial = out / ".flowcam-partial"
-    partial.mkdir(parents=True)
-    (partial / "run.json").write_text(json.dumps({"settings_hash": "something else"}))
-    reporter_warnings = []
-
-    class Collect(pipeline.Reporter):
-        def warn(self, message):
-            reporter_warnings.append(message)
-
-    summary = pipeline.run_poses(clip, out, pipeline.PosesOptions(resolution=128, resume=True, refine="none"), Collect())
-    assert summary["resumed_stages"] == []
-    assert any("other settings" in w for w in reporter_warnings)
-
-
 # -- bounded memory ---------------------------------------------------------------------------
-
-
-def test_max_memory_bounds_the_adjustment(videos, tmp_path):
-    cap = pipeline.max_observations("1.2G")
-    assert 0 < cap < pipeline.max_observations(None)
-    with pytest.raises(ConfigError, match="at least"):
-        pipeline.max_observations("300M")
-    from flowcam_cli import reconstruction, tracks
-
-    many = tracks.Tracks(np.repeat(np.arange(10_000), 5), np.tile(np.arange(5), 10_000),
-                         np.zeros((50_000, 2)), 10_000)
-    kept, share = reconstruction.bounded(many, 20_000)
-    assert len(kept.point) <= 20_000 and 0.3 < share < 0.5
-    assert set(np.bincount(kept.point)) == {5}  # whole tracks are kept or dropped
-    assert np.bincount(kept.frame).min() > 0.8 * np.bincount(kept.frame).max()  # every keyframe keeps its share
-
-
-def test_a_run_under_max_memory_stays_under_it(tmp_path):
-    """A clip whose adjustment alone would outgrow the budget (observations beyond what
-    --max-memory allows) is adjusted on fewer observations, and the whole run (a child process)
-    peaks under the bound."""
-    clip = _clip(tmp_path, "long", "orbit", 9, frames=160)
-    limit = "1G"
-    log, status = tmp_path / "stderr.txt", tmp_path / "status.txt"
-    # the child's own peak (VmHWM of its process image, written as it exits): os.wait4's
-    # ru_maxrss would also hold this test process's peak, which a vforked child inherits at exec
-    own_peak = (f"import atexit, pathlib, runpy, sys; atexit.register(lambda: pathlib.Path({str(status)!r})"
-                ".write_text(pathlib.Path('/proc/self/status').read_text())); sys.argv[0] = 'flowcam'; "
-                "runpy.run_module('flowcam_cli', run_name='__main__')")
-    with log.open("w") as stderr:
-        child = subprocess.run([sys.executable, "-c", own_peak, "poses", str(clip), "--out", str(tmp_path / "out"),
-                                "--stride", "1", "--max-memory", limit, "--quiet"],
-                               stdout=subprocess.DEVNULL, stderr=stderr)
-    assert child.returncode == 0, log.read_text()
-    peak = int(re.search(r"VmHWM:\s+(\d+) kB", status.read_text()).group(1)) * 1024
-    refinement = json.loads((tmp_path / "out" / "summary.json").read_text())["refinement"]
-    cap = pipeline.max_observations(limit)
-    assert refinement["observations_before_cap"] > cap >= refinement["observations"]
-    assert peak < 2**30, f"peak {peak / 2**20:.0f} MB"
 
 
 # -- batch ------------------------------------------------------------------------------------
@@ -168,7 +68,7 @@ def test_inputs_are_listed_with_unique_readable_names(tmp_path):
 
 def test_batch_statuses_skip_what_is_done_and_report_everything(videos, tmp_path):
     root = tmp_path / "root"
-    first = runner.invoke(app, ["batch", str(videos), "--out", str(root), "--resolution", "128", "--quiet", "--json"])
+    first = runner.invoke(app, ["batch", str(videos), "--out", str(root), *BATCH_FLAGS, "--quiet", "--json"])
     assert first.exit_code == 1  # one input failed
     report = json.loads(first.output)
     statuses = {row["name"]: row["status"] for row in report["videos"]}
@@ -178,14 +78,14 @@ def test_batch_statuses_skip_what_is_done_and_report_everything(videos, tmp_path
     assert "cannot open" in rows["broken"]["error"]
     assert (root / "logs" / "broken.log").read_text().count("error") == 1
     stamp = (root / "orbit" / "summary.json").stat().st_mtime_ns
-    second = runner.invoke(app, ["batch", str(videos), "--out", str(root), "--resolution", "128", "--quiet", "--json"])
+    second = runner.invoke(app, ["batch", str(videos), "--out", str(root), *BATCH_FLAGS, "--quiet", "--json"])
     again = {row["name"]: row for row in json.loads(second.output)["videos"]}
     assert again["orbit"]["status"] == again["forward"]["status"] == "skipped"
     assert again["broken"]["status"] == "failed" and "earlier batch" in again["broken"]["note"]
     assert (root / "orbit" / "summary.json").stat().st_mtime_ns == stamp  # not recomputed
     csv_lines = (root / "batch.csv").read_text().splitlines()
     assert csv_lines[0].startswith("name,input,status") and len(csv_lines) == 4
-    retried = runner.invoke(app, ["batch", str(videos), "--out", str(root), "--resolution", "128", "--quiet",
+    retried = runner.invoke(app, ["batch", str(videos), "--out", str(root), *BATCH_FLAGS, "--quiet",
                                   "--json", "--retry-failed"])
     assert json.loads(retried.output)["counts"] == {"skipped": 2, "failed": 1}
 
@@ -201,7 +101,7 @@ def test_batch_refuses_a_root_that_is_not_its_own(videos, tmp_path):
 def reference(videos, tmp_path_factory):
     root = tmp_path_factory.mktemp("ref") / "root"
     report = batch.run_batch([str(videos / "orbit.mp4"), str(videos / "forward.mp4")], root, FAST,
-                             batch.BatchOptions(jobs=1, threads=1), pipeline.Reporter())
+                             batch.BatchOptions(jobs=1, threads=1), Reporter())
     assert report["counts"] == {"done": 2}
     return root
 
@@ -209,7 +109,7 @@ def reference(videos, tmp_path_factory):
 def test_two_worker_processes_give_the_same_results(videos, reference, tmp_path):
     root = tmp_path / "root"
     report = batch.run_batch([str(videos / "orbit.mp4"), str(videos / "forward.mp4")], root, FAST,
-                             batch.BatchOptions(jobs=2, threads=1), pipeline.Reporter())
+                             batch.BatchOptions(jobs=2, threads=1), Reporter())
     assert report["counts"] == {"done": 2} and report["jobs"] == 2 and report["threads_per_job"] == 1
     for name in ("orbit", "forward"):
         assert same_cameras(reference / name, root / name)
@@ -220,7 +120,7 @@ def test_the_ray_engine_gives_the_same_results(videos, reference, tmp_path):
     pytest.importorskip("ray")
     root = tmp_path / "root"
     report = batch.run_batch([str(videos / "orbit.mp4"), str(videos / "forward.mp4")], root, FAST,
-                             batch.BatchOptions(jobs=2, threads=1, engine="ray"), pipeline.Reporter())
+                             batch.BatchOptions(jobs=2, threads=1, engine="ray"), Reporter())
     assert report["counts"] == {"done": 2}, report
     for name in ("orbit", "forward"):
         assert same_cameras(reference / name, root / name)
@@ -251,25 +151,3 @@ def test_batch_workers_size_blas_and_openmp_to_their_share_of_the_cores(tmp_path
         assert row["env"] == {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "7"}
     assert "OMP_NUM_THREADS" not in os.environ and "OPENBLAS_NUM_THREADS" not in os.environ
     assert os.environ["MKL_NUM_THREADS"] == "7"
-
-
-_BLAS_THREADS = """
-import json, sys
-import numpy  # noqa: F401  (BLAS sizes its pool here, before any option is read)
-from threadpoolctl import threadpool_info
-from flowcam_cli.pipeline import configure_threads
-configure_threads(None if sys.argv[1] == "default" else int(sys.argv[1]))
-print(json.dumps(sorted({pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"})))
-"""
-
-
-@pytest.mark.parametrize("threads, environment, expected", [
-    ("1", {}, [1]),  # poses --threads 1: numpy's BLAS too, not only OpenCV, torch and Ceres
-    ("default", {"OPENBLAS_NUM_THREADS": "1"}, [1]),  # the default never raises the user's count
-    ("3", {"OPENBLAS_NUM_THREADS": "1"}, [3]),  # an explicit --threads is what it says
-])
-def test_threads_bound_numpys_blas(threads, environment, expected):
-    env = {key: value for key, value in os.environ.items() if key not in batch.BLAS_THREAD_VARIABLES}
-    result = subprocess.run([sys.executable, "-c", _BLAS_THREADS, threads], env={**env, **environment},
-                            capture_output=True, text=True, check=True)
-    assert json.loads(result.stdout) == expected

@@ -14,20 +14,13 @@ import torch
 
 from flowcam_cli import evaluation as ev
 from flowcam_cli import geometry as g
-from flowcam_cli.colmap import frame_index_from_name, read_world_from_cam
 from flowcam_cli.errors import InputError
+
+from conftest import assert_same_trajectory, random_trajectory, write_colmap
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 SEQUENCES = ["kitti06_f0000-0050", "7scenes_redkitchen_f0000-0299", "ingp_fox",
              "euroc_v101_static_micro"]
-
-
-def random_trajectory(n: int, seed: int = 0) -> dict[int, np.ndarray]:
-    """A smooth-ish random walk of n cameras keyed 0..n-1."""
-    rng = np.random.default_rng(seed)
-    rot = g.rotation_from_axis_angle(torch.from_numpy(np.cumsum(rng.normal(0, 0.1, (n, 3)), 0)))
-    centres = torch.from_numpy(np.cumsum(rng.normal(0, 0.3, (n, 3)), 0))
-    return dict(enumerate(g.make_transform(rot, centres).numpy()))
 
 
 def sim3_copy(traj, scale, rng, noise=0.0, rot_noise=0.0):
@@ -50,28 +43,6 @@ def write_tum(path: Path, traj: dict[int, np.ndarray]) -> None:
         q = g.quat_xyzw_from_rotation(torch.from_numpy(m[:3, :3])).tolist()
         lines.append(" ".join(f"{v:.12f}" for v in [k, *m[:3, 3], *q]))
     path.write_text("# index tx ty tz qx qy qz qw\n" + "\n".join(lines) + "\n")
-
-
-def write_colmap(model_dir: Path, traj: dict[int, np.ndarray], rng=None) -> None:
-    """A COLMAP model whose image ids are shuffled against frame order."""
-    model_dir.mkdir(parents=True, exist_ok=True)
-    rec = pycolmap.Reconstruction()
-    cam = pycolmap.Camera(model="PINHOLE", width=64, height=48, params=[50.0, 50.0, 32.0, 24.0],
-                          camera_id=1)
-    rec.add_camera_with_trivial_rig(cam)
-    frames = sorted(traj)
-    ids = (rng or np.random.default_rng(0)).permutation(len(frames)) + 1
-    for image_id, k in zip(ids, frames):
-        image = pycolmap.Image(name=f"frame_{k:06d}.png", camera_id=1, image_id=int(image_id))
-        cam_from_world = g.invert(torch.from_numpy(traj[k])).numpy()[:3]
-        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(cam_from_world))
-    rec.write(str(model_dir))
-
-
-def assert_same_trajectory(a, b, tol=1e-9):
-    assert sorted(a) == sorted(b)
-    for k in a:
-        np.testing.assert_allclose(a[k], b[k], atol=tol, rtol=0)
 
 
 # ---------------------------------------------------------------------------- readers
@@ -140,23 +111,6 @@ def test_read_trajectory_unknown_folder(tmp_path):
     with pytest.raises(InputError, match="no trajectory") as info:
         ev.read_trajectory(tmp_path)
     assert "COLMAP" in str(info.value) and "KITTI" in str(info.value)
-
-
-def test_colmap_reader_maps_by_name_and_pins_cam_from_world(tmp_path):
-    assert frame_index_from_name("frame_000012.png") == 12
-    assert frame_index_from_name("cam2/img_7_000045.jpg") == 45
-    with pytest.raises(InputError, match="no frame number"):
-        frame_index_from_name("left.png")
-    traj = {k: m for k, m in random_trajectory(9).items() if k != 4}
-    write_colmap(tmp_path, traj, rng=np.random.default_rng(3))
-    assert_same_trajectory(read_world_from_cam(tmp_path), traj)
-    # COLMAP stores cam_from_world: its projection centre is our world_from_cam's centre
-    rec = pycolmap.Reconstruction(str(tmp_path))
-    for image in rec.images.values():
-        k = frame_index_from_name(image.name)
-        np.testing.assert_allclose(image.projection_center(), traj[k][:3, 3], atol=1e-9)
-    with pytest.raises(InputError, match="cannot read a COLMAP model"):
-        read_world_from_cam(tmp_path / "missing")
 
 
 # ---------------------------------------------------------------------------- metrics

@@ -3,34 +3,32 @@
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import signal
 
+import numpy as np
 import pytest
 import torch
 from typer.testing import CliRunner
 
-from flowcam_cli import pipeline, training
-
-from flowcam_cli.training import synthetic
+from flowcam_cli import training
 from flowcam_cli.cli import app
+from flowcam_cli.commands.finetune import FinetuneCommand, parse_duration, run_finetune
+from flowcam_cli.commands.poses import FINETUNE_CHECKPOINT
 from flowcam_cli.errors import ConfigError, InputError
 from flowcam_cli.finetune import AdaptState, FinetuneOptions, adapt
 from flowcam_cli.model import FlowCamModel, ModelConfig, load_checkpoint
+from flowcam_cli.training import synthetic
+
+from conftest import QUICK, files_of, interrupt_at_call, poses
 
 runner = CliRunner()
 TINY = ModelConfig(widths=(8, 8, 16, 16), feature_dim=16, mlp_width=16, samples=8, pose_grid=8, confidence_width=16)
 
 
-def files_of(folder):
-    return {p.relative_to(folder): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
-
-
 @pytest.fixture
-def scene(small_scene, tmp_path):
+def scene(small_result, tmp_path):
     out = tmp_path / "scene"
-    shutil.copytree(small_scene[0], out)
+    shutil.copytree(small_result, out)
     return out
 
 
@@ -68,30 +66,21 @@ def test_finetune_rewrites_the_result_and_keeps_the_previous_numbers(scene):
 
 
 def test_resume_continues_from_the_saved_step(scene):
-    pipeline.run_finetune(scene, pipeline.FinetuneCommand(steps=2, checkpoint_every=1))
-    summary = pipeline.run_finetune(scene, pipeline.FinetuneCommand(steps=4, checkpoint_every=1, resume=True))
-    assert summary["finetune"]["steps"] == 4 and summary["finetune"]["steps_this_run"] == 2
-    assert len(summary["finetune"]["losses"]) == 4
+    run_finetune(scene, FinetuneCommand(steps=2, checkpoint_every=1))
+    summary = run_finetune(scene, FinetuneCommand(steps=4, checkpoint_every=1, resume=True)).summary
+    assert summary.finetune["steps"] == 4 and summary.finetune["steps_this_run"] == 2
+    assert len(summary.finetune["losses"]) == 4
     with pytest.raises(ConfigError, match="already at step 4"):
-        pipeline.run_finetune(scene, pipeline.FinetuneCommand(steps=4, resume=True))
+        run_finetune(scene, FinetuneCommand(steps=4, resume=True))
 
 
 def test_interrupted_finetune_leaves_the_results_unchanged(scene, monkeypatch):
     before = files_of(scene)
-    original = training.clip_losses
-    calls = {"n": 0}
-
-    def interrupting(*args, **kwargs):
-        calls["n"] += 1
-        if calls["n"] == 2:
-            os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C during the second step
-        return original(*args, **kwargs)
-
-    monkeypatch.setattr("flowcam_cli.finetune.clip_losses", interrupting)
-    summary = pipeline.run_finetune(scene, pipeline.FinetuneCommand(steps=50, checkpoint_every=100))
-    assert summary["interrupted"] and summary["finetune"]["steps"] == 2
+    interrupt_at_call(monkeypatch, "flowcam_cli.finetune.clip_losses")  # Ctrl-C during the second step
+    result = run_finetune(scene, FinetuneCommand(steps=50, checkpoint_every=100))
+    assert result.interrupted and result.summary is None and result.report["steps"] == 2
     after = files_of(scene)
-    checkpoint = pipeline.FINETUNE_CHECKPOINT
+    checkpoint = FINETUNE_CHECKPOINT
     assert {k: v for k, v in after.items() if str(k) not in (checkpoint, ".flowcam.json")} == \
         {k: v for k, v in before.items() if str(k) != ".flowcam.json"}
     assert load_checkpoint(scene / checkpoint).step == 2  # saved on the way out: resumable
@@ -108,16 +97,16 @@ def test_not_a_poses_folder(tmp_path):
 def test_a_result_without_its_work_area_is_refused_clearly(scene):
     shutil.rmtree(scene / "work")
     with pytest.raises(InputError, match="work is missing"):
-        pipeline.run_finetune(scene, pipeline.FinetuneCommand(steps=1))
+        run_finetune(scene, FinetuneCommand(steps=1))
 
 
 def test_duration_parsing():
-    assert pipeline.parse_duration("90s") == 90
-    assert pipeline.parse_duration("10m") == 600
-    assert pipeline.parse_duration("1h30m") == 5400
-    assert pipeline.parse_duration("45") == 45
+    assert parse_duration("90s") == 90
+    assert parse_duration("10m") == 600
+    assert parse_duration("1h30m") == 5400
+    assert parse_duration("45") == 45
     with pytest.raises(ConfigError):
-        pipeline.parse_duration("soon")
+        parse_duration("soon")
     assert AdaptState().step == 0
 
 
@@ -125,16 +114,36 @@ def test_time_budget_stops_and_a_second_run_starts_from_the_base_model(scene):
     import time
 
     tick = time.perf_counter()
-    first = pipeline.run_finetune(scene, pipeline.FinetuneCommand(steps=None, time="2s", checkpoint_every=1))
+    first = run_finetune(scene, FinetuneCommand(steps=None, time="2s", checkpoint_every=1)).report
     assert time.perf_counter() - tick < 60  # --time alone ends the run (checkpoints do not reset it)
-    assert first["finetune"]["steps"] >= 1 and first["finetune"]["base_model"] is None
-    second = pipeline.run_finetune(scene, pipeline.FinetuneCommand(steps=2))
-    assert second["finetune"]["steps"] == 2 and second["finetune"]["base_model"] is None
+    assert first["steps"] >= 1 and first["base_model"] is None
+    second = run_finetune(scene, FinetuneCommand(steps=2)).report
+    assert second["steps"] == 2 and second["base_model"] is None
 
 
-def test_poses_with_inline_finetuning_keeps_the_adapted_weights(small_scene, tmp_path):
-    _, folder, _ = small_scene
+def test_poses_with_inline_finetuning_keeps_the_adapted_weights(small_clip, tmp_path):
     out = tmp_path / "inline"
-    summary = pipeline.run_poses(folder / "video.mp4", out, pipeline.PosesOptions(finetune_steps=2, refine="none"))
+    summary = poses(small_clip, out, **QUICK, finetune_steps=2, refine="none")
     assert summary["finetune"]["steps"] == 2
-    assert load_checkpoint(out / pipeline.FINETUNE_CHECKPOINT).step == 2
+    assert load_checkpoint(out / FINETUNE_CHECKPOINT).step == 2
+
+
+def test_finetune_losses_compare_different_steps(small_result, tmp_path):
+    out = tmp_path / "ft"
+    shutil.copytree(small_result, out)
+    result = runner.invoke(app, ["finetune", str(out), "--steps", "4", "--checkpoint-every", "10"])
+    assert result.exit_code == 0, result.output
+    info = json.loads((out / "summary.json").read_text())["finetune"]
+    first = np.mean([p["loss"] for p in info["losses"][:2]])
+    last = np.mean([p["loss"] for p in info["losses"][-2:]])
+    assert info["loss_window"] == 2 and info["loss_first"] == pytest.approx(first) and info["loss_last"] == pytest.approx(last)
+    assert f"loss {first:.4f} → {last:.4f}, means of the first and last 2 steps" in result.output
+
+
+def test_ctrl_c_during_inline_finetuning_leaves_nothing(small_clip, tmp_path, monkeypatch):
+    interrupt_at_call(monkeypatch, "flowcam_cli.finetune.clip_losses")
+    out = tmp_path / "inline"
+    with pytest.raises(KeyboardInterrupt):
+        poses(small_clip, out, **QUICK, finetune_steps=20)
+    assert not out.exists()
+    assert not list(tmp_path.rglob("*checkpoint*")) and not list(tmp_path.glob(".flowcam*"))

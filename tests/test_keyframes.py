@@ -5,13 +5,21 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import sliding_frames, texture, write_video
 from flowcam_cli import video
+from flowcam_cli.arrays import DiskArray
 from flowcam_cli.errors import ConfigError, InputError
-from flowcam_cli.keyframes import (KeyframeOptions, KeyframeSet, choose_keyframes, decode_keyframes, select_keyframes,
-                                   working_size_for)
-from flowcam_cli.pipeline import Reporter
-from flowcam_cli.workspace import DiskArray
+from flowcam_cli.keyframes import (
+    KeyframeOptions,
+    KeyframeSet,
+    choose_keyframes,
+    decode_keyframes,
+    select_keyframes,
+    window_starts,
+    working_size_for,
+)
+from flowcam_cli.progress import Reporter
+
+from conftest import sliding_frames, texture, write_video
 
 
 def grays(frames):
@@ -122,3 +130,16 @@ def test_default_working_size_keeps_about_640x480_pixels(size, expected):
     assert working_size_for(*size, None) == expected
     assert working_size_for(1920, 1080, 640) == (640, 360)  # an explicit long side wins
     assert working_size_for(320, 240, 640) == (320, 240)  # ... and never upscales
+
+
+def test_window_starts_cover_every_keyframe_with_overlap():
+    for frames in (3, 15, 16, 27, 40, 100):
+        starts = window_starts(frames, 15, 3)
+        covered = set()
+        for a, b in zip(starts, starts[1:]):
+            assert a + 15 - b >= 3  # shared keyframes
+        for s in starts:
+            covered |= set(range(s, min(s + 15, frames)))
+        assert covered == set(range(frames))
+    with pytest.raises(ConfigError):
+        window_starts(20, 5, 1)

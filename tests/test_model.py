@@ -5,17 +5,13 @@ from __future__ import annotations
 
 import dataclasses
 
-import numpy as np
 import pytest
 import torch
 
-from flowcam_cli import geometry, training
-
-from flowcam_cli.training import synthetic
+from flowcam_cli import training
 from flowcam_cli.errors import CheckpointError
-from flowcam_cli.model import (
-    ClipInputs, FlowCamModel, ModelConfig, grid_pixels, load_checkpoint, lookup, save_checkpoint,
-)
+from flowcam_cli.model import FlowCamModel, ModelConfig, grid_pixels, load_checkpoint, lookup, save_checkpoint
+from flowcam_cli.training import synthetic
 
 TINY = ModelConfig(widths=(8, 8, 16, 16), feature_dim=16, mlp_width=16, samples=8, pose_grid=8, confidence_width=16)
 
@@ -190,20 +186,20 @@ def test_training_steps_lower_the_loss_on_a_fixed_clip(clip):
 
 
 def test_the_shipped_models_feed_forward_poses_stay_accurate(tmp_path):
-    """The shipped checkpoint, through the whole pipeline, gives feed-forward poses (before any
+    """The shipped checkpoint, through `flowcam poses`, gives feed-forward poses (before any
     bundle adjustment) within a stated bound on a held-out synthetic clip: a broken or untrained
     checkpoint fails here (an untrained one measured 40-90 % of the path; the shipped one ~1-3 %)."""
     import numpy as np
 
-    from conftest import write_video
-    from flowcam_cli import pipeline
     from flowcam_cli.evaluation import evaluate_trajectory
+
+    from conftest import poses, write_video
 
     seq = synthetic.render_sequence("orbit", "room", n_frames=40, width=160, height=120, seed=90_123, motion_scale=1.5)
     path = write_video(tmp_path / "clip.mp4", list(seq.images), fps=15.0)
     k = seq.intrinsics
-    summary = pipeline.run_poses(path, tmp_path / "out", pipeline.PosesOptions(
-        intrinsics=(k[0, 0], k[1, 1], k[0, 2], k[1, 2]), refine="none"))
+    summary = poses(path, tmp_path / "out", intrinsics=(k[0, 0], k[1, 1], k[0, 2], k[1, 2]), refine="none",
+                    resolution=160)
     feed_forward = np.load(tmp_path / "out" / "work" / "inference" / "world_from_cam.npy")
     estimate = dict(zip(summary["keyframes"]["indices"], feed_forward))
     metrics = evaluate_trajectory(estimate, dict(enumerate(seq.world_from_cam)))

@@ -9,9 +9,11 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from flowcam_cli import pipeline, render, video
+from flowcam_cli import render, video
 from flowcam_cli.cli import app
+from flowcam_cli.commands.render import RenderCommand, run_render, scene_cameras
 from flowcam_cli.errors import ConfigError, InputError
+from flowcam_cli.summary import read_result
 
 runner = CliRunner()
 
@@ -67,12 +69,11 @@ def psnr(a, b):
 
 
 @pytest.mark.parametrize("renderer", ["points", "nerf"])
-def test_input_renders_reproduce_the_keyframes_better_than_a_constant_image(small_scene, tmp_path, renderer):
-    scene, _, _ = small_scene
-    record = pipeline.run_render(scene, pipeline.RenderCommand(trajectory="input", renderer=renderer,
-                                                               resolution=64, out=tmp_path / renderer))
-    summary = pipeline.read_result(scene)
-    indices = summary["keyframes"]["indices"]
+def test_input_renders_reproduce_the_keyframes_better_than_a_constant_image(small_result, tmp_path, renderer):
+    scene = small_result
+    record = run_render(scene, RenderCommand(trajectory="input", renderer=renderer,
+                                               resolution=64, out=tmp_path / renderer))
+    indices = read_result(scene).indices
     assert record["frames"] == len(indices)
     gains = []
     for i, index in enumerate(indices):
@@ -84,10 +85,10 @@ def test_input_renders_reproduce_the_keyframes_better_than_a_constant_image(smal
     assert np.mean(gains) > 0.5, gains
 
 
-def test_videos_decode_with_the_stated_frame_count(small_scene, tmp_path):
-    scene, _, _ = small_scene
-    record = pipeline.run_render(scene, pipeline.RenderCommand(trajectory="orbit", frames=7, renderer="points",
-                                                               resolution=64, out=tmp_path / "orbit"))
+def test_videos_decode_with_the_stated_frame_count(small_result, tmp_path):
+    scene = small_result
+    record = run_render(scene, RenderCommand(trajectory="orbit", frames=7, renderer="points",
+                                               resolution=64, out=tmp_path / "orbit"))
     for name in ("render.mp4", "depth.mp4"):
         capture = cv2.VideoCapture(str(tmp_path / "orbit" / name))
         count = 0
@@ -97,14 +98,14 @@ def test_videos_decode_with_the_stated_frame_count(small_scene, tmp_path):
     assert len(list((tmp_path / "orbit" / "depth").glob("*.npy"))) == 7
 
 
-def test_render_cli_and_errors(small_scene, tmp_path):
-    scene, _, _ = small_scene
+def test_render_cli_and_errors(small_result, tmp_path):
+    scene = small_result
     result = runner.invoke(app, ["render", str(scene), "--trajectory", "sideways", "--out", str(tmp_path / "x")])
     assert result.exit_code == 2 and "unknown trajectory" in result.output
     empty = tmp_path / "empty.tum"
     empty.write_text("# nothing\n")
     with pytest.raises((ConfigError, InputError)):
-        pipeline.run_render(scene, pipeline.RenderCommand(trajectory=str(empty), out=tmp_path / "e"))
+        run_render(scene, RenderCommand(trajectory=str(empty), out=tmp_path / "e"))
     (tmp_path / "bare").mkdir()
     result = runner.invoke(app, ["render", str(tmp_path / "bare")])
     assert result.exit_code == 1 and "not written by 'flowcam poses'" in result.output
@@ -125,3 +126,19 @@ def test_point_splatting_keeps_the_nearest_point(radius):
         image, depth = render.splat_points(points, colors, np.eye(4), intrinsics, (64, 48), radius=radius)
         assert depth[24, 32] == pytest.approx(2.0) and tuple(image[24, 32]) == (255, 0, 0)
     assert (depth > 0).sum() == (2 * radius - 1) ** 2  # the splat's footprint, nothing else
+
+
+def test_the_default_orbit_of_an_arc_capture_stays_on_the_arc(small_result, tmp_path):
+    from flowcam_cli import render
+
+    world, piece, _ = scene_cameras(small_result, read_result(small_result))
+    world = world[piece]
+    arc = render.camera_arc_deg(world)
+    assert 20 < arc < 300  # the synthetic orbit covers part of a circle
+    record = run_render(small_result, RenderCommand(renderer="points", frames=4, resolution=48,
+                                                              out=tmp_path / "r"))
+    assert record["degrees"] == pytest.approx(max(arc, 30.0))
+    assert any("cover" in w for w in record["warnings"])
+    record = run_render(small_result, RenderCommand(renderer="points", frames=4, resolution=48,
+                                                              degrees=360, out=tmp_path / "r360"))
+    assert any("beyond" in w for w in record["warnings"])

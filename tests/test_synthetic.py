@@ -10,8 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from flowcam_cli.training import synthetic as S
 from flowcam_cli.errors import ConfigError, ExportError
+from flowcam_cli.training import synthetic as S
 
 W, H = 96, 72  # small renders keep the whole file fast
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import textwrap
@@ -15,6 +14,8 @@ import pytest
 from flowcam_cli import training
 from flowcam_cli.errors import ConfigError
 from flowcam_cli.model import ModelConfig, load_checkpoint
+
+from conftest import interrupt_at_call
 
 TINY = ModelConfig(widths=(8, 8, 16, 16), feature_dim=16, mlp_width=16, samples=8, pose_grid=8, confidence_width=16)
 
@@ -81,16 +82,7 @@ def test_resume_without_a_checkpoint_is_an_error(tmp_path):
 
 
 def test_ctrl_c_saves_and_stops(tmp_path, monkeypatch):
-    original = training.clip_losses
-    calls = {"n": 0}
-
-    def interrupting(*args, **kwargs):
-        calls["n"] += 1
-        if calls["n"] == 2:
-            os.kill(os.getpid(), signal.SIGINT)
-        return original(*args, **kwargs)
-
-    monkeypatch.setattr("flowcam_cli.training.loop.clip_losses", interrupting)
+    interrupt_at_call(monkeypatch, "flowcam_cli.training.loop.clip_losses")
     out = tmp_path / "model.pt"
     result = training.train(out, tiny_config(steps=100, checkpoint_every=1000), model_config=TINY)
     assert result.interrupted and result.step == 2

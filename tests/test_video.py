@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from conftest import sliding_frames, texture, write_folder, write_video
 from flowcam_cli import video
 from flowcam_cli.cli import app
 from flowcam_cli.errors import ConfigError, InputError
+
+from conftest import sliding_frames, texture, write_folder, write_video
 
 runner = CliRunner()
 
@@ -286,3 +287,22 @@ def test_timestamps_fall_back_to_frame_rate_without_container_times(tmp_path, mo
     real_open = source._open_capture
     monkeypatch.setattr(source, "_open_capture", lambda: _VariableRateCapture(real_open(), [0.0] * 5))
     assert [f.timestamp_s for f in source.frames()] == pytest.approx([0.0, 0.1, 0.2, 0.3, 0.4])
+
+
+def test_image_folders_of_mixed_sizes_are_refused(tmp_path):
+    frames = sliding_frames(8, 2.0, width=96, height=72)
+    folder = tmp_path / "mixed"
+    folder.mkdir()
+    for i, frame in enumerate(frames):
+        image = frame if i != 5 else np.ascontiguousarray(np.rot90(frame))
+        cv2.imwrite(str(folder / f"img{i}.png"), image)
+    result = runner.invoke(app, ["poses", str(folder), "--out", str(tmp_path / "out"), "--quiet"])
+    assert result.exit_code == 1 and "img5.png is 72x96 (portrait)" in result.output
+    assert "96x72 (landscape)" in result.output and not (tmp_path / "out").exists()
+
+
+def test_all_black_frames_are_not_a_static_camera(tmp_path):
+    path = write_video(tmp_path / "black.mp4", [np.zeros((72, 96, 3), np.uint8)] * 20)
+    result = runner.invoke(app, ["poses", str(path), "--out", str(tmp_path / "out"), "--quiet"])
+    assert result.exit_code == 1 and "blank" in result.output and "static" not in result.output
+    assert not (tmp_path / "out").exists()

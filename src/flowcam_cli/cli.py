@@ -1,4 +1,9 @@
-"""The `flowcam` command line: parses options, calls the pipeline, reports (the typer home)."""
+"""The `flowcam` command line (the typer home): each command maps its flags to the options of the
+command module it calls (`commands.poses`, ...), and reports the result. It is the only module
+that prints or exits.
+
+It is longer than the others because every flag's help text lives here, beside the flag.
+"""
 
 from __future__ import annotations
 
@@ -19,7 +24,8 @@ except ImportError:  # older typer runs on click itself
     from click import exceptions as click_errors
 
 from . import __version__
-from .errors import ConfigError, FlowcamError, Interrupted
+from .errors import SIGNALS, ConfigError, FlowcamError, Interrupted, install_signal_handlers, signal_name
+from .progress import TerminalReporter
 
 DEFAULT_TARGET_FRACTION = 0.03  # keyframes.DEFAULT_TARGET_FRACTION (not imported: it pulls in OpenCV)
 
@@ -32,78 +38,6 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     rich_markup_mode=None,  # plain help: brackets stay brackets, lines wrap at the terminal's width
 )
-SIGNALS = {"count": 0, "last": None}
-
-
-def _on_signal(signum, frame):
-    """SIGTERM (timeout, docker stop, Slurm) and SIGHUP stop a run like Ctrl-C does."""
-    SIGNALS["count"] += 1
-    SIGNALS["last"] = signum
-    raise Interrupted(signum)
-
-
-def install_signal_handlers() -> None:
-    for name in ("SIGTERM", "SIGHUP"):
-        number = getattr(signal, name, None)
-        if number is not None:
-            signal.signal(number, _on_signal)
-
-
-class TqdmReporter:
-    """Progress and warnings on stderr (a `pipeline.Reporter`; not derived from it, so that
-    `flowcam --help` does not import torch). On a terminal: tqdm bars with an ETA. Elsewhere (a
-    log file, docker logs, Slurm): a line per stage when it ends, and every PLAIN_EVERY_S
-    seconds for long ones, with the time left."""
-
-    PLAIN_EVERY_S = 15.0
-
-    def __init__(self, quiet: bool = False, stream=None):
-        self.quiet = quiet
-        self.stream = stream or sys.stderr
-        self.interactive = bool(getattr(self.stream, "isatty", lambda: False)())
-        self.warnings: list[str] = []
-
-    @contextlib.contextmanager
-    def stage(self, name, total=None):
-        if self.quiet:
-            yield lambda n=1: None
-            return
-        if self.interactive:
-            from tqdm import tqdm
-
-            with tqdm(total=total, desc=f"{name:>17}", unit="it", file=self.stream, leave=False,
-                      dynamic_ncols=True) as bar:
-                yield bar.update
-            return
-        import time
-
-        state = {"count": 0, "printed": time.monotonic()}
-        started = time.monotonic()
-
-        def line(prefix: str) -> str:
-            elapsed = time.monotonic() - started
-            done = f"{state['count']}/{total}" if total else f"{state['count']}"
-            left = ""
-            if total and 0 < state["count"] < total and prefix != "done":
-                left = f", about {elapsed / state['count'] * (total - state['count']):.0f} s left"
-            return f"{name}: {done} ({elapsed:.1f} s{left})"
-
-        def advance(n=1):
-            state["count"] += n
-            now = time.monotonic()
-            if now - state["printed"] >= self.PLAIN_EVERY_S:
-                state["printed"] = now
-                print(line("progress"), file=self.stream, flush=True)
-
-        yield advance
-        print(line("done"), file=self.stream, flush=True)
-
-    def warn(self, message):
-        self.warnings.append(message)
-        if not self.quiet:
-            typer.secho(f"warning: {message}", fg="yellow", err=True)
-
-
 def _fail(exc: BaseException, verbose: bool) -> None:
     if verbose:
         traceback.print_exception(exc, file=sys.stderr)
@@ -116,13 +50,6 @@ def _fail(exc: BaseException, verbose: bool) -> None:
 INTERRUPTED = "interrupted ({}): nothing was written; results are written whole or not at all"
 
 
-def _signal_name(signum: int) -> str:
-    try:
-        return signal.Signals(signum).name
-    except ValueError:
-        return f"signal {signum}"
-
-
 @contextlib.contextmanager
 def _errors(verbose: bool):
     try:
@@ -131,7 +58,7 @@ def _errors(verbose: bool):
         raise
     except KeyboardInterrupt as exc:
         signum = exc.signum if isinstance(exc, Interrupted) else signal.SIGINT
-        typer.secho(f"error: {INTERRUPTED.format(_signal_name(signum))}", fg="red", err=True)
+        typer.secho(f"error: {INTERRUPTED.format(signal_name(signum))}", fg="red", err=True)
         raise typer.Exit(128 + signum) from None
     except Exception as exc:  # FlowcamError: one red line; anything else is a bug, said as such
         _fail(exc, verbose)
@@ -221,8 +148,8 @@ def _parse_intrinsics(text: str | None):
 
 
 def poses_options(**values):
-    """The `poses` options as the pipeline takes them (shared with `batch`)."""
-    from .pipeline import PosesOptions
+    """The `poses` options from the flags' values (shared with `batch`)."""
+    from .commands.poses import PosesOptions
 
     values["intrinsics"] = _parse_intrinsics(values.get("intrinsics"))
     if values.get("distortion") is not None:
@@ -232,19 +159,15 @@ def poses_options(**values):
             raise ConfigError(f"--distortion {values['distortion']!r}: numbers k1,k2[,p1,p2]") from None
     for name in ("focal", "fov", "flow_target"):
         _number(name.replace("_", "-"), values.get(name))
-    return PosesOptions(**values)
+    return PosesOptions.from_flags(**values)
 
 
 @app.command()
 def poses(
     video_path: Annotated[Path, typer.Argument(metavar="VIDEO", help="A video file or a folder of images.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Output folder (COLMAP model, depth, trajectory).")],
-    start: Start = None,
-    end: End = None,
-    max_frames: MaxFrames = None,
-    resolution: Resolution = None,
-    stride: Stride = None,
-    flow_target: FlowTarget = DEFAULT_TARGET_FRACTION,
+    start: Start = None, end: End = None, max_frames: MaxFrames = None,  # which frames (shared by the commands
+    resolution: Resolution = None, stride: Stride = None, flow_target: FlowTarget = DEFAULT_TARGET_FRACTION,  # that read videos)
     flow: FlowMethod = "dis",
     flow_preset: FlowPreset = "fine",
     flow_weights: FlowWeights = None,
@@ -268,9 +191,8 @@ def poses(
     device: Device = "auto",
     window: Annotated[int, typer.Option(min=3, help="Keyframes per feed-forward window.")] = 15,
     overlap: Annotated[int, typer.Option(min=2, help="Keyframes shared by consecutive windows (Sim(3)-chained).")] = 3,
-    refine: Annotated[
-        str, typer.Option(help="'ba': bundle adjustment over flow tracks (removes drift); 'none': feed-forward poses.")
-    ] = "ba",
+    refine: Annotated[str, typer.Option(
+        help="'ba': bundle adjustment over flow tracks (removes drift); 'none': feed-forward poses.")] = "ba",
     init: Annotated[
         str, typer.Option(help="Where bundle adjustment starts: 'auto' (COLMAP's global mapper over flow and "
                                "feature matches, and FlowCam's chained poses too where it fails or leaves doubts; "
@@ -341,9 +263,9 @@ def poses(
     depth), flow tracks, bundle adjustment, depth maps, export. Each stage's result is kept in
     the output's work area; after a kill, --resume continues from the last complete stage.
     """
-    from .pipeline import run_poses
+    from .commands.poses import run_poses
 
-    reporter = TqdmReporter(quiet)
+    reporter = TerminalReporter(quiet)
     with _errors(verbose):
         options = poses_options(
             start=start, end=end, max_frames=max_frames, resolution=resolution, stride=stride,
@@ -357,48 +279,49 @@ def poses(
         )
         summary = run_poses(video_path, out, options, reporter)
         if json_out:
-            typer.echo(json.dumps(summary, default=str))
+            typer.echo(json.dumps({**summary.to_dict(), "out": str(out)}, default=str))
         elif not quiet:
             typer.echo(poses_report(out, summary))
 
 
-def poses_report(out: Path, summary: dict) -> str:
-    k = summary["keyframes"]
-    written = summary["intrinsics_written"]
-    ref = summary["refinement"]
-    written_points = summary.get("points_written") or {}
+def poses_report(out: Path, summary) -> str:
+    """The lines `flowcam poses` ends with (a `summary.Summary`)."""
+    k = summary.keyframes
+    written = summary.intrinsics_written
+    ref = summary.refinement
+    written_points = summary.points_written or {}
     left_out = written_points.get("left_out")
+    models = summary.models or []
     lines = [
         f"wrote {out}/",
-        f"  keyframes      {len(k['indices'])} of {summary['input']['frames_in_range']} frames ({k['method']}), "
-        f"{summary['frames_registered']} registered"
-        + (f" in sparse/0 (the video came apart into {len(summary['models'])} models: "
-           + ", ".join(f"sparse/{n} {m['keyframes']}" for n, m in enumerate(summary['models'][:4]))
-           + (", …" if len(summary['models']) > 4 else "") + ")" if len(summary.get("models") or []) > 1 else ""),
+        f"  keyframes      {len(k['indices'])} of {summary.input['frames_in_range']} frames ({k['method']}), "
+        f"{summary.frames_registered} registered"
+        + (f" in sparse/0 (the video came apart into {len(models)} models: "
+           + ", ".join(f"sparse/{n} {m['keyframes']}" for n, m in enumerate(models[:4]))
+           + (", …" if len(models) > 4 else "") + ")" if len(models) > 1 else ""),
         f"  intrinsics     fx {written['fx']:.1f}  fy {written['fy']:.1f}  "
-        f"({summary['fov_deg']:.1f}° horizontal; {summary['intrinsics']['method'].split(':')[0]}"
-        + (f", ± {ref['focal_uncertainty']['focal_std_pct']:.2f} % from the "
-           + ("feature tracks' adjustment" if str(ref.get("focal_source")).startswith("feature") else "adjustment")
-           if ref.get("focal_uncertainty") else "") + ")",
-        f"  sparse model   {ref['points3D']} points from {ref['tracks']} flow tracks; reprojection error "
-        f"{ref['reprojection_error_px_before']:.2f} px → {ref['reprojection_error_px_after']:.2f} px"
-        + (" (bundle adjusted)" if ref["mode"] == "ba" else "")
+        f"({summary.fov_deg:.1f}° horizontal; {summary.intrinsics['method'].split(':')[0]}"
+        + (f", ± {ref.focal_std_pct:.2f} % from the "
+           + ("feature tracks' adjustment" if str(ref.focal_source).startswith("feature") else "adjustment")
+           if ref.focal_uncertainty else "") + ")",
+        f"  sparse model   {ref.points3D} points from {ref.tracks} flow tracks; reprojection error "
+        f"{ref.reprojection_error_px_before:.2f} px → {ref.reprojection_error_px_after:.2f} px"
+        + (" (bundle adjusted)" if ref.adjusted else "")
         + (f"; {left_out} under {written_points['min_angle_deg']:g}° of triangulation angle not written"
            if left_out else ""),
-        f"  images         {summary['written_image_size'][0]}x{summary['written_image_size'][1]}; depth maps "
-        f"{summary['depth_size'][0]}x{summary['depth_size'][1]}",
-        f"  time           {summary['timings_s']['total']:.1f} s ("
-        + ", ".join(f"{name} {value:.1f}" for name, value in summary["timings_s"].items() if name != "total")
+        f"  images         {summary.written_image_size[0]}x{summary.written_image_size[1]}; depth maps "
+        f"{summary.depth_size[0]}x{summary.depth_size[1]}",
+        f"  time           {summary.timings_s['total']:.1f} s ("
+        + ", ".join(f"{name} {value:.1f}" for name, value in summary.timings_s.items() if name != "total")
         + ")",
     ]
-    verdict = summary.get("verdict") or {}
-    if verdict:
-        reasons = "; ".join(check["reason"] for check in verdict.get("checks", []))
-        lines.append(f"  verdict        {verdict['overall']}" + (f" ({reasons})" if reasons else ""))
-    if summary.get("resumed_stages"):
-        lines.append(f"  resumed        {', '.join(summary['resumed_stages'])} from the interrupted run")
-    if summary["warnings"]:
-        lines.append(f"  warnings       {len(summary['warnings'])} (see summary.json)")
+    if summary.verdict is not None:
+        reasons = "; ".join(check["reason"] for check in summary.verdict.checks)
+        lines.append(f"  verdict        {summary.verdict.overall}" + (f" ({reasons})" if reasons else ""))
+    if summary.resumed_stages:
+        lines.append(f"  resumed        {', '.join(summary.resumed_stages)} from the interrupted run")
+    if summary.warnings:
+        lines.append(f"  warnings       {len(summary.warnings)} (see summary.json)")
     return "\n".join(lines)
 
 
@@ -422,12 +345,8 @@ def batch(
                                                             "auto) instead of starting a local Ray.")] = None,
     retry_failed: Annotated[bool, typer.Option("--retry-failed", help="Also rerun the inputs that failed in an "
                                                                       "earlier batch into --out.")] = False,
-    start: Start = None,
-    end: End = None,
-    max_frames: MaxFrames = None,
-    resolution: Resolution = None,
-    stride: Stride = None,
-    flow_target: FlowTarget = DEFAULT_TARGET_FRACTION,
+    start: Start = None, end: End = None, max_frames: MaxFrames = None,  # which frames (shared by the commands
+    resolution: Resolution = None, stride: Stride = None, flow_target: FlowTarget = DEFAULT_TARGET_FRACTION,  # that read videos)
     focal: Annotated[Optional[float], typer.Option(help="Known focal length in pixels (all inputs).")] = None,
     fov: Annotated[Optional[float], typer.Option(help="Known horizontal field of view in degrees (all inputs).")] = None,
     model: Annotated[Optional[Path], typer.Option(help="Model checkpoint (default: the one shipped with flowcam).")] = None,
@@ -448,9 +367,9 @@ def batch(
     Done results (same settings) are skipped, killed ones resume, failed ones are retried only
     with --retry-failed; one bad input never stops the others; Ctrl-C stops cleanly and a rerun
     continues. Exit code 1 when any input failed."""
-    from .batch import BatchOptions, run_batch
+    from .commands.batch import BatchOptions, run_batch
 
-    reporter = TqdmReporter(quiet)
+    reporter = TerminalReporter(quiet)
     with _errors(verbose):
         options = poses_options(start=start, end=end, max_frames=max_frames, resolution=resolution, stride=stride,
                                 flow_target=flow_target, focal=focal, fov=fov, model=model, refine=refine,
@@ -660,28 +579,29 @@ def finetune(
     re-estimate and rewrite poses, depth and every export. The previous result stays in place
     until the new one is complete; summary.json records both and the losses. Ctrl-C (or
     SIGTERM) saves the checkpoint and leaves DIR as it was (continue with --resume)."""
-    from .pipeline import FinetuneCommand, run_finetune
+    from .commands.finetune import FinetuneCommand, run_finetune
 
-    reporter = TqdmReporter(quiet)
+    reporter = TerminalReporter(quiet)
     with _errors(verbose):
         if steps is None and time_budget is None:
             steps = 200
         command = FinetuneCommand(steps=steps, time=time_budget, lr=lr, clip_frames=clip_frames,
                                   checkpoint_every=checkpoint_every, resume=resume, device=device, threads=threads,
                                   hold_out=hold_out)
-        summary = run_finetune(folder, command, reporter)
-        info = summary["finetune"]
-        if summary.get("interrupted"):
+        result = run_finetune(folder, command, reporter)
+        info = result.report
+        if result.interrupted:
             signum = info.get("interrupted_by") or signal.SIGINT
-            typer.secho(f"interrupted ({_signal_name(signum)}) at step {info['steps']}: checkpoint saved to "
+            typer.secho(f"interrupted ({signal_name(signum)}) at step {info['steps']}: checkpoint saved to "
                         f"{folder / info['checkpoint']}; the results in {folder} are unchanged (continue with --resume)",
                         fg="yellow", err=True)
             raise typer.Exit(128 + signum)
+        summary = result.summary
         if json_out:
-            typer.echo(json.dumps(summary, default=str))
+            typer.echo(json.dumps(summary.to_dict(), default=str))
         elif not quiet:
-            before = summary["previous"]["refinement"]
-            after = summary["refinement"]
+            before = summary.previous["refinement"]
+            after = summary.refinement
             if info["loss_first"] is None:
                 losses = "no steps taken"
             elif info["loss_last"] is None:
@@ -692,7 +612,7 @@ def finetune(
             typer.echo(
                 f"fine-tuned {info['steps_this_run']} steps in {info['seconds']:.0f} s ({losses}); rewrote {folder}/\n"
                 f"  reprojection error before bundle adjustment {before['reprojection_error_px_before']:.2f} px → "
-                f"{after['reprojection_error_px_before']:.2f} px"
+                f"{after.reprojection_error_px_before:.2f} px"
             )
 
 
@@ -732,9 +652,9 @@ def render(
 ) -> None:
     """Render novel views of the scene in DIR along a camera path: render.mp4, depth.mp4
     (colour-mapped), frames/*.png, depth/*.npy (z-depth) and cameras.tum."""
-    from .pipeline import RenderCommand, run_render
+    from .commands.render import RenderCommand, run_render
 
-    reporter = TqdmReporter(quiet)
+    reporter = TerminalReporter(quiet)
     with _errors(verbose):
         command = RenderCommand(
             trajectory=trajectory, frames=frames, degrees=_number("degrees", degrees), radius_scale=radius_scale,
@@ -764,9 +684,9 @@ def main(argv: list[str] | None = None) -> None:
             else " (see 'flowcam --help')"
         typer.secho(f"error: {where}{exc.format_message()}{hint}", fg="red", err=True)
         code = exc.exit_code
-    except click_errors.Abort:  # Ctrl-C or a signal outside a command's own handling
+    except typer.Abort:  # Ctrl-C or a signal outside a command's own handling
         signum = SIGNALS["last"] or signal.SIGINT
-        typer.secho(f"error: {INTERRUPTED.format(_signal_name(signum))}", fg="red", err=True)
+        typer.secho(f"error: {INTERRUPTED.format(signal_name(signum))}", fg="red", err=True)
         code = 128 + signum
     except click_errors.ClickException as exc:
         typer.secho(f"error: {exc.format_message()}", fg="red", err=True)

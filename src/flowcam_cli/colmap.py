@@ -1,4 +1,5 @@
-"""COLMAP models through pycolmap (this module is pycolmap's one home in the project).
+"""COLMAP models through pycolmap (this module is pycolmap's one home in the project, hence
+longer than most: every call into pycolmap, and its conventions, stay here).
 
 COLMAP stores each image's ``cam_from_world`` (world-to-camera, OpenCV axes); this module hands
 out our canonical ``world_from_cam``. Image ids are not frame order: images are keyed by their
@@ -38,14 +39,14 @@ def _import_pycolmap():
 pycolmap = _import_pycolmap()
 
 from flowcam_cli.errors import InputError  # noqa: E402
-from flowcam_cli.flow import default_workers  # noqa: E402
+from flowcam_cli.runtime import available_cores, configured_threads  # noqa: E402
 
-THREADS = {"ceres": -1}  # Ceres threads (-1: all cores); `set_threads` from --threads
 ITERATION_CHUNK = 10  # bundle adjustment runs in chunks of this many iterations, for progress
 
 
-def set_threads(count: int | None) -> None:
-    THREADS["ceres"] = -1 if not count else int(count)
+def _ceres_threads() -> int:
+    """Ceres' threads: --threads (`runtime.configure_threads`), else -1 (all cores)."""
+    return configured_threads() or -1
 
 
 def frame_index_from_name(name: str) -> int:
@@ -219,7 +220,7 @@ def _adjustment(rec: pycolmap.Reconstruction, *, refine_focal: bool,
         refine_focal_length=refine_focal, refine_principal_point=False, refine_extra_params=refine_extra,
         print_summary=False,
     )
-    options.ceres.solver_options.num_threads = THREADS["ceres"]
+    options.ceres.solver_options.num_threads = _ceres_threads()
     config = pycolmap.BundleAdjustmentConfig()
     for image_id in rec.reg_image_ids():
         config.add_image(image_id)
@@ -568,7 +569,7 @@ def global_mapping(names: list[str], camera: pycolmap.Camera, keypoints: list[np
                                    np.asarray(keypoints[b], np.float64), m, verify)
 
             verified = 0
-            workers = THREADS["ceres"] if THREADS["ceres"] > 0 else default_workers()
+            workers = configured_threads() or available_cores()
             with ThreadPoolExecutor(workers, thread_name_prefix="two-view") as pool:
                 geometries = pool.map(geometry_of, range(len(pairs)))
                 for (a, b), (m, geometry) in zip(pairs, geometries):
@@ -589,7 +590,7 @@ def global_mapping(names: list[str], camera: pycolmap.Camera, keypoints: list[np
         options.mapper.random_seed = seed
         for part in ("rotation_averaging", "global_positioning", "retriangulation"):  # each has its own seed
             getattr(options.mapper, part).random_seed = seed
-        threads = THREADS["ceres"]
+        threads = _ceres_threads()
         options.num_threads = threads
         options.mapper.num_threads = threads
         options.mapper.bundle_adjustment.refine_focal_length = not intrinsics_known
@@ -623,7 +624,7 @@ def undistort(model_dir: Path, images_dir: Path, out: Path) -> None:
     dense workspace's configuration), and COLMAP's run scripts."""
     with _quiet():
         pycolmap.undistort_images(str(out), str(model_dir), str(images_dir), output_type="COLMAP",
-                                  num_threads=THREADS["ceres"])
+                                  num_threads=_ceres_threads())
 
 
 def _normals(depth: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
@@ -679,7 +680,7 @@ def dense_workspace(model: pycolmap.Reconstruction, images: list[np.ndarray], na
         pycolmap.NormalMap.from_array(_normals(z, k_u)).write(
             str(out / "stereo" / "normal_maps" / f"{name}.geometric.bin"))
     options = pycolmap.StereoFusionOptions()
-    options.num_threads = THREADS["ceres"]
+    options.num_threads = _ceres_threads()
     with _quiet():
         fused = pycolmap.stereo_fusion(str(out / "fused.ply"), str(out), input_type="geometric", options=options,
                                        output_type="PLY")

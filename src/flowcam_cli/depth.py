@@ -33,12 +33,14 @@ STEM.png (uint16, thousandths of a unit, 0 = invalid), STEM.confidence.png (uint
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from . import video
+from .errors import ConfigError, InputError
+from .workspace import read_record, tuning, write_json_atomic
 
 VERSION = 5  # 3: the network's depth scaled locally where it fills in; 4: measured from 0.5° of triangulation angle;
 # 5: from 0.02°, confidence lowered at depth edges
@@ -57,6 +59,25 @@ EDGE_CONFIDENCE = 0.25  # the confidence within EDGE_SPAN of a depth edge is mul
 SCALE_ROWS = 24  # the network's depth is scaled to the measured depth on a grid of this many rows
 MIN_CELL_PIXELS = 20  # measured pixels a grid cell needs for a scale of its own
 MIN_CELL_SIZE = 8  # px: fewer rows on small images
+
+
+DEPTH_METHODS = ("dense", "network")
+
+
+@dataclass(frozen=True)
+class DepthOptions:
+    """How the depth maps are made (`flowcam poses --depth-method, --depth-size`)."""
+
+    depth_method: str = "dense"  # "dense": multi-view depth from the refined cameras; "network": its depth, scaled
+    depth_size: int = 0  # long side of the written depth maps (0: the working size; never larger)
+    neighbours: int = tuning(NEIGHBOURS)
+    min_angle_deg: float = tuning(MIN_ANGLE_DEG)
+
+    def check(self) -> None:
+        if self.depth_method not in DEPTH_METHODS:
+            raise ConfigError(f"--depth-method {self.depth_method!r}: choose one of {', '.join(DEPTH_METHODS)}")
+        if self.depth_size != 0 and self.depth_size < 16:
+            raise ConfigError(f"--depth-size {self.depth_size}: at least 16 (0: the working size)")
 
 
 def depth_names(image_name: str) -> tuple[str, str, str, str]:
@@ -202,11 +223,25 @@ def triangulate_pixels(rays: np.ndarray, matched: list[np.ndarray], neighbours_f
 
 @dataclass
 class DepthMaps:
+    """The stage's result: the maps themselves are in the output's depth/ folder, this record (in
+    work/depth/depth.json) says how they relate to the reconstruction."""
+
     scene_scale: float  # scene units per reconstruction unit
     point_scale_per_frame: list[float]  # network depth → reconstruction units, per keyframe
     names: list[str]  # image names, in keyframe order
     stats: dict = field(default_factory=dict)
     size: list[int] = field(default_factory=list)  # (width, height) of the maps; empty: the working size
+
+    def save(self, folder: Path) -> None:
+        write_json_atomic(Path(folder) / "depth.json", asdict(self))
+
+    @staticmethod
+    def load(folder: Path, maps: Path) -> DepthMaps:
+        """The record in `folder`, whose maps are in `maps` (they must be there)."""
+        record = read_record(Path(folder) / "depth.json", "the depth record")
+        if not Path(maps).is_dir():
+            raise InputError("the depth maps of the interrupted run are missing")
+        return DepthMaps(**record)
 
 
 def network_fill(network: np.ndarray, measured: np.ndarray, fallback_scale: float, *,
@@ -217,7 +252,7 @@ def network_fill(network: np.ndarray, measured: np.ndarray, fallback_scale: floa
     median ratio measured / network of its measured pixels (where it has `min_pixels`), cells
     without take the nearest cell's, and the scale field is interpolated bilinearly. The
     network's depth is right about shapes more than about relative distances across the image,
-    so a local scale fills far better than one per keyframe (see the README's depth notes). Without enough
+    so a local scale fills far better than one per keyframe (benchmarks/README.md, "Depth accuracy"). Without enough
     measured pixels, one scale: `fallback_scale`."""
     import cv2
 
@@ -249,13 +284,13 @@ def network_fill(network: np.ndarray, measured: np.ndarray, fallback_scale: floa
     return network * np.exp(field)
 
 
-def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.ndarray, size: tuple[int, int],
-                point_scales: list[float], *, neighbours: int = NEIGHBOURS, on_frame=None,
-                piece: np.ndarray | None = None, workers: int = 2, out_size: tuple[int, int] | None = None):
-    """Yield, per keyframe: (measured depth, the filled depth, confidence) at `out_size` (default
-    the working size `size`, that of the flow and the camera; a smaller map's pixel takes the
-    mean flow of the working pixels it covers, where all of them are valid) (see the module
-    docstring). Measured maps are kept for a sliding window only, for the
+def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.ndarray, point_scales: list[float],
+                options: DepthOptions = DepthOptions(), *, size: tuple[int, int], on_frame=None,
+                piece: np.ndarray | None = None, workers: int = 2):
+    """Yield, per keyframe: (measured depth, the filled depth, confidence) at the maps' size
+    (`map_size(size, options.depth_size)`: the working size `size`, that of the flow and the
+    camera, or smaller, where a map pixel takes the mean flow of the working pixels it covers
+    where all of them are valid) (see the module docstring). Measured maps are kept for a sliding window only, for the
     geometric consistency check. `piece` (frame,): the model of each keyframe, when the video
     came apart (neighbours only within a model). With `workers` > 1, `workers` - 1 threads
     triangulate the keyframes after the window while this one checks and fills (numpy releases
@@ -265,7 +300,8 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
 
     from . import colmap
 
-    width, height = out_size = tuple(out_size or size)
+    neighbours, min_angle = options.neighbours, options.min_angle_deg
+    width, height = out_size = map_size(size, options.depth_size)
     sx, sy = width / size[0], height / size[1]  # map pixels per working pixel
     frames = len(world_from_cam)
     k = np.array(camera.calibration_matrix(), np.float64)
@@ -308,12 +344,12 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
                 for ahead in range(f, min(frames, f + neighbours + workers)):
                     start(ahead)
             z, angle, agree, near = measure(f)
-            measured = (z > 0) & (agree >= 1) & (angle >= MIN_ANGLE_DEG)
+            measured = (z > 0) & (agree >= 1) & (angle >= min_angle)
             consistent = np.zeros(len(z), np.int64)
             points = rays * z[:, None]
             for j in near:
                 zj, angle_j, agree_j, _ = measure(j)
-                ok_j = (zj > 0) & (agree_j >= 1) & (angle_j >= MIN_ANGLE_DEG)
+                ok_j = (zj > 0) & (agree_j >= 1) & (angle_j >= min_angle)
                 pose = cam_from_world[j] @ world_from_cam[f]
                 local, front, pixel = _project(points, pose, k)
                 distorted = colmap.distorted_pixels(camera, pixel)
@@ -329,7 +365,7 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
             network = upsample_depth(network_depth[f], out_size)
             fill = network_fill(network, depth, point_scales[f] if f < len(point_scales) else 1.0)
             filled = np.where(depth > 0, depth, fill).astype(np.float32)
-            conditioning = np.clip((angle - MIN_ANGLE_DEG) / (GOOD_ANGLE_DEG - MIN_ANGLE_DEG), 0.25, 1.0)
+            conditioning = np.clip((angle - min_angle) / (GOOD_ANGLE_DEG - min_angle), 0.25, 1.0)
             share = consistent / max(len(near), 1)
             confidence = np.where(keep, np.clip(share, 0, 1) * conditioning, 0.0).reshape(height, width)
             confidence = np.where((depth <= 0) & (fill > 0), FILL_CONFIDENCE, confidence)
@@ -346,7 +382,7 @@ def depth_edges(depth: np.ndarray, span: int = EDGE_SPAN, step: float = EDGE_STE
     """(h, w) bool: the pixels within `span` of a depth discontinuity — where the log depth
     changes by more than `step` across 2 * span pixels, along a row or a column. Flow is smooth
     across an object's silhouette, so the depth there is a blend of the two surfaces, many times
-    less accurate than elsewhere (see the README's depth notes); a ramp that steep is also where
+    less accurate than elsewhere (benchmarks/README.md, "Depth accuracy"); a ramp that steep is also where
     a surface is seen so obliquely that its depth is poorly conditioned."""
     import cv2
 
@@ -371,26 +407,44 @@ def piece_of_frames(pieces: list[list[int]] | None, frames: int) -> np.ndarray |
     return piece
 
 
-def write_depth(depth_low: np.ndarray, observations: list[tuple[np.ndarray, np.ndarray]], size: tuple[int, int],
-                image_names: list[str], out: Path, *, rescale_to_points: bool, reporter, flows=None,
-                world_from_cam: np.ndarray | None = None, camera=None, dense: bool = True,
-                pieces: list[list[int]] | None = None, workers: int = 2, long_side: int = 0) -> DepthMaps:
+def run_depth(network_depth: np.ndarray, reconstruction, flows, names: list[str], out: Path,
+              options: DepthOptions, reporter, workers: int = 2) -> DepthMaps:
     """The stage: every keyframe's depth map and confidence (see the module docstring) into `out`,
-    at the working size `size` or smaller (`long_side`, see `map_size`). Without `dense` (or
-    without cameras and flow: --refine none, a static camera), the network's depth scaled per
-    keyframe to the sparse points. `workers`: threads for the dense depth."""
+    from the network's depth maps and the `reconstruction.Reconstruction`: dense where the
+    cameras were adjusted and `depth_method` is "dense", else the network's depth scaled per
+    keyframe to the sparse points (unscaled without an adjustment). `workers`: threads for the
+    dense depth."""
+    from . import colmap
+
+    model = reconstruction.model()
+    adjusted = reconstruction.stats.adjusted
+    size = tuple(flows.size)
+    dense = adjusted and options.depth_method == "dense" and len(names) >= 2
+    cameras = (reconstruction.world_from_cam, colmap.read_camera(model), reconstruction.pieces) if dense else None
+    return write_depth(network_depth, colmap.point_observations(model, len(names)), size, names, out, options,
+                       rescale_to_points=adjusted, reporter=reporter, flows=flows, cameras=cameras, workers=workers)
+
+
+def write_depth(depth_low: np.ndarray, observations: list[tuple[np.ndarray, np.ndarray]], size: tuple[int, int],
+                image_names: list[str], out: Path, options: DepthOptions = DepthOptions(), *,
+                rescale_to_points: bool, reporter, flows=None, cameras: tuple | None = None,
+                workers: int = 2) -> DepthMaps:
+    """The maps into `out`, at the working size `size` or smaller (`options.depth_size`, see
+    `map_size`): dense from `flows` and `cameras` (world_from_cam, the pycolmap camera, the
+    pieces), else the network's depth `depth_low` scaled per keyframe to the sparse points seen at
+    `observations` (with `rescale_to_points`)."""
     import time
     from contextlib import nullcontext
 
     from threadpoolctl import threadpool_limits
 
     tick = time.perf_counter()
-    out_size = map_size(size, long_side)
+    out_size = map_size(size, options.depth_size)
     factors = [point_scale(d, xy, z, size) if rescale_to_points else 1.0
                for d, (xy, z) in zip(depth_low, observations)]
     (out / "preview").mkdir(parents=True, exist_ok=True)
     frames = len(image_names)
-    dense = dense and flows is not None and world_from_cam is not None and camera is not None and frames >= 2
+    dense = flows is not None and cameras is not None and frames >= 2
     measured_share = []
     # the unit is chosen from a first, cheap look (the network's depth at the points' scale)
     scene_scale = choose_scene_scale([d * f for d, f in zip(depth_low, factors)])
@@ -398,8 +452,9 @@ def write_depth(depth_low: np.ndarray, observations: list[tuple[np.ndarray, np.n
     single_blas = threadpool_limits(1, user_api="blas") if dense and workers > 1 else nullcontext()
     with reporter.stage("depth", total=frames) as advance, single_blas:
         if dense:
-            maps = dense_depth(flows, world_from_cam, camera, depth_low, size, factors,
-                               piece=piece_of_frames(pieces, frames), workers=workers, out_size=out_size)
+            world_from_cam, camera, pieces = cameras
+            maps = dense_depth(flows, world_from_cam, camera, depth_low, factors, options, size=size,
+                               piece=piece_of_frames(pieces, frames), workers=workers)
         else:
             maps = ((None, upsample_depth(low, out_size) * factor, None) for low, factor in zip(depth_low, factors))
         for name, (measured, filled, confidence) in zip(image_names, maps):

@@ -1,10 +1,14 @@
-"""The one family of errors the tool raises on purpose.
+"""The one family of errors the tool raises on purpose, and the signals that stop a run.
 
 Every message says what went wrong, where, and how to fix it. The CLI turns a
 `FlowcamError` into one red line and a non-zero exit code; anything else is a bug.
+SIGTERM and SIGHUP raise `Interrupted` (a KeyboardInterrupt, as Ctrl-C does) once
+`install_signal_handlers` has run: in the CLI's process and in every batch worker.
 """
 
 from __future__ import annotations
+
+import signal
 
 
 class FlowcamError(Exception):
@@ -54,3 +58,28 @@ class Interrupted(KeyboardInterrupt):
     @property
     def exit_code(self) -> int:
         return 128 + self.signum
+
+
+SIGNALS = {"count": 0, "last": None}  # the stop signals this process received, and the last one
+
+
+def _on_signal(signum, frame):
+    """SIGTERM (timeout, docker stop, Slurm) and SIGHUP stop a run like Ctrl-C does."""
+    SIGNALS["count"] += 1
+    SIGNALS["last"] = signum
+    raise Interrupted(signum)
+
+
+def install_signal_handlers() -> None:
+    for name in ("SIGTERM", "SIGHUP"):
+        number = getattr(signal, name, None)
+        if number is not None:
+            signal.signal(number, _on_signal)
+
+
+def signal_name(signum: int) -> str:
+    """'SIGTERM' for 15 (or 'signal N' for a number without a name)."""
+    try:
+        return signal.Signals(signum).name
+    except ValueError:
+        return f"signal {signum}"

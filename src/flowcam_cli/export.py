@@ -1,4 +1,4 @@
-"""Stage 7, the export: the files NeRF, Gaussian-splatting and photogrammetry tools read (DESIGN §4).
+"""Stage 7, the export: the files NeRF, Gaussian-splatting and photogrammetry tools read.
 
     DIR/images/NAME                          keyframes (frame_000123.png, or the source file names
                                              of an image folder, bytes and EXIF kept where possible)
@@ -22,13 +22,14 @@ Everything is written into the output folder's partial area and moved into place
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from . import colmap, geometry, video
-from .errors import ExportError
+from . import colmap, video
+from .depth import depth_names
+from .errors import ConfigError, ExportError
 from .evaluation import plot_trajectories
 from .workspace import write_json_atomic
 
@@ -36,6 +37,29 @@ SUMMARY = "summary.json"
 MIN_POINT_ANGLE_DEG = 1.5  # points seen under a smaller triangulation angle are not written (COLMAP's mapper default)
 MIN_POINT_SHARE = 0.5  # unless fewer than this share of the points would be left (little parallax: all are kept)
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+IMAGE_SIZES = ("original", "working")
+IMAGE_NAMES = ("auto", "source", "frame")
+
+
+@dataclass(frozen=True)
+class ExportOptions:
+    """What is written beside the model (`flowcam poses --image-size, --image-names, --text,
+    --dense-depth, --undistort`)."""
+
+    image_size: str = "original"  # written images: "original" input size or "working" size
+    image_names: str = "auto"  # "source" file names (image folders), "frame" numbers, or auto
+    text: bool = False  # also write the COLMAP model as text
+    dense_depth: bool = False  # also write COLMAP dense depth maps (stereo/depth_maps/*.bin)
+    undistort: bool = False  # also write undistorted images with a PINHOLE model (DIR/undistorted)
+
+    def check(self) -> None:
+        for name, allowed in (("image_size", IMAGE_SIZES), ("image_names", IMAGE_NAMES)):
+            if getattr(self, name) not in allowed:
+                raise ConfigError(f"--{name.replace('_', '-')} {getattr(self, name)!r}: choose one of {', '.join(allowed)}")
+
+    def written_size(self, working: tuple[int, int], original: tuple[int, int]) -> tuple[int, int]:
+        """(width, height) of the written images and camera."""
+        return tuple(working) if self.image_size == "working" else tuple(original)
 
 
 def image_name(index: int) -> str:
@@ -46,7 +70,7 @@ def image_names(indices: list[int], names: list[str], kind: str, mode: str = "au
     """The written keyframe names: `frame` → frame_000123.png (the source frame number), `source`
     → the image file's own name (image folders; others stay png: frame_000123.tif → .png).
     `auto`: source names for image folders, frame numbers for videos."""
-    if mode not in ("auto", "source", "frame"):
+    if mode not in IMAGE_NAMES:
         raise ExportError(f"--image-names {mode!r}: choose auto, source or frame")
     if mode == "frame" or kind != "images":
         return [image_name(i) for i in indices]
@@ -61,6 +85,10 @@ def image_names(indices: list[int], names: list[str], kind: str, mode: str = "au
 
 def tum_lines(stamps: list[float], world_from_cam: np.ndarray, header: str) -> str:
     """TUM rows 'time tx ty tz qx qy qz qw' (camera-to-world)."""
+    import torch
+
+    from . import geometry
+
     quats = geometry.quat_xyzw_from_rotation(torch.from_numpy(world_from_cam[:, :3, :3])).numpy()
     rows = [f"# {header}", "# time tx ty tz qx qy qz qw (camera-to-world, OpenCV axes)"]
     for stamp, matrix, q in zip(stamps, world_from_cam, quats):
@@ -102,6 +130,10 @@ def transforms_json(names: list[str], world_from_cam: np.ndarray, camera: dict, 
     """nerfstudio's transforms.json (also read by instant-ngp): OpenGL camera-to-world per frame;
     our world frame is the COLMAP model's, so applied_transform is the identity. depth_file_path
     points at 16-bit PNGs in thousandths of a scene unit (nerfstudio's default depth_unit_scale_factor)."""
+    import torch
+
+    from . import geometry
+
     opengl = geometry.opengl_from_opencv(torch.from_numpy(world_from_cam)).numpy()
     image_ids = image_ids or list(range(1, len(names) + 1))
     frames = []
@@ -146,8 +178,6 @@ def write_dense_workspace(folder: Path, model_working, images, names: list[str],
     """DIR/dense: COLMAP's dense workspace at the working size with our depth and normal maps
     (maps of a smaller --depth-size enlarged to it, nearest pixel), and COLMAP's stereo fusion of
     them (DIR/dense/fused.ply). Returns the fused points."""
-    from .depth import depth_names
-
     camera = model_working.cameras[1]
     size = (int(camera.width), int(camera.height))
     depth = [video.resize_nearest(np.load(depth_folder / depth_names(n)[0]), size) for n in names]
@@ -155,13 +185,14 @@ def write_dense_workspace(folder: Path, model_working, images, names: list[str],
 
 
 def write_scene(folder: Path, *, names: list[str], indices: list[int], times: tuple[list[float], str],
-                model_working, size_out: tuple[int, int], world_from_cam: np.ndarray, depth_files: list[str],
-                undistort: bool = False, text: bool = False, pieces: list[list[int]] | None = None) -> dict:
+                model_working, size_out: tuple[int, int], world_from_cam: np.ndarray,
+                pieces: list[list[int]] | None = None, options: ExportOptions = ExportOptions()) -> dict:
     """The COLMAP model (rescaled to the written size), PLY, transforms.json, trajectories and
     plot into `folder` (the images and depth maps are written by their own stages). A video that
     came apart (`pieces`: keyframe positions per model, largest first) gets one model per piece,
     sparse/0, sparse/1, …; the PLY, transforms.json, the trajectories and the plot are sparse/0's.
     Returns the written camera's parameters."""
+    depth_files = [depth_names(n)[1] for n in names]
     width, height = size_out
     model = model_working
     camera = model.cameras[1]
@@ -172,10 +203,10 @@ def write_scene(folder: Path, *, names: list[str], indices: list[int], times: tu
     whole = len(pieces) == 1 and len(pieces[0]) == len(names)  # else some keyframes are in no model
     models = [model] if whole else [colmap.piece_model(model, piece) for piece in pieces]
     for n, piece_model in enumerate(models):
-        colmap.write_model(piece_model, folder / "sparse" / str(n), text=text)
+        colmap.write_model(piece_model, folder / "sparse" / str(n), text=options.text)
     model_main = models[0]
     colmap.write_ply(model_main, folder / "sparse_pc.ply")
-    if undistort:  # a PINHOLE copy for consumers that need one (3D Gaussian Splatting)
+    if options.undistort:  # a PINHOLE copy for consumers that need one (3D Gaussian Splatting)
         colmap.undistort(folder / "sparse" / "0", folder / "images", folder / "undistorted")
     points = np.array([p.xyz for p in model_main.points3D.values()]).reshape(-1, 3)
     written = colmap.camera_record(model.cameras[1])
@@ -196,3 +227,37 @@ def write_scene(folder: Path, *, names: list[str], indices: list[int], times: tu
 def write_summary(folder: Path, summary: dict) -> None:
     """summary.json, written to a temporary file and renamed (never half-written)."""
     write_json_atomic(folder / SUMMARY, summary)
+
+
+def export_scene(folder: Path, keyframes, names: list[str], reconstruction, maps, size_out: tuple[int, int],
+                 options: ExportOptions, reporter, images=None, source_files: list[Path] | None = None) -> dict:
+    """The stage, into `folder` (the run's partial result): the images (`images`, an iterable of RGB
+    keyframes in order; None: already there), the model in scene units (points seen under less
+    than MIN_POINT_ANGLE_DEG of triangulation angle left out, unless under MIN_POINT_SHARE would
+    be left), transforms.json, the trajectories, and COLMAP's dense workspace with
+    `options.dense_depth`. Returns what summary.json records of it."""
+    world = reconstruction.world_from_cam.copy()
+    world[:, :3, 3] *= maps.scene_scale
+    model, left_out = colmap.without_low_angle_points(colmap.scaled(reconstruction.model(), maps.scene_scale),
+                                                      MIN_POINT_ANGLE_DEG, MIN_POINT_SHARE)
+    record: dict = {"points_written": {
+        "points3D": model.num_points3D(), "left_out": left_out, "min_angle_deg": MIN_POINT_ANGLE_DEG,
+        "rule": f"points whose observing rays meet at under {MIN_POINT_ANGLE_DEG:g}° are left out (their "
+                f"depth is hardly determined), unless under {100 * MIN_POINT_SHARE:.0f} % would be left"}}
+    with reporter.stage("export", total=len(names)) as advance:
+        how = None if images is None else write_images(folder, names, images, source_files, size_out,
+                                                       on_image=lambda: advance(1))
+        pieces = reconstruction.pieces
+        written = write_scene(
+            folder, names=names, indices=keyframes.indices,
+            times=trajectory_times(keyframes.indices, keyframes.timestamps, keyframes.source.get("fps")),
+            model_working=model, size_out=size_out, world_from_cam=world, pieces=pieces, options=options)
+        if options.dense_depth:  # of sparse/0
+            main = pieces[0]
+            record["dense_workspace"] = {"folder": "dense", "fused_points": write_dense_workspace(
+                folder, colmap.piece_model(model, main) if len(main) < len(names) else model,
+                (keyframes.images[k] for k in main), [names[k] for k in main], folder / "depth")}
+    record["intrinsics_written"] = written
+    if how is not None:
+        record["images_written"] = how
+    return record

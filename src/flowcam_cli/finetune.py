@@ -43,8 +43,8 @@ class AdaptState:
 
 
 class ClipSource:
-    """Sub-clips of a whole clip held in memory (what `adapt` draws from; the pipeline passes
-    `inference.NetworkClips`, which reads them from disk)."""
+    """Sub-clips of a whole clip held in memory (what `adapt` draws from; the commands pass
+    `network.NetworkClips`, which reads them from disk)."""
 
     def __init__(self, clip: ClipInputs):
         self.whole = clip

@@ -10,14 +10,14 @@ For a clip of keyframes, pair ``i`` joins keyframe ``i`` and ``i + 1``:
 - ``forward_valid`` / ``backward_valid`` (pair, height, width) bool: forward-backward consistent
   and landing inside the other image (Sundaram et al. 2010 test).
 
-The stage's result (`FlowSet`, in work/flow/) keeps the fields on disk as float16 (measured: the
-same poses as float32 to 1 % of the ATE on the example and kitti06) and the masks as bool, written
-pair by pair from the solver threads and read back a pair or a window at a time.
+The stage's result (`FlowSet`, in work/flow/) keeps the fields on disk as float16 (the poses
+agree with float32 flow's to well within their run-to-run spread: benchmarks/README.md) and the
+masks as bool, written pair by pair from the solver threads and read back a pair or a window at
+a time.
 """
 
 from __future__ import annotations
 
-import os
 import threading
 import zipfile
 from collections.abc import Callable, Sequence
@@ -28,9 +28,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .arrays import DiskArray, array_path
 from .errors import CheckpointError, ConfigError, InputError
+from .runtime import available_cores
 from .video import write_npz
-from .workspace import DiskArray, array_path
+from .workspace import read_record
 
 VERSION = 1  # of the stage's result
 
@@ -224,6 +226,37 @@ class PairFlow:
             raise InputError(f"flow cache {path} is unreadable ({exc})", "delete it to recompute") from None
 
 
+def _solve_pairs(pairs: int, estimator, solve: Callable, workers: int | None,
+                 on_pair: Callable[[], None] | None) -> None:
+    """`solve(k, solver)` for every pair k: in `workers` threads (default: the cores this process
+    may use), each with its own copy of the estimator and OpenCV single-threaded meanwhile, where
+    the estimator has a `copy()` (DIS); in order otherwise."""
+    workers = min(workers or available_cores(), pairs)
+    if workers < 2 or not hasattr(estimator, "copy"):
+        for k in range(pairs):
+            solve(k, estimator)
+            if on_pair is not None:
+                on_pair()
+        return
+    local = threading.local()
+
+    def task(k: int) -> None:
+        if not hasattr(local, "solver"):
+            local.solver = estimator.copy()
+        solve(k, local.solver)
+
+    opencv_threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    pool = ThreadPoolExecutor(workers, thread_name_prefix="flow")
+    try:
+        for _ in pool.map(task, range(pairs)):
+            if on_pair is not None:
+                on_pair()
+    finally:  # on Ctrl-C or an error, drop the queued pairs instead of solving them all first
+        pool.shutdown(wait=True, cancel_futures=True)
+        cv2.setNumThreads(opencv_threads)
+
+
 def pair_flows(
     images: Sequence[np.ndarray], estimator, *, on_pair: Callable[[], None] | None = None,
     workers: int | None = None,
@@ -249,30 +282,7 @@ def pair_flows(
         fwd_valid[k] = consistency_mask(forward[k], backward[k])
         bwd_valid[k] = consistency_mask(backward[k], forward[k])
 
-    workers = min(workers or os.cpu_count() or 1, pairs)
-    if workers < 2 or not hasattr(estimator, "copy"):
-        for k in range(pairs):
-            solve(k, estimator)
-            if on_pair is not None:
-                on_pair()
-    else:
-        local = threading.local()
-
-        def task(k: int) -> None:
-            if not hasattr(local, "solver"):
-                local.solver = estimator.copy()
-            solve(k, local.solver)
-
-        opencv_threads = cv2.getNumThreads()
-        cv2.setNumThreads(1)
-        pool = ThreadPoolExecutor(workers, thread_name_prefix="flow")
-        try:
-            for _ in pool.map(task, range(pairs)):
-                if on_pair is not None:
-                    on_pair()
-        finally:  # on Ctrl-C or an error, drop the queued pairs instead of solving them all first
-            pool.shutdown(wait=True, cancel_futures=True)
-            cv2.setNumThreads(opencv_threads)
+    _solve_pairs(pairs, estimator, solve, workers, on_pair)
     return PairFlow(forward, backward, fwd_valid, bwd_valid, estimator.name)
 
 
@@ -304,12 +314,24 @@ def pose_from_matches(points_a: np.ndarray, xy_b: np.ndarray, intrinsics: np.nda
 # -- the stage --------------------------------------------------------------------------------
 
 
-def default_workers() -> int:
-    """CPU cores this process may use (its affinity mask, not the machine's count)."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except (AttributeError, OSError):
-        return max(1, os.cpu_count() or 1)
+@dataclass(frozen=True)
+class FlowOptions:
+    """Which optical flow (`flowcam poses --flow, --flow-preset, --flow-weights`)."""
+
+    flow: str = "dis"  # "dis" (OpenCV, CPU) or "raft" (torchvision + local weights)
+    flow_preset: str = "fine"  # DIS preset: "fine" (default), "medium", "fast", "ultrafast"
+    flow_weights: Path | None = None  # RAFT's local state dict
+
+    def check(self) -> None:
+        if self.flow not in FLOW_METHODS:
+            raise ConfigError(f"--flow {self.flow!r}: choose one of {', '.join(FLOW_METHODS)}")
+        if self.flow_preset not in DIS_PRESETS:
+            raise ConfigError(f"--flow-preset {self.flow_preset!r}: choose one of {', '.join(DIS_PRESETS)}")
+
+    def estimator(self, device: str):
+        """The flow estimator (RAFT's weights are loaded here: a bad file is reported at once)."""
+        return make_flow_estimator(self.flow, preset=self.flow_preset, weights=self.flow_weights,
+                                   device="cpu" if device == "cpu" else device)
 
 
 @dataclass
@@ -345,14 +367,7 @@ class FlowSet:
 
     @staticmethod
     def load(folder: Path) -> FlowSet:
-        import json
-
-        try:
-            record = json.loads((Path(folder) / "flow.json").read_text())
-        except (OSError, ValueError) as exc:
-            raise InputError(f"the flow in {folder} is unreadable ({exc})", "rerun 'flowcam poses'") from None
-        if record.get("version") != VERSION:
-            raise InputError(f"the flow in {folder} was written by another flowcam version", "rerun 'flowcam poses'")
+        record = read_record(Path(folder) / "flow.json", "the flow", VERSION)
         return FlowSet(Path(folder), record["method"], tuple(record["size"]), record["pairs"],
                        record["consistent_fraction"], record["mean_motion_px"])
 
@@ -389,30 +404,13 @@ def compute_flow_set(images: DiskArray, estimator, folder: Path, *, workers: int
         lengths = np.sqrt((forward**2).sum(-1))
         motion[k] = float(lengths[forward_valid].mean()) if forward_valid.any() else float(lengths.mean())
 
-    workers = min(workers or default_workers(), pairs)
-    if workers < 2 or not hasattr(estimator, "copy"):
-        for k in range(pairs):
-            solve(k, estimator)
-            if on_pair is not None:
-                on_pair()
-    else:
-        local = threading.local()
-
-        def task(k: int) -> None:
-            if not hasattr(local, "solver"):
-                local.solver = estimator.copy()
-            solve(k, local.solver)
-
-        opencv_threads = cv2.getNumThreads()
-        cv2.setNumThreads(1)
-        pool = ThreadPoolExecutor(workers, thread_name_prefix="flow")
-        try:
-            for _ in pool.map(task, range(pairs)):
-                if on_pair is not None:
-                    on_pair()
-        finally:  # on Ctrl-C or an error, drop the queued pairs instead of solving them all first
-            pool.shutdown(wait=True, cancel_futures=True)
-            cv2.setNumThreads(opencv_threads)
+    _solve_pairs(pairs, estimator, solve, workers, on_pair)
     result = FlowSet(Path(folder), estimator.name, (width, height), pairs, consistent, motion)
     result.save()
     return result
+
+
+def run_flow(images: DiskArray, estimator, folder: Path, reporter, workers: int | None = None) -> FlowSet:
+    """The stage: `compute_flow_set` into `folder`, with progress."""
+    with reporter.stage(f"flow ({estimator.name})", total=len(images) - 1) as advance:
+        return compute_flow_set(images, estimator, folder, workers=workers, on_pair=lambda: advance(1))

@@ -1,8 +1,10 @@
 """Geometry core: rigid and similarity transforms, rotations, pinhole cameras, Procrustes.
 
-Pure torch, no I/O. Every function follows its inputs' dtype and device.
+Pure torch, no I/O. Every function follows its inputs' dtype and device. One module, longer
+than most, because it is where the conventions below are pinned (and `test_geometry.py` pins
+them): splitting it would spread them.
 
-Conventions (see DESIGN.md §5):
+Conventions (the project's, as the README's Outputs state them for the files):
 
 - Transforms are homogeneous ``(..., 4, 4)`` matrices named by direction: ``world_from_cam``
   (camera-to-world, our canonical), ``cam_from_world`` (what COLMAP stores), ``cam0_from_cam1``.
@@ -437,8 +439,8 @@ def pose_induced_flow(depth_t1: Tensor, intrinsics: Tensor, camt_from_camt1: Ten
     """Where each pixel of frame t+1 lands in frame t, as flow_px (..., height, width, 2).
 
     depth_t1 (..., height, width) is frame t+1's z-depth, K (..., 3, 3) is shared by both
-    frames, camt_from_camt1 (..., 4, 4). Pixel p of t+1 moves to p + flow in t (the backward
-    flow of DESIGN §1 step 1). Pixels whose point falls behind camera t: see `project_points`.
+    frames, camt_from_camt1 (..., 4, 4). Pixel p of t+1 moves to p + flow in t (FlowCam's
+    backward flow). Pixels whose point falls behind camera t: see `project_points`.
     """
     _check_trailing("camt_from_camt1", camt_from_camt1, (4, 4))
     points_t1 = unproject_depth(depth_t1, intrinsics)

@@ -1,133 +1,100 @@
-"""Stage 3, the network: intrinsics (when unknown), feed-forward poses and depth.
+"""Stage 3, the network: the intrinsics (given, or estimated), feed-forward poses and depth.
 
-The network runs at its training resolution (128 px long side for the shipped model) in
-windows of `window` keyframes sharing `overlap` keyframes; windows are chained by a Sim(3) fit
-on the shared cameras (DESIGN §1.9). Only one window is in memory at a time. Unknown focal
-lengths are found by a sweep of field-of-view candidates, seeded by the network's FOV
-regressor and scored by the pose-induced flow error on the keyframe pairs with the most motion,
-then refined by a golden-section search (bundle adjustment refines it further).
+The intrinsics are the user's (`--focal`, `--fov`, `--intrinsics`, brought to the working size),
+assumed for a static camera (a 60° lens: it cannot tell), or estimated by the network's focal
+sweep on the keyframe pairs with the most motion (`network.estimate_intrinsics`); a sweep that
+ends at the edge of its range starts the geometry from a 60° lens instead. What makes an
+estimate doubtful is said (`focal_warnings`) and reported after the reconstruction unless the
+bundle adjustment determined the focal length (`focal_doubts`). Then the network runs in
+windows over all keyframes (`network.infer_windows`), after a test-time adaptation where asked.
 
 The result (`Inference`, in work/inference/) is the feed-forward trajectory, the depth maps at
-`depth_size`, the intrinsics at the working size, and per keyframe where its pose came from.
+`network_depth_size`, the intrinsics at the working size, and per keyframe where its pose came
+from. This module does not import torch (the options are checked before it loads).
 """
 
 from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from . import geometry, video
-from .errors import ConfigError, GeometryError, InputError
-from .flow import FlowSet, PairFlow
-from .model import ClipInputs, FlowCamModel, induced_flow_residual
+from .errors import ConfigError, InputError
 from .keyframes import window_starts
-from .workspace import DiskArray, release_memory
+from .video import SourceInfo, scale_intrinsics
+from .workspace import read_record
 
 VERSION = 2  # 2: the flow-confidence grids
+SWEEP_PAIRS = 6  # the focal sweep runs on this many consecutive keyframe pairs with the most motion
+USABLE_SWEEP_PAIRS = 3  # fewer keyframe pairs with usable flow make the focal sweep unreliable
+FLAT_SWEEP = 0.05  # a sweep whose best score is within 5 % of the median barely chose
+ASSUMED_FOV_DEG = 60.0  # the lens assumed where nothing tells (a static camera, a sweep at its range's end)
 
 
-def model_resolution(checkpoint) -> int:
-    """The long side the network was trained at (it runs at that size)."""
-    train = checkpoint.metadata.get("train_config") or {}
-    return int(max(train.get("width", 128), train.get("height", 96)))
+@dataclass(frozen=True)
+class InferenceOptions:
+    """The network and the intrinsics (`flowcam poses --focal/--fov/--intrinsics, --model,
+    --window, --overlap, --network-depth-size, --finetune-steps`)."""
 
+    focal: float | None = None  # focal length in pixels of the input video
+    fov: float | None = None  # horizontal field of view in degrees
+    intrinsics: tuple[float, float, float, float] | None = None  # fx, fy, cx, cy in input pixels
+    model: Path | None = None  # checkpoint; None = the shipped default
+    window: int = 15  # keyframes per feed-forward window
+    overlap: int = 3  # keyframes shared by consecutive windows (>= 2)
+    network_depth_size: int = 64  # long side of the network's rendered depth maps (upsampled)
+    finetune_steps: int = 0  # test-time adaptation steps before the final estimate
 
-def scale_intrinsics(intrinsics: np.ndarray, from_size: tuple[int, int], to_size: tuple[int, int]) -> np.ndarray:
-    """Intrinsics (numpy) for an image resized from (width, height) to (width, height)."""
-    k = torch.from_numpy(np.asarray(intrinsics, np.float64))
-    return geometry.scale_intrinsics(k, tuple(from_size)[::-1], tuple(to_size)[::-1]).numpy()
+    def check(self) -> None:
+        window_starts(self.window * 2, self.window, self.overlap)
+        for name in ("focal", "fov"):
+            value = getattr(self, name)
+            if value is not None and not math.isfinite(value):
+                raise ConfigError(f"--{name} {value}: not a finite number")
+        if self.intrinsics is not None:
+            if len(self.intrinsics) != 4 or not all(math.isfinite(v) for v in self.intrinsics):
+                raise ConfigError(f"--intrinsics {self.intrinsics}: four finite numbers fx,fy,cx,cy")
+        if self.finetune_steps < 0:
+            raise ConfigError("--finetune-steps cannot be negative")
+        if self.network_depth_size < 16:
+            raise ConfigError(f"--network-depth-size {self.network_depth_size}: at least 16")
 
+    @property
+    def intrinsics_given(self) -> bool:
+        return any(v is not None for v in (self.focal, self.fov, self.intrinsics))
 
-def clip_tensors(images: np.ndarray, flows: PairFlow, intrinsics: np.ndarray, device) -> ClipInputs:
-    """Numpy keyframes (frame, height, width, 3) uint8 and flows → the network's clip on `device`."""
-    return ClipInputs.from_pair_flow(
-        images=torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float().div(255.0).to(device),
-        forward_px=torch.from_numpy(flows.forward_px).to(device),
-        backward_px=torch.from_numpy(flows.backward_px).to(device),
-        forward_valid=torch.from_numpy(flows.forward_valid).to(device),
-        backward_valid=torch.from_numpy(flows.backward_valid).to(device),
-        intrinsics=torch.from_numpy(np.asarray(intrinsics, np.float32)).to(device),
-    )
-
-
-class NetworkClips:
-    """Windows of the keyframes (on disk at the working size) as the network's clips, at the
-    checkpoint's resolution, with the working-size intrinsics scaled along. The resized frames
-    and flows are kept in memory when they take less than `cache_bytes` (most videos), else
-    read and resized per window."""
-
-    def __init__(self, images: DiskArray, flows: FlowSet, checkpoint, device, cache_bytes: float = 100e6):
-        self.images = images
-        self.flows = flows
-        self.device = device
-        self.working_size = (images.frame_shape[1], images.frame_shape[0])
-        self.size = video.working_size(*self.working_size, model_resolution(checkpoint))  # (width, height)
-        self.frames = len(images)
-        self.intrinsics: np.ndarray | None = None  # at the working size, for `sub_clip`
-        width, height = self.size
-        self._cached = self.frames * width * height * (3 + 2 * 8 + 2) < cache_bytes
-        self._images = self._flows = None
-
-    def _load(self) -> None:
-        width, height = self.size
-        pairs = max(self.frames - 1, 0)
-        self._images = np.stack([video.resize(self.images[k], self.size) for k in range(self.frames)])
-        forward = np.empty((pairs, height, width, 2), np.float32)
-        backward = np.empty_like(forward)
-        fwd_valid = np.empty((pairs, height, width), bool)
-        bwd_valid = np.empty_like(fwd_valid)
-        for k in range(pairs):
-            one = self.flows.pair(k).resized(self.size)
-            forward[k], backward[k] = one.forward_px[0], one.backward_px[0]
-            fwd_valid[k], bwd_valid[k] = one.forward_valid[0], one.backward_valid[0]
-        self._flows = PairFlow(forward, backward, fwd_valid, bwd_valid, self.flows.method)
-
-    def intrinsics_at_model_size(self, intrinsics: np.ndarray | None) -> np.ndarray:
-        return np.eye(3) if intrinsics is None else scale_intrinsics(intrinsics, self.working_size, self.size)
-
-    def clip(self, start: int, end: int, intrinsics: np.ndarray | None) -> ClipInputs:
-        """Keyframes start … end - 1; `intrinsics` at the working size (None: a placeholder)."""
-        if self._cached:
-            if self._images is None:
-                self._load()
-            pairs = slice(start, end - 1)
-            images = self._images[start:end]
-            f = self._flows
-            flows = PairFlow(f.forward_px[pairs], f.backward_px[pairs], f.forward_valid[pairs],
-                             f.backward_valid[pairs], f.method)
+    def given_intrinsics(self, info: SourceInfo) -> np.ndarray | None:
+        """The user's intrinsics in pixels of the input, or None when they must be estimated."""
+        given = [name for name in ("focal", "fov", "intrinsics") if getattr(self, name) is not None]
+        if len(given) > 1:
+            raise ConfigError(f"give only one of --focal, --fov, --intrinsics (got {', '.join('--' + g for g in given)})")
+        cx, cy = info.width / 2, info.height / 2
+        if self.intrinsics is not None:
+            fx, fy, cx, cy = self.intrinsics
+        elif self.focal is not None:
+            fx = fy = self.focal
+        elif self.fov is not None:
+            if not 1 < self.fov < 179:
+                raise ConfigError(f"--fov {self.fov} is not a horizontal field of view in degrees (1-179)")
+            fx = fy = info.width / 2 / math.tan(math.radians(self.fov) / 2)
         else:
-            images = np.stack([video.resize(im, self.size) for im in self.images[start:end]])
-            flows = self.flows.window(start, end).resized(self.size)
-        return clip_tensors(images, flows, self.intrinsics_at_model_size(intrinsics), self.device)
-
-    def sub_clip(self, start: int, end: int) -> ClipInputs:
-        """For fine-tuning: a clip with the intrinsics set in `intrinsics`."""
-        return self.clip(start, end, self.intrinsics)
-
-
-# -- intrinsics -------------------------------------------------------------------------------
-
-FOCAL_CANDIDATES = 9  # horizontal fields of view from 25° to 120°, log-spaced, plus the regressor's
-GOLDEN_STEPS = 6
+            return None
+        if fx <= 0 or fy <= 0:
+            raise ConfigError("focal lengths must be positive pixels")
+        if not (0 <= cx <= info.width and 0 <= cy <= info.height):
+            raise ConfigError(f"--intrinsics: the principal point ({cx:g}, {cy:g}) lies outside the "
+                              f"{info.width}x{info.height} image", "give fx,fy,cx,cy in pixels of the input")
+        return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], np.float64)
 
 
-def _focal_score(model: FlowCamModel, clip: ClipInputs, features, focal: float, size) -> float:
-    """Mean robust pose-induced-flow residual (px) with the focal length `focal`."""
-    height, width = size
-    k = torch.tensor([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1]], dtype=clip.images.dtype,
-                     device=clip.images.device)
-    estimate = model.estimate_poses(clip, features, intrinsics=k, grid=16)
-    residual, mask = induced_flow_residual(estimate, k)
-    error = residual.norm(dim=-1).clamp(max=10.0)  # robust: a wrong match counts at most 10 px
-    per_pair = (error * mask).sum(-1) / mask.sum(-1).clamp_min(1)
-    moving = (estimate.matched - estimate.pixels).norm(dim=-1).mean(-1) > 0.5  # pairs with motion
-    chosen = per_pair[moving] if moving.any() else per_pair
-    return float(chosen.mean())
+def assumed_intrinsics(size: tuple[int, int]) -> np.ndarray:
+    """A lens of ASSUMED_FOV_DEG horizontal field of view, centred, for an image of (width, height)."""
+    focal = size[0] / 2 / math.tan(math.radians(ASSUMED_FOV_DEG / 2))
+    return np.array([[focal, 0, size[0] / 2], [0, focal, size[1] / 2], [0, 0, 1]])
 
 
 def most_motion_window(motion_px: list[float], pairs: int) -> tuple[int, int]:
@@ -140,66 +107,29 @@ def most_motion_window(motion_px: list[float], pairs: int) -> tuple[int, int]:
     return start, start + pairs + 1
 
 
-@torch.no_grad()
-def estimate_intrinsics(model: FlowCamModel, clip: ClipInputs, reporter=None) -> tuple[np.ndarray, dict]:
-    """Focal length (principal point at the centre) of `clip` at its own size, by the sweep
-    described in the module docstring. Returns K (3, 3) and a record of the search."""
-    height, width = clip.size
-    features, coarse = model.encode(clip)
-    regressed_fov = float(model.predict_fov_deg(coarse[:1])[0])
+def focal_warnings(info: dict, flows, start: int, end: int) -> list[str]:
+    """What makes an estimated focal length doubtful: few pairs with usable flow, a flat sweep."""
+    from .tracks import BROKEN_FLOW_FRACTION
 
-    def focal_of(fov_deg):
-        return width / 2 / math.tan(math.radians(fov_deg) / 2)
-
-    candidates = sorted({focal_of(f) for f in np.geomspace(25, 120, FOCAL_CANDIDATES)} | {focal_of(regressed_fov)})
-    total = len(candidates) + 2 + GOLDEN_STEPS
-    stage = reporter.stage("intrinsics", total=total) if reporter is not None else None
-    advance = stage.__enter__() if stage is not None else (lambda n=1: None)
-    try:
-        def score(f):
-            value = _focal_score(model, clip, features, f, (height, width))
-            advance(1)
-            return value
-
-        scores = {f: score(f) for f in candidates}
-        best = min(scores, key=scores.get)
-        i = candidates.index(best)
-        lo, hi = math.log(candidates[max(i - 1, 0)]), math.log(candidates[min(i + 1, len(candidates) - 1)])
-        golden = (math.sqrt(5) - 1) / 2
-        a, b = hi - golden * (hi - lo), lo + golden * (hi - lo)
-        fa, fb = score(math.exp(a)), score(math.exp(b))
-        for _ in range(GOLDEN_STEPS):
-            if fa < fb:
-                hi, b, fb = b, a, fa
-                a = hi - golden * (hi - lo)
-                fa = score(math.exp(a))
-            else:
-                lo, a, fa = a, b, fb
-                b = lo + golden * (hi - lo)
-                fb = score(math.exp(b))
-        scores[math.exp(a)], scores[math.exp(b)] = fa, fb
-    finally:
-        if stage is not None:
-            stage.__exit__(None, None, None)
-    focal = min(scores, key=scores.get)  # the best focal length actually scored
-    fov = math.degrees(2 * math.atan(width / 2 / focal))
-    edge = i in (0, len(candidates) - 1)  # the best candidate at an end of the range: no minimum found
-    ordered = sorted(scores.items())
-    values = np.array([s for _, s in ordered])
-    info = {
-        "method": "estimated: FOV regressor + focal sweep scored by pose-induced flow error",
-        "regressor_fov_deg": regressed_fov,
-        "sweep_fov_deg": fov,
-        "sweep_at_range_end": bool(edge),
-        "sweep_pairs": int(clip.images.shape[0] - 1),
-        # how much the best score stands out: near 0 = a flat sweep (the focal length is unreliable)
-        "sweep_contrast": float((np.median(values) - values.min()) / max(np.median(values), 1e-9)),
-        "sweep": [{"fov_deg": math.degrees(2 * math.atan(width / 2 / f)), "residual_px": s} for f, s in ordered],
-    }
-    return np.array([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1]]), info
+    usable = sum(1 for k in range(start, end - 1)
+                 if flows.consistent_fraction[k] >= BROKEN_FLOW_FRACTION and flows.mean_motion_px[k] > 0.5)
+    out = []
+    if usable < USABLE_SWEEP_PAIRS:
+        out.append(f"the focal length was estimated from only {usable} keyframe pair(s) with usable flow: it may be "
+                   "far off (more keyframes help: raise --max-frames or lower --flow-target; or give --fov or --focal)")
+    elif info.get("sweep_contrast", 1.0) < FLAT_SWEEP:
+        out.append("the focal-length sweep barely preferred any value (little parallax?): the focal length may be "
+                   "off; give --fov or --focal if you know it")
+    return out
 
 
-# -- feed-forward poses and depth -------------------------------------------------------------
+def focal_doubts(warnings: list[str], focal_std_pct: float | None, max_std_pct: float) -> list[str]:
+    """The focal-length estimate's warnings (`focal_warnings`) that still hold after the
+    reconstruction: none where the bundle adjustment refined the focal length and measured it
+    to within `max_std_pct` (1 sigma); all of them otherwise (--refine none, too many keyframes
+    for the covariance, or a focal length the video hardly determines, which the verdict flags
+    too)."""
+    return [] if focal_std_pct is not None and focal_std_pct <= max_std_pct else list(warnings)
 
 
 @dataclass
@@ -228,131 +158,63 @@ class Inference:
 
     @staticmethod
     def load(folder: Path) -> Inference:
+        record = read_record(folder / "inference.json", "the network's results", VERSION)
         try:
-            record = json.loads((folder / "inference.json").read_text())
             world = np.load(folder / "world_from_cam.npy")
             depth = np.load(folder / "depth.npy")
             confidence = np.load(folder / "flow_confidence.npy") if (folder / "flow_confidence.npy").exists() else None
         except (OSError, ValueError) as exc:
             raise InputError(f"the network's results in {folder} are unreadable ({exc})", "rerun 'flowcam poses'") from None
-        if record.get("version") != VERSION:
-            raise InputError(f"{folder} was written by another flowcam version", "rerun 'flowcam poses'")
         return Inference(world, depth, np.array(record["intrinsics"]), record["intrinsics_info"],
                          record["pose_source"], record["diagnostics"], confidence)
 
 
-@torch.no_grad()
-def infer_windows(model: FlowCamModel, clips: NetworkClips, intrinsics: np.ndarray, *, window: int, overlap: int,
-                  depth_size: int, reporter=None, use_confidence: bool = True) -> tuple[np.ndarray, np.ndarray, list, dict]:
-    """Feed-forward poses and depth for all keyframes, window by window, windows chained by a
-    Sim(3) fit on their shared keyframes. Returns world_from_cam (frame, 4, 4) float64, depth
-    (frame, hd, wd) float32, the pose source per keyframe and diagnostics. `use_confidence=False`
+def sweep_intrinsics(model, clips, flows, reporter) -> tuple[np.ndarray, dict]:
+    """The focal sweep on the SWEEP_PAIRS keyframe pairs with the most motion: K at the working
+    size and a record of the search with its warnings (see the module docstring)."""
+    from . import network
+
+    start, end = most_motion_window(flows.mean_motion_px, SWEEP_PAIRS)
+    model_k, info = network.estimate_intrinsics(model, clips.clip(start, end, None), reporter)
+    info["sweep_keyframes"] = [start, end]
+    k = scale_intrinsics(model_k, clips.size, clips.working_size)
+    info["warnings"] = focal_warnings(info, flows, start, end)
+    if info["sweep_at_range_end"]:  # the network found no minimum: start the geometry from a common lens
+        k = assumed_intrinsics(clips.working_size)
+        info["start_fov_deg"] = ASSUMED_FOV_DEG
+        info["warnings"].append(
+            f"the network's field-of-view sweep ended at the edge of its range ({info['sweep_fov_deg']:.0f}°): "
+            "the focal length is estimated from the geometry alone, starting from 60°")
+    return k, info
+
+
+def run_inference(model, clips, flows, options: InferenceOptions, *, given: np.ndarray | None, static: bool,
+                  reporter, adapt: Callable | None = None, use_confidence: bool = True) -> Inference:
+    """The stage on `clips` (`network.NetworkClips` of the keyframes and their flow): the
+    intrinsics — `given` at the working size, assumed for a static camera, or swept — then
+    `adapt(model, clips)` → (model, report) where given (test-time adaptation, with the clips'
+    intrinsics set), then the windowed feed-forward poses and depth. `use_confidence=False`
     weighs every consistent flow match equally (the paper's ablation)."""
-    frames = clips.frames
-    width, height = clips.size
-    starts = window_starts(frames, window, overlap)
-    scale = depth_size / max(height, width)
-    hd, wd = max(2, round(height * scale)), max(2, round(width * scale))
-    ys = (torch.arange(hd, dtype=torch.float32) + 0.5) * height / hd
-    xs = (torch.arange(wd, dtype=torch.float32) + 0.5) * width / wd
-    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
-    depth_pixels = torch.stack([gx.flatten(), gy.flatten()], -1).to(clips.device)
+    from . import network
 
-    world = np.zeros((frames, 4, 4))
-    depth = np.zeros((frames, hd, wd), np.float32)
-    done = np.zeros(frames, bool)
-    grid = model_grid(clips.size, model.config.pose_grid)
-    confidence = np.ones((max(frames - 1, 0), *grid), np.float16)
-    pair_done = np.zeros(max(frames - 1, 0), bool)
-    source = ["network"] * frames
-    invalid_pairs: list[int] = []
-    alignments = []
-    stage = reporter.stage("model", total=frames) if reporter is not None else None
-    advance = stage.__enter__() if stage is not None else (lambda n=1: None)
-    try:
-        for start in starts:
-            end = min(start + window, frames)
-            sub = clips.clip(start, end, intrinsics)
-            features, _ = model.encode(sub)
-            estimate = model.estimate_poses(sub, features, use_confidence=use_confidence)
-            if estimate.confidence is not None:  # the network's trust in each flow match, consistent or not
-                trust = estimate.confidence.reshape(end - start - 1, *grid).float().cpu().numpy()
-                for k in np.flatnonzero(~pair_done[start:end - 1]):
-                    confidence[start + k] = trust[k]
-                pair_done[start:end - 1] = True
-            rel = estimate.cam_prev_from_cam.double().cpu().numpy()
-            ok = estimate.valid.cpu().numpy()
-            for k in np.flatnonzero(~ok):  # an ill-posed pair: assume the motion of its neighbour
-                if start + int(k) + 1 not in invalid_pairs:  # windows overlap: count each pair once
-                    invalid_pairs.append(start + int(k) + 1)
-                neighbours = [j for j in (k - 1, k + 1) if 0 <= j < len(ok) and ok[j]]
-                rel[k] = rel[neighbours[0]] if neighbours else np.eye(4)
-            local = geometry.chain_relative(torch.from_numpy(rel)).numpy()
-            shared = np.flatnonzero(done[start:end])
-            chained = "first" if len(shared) == 0 else "sim3"
-            if len(shared) == 0:
-                a_from_b = np.eye(4)
-            else:
-                try:
-                    a_from_b = geometry.sim3_from_shared_frames(torch.from_numpy(world[start + shared]),
-                                                                torch.from_numpy(local[shared])).numpy()
-                except GeometryError:  # shared cameras at one place (rotation only): rigid, scale 1
-                    a_from_b = world[start + shared[0]] @ np.linalg.inv(local[shared[0]])
-                    chained = "rigid, scale 1 (the shared cameras did not move)"
-            s = float(np.cbrt(np.linalg.det(a_from_b[:3, :3])))
-            alignments.append({"start": start, "end": end, "scale": s, "chained": chained})
-            placed = geometry.apply_sim3(torch.from_numpy(a_from_b), torch.from_numpy(local)).numpy()
-            new = np.flatnonzero(~done[start:end])
-            if len(new):
-                pixels = depth_pixels.expand(len(new), -1, -1)
-                rendered = model.render_single(features[new], sub.images[new], pixels, sub.intrinsics)
-                z = rendered.depth.reshape(len(new), hd, wd).float().cpu().numpy() * s
-                opacity = rendered.opacity.reshape(len(new), hd, wd).float().cpu().numpy()
-                z[opacity < 0.5] = 0.0  # rays mostly passing the far plane hit nothing: invalid
-                for j, k in enumerate(new):
-                    world[start + k] = placed[k]
-                    depth[start + k] = z[j]
-                done[start + new] = True
-                advance(len(new))
-            del sub, features, estimate
-            release_memory()
-    finally:
-        if stage is not None:
-            stage.__exit__(None, None, None)
-    for pair in invalid_pairs:
-        source[pair] = "neighbour motion (the pose solve was ill-posed)"
-    return world, depth, source, {"windows": alignments, "invalid_pairs": invalid_pairs}, confidence
-
-
-def model_grid(size: tuple[int, int], long_side: int) -> tuple[int, int]:
-    """(rows, cols) of the pose solve's pixel grid (`model.grid_pixels`) on an image of (width, height)."""
-    width, height = size
-    return max(2, round(long_side * height / max(height, width))), max(2, round(long_side * width / max(height, width)))
-
-
-def run_inference(model: FlowCamModel, clips: NetworkClips, flows: FlowSet, *, given: np.ndarray | None, static: bool,
-                  window: int, overlap: int, depth_size: int, reporter, use_confidence: bool = True,
-                  intrinsics_pairs: int = 6) -> Inference:
-    """The stage: intrinsics (given at the working size, assumed for a static camera, or
-    estimated), then the windowed feed-forward poses and depth."""
     width, height = clips.working_size
     warnings = []
+    sweep = None
     if given is not None:
         intrinsics, info = given, {"method": "given"}
     elif static:
-        focal = width / 2 / math.tan(math.radians(30))
-        intrinsics = np.array([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1]])
+        intrinsics = assumed_intrinsics((width, height))
         info = {"method": "assumed: 60° horizontal field of view (a static camera cannot tell)"}
         warnings.append("static camera: the focal length cannot be estimated; assumed a 60° field of view")
     else:
-        start, end = most_motion_window(flows.mean_motion_px, intrinsics_pairs)
-        clip = clips.clip(start, end, None)
-        model_k, info = estimate_intrinsics(model, clip, reporter)
-        info["sweep_keyframes"] = [start, end]
-        intrinsics = scale_intrinsics(model_k, clips.size, clips.working_size)
-    world, depth, source, diagnostics, confidence = infer_windows(model, clips, intrinsics, window=window, overlap=overlap,
-                                                      depth_size=depth_size, reporter=reporter,
-                                                      use_confidence=use_confidence)
+        intrinsics, info = sweep = sweep_intrinsics(model, clips, flows, reporter)
+    adapted = None
+    if adapt is not None:
+        clips.intrinsics = intrinsics
+        model, adapted = adapt(model, clips)
+    world, depth, source, diagnostics, confidence = network.infer_windows(
+        model, clips, intrinsics, window=options.window, overlap=options.overlap,
+        depth_size=options.network_depth_size, reporter=reporter, use_confidence=use_confidence)
     if static:
         world = np.repeat(np.eye(4)[None], clips.frames, 0)
         source = ["static"] * clips.frames
@@ -365,4 +227,7 @@ def run_inference(model: FlowCamModel, clips: NetworkClips, flows: FlowSet, *, g
         warnings.append(f"the pose solve was ill-posed for {len(diagnostics['invalid_pairs'])} keyframe pair(s) "
                         "(too few consistent flow matches); their motion was taken from a neighbour")
     diagnostics["warnings"] = warnings
+    diagnostics["finetune"] = adapted
+    if sweep is not None:  # reported after the reconstruction, which may settle them (`focal_doubts`)
+        diagnostics["focal_warnings"] = list(info["warnings"])
     return Inference(world, depth, intrinsics, info, source, diagnostics, confidence)

@@ -28,9 +28,10 @@ from pathlib import Path
 import numpy as np
 
 from . import video
+from .arrays import DiskArray, array_path
 from .errors import ConfigError, InputError
 from .flow import DISFlow, warp
-from .workspace import DiskArray, array_path
+from .workspace import read_record
 
 VERSION = 1  # of the stage's result; a change invalidates resumed runs
 DEFAULT_TARGET_FRACTION = 0.03  # 3 % of the diagonal: ~10 px at 256×192, ~14 px at 384×288
@@ -49,7 +50,7 @@ def working_size_for(width: int, height: int, resolution: int | None) -> tuple[i
     default about DEFAULT_PIXELS pixels whatever the aspect ratio: 640x480 for 4:3, 739x416 for
     16:9, 1007x305 for KITTI (where a 640 px long side would leave 40 % of the pixels and double
     the drift). By default smaller inputs are upscaled, at most MAX_UPSCALE times: DIS flow on
-    them tracks better (measured in the README, pipeline step 2)."""
+    them tracks better (benchmarks/README.md, "Working resolution")."""
     if resolution is not None:
         return video.working_size(width, height, resolution)
     scale = min(MAX_UPSCALE, math.sqrt(DEFAULT_PIXELS / (width * height)))
@@ -302,9 +303,10 @@ def window_starts(frames: int, window: int, overlap: int) -> list[int]:
 # -- the stage --------------------------------------------------------------------------------
 
 
-@dataclass
+@dataclass(frozen=True)
 class KeyframeOptions:
-    """Which frames to read, how to choose keyframes, and at what size."""
+    """Which frames to read, how to choose keyframes, and at what size (`flowcam poses --start,
+    --end, --max-frames, --resolution, --stride, --flow-target`)."""
 
     start: str | None = None  # first frame: a frame number, or seconds with an 's' (videos)
     end: str | None = None  # end (exclusive), same forms
@@ -312,6 +314,13 @@ class KeyframeOptions:
     resolution: int | None = None  # working long side in pixels (never upscaled); None = about DEFAULT_PIXELS
     stride: int | None = None  # fixed keyframe stride instead of the dynamic choice
     flow_target: float = DEFAULT_TARGET_FRACTION  # mean flow between keyframes, fraction of diagonal
+
+    def check(self) -> None:
+        if not math.isfinite(self.flow_target):
+            raise ConfigError(f"--flow-target {self.flow_target}: not a finite number")
+        if not 0 < self.flow_target < 0.5:
+            raise ConfigError(f"--flow-target {self.flow_target} must be a fraction of the diagonal in (0, 0.5)")
+        video.FrameRange.parse(self.start, self.end)
 
 
 @dataclass
@@ -348,13 +357,8 @@ class KeyframeSet:
 
     @staticmethod
     def load(folder: Path) -> KeyframeSet:
-        try:
-            record = json.loads((Path(folder) / "keyframes.json").read_text())
-        except (OSError, ValueError) as exc:
-            raise InputError(f"the keyframes in {folder} are unreadable ({exc})", "rerun 'flowcam poses'") from None
-        if record.pop("version", None) != VERSION:
-            raise InputError(f"the keyframes in {folder} were written by another flowcam version",
-                             "rerun 'flowcam poses'")
+        record = read_record(Path(folder) / "keyframes.json", "the keyframes", VERSION)
+        record.pop("version")
         record["working_size"] = tuple(record["working_size"])
         return KeyframeSet(**record, folder=Path(folder))
 
@@ -432,6 +436,7 @@ def decode_keyframes(source: video.FrameSource, options: KeyframeOptions, folder
     for message in warnings + choice.warnings:
         reporter.warn(message)
     result.save()
+    (folder / "thumbnails.npy").unlink(missing_ok=True)  # only the choice needed them
     return result
 
 

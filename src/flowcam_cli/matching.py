@@ -28,9 +28,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .flow import default_workers
+from .arrays import DiskArray
+from .runtime import available_cores
 from .tracks import Tracks
-from .workspace import DiskArray
+from .workspace import tuning
 
 VERSION = 1
 MAX_FEATURES = 1536  # SIFT keypoints per keyframe
@@ -88,9 +89,11 @@ def bag_of_words(descriptors: list[np.ndarray], centres: np.ndarray) -> np.ndarr
     return weighted / np.maximum(np.linalg.norm(weighted, axis=1, keepdims=True), 1e-12)
 
 
-def candidate_pairs(frames: int, bow: np.ndarray | None, retrieved: int = RETRIEVED) -> list[tuple[int, int]]:
+def candidate_pairs(frames: int, bow: np.ndarray | None, retrieved: int = RETRIEVED,
+                    rows: int = SIMILARITY_ROWS) -> list[tuple[int, int]]:
     """Quadratic sequential overlap (i, i + 2^k, k >= 1) and, from the bag-of-words similarity,
-    the `retrieved` most similar keyframes of each beyond LOCAL of it; each pair once, (a < b)."""
+    the `retrieved` most similar keyframes of each beyond LOCAL of it, scored `rows` keyframes at
+    a time; each pair once, (a < b)."""
     pairs = set()
     for i in range(frames):
         k = 2
@@ -99,8 +102,8 @@ def candidate_pairs(frames: int, bow: np.ndarray | None, retrieved: int = RETRIE
             k *= 2
     if bow is not None and retrieved > 0 and frames > LOCAL + 1:
         index = np.arange(frames)
-        for first in range(0, frames, SIMILARITY_ROWS):  # rows at a time: memory linear in the keyframes
-            similarity = bow[first:first + SIMILARITY_ROWS] @ bow.T
+        for first in range(0, frames, rows):  # rows at a time: memory linear in the keyframes
+            similarity = bow[first:first + rows] @ bow.T
             for i, row in enumerate(similarity, first):
                 scores = np.where(np.abs(index - i) >= LOCAL, row, -np.inf)
                 for j in np.argsort(-scores)[:retrieved]:
@@ -212,13 +215,28 @@ class FeatureMatches:
         return FeatureMatches(keypoints, pairs, matches, Tracks.load(folder / "feature_tracks.npz"), stats)
 
 
-def run_matching(images: DiskArray, intrinsics: np.ndarray | None, folder: Path, reporter, *,
-                 max_features: int = MAX_FEATURES, retrieved: int = RETRIEVED, workers: int | None = None) -> FeatureMatches:
-    """The stage: features of every keyframe, candidate pairs, verified matches, feature tracks."""
+@dataclass(frozen=True)
+class MatchingOptions:
+    """Whether keyframes are matched by appearance (`flowcam poses --[no-]feature-matches`), and
+    how many features and retrieved pairs per keyframe."""
+
+    feature_matches: bool = True  # SIFT matches between non-adjacent keyframes (jumps, loops); off: flow only
+    max_features: int = tuning(MAX_FEATURES)
+    retrieved: int = tuning(RETRIEVED)
+
+    def check(self) -> None:
+        pass  # nothing a flag can get wrong
+
+
+def run_matching(images: DiskArray, intrinsics: np.ndarray | None, folder: Path, reporter,
+                 options: MatchingOptions = MatchingOptions(), workers: int | None = None) -> FeatureMatches:
+    """The stage: features of every keyframe, candidate pairs, verified matches, feature tracks
+    (`intrinsics`: known ones at the working size, for the essential matrix; None: unknown)."""
+    max_features, retrieved = options.max_features, options.retrieved
     frames = len(images)
     size = (images.frame_shape[1], images.frame_shape[0])
     keypoints, descriptors = [], []
-    pool = ThreadPoolExecutor(max(1, workers or default_workers()), thread_name_prefix="match")
+    pool = ThreadPoolExecutor(max(1, workers or available_cores()), thread_name_prefix="match")
     try:  # OpenCV releases the GIL: one keyframe, then one pair, per thread
         with reporter.stage("features", total=frames) as advance:
             for xy, desc in pool.map(lambda f: extract_features(images[f], max_features), range(frames)):

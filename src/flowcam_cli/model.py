@@ -1,6 +1,7 @@
 """The FlowCam network: encoder, pixelNeRF radiance field, flow confidence, field-of-view head.
 
-One clip forward pass (DESIGN §1):
+One module, longer than most: the network's parts are read together (their shapes meet).
+One clip forward pass (FlowCam, Smith et al. 2023):
 
 1. the encoder turns RGB + flow channels into pixel-aligned features per frame;
 2. the single-view radiance field renders, for evenly spaced pixels of every frame, the expected
@@ -95,18 +96,24 @@ def _norm(channels: int) -> nn.Module:
     return nn.GroupNorm(min(8, channels), channels)  # independent of the batch: no BatchNorm surprises
 
 
+def _block_layers(c_in: int, c_out: int, stride: int, norm) -> tuple:
+    """A residual block's layers: two 3x3 convolutions with their norms, and the skip's 1x1
+    projection with its norm where the shape changes (else None). Both blocks below are built
+    from it; they keep their own parameter names (the shipped and torchvision checkpoints')."""
+    conv1 = nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False)
+    norm1 = norm(c_out)
+    conv2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False)
+    norm2 = norm(c_out)
+    skip = (nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False), norm(c_out))
+            if stride != 1 or c_in != c_out else None)
+    return conv1, norm1, conv2, norm2, skip
+
+
 class _ResBlock(nn.Module):
     def __init__(self, c_in: int, c_out: int, stride: int):
         super().__init__()
-        self.conv1 = nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False)
-        self.norm1 = _norm(c_out)
-        self.conv2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False)
-        self.norm2 = _norm(c_out)
-        self.skip = (
-            nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False), _norm(c_out))
-            if stride != 1 or c_in != c_out
-            else nn.Identity()
-        )
+        self.conv1, self.norm1, self.conv2, self.norm2, skip = _block_layers(c_in, c_out, stride, _norm)
+        self.skip = skip if skip is not None else nn.Identity()
 
     def forward(self, x: Tensor) -> Tensor:
         y = F.relu(self.norm1(self.conv1(x)))
@@ -156,15 +163,8 @@ class _FrozenBatchNorm(nn.Module):
 class _BasicBlock(nn.Module):
     def __init__(self, c_in: int, c_out: int, stride: int):
         super().__init__()
-        self.conv1 = nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False)
-        self.bn1 = _FrozenBatchNorm(c_out)
-        self.conv2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False)
-        self.bn2 = _FrozenBatchNorm(c_out)
-        self.downsample = (
-            nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False), _FrozenBatchNorm(c_out))
-            if stride != 1 or c_in != c_out
-            else None
-        )
+        self.conv1, self.bn1, self.conv2, self.bn2, self.downsample = _block_layers(c_in, c_out, stride,
+                                                                                   _FrozenBatchNorm)
 
     def forward(self, x: Tensor) -> Tensor:
         y = F.relu(self.bn1(self.conv1(x)))

@@ -221,3 +221,65 @@ def render_nerf(model, features: torch.Tensor, context_images: torch.Tensor, wor
     rgb = (out.rgb.reshape(height, width, 3).clamp(0, 1) * 255 + 0.5).byte().cpu().numpy()
     depth = torch.where(out.opacity > 0.5, out.depth, torch.zeros_like(out.depth))  # 0 = nothing hit
     return rgb, depth.reshape(height, width).float().cpu().numpy()
+
+
+# -- a path of views --------------------------------------------------------------------------
+
+POINT_BUDGET = 400_000  # the point renderer samples the depth maps down to about this many points
+
+
+def point_stride(keyframes: int, size: tuple[int, int]) -> int:
+    """The pixel stride that gives about POINT_BUDGET points from `keyframes` maps of `size`."""
+    return max(1, math.ceil(math.sqrt(keyframes * size[0] * size[1] / POINT_BUDGET)))
+
+
+def render_points(images, depth_maps, world_from_cam: np.ndarray, intrinsics: np.ndarray, path: np.ndarray,
+                  render_k: np.ndarray, size: tuple[int, int], reporter, stride: int = 1) -> tuple[list, list]:
+    """Views along `path` (camera, 4, 4) splatted from the keyframes' depth maps: `images` and
+    `depth_maps` are iterables of the keyframes' RGB images and z-depth in scene units (one in
+    memory at a time), with their cameras `world_from_cam` and `intrinsics`; every stride-th
+    pixel is a point (`point_stride`). Returns the views' RGB and depth."""
+    points, colors = depth_point_cloud(images, depth_maps, world_from_cam, intrinsics, stride=stride)
+    frames_rgb, frames_depth = [], []
+    with reporter.stage("render (points)", total=len(path)) as advance:
+        for camera in path:
+            rgb, z = splat_points(points, colors, camera, render_k, size, radius=max(1, round(size[0] / 256)))
+            frames_rgb.append(rgb)
+            frames_depth.append(z)
+            advance(1)
+    return frames_rgb, frames_depth
+
+
+def render_radiance_field(model, clips, contexts: list[int], world_from_cam: np.ndarray, intrinsics: np.ndarray,
+                          path: np.ndarray, render_k: np.ndarray, size: tuple[int, int], unit: float,
+                          reporter) -> tuple[list, list]:
+    """Views along `path` from the radiance field conditioned on the context keyframes (positions
+    into `clips`, `network.NetworkClips`, each encoded with its neighbours' flow). The network
+    works in its own depth units: `unit` scene units per network unit carries the cameras
+    (scene units) there and the rendered depth back. Returns the views' RGB and depth."""
+    world_net = world_from_cam.copy()
+    world_net[:, :3, 3] /= unit
+    path_net = path.copy()
+    path_net[:, :3, 3] /= unit
+    features, images_ctx, ks = [], [], None
+    with torch.no_grad():
+        for c in contexts:  # each context encoded with its neighbours' flow
+            lo, hi = max(0, c - 1), min(clips.frames, c + 2)
+            clip = clips.clip(lo, hi, intrinsics)
+            encoded, _ = model.encode(clip)
+            features.append(encoded[c - lo])
+            images_ctx.append(clip.images[c - lo])
+            ks = clip.intrinsics
+    context_features = torch.stack(features)
+    context_images = torch.stack(images_ctx)
+    world_from_context = torch.from_numpy(world_net[contexts]).to(context_features)
+    k_render = torch.from_numpy(render_k).to(context_features)
+    frames_rgb, frames_depth = [], []
+    with reporter.stage("render (nerf)", total=len(path)) as advance:
+        for camera in path_net:
+            rgb, z = render_nerf(model, context_features, context_images, world_from_context, ks, camera, k_render,
+                                 size)
+            frames_rgb.append(rgb)
+            frames_depth.append(z * unit)
+            advance(1)
+    return frames_rgb, frames_depth

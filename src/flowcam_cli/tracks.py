@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from . import video
+from .arrays import DiskArray
 from .errors import InputError
 from .flow import FlowSet
-from .workspace import DiskArray
 
 VERSION = 1
 MIN_TRACK_LENGTH = 2
@@ -105,8 +105,8 @@ def build_tracks(flows: FlowSet, *, spacing_px: float, min_length: int = MIN_TRA
         col = np.clip(live_xy[:, 0].astype(int), 0, width - 1)
         row = np.clip(live_xy[:, 1].astype(int), 0, height - 1)
         keep = valid[row, col]
-        # (tried and measured worse on kitti06: averaging with the backward flow at the target,
-        # 0.19 vs 0.15 % ATE; starting tracks at corners instead of cell centres, 0.28 vs 0.16 %)
+        # (both tried, both with more drift: averaging with the backward flow at the target, and
+        # starting tracks at cell corners instead of their centres; see the CHANGELOG)
         moved = live_xy + video.sample_bilinear(forward_px[frame].astype(np.float32), live_xy)
         inside = (moved[:, 0] > 0) & (moved[:, 0] < width) & (moved[:, 1] > 0) & (moved[:, 1] < height)
         keep &= inside

@@ -155,6 +155,16 @@ def read_image(path: Path) -> np.ndarray | None:
     return None if image is None else to_rgb8(image)
 
 
+def scale_intrinsics(intrinsics: np.ndarray, from_size: tuple[int, int], to_size: tuple[int, int]) -> np.ndarray:
+    """K for an image resized from (width, height) to (width, height): with pixel centres at
+    +0.5 the image spans [0, width] x [0, height], so the first row (fx, skew, cx) scales by the
+    width's ratio and the second (fy, cy) by the height's (`geometry.scale_intrinsics` in torch)."""
+    k = np.array(intrinsics, np.float64)
+    k[0] *= to_size[0] / from_size[0]
+    k[1] *= to_size[1] / from_size[1]
+    return k
+
+
 def working_size(width: int, height: int, long_side: int | None) -> tuple[int, int]:
     """(width, height) after scaling so the long side is at most `long_side` (never upscaled)."""
     if long_side is None or max(width, height) <= long_side:

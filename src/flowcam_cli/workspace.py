@@ -14,8 +14,7 @@ Everything is built inside DIR and moved into place at the end, so DIR may be a 
 (`docker -v $PWD/out:/out`) or a symbolic link (the link stays, its target is filled). A
 result counts as complete only once the marker says so: an interrupted swap is detected.
 
-`DiskArray` keeps large per-frame arrays (keyframes, flow) on disk: written one frame at a
-time, read in slices that are copied out, so resident memory stays bounded for long videos.
+Large per-frame arrays (keyframes, flow) live on disk as `arrays.DiskArray`s.
 
 Nothing here imports torch: these checks run before the heavy work starts.
 """
@@ -31,12 +30,12 @@ import os
 import shutil
 import time
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
 
-from .errors import ConfigError, ExportError
+from .errors import ConfigError, ExportError, InputError
 
 MARKER = ".flowcam.json"
 LOCK = ".flowcam.lock"
@@ -57,6 +56,31 @@ def settings_hash(*parts) -> str:
     """A short stable hash of JSON-able values (settings, file identities, versions)."""
     text = json.dumps(parts, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def tuning(default):
+    """A stage option that is not a flag: a rule's constant, which benchmarks and tests vary with
+    `dataclasses.replace`. It counts in the stage's key like any option; a result's settings
+    record it only where it differs from its default (`flag_values`)."""
+    return field(default=default, metadata={"tuning": True})
+
+
+def flag_values(options) -> dict:
+    """An options dataclass's values as the settings of a result: every flag, and the tuning
+    constants that differ from their defaults (Paths as strings)."""
+    out = {}
+    for f in fields(options):
+        value = getattr(options, f.name)
+        if f.metadata.get("tuning") and value == f.default:
+            continue
+        out[f.name] = str(value) if isinstance(value, Path) else value
+    return out
+
+
+def stage_key(name: str, version: int, options, *inputs) -> str:
+    """The key of a stage's result: its name, VERSION, options (a dataclass, or None) and the keys
+    or identities of what it reads. A resumed run reuses a result only under the same key."""
+    return settings_hash(name, version, None if options is None else asdict(options), *inputs)
 
 
 def file_identity(path: str | Path | None) -> dict | None:
@@ -118,7 +142,7 @@ def _glibc():
 def single_heap() -> None:
     """One malloc arena for all threads. With one per thread (glibc's default), the network's
     worker threads now and then left 200-350 MB of freed blocks in their own heaps, peaks that
-    `--max-memory` cannot plan for (measured on 2 cores: see the README's memory notes)."""
+    `--max-memory` cannot plan for (benchmarks/README.md, "Memory")."""
     libc = _glibc()
     if libc is not None:
         libc.mallopt(-8, 1)  # M_ARENA_MAX
@@ -148,6 +172,18 @@ def read_marker(folder: Path) -> dict | None:
     if not isinstance(data, dict) or data.get("written_by") != MAGIC or not isinstance(data.get("entries"), list):
         return None
     return data
+
+
+def read_record(path: Path, what: str, version: int | None = None) -> dict:
+    """A stage's JSON record at `path` (`what`: how the error names it, e.g. "the flow"); a record
+    that is unreadable, or of another `version` than this code writes, is an InputError."""
+    try:
+        record = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{what} in {Path(path).parent} cannot be read ({exc})", "rerun 'flowcam poses'") from None
+    if version is not None and record.get("version") != version:
+        raise InputError(f"{what} in {Path(path).parent} comes from another flowcam version", "rerun 'flowcam poses'")
+    return record
 
 
 def write_json_atomic(path: Path, data) -> None:
@@ -474,91 +510,40 @@ class OutputFolder:
             self._lock.release()
 
 
-# -- arrays on disk -------------------------------------------------------------------------
+class Stages:
+    """The stages of one run in an open `OutputFolder`: each runs into work/NAME, or is loaded
+    where a resumed run completed it under the same key; their times and the resumed ones are
+    kept for the summary."""
 
+    def __init__(self, folder: OutputFolder):
+        self.folder = folder
+        self.timings: dict[str, float] = {}
+        self.resumed: list[str] = []
+        self.keys: dict[str, str] = {}
 
-_HEADER_BYTES = 256  # fixed, so that a growing array's header can be rewritten in place
+    def run(self, name: str, key: str, compute, load):
+        """compute(path) → the result, written into path (work/NAME); load(path) reads it back."""
+        tick = time.perf_counter()
+        self.keys[name] = key
+        if self.folder.stage_done(name, key):
+            result = load(self.folder.work / name)
+            self.resumed.append(name)
+        else:
+            result = compute(self.folder.reset_stage(name))
+            self.folder.finish_stage(name, key)
+            release_memory()
+        self.timings[name] = round(time.perf_counter() - tick, 3)
+        return result
 
-
-def _npy_header(shape: tuple[int, ...], dtype: np.dtype) -> bytes:
-    """A version-1.0 .npy header of exactly _HEADER_BYTES bytes."""
-    text = repr({"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False, "shape": tuple(shape)})
-    body = text.encode("latin1")
-    pad = _HEADER_BYTES - 10 - len(body) - 1
-    if pad < 0:
-        raise ValueError(f"array header too long for shape {shape}")
-    return b"\x93NUMPY\x01\x00" + (_HEADER_BYTES - 10).to_bytes(2, "little") + body + b" " * pad + b"\n"
-
-
-class DiskArray:
-    """A .npy file of per-frame arrays, written a frame (or a block) at a time and read in slices
-    that are copied out of a short-lived memory map: what was read is not kept resident.
-
-    `create(path, shape, dtype)` makes one of a known length; `create(path, (0, ...), dtype,
-    growable=True)` one that `append` extends (its header is rewritten by each append)."""
-
-    def __init__(self, path: Path):
-        self.path = Path(path)
-        with open(self.path, "rb") as f:
-            version = np.lib.format.read_magic(f)
-            read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-            self.shape, _, self.dtype = read_header(f)
-            self.offset = f.tell()
-
-    @staticmethod
-    def create(path: Path, shape: tuple[int, ...], dtype, growable: bool = False) -> DiskArray:
-        """An array file of `shape` (zeros until written; sparse on disk)."""
-        dtype = np.dtype(dtype)
-        shape = tuple(int(v) for v in shape)
-        with open(path, "wb") as f:
-            f.write(_npy_header(shape, dtype))
-            f.truncate(_HEADER_BYTES + int(np.prod(shape, dtype=np.int64)) * dtype.itemsize)
-        return DiskArray(path)
-
-    def __len__(self) -> int:
-        return self.shape[0]
-
-    @property
-    def frame_shape(self) -> tuple[int, ...]:
-        return tuple(self.shape[1:])
-
-    @property
-    def frame_bytes(self) -> int:
-        return int(np.prod(self.frame_shape, dtype=np.int64)) * self.dtype.itemsize
-
-    def write(self, index: int, values: np.ndarray) -> None:
-        """values for frames index, index + 1, … (one frame, or a block with a leading axis)."""
-        values = np.ascontiguousarray(values, dtype=self.dtype)
-        fd = os.open(self.path, os.O_WRONLY)
+    def key(self, name: str) -> str:
+        """The key of a stage: this run's, else the one its work/NAME/stage.json holds ("" if none)."""
+        if name in self.keys:
+            return self.keys[name]
         try:
-            os.pwrite(fd, values.tobytes(), self.offset + index * self.frame_bytes)
-        finally:
-            os.close(fd)
+            return json.loads((self.folder.work / name / "stage.json").read_text())["key"]
+        except (OSError, ValueError, KeyError):
+            return ""
 
-    def append(self, values: np.ndarray) -> None:
-        """Add one frame (or a block) at the end and update the header."""
-        values = np.ascontiguousarray(values, dtype=self.dtype)
-        count = 1 if values.shape == self.frame_shape else len(values)
-        self.write(len(self), values)
-        self.shape = (len(self) + count, *self.frame_shape)
-        fd = os.open(self.path, os.O_WRONLY)
-        try:
-            os.pwrite(fd, _npy_header(self.shape, self.dtype), 0)
-        finally:
-            os.close(fd)
-
-    def __getitem__(self, key) -> np.ndarray:
-        if len(self) == 0:
-            return np.zeros(self.shape, self.dtype)[key]
-        mapped = np.load(self.path, mmap_mode="r")
-        try:
-            return np.array(mapped[key])
-        finally:
-            del mapped
-
-    def read(self) -> np.ndarray:
-        return self[:]
-
-
-def array_path(folder: Path, name: str) -> Path:
-    return Path(folder) / f"{name}.npy"
+    def time(self, name: str, since: float) -> None:
+        """Record a step that is no stage of its own (the export) as taking from `since` until now."""
+        self.timings[name] = round(time.perf_counter() - since, 3)

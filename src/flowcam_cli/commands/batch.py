@@ -27,13 +27,16 @@ import re
 import signal
 import time
 import traceback
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from . import video
-from .errors import ConfigError, FlowcamError, Interrupted
-from .flow import default_workers
-from .workspace import MAGIC, is_complete, read_marker, write_json_atomic
+from .. import video
+from ..errors import ConfigError, FlowcamError, Interrupted, install_signal_handlers
+from ..progress import LogReporter
+from ..runtime import available_cores, configure_threads
+from ..summary import SCENE
+from ..workspace import MAGIC, is_complete, read_marker, write_json_atomic
+from .poses import PosesOptions, run_poses
 
 REPORT_FIELDS = ("name", "input", "status", "frames", "keyframes", "registered", "models", "verdict", "seconds",
                  "peak_memory_mb", "error")
@@ -184,35 +187,6 @@ def shard_of(jobs: list[Job], shard: str | None) -> list[Job]:
 # -- one job ----------------------------------------------------------------------------------
 
 
-class LogReporter:
-    """Stages and warnings into a per-video log file (a `pipeline.Reporter`)."""
-
-    def __init__(self, path: Path):
-        self.path = path
-        self.file = open(path, "a", buffering=1)
-
-    def line(self, text: str) -> None:
-        self.file.write(f"{time.strftime('%H:%M:%S')} {text}\n")
-
-    def stage(self, name, total=None):
-        import contextlib
-
-        @contextlib.contextmanager
-        def scope():
-            tick = time.perf_counter()
-            self.line(f"{name} ...")
-            yield lambda n=1: None
-            self.line(f"{name} done in {time.perf_counter() - tick:.1f} s")
-
-        return scope()
-
-    def warn(self, message: str) -> None:
-        self.line(f"warning: {message}")
-
-    def close(self) -> None:
-        self.file.close()
-
-
 def _reset_peak_memory() -> bool:
     try:
         with open("/proc/self/clear_refs", "w") as f:
@@ -239,9 +213,8 @@ def _peak_memory_mb() -> float | None:
 
 
 def run_job(job: dict, root: str, options: dict) -> dict:
-    """Run one input (in whichever process or Ray worker): returns its report row."""
-    from .pipeline import PosesOptions, run_poses
-
+    """Run one input (in whichever process or Ray worker): returns its report row. `options`: the
+    `poses` options by flag name (`PosesOptions.settings`)."""
     job = Job(**job)
     root_path = Path(root)
     out = root_path / job.name
@@ -255,13 +228,11 @@ def run_job(job: dict, root: str, options: dict) -> dict:
     reset = _reset_peak_memory()
     tick = time.perf_counter()
     try:
-        values = {k: v for k, v in options.items() if k in {f.name for f in fields(PosesOptions)}}
-        values.update(job.overrides)
-        poses_options = PosesOptions(**values)
-        summary = run_poses(Path(job.input), out, replace(poses_options, overwrite=True, resume=True), log)
-        row.update(status="done", frames=summary["input"]["frames_in_range"], keyframes=summary["frames_total"],
-                   registered=summary["frames_registered"], models=len(summary["models"]),
-                   verdict=_verdict(summary), error=None)
+        poses_options = PosesOptions.from_flags(**{**options, **job.overrides, "overwrite": True, "resume": True})
+        summary = run_poses(Path(job.input), out, poses_options, log)
+        row.update(status="done", frames=summary.input["frames_in_range"], keyframes=summary.frames_total,
+                   registered=summary.frames_registered, models=len(summary.models), verdict=summary.overall,
+                   error=None)
         log.line("done")
     except Interrupted as exc:
         row.update(status="interrupted", error=f"stopped by {signal.Signals(exc.signum).name}")
@@ -285,15 +256,6 @@ def run_job(job: dict, root: str, options: dict) -> dict:
     return row
 
 
-def _verdict(summary: dict) -> str:
-    verdict = summary.get("verdict")
-    if isinstance(verdict, dict):
-        return verdict.get("overall", "")
-    if verdict:
-        return str(verdict)
-    return "good" if summary["frames_registered"] == summary["frames_total"] else "weak"
-
-
 # -- engines ----------------------------------------------------------------------------------
 
 
@@ -302,9 +264,6 @@ BLAS_THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THR
 
 def _worker_init(threads: int) -> None:
     """A batch worker: Ctrl-C goes to the driver (which stops the workers with SIGTERM)."""
-    from .cli import install_signal_handlers
-    from .pipeline import configure_threads
-
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     install_signal_handlers()
     configure_threads(threads)
@@ -320,8 +279,6 @@ def _local_worker(job: dict, root: str, options: dict) -> dict:
 
 def _run_local(jobs: list[Job], root: Path, options: dict, workers: int, threads: int, on_row) -> None:
     if workers <= 1:
-        from .pipeline import configure_threads
-
         configure_threads(threads)
         for job in jobs:
             on_row(run_job(asdict(job), str(root), options))
@@ -374,7 +331,7 @@ def _run_ray(jobs: list[Job], root: Path, options: dict, threads: int, address: 
         if address:
             ray.init(address=address, log_to_driver=False)
         else:
-            ray.init(num_cpus=default_workers(), include_dashboard=False, log_to_driver=False,
+            ray.init(num_cpus=available_cores(), include_dashboard=False, log_to_driver=False,
                      _node_ip_address="127.0.0.1")
     remote = ray.remote(num_cpus=threads, max_retries=0)(_ray_task)
     refs = {remote.remote(asdict(job), str(root), options, threads): job for job in jobs}
@@ -398,8 +355,6 @@ def _run_ray(jobs: list[Job], root: Path, options: dict, threads: int, address: 
 
 
 def _ray_task(job: dict, root: str, options: dict, threads: int) -> dict:
-    from .pipeline import configure_threads
-
     configure_threads(threads)
     return _local_worker(job, root, options)
 
@@ -433,16 +388,14 @@ def _open_root(root: Path) -> None:
         raise ConfigError(f"cannot write to {root}", "choose another --out")
 
 
-def run_batch(items: list[str], root: Path, poses_options, options: BatchOptions, reporter) -> dict:
+def run_batch(items: list[str], root: Path, poses_options: PosesOptions, options: BatchOptions, reporter) -> dict:
     """`flowcam batch`: see the module docstring. Returns the report (also in ROOT)."""
-    from .pipeline import check_poses_options, run_settings
-
     started = time.perf_counter()
     if options.jobs < 1:
         raise ConfigError("--jobs must be at least 1")
     if options.engine not in ("local", "ray"):
         raise ConfigError(f"--engine {options.engine!r}: choose 'local' or 'ray'")
-    check_poses_options(poses_options)
+    poses_options.check()
     root = Path(root).expanduser()
     all_jobs = list_jobs(items)
     jobs = shard_of(all_jobs, options.shard)
@@ -455,19 +408,18 @@ def run_batch(items: list[str], root: Path, poses_options, options: BatchOptions
         previous = {r["name"]: r for r in json.loads((root / json_name).read_text())["videos"]}
     except (OSError, ValueError, KeyError, TypeError):
         pass
-    cores = default_workers()
+    cores = available_cores()
     workers = min(options.jobs, len(jobs))
     threads = options.threads or max(1, cores // max(workers, 1))
-    settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(poses_options).items()}
-    settings["threads"] = None  # each worker's own
+    settings = {**poses_options.settings(), "threads": None}  # each worker's own
     rows: dict[str, dict] = {}
     todo: list[Job] = []
     for job in jobs:
         if job.error:
             rows[job.name] = {"name": job.name, "input": job.input, "status": "failed", "error": job.error}
             continue
-        job_options = replace(poses_options, **job.overrides)
-        if is_complete(root / job.name, "scene", run_settings(Path(job.input), job_options)):
+        job_options = poses_options.with_flags(**job.overrides)
+        if is_complete(root / job.name, SCENE, job_options.result_key(Path(job.input))):
             rows[job.name] = {**previous.get(job.name, {}), "name": job.name, "input": job.input, "status": "skipped",
                               "error": None, "note": "already done with these settings"}
             continue
@@ -496,7 +448,7 @@ def run_batch(items: list[str], root: Path, poses_options, options: BatchOptions
         return report
 
     write_report()
-    options_dict = {**asdict(poses_options), "threads": threads}  # every run keeps to its share of the cores
+    options_dict = {**poses_options.settings(), "threads": threads}  # every run keeps to its share of the cores
     with reporter.stage("batch", total=len(todo)) as advance:
         def on_row(row: dict) -> None:
             rows[row["name"]] = row

@@ -1,4 +1,4 @@
-"""The training losses of the FlowCam network (DESIGN §1.7), per clip:
+"""The training losses of the FlowCam network (the paper's self-supervised losses), per clip:
 
 - **pose-induced flow** (weight `flow`): the surface points of frame t, moved by the estimated
   ``cam_{t-1}_from_cam_t`` and projected into frame t-1, must land where the optical flow says;

@@ -1,0 +1,279 @@
+"""The sparse model from point tracks: the reconstruction's adjustments (pycolmap's bundle
+adjustment through `colmap`), the triangulation they rest on, and the bounds that keep them
+within memory.
+
+One adjustment (`sparse_model`) starts each track's 3D point from the network's depth (or
+triangulates it from the given cameras), adjusts cameras and points, re-triangulates every track
+from the adjusted cameras (so that the result hinges little on the network's depth), adjusts
+again, drops the observations that still reproject badly and runs a last pass. With unknown
+intrinsics the camera may come from an adjustment of the feature tracks alone
+(`feature_calibration`). The options (`reconstruction.ReconstructionOptions`) give the loss's
+scale, the outlier bound and the calibration's minimum of points.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import colmap, video
+from .arrays import DiskArray
+from .tracks import Tracks, track_colors
+
+OUTLIER_PX = 4.0  # observations reprojecting worse than this after the first pass are dropped (an option's default)
+LOSS_SCALE_PX = 0.5  # the Cauchy loss: a residual of this many px counts half as much as a small one (an option's default)
+MAX_TRACK_OBSERVATIONS = 16  # longer tracks are thinned evenly for the adjustment (see thin_tracks)
+BA_PASSES = (100, 50, 50)  # the most iterations of each adjustment pass
+BA_ITERATIONS = sum(BA_PASSES)
+
+
+@dataclass(frozen=True)
+class Views:
+    """What every adjustment of one video shares: the keyframes' image names and images, and the
+    network's depth maps, at the working size (width, height)."""
+
+    names: list[str]
+    images: DiskArray
+    depth: np.ndarray  # (frame, hd, wd) z-depth
+    size: tuple[int, int]
+
+
+def lift(xy: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Camera points (m, 3) of pixels xy (m, 2) of an image of `size` (width, height), with the
+    z-depth map `depth` (hd, wd) sampled bilinearly (any resolution covering the image), and
+    those depths (m,) (<= 0 where the map is invalid)."""
+    hd, wd = depth.shape
+    z = video.sample_bilinear(depth.astype(np.float32)[..., None], xy * np.array([wd / size[0], hd / size[1]]))[:, 0]
+    rays = np.concatenate([xy, np.ones((len(xy), 1))], 1) @ np.linalg.inv(intrinsics).T
+    return rays * z[:, None], z
+
+
+def initial_points(tracks: Tracks, world_from_cam: np.ndarray, intrinsics: np.ndarray,
+                   depth: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Each track's 3D point: the median of its observations unprojected with their frame's
+    depth (frame, hd, wd) and pose. Returns points (point, 3) and whether the depth was valid
+    (> 0) for any observation."""
+    world = np.zeros((len(tracks.point), 3))
+    valid = np.zeros(len(tracks.point), bool)
+    order_f = np.argsort(tracks.frame, kind="stable")
+    bounds_f = np.searchsorted(tracks.frame[order_f], np.arange(len(depth) + 1))
+    for f in range(len(depth)):
+        sel = order_f[bounds_f[f] : bounds_f[f + 1]]
+        if not len(sel):
+            continue
+        cam, z = lift(tracks.xy[sel], depth[f], intrinsics, size)
+        world[sel] = cam @ world_from_cam[f, :3, :3].T + world_from_cam[f, :3, 3]
+        valid[sel] = z > 0
+    points = np.zeros((tracks.count, 3))
+    ok = np.zeros(tracks.count, bool)
+    order = np.argsort(tracks.point, kind="stable")
+    bounds = np.searchsorted(tracks.point[order], np.arange(tracks.count + 1))
+    for p in range(tracks.count):
+        idx = order[bounds[p] : bounds[p + 1]]
+        idx = idx[valid[idx]]
+        if len(idx):
+            points[p] = np.median(world[idx], axis=0)
+            ok[p] = True
+    return points, ok
+
+
+def triangulate(tracks: Tracks, world_from_cam: np.ndarray, intrinsics: np.ndarray, *,
+                max_error_px: float = OUTLIER_PX, min_angle_deg: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """Linear (DLT) triangulation of every track from the given cameras. Returns points
+    (point, 3) and which are usable: in front of every camera, reprojecting within
+    `max_error_px`, seen under at least `min_angle_deg` of parallax."""
+    projections = intrinsics @ np.linalg.inv(world_from_cam)[:, :3]  # (frame, 3, 4)
+    order = np.argsort(tracks.point, kind="stable")
+    point, frame, xy = tracks.point[order], tracks.frame[order], tracks.xy[order]
+    lengths = np.bincount(point, minlength=tracks.count)
+    points = np.zeros((tracks.count, 3))
+    ok = np.zeros(tracks.count, bool)
+    starts = np.concatenate([[0], np.cumsum(lengths)])
+    for length in np.unique(lengths[lengths >= 2]):  # batched by track length
+        ids_all = np.flatnonzero(lengths == length)
+        step = max(1, 400_000 // int(length))  # bounded temporary memory: about 400k observations a batch
+        for chunk in range(0, len(ids_all), step):
+            ids = ids_all[chunk : chunk + step]
+            idx = starts[ids][:, None] + np.arange(length)  # (track, length)
+            p = projections[frame[idx]]  # (track, length, 3, 4)
+            u, v = xy[idx][..., 0:1], xy[idx][..., 1:2]
+            rows = np.concatenate([u * p[..., 2, :] - p[..., 0, :], v * p[..., 2, :] - p[..., 1, :]], axis=1)
+            finite = np.isfinite(rows).all((1, 2))  # a camera the adjustment lost (NaN) sees nothing
+            rows[~finite] = 0.0
+            homogeneous = np.linalg.svd(rows, full_matrices=False)[2][:, -1]  # (track, 4); no (2L, 2L) U
+            w = homogeneous[:, 3:4]
+            good = np.abs(w[:, 0]) > 1e-12
+            x = homogeneous[:, :3] / np.where(good[:, None], w, 1.0)
+            local = np.einsum("tlij,tj->tli", p, np.concatenate([x, np.ones((len(x), 1))], 1))
+            in_front = (local[..., 2] > 1e-9).all(1)
+            error = np.linalg.norm(local[..., :2] / np.where(local[..., 2:] > 1e-9, local[..., 2:], 1.0) - xy[idx],
+                                   axis=-1)
+            centres = world_from_cam[frame[idx], :3, 3]
+            rays = centres - x[:, None]
+            rays /= np.linalg.norm(rays, axis=-1, keepdims=True) + 1e-12
+            cos = np.clip(np.einsum("ti,ti->t", rays[:, 0], rays[:, -1]), -1, 1)
+            parallax = np.degrees(np.arccos(cos))
+            points[ids] = x
+            ok[ids] = finite & good & in_front & (error.max(1) <= max_error_px) & (parallax >= min_angle_deg)
+    return points, ok
+
+
+def thin_tracks(tracks: Tracks, max_per_track: int | None) -> Tracks:
+    """Tracks with at most `max_per_track` observations each, evenly spaced along the track
+    (first and last kept). Consecutive observations of a long flow track (every frame of a
+    --stride 1 run) add little but cost the adjustment the square of the track's length."""
+    lengths = tracks.lengths()
+    if max_per_track is None or lengths.max(initial=0) <= max_per_track:
+        return tracks
+    order = np.lexsort((tracks.frame, tracks.point))  # by track, then along it
+    point = tracks.point[order]
+    rank = np.arange(len(point)) - np.searchsorted(point, point)  # position along its track
+    spacing = np.maximum(lengths[point] - 1, 1) / (max_per_track - 1)
+    slot = np.round(rank / spacing)  # the nearest of the evenly spaced positions
+    keep = (lengths[point] <= max_per_track) | (np.round(slot * spacing) == rank)
+    idx = np.sort(order[keep])
+    return Tracks(tracks.point[idx], tracks.frame[idx], tracks.xy[idx], tracks.count)
+
+
+def bounded(tracks: Tracks, max_observations: int | None) -> tuple[Tracks, float]:
+    """At most `max_observations` observations: whole tracks, taken in the order of a fixed hash
+    of their id (deterministic, spread evenly over the video) while they fit. Returns the
+    tracks and the share of observations kept."""
+    if max_observations is None or len(tracks.point) <= max_observations:
+        return tracks, 1.0
+    ids = np.arange(tracks.count, dtype=np.uint64)
+    hashed = (ids * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(40)  # Fibonacci hashing: well spread
+    order = np.argsort(hashed, kind="stable")
+    fits = np.cumsum(tracks.lengths()[order]) <= max_observations
+    ok = np.zeros(tracks.count, bool)
+    ok[order[fits]] = True
+    kept = tracks.keep(ok)
+    return kept, len(kept.point) / len(tracks.point)
+
+
+def merge_tracks(parts: list[Tracks]) -> Tracks:
+    """Several sets of tracks as one (ids renumbered)."""
+    point, frame, xy, count = [], [], [], 0
+    for t in parts:
+        point.append(t.point + count)
+        frame.append(t.frame)
+        xy.append(t.xy)
+        count += t.count
+    return Tracks(np.concatenate(point), np.concatenate(frame), np.concatenate(xy), count)
+
+
+def pinhole_tracks(tracks: Tracks, camera) -> tuple[Tracks, np.ndarray]:
+    """The tracks with their pixels undistorted (as the camera's pinhole sees them), and that K."""
+    k = np.array(camera.calibration_matrix(), np.float64)
+    return Tracks(tracks.point, tracks.frame, colmap.pinhole_pixels(camera, tracks.xy), tracks.count), k
+
+
+CALIBRATION_OBSERVATIONS = 300_000  # feature observations at most in the focal length's own adjustment
+MIN_CALIBRATION_POINTS = 100  # feature points the focal length's own adjustment must keep (an option's default)
+MAX_CALIBRATION_STD_PCT = 5.0  # and the most uncertainty (1 sigma, % of the focal length) it may leave
+DISTORTION_SIGMAS = 3.0  # camera model auto: k1 is kept where it lies this many sigmas from 0, else held at 0
+
+
+def feature_calibration(world, camera, views: Views, feature_tracks: Tracks, options, *, refine_extra: bool,
+                        select_distortion: bool, advance, init: str):
+    """The cameras (frame, 4, 4) and the camera (focal length, and distortion where refined) of
+    an adjustment of the feature tracks alone from the same start, and a report; None (the
+    report says why: `rejected`) where they do not determine the focal length: an adjustment
+    that is not usable, fewer than MIN_CALIBRATION_POINTS points, or more than
+    MAX_CALIBRATION_STD_PCT uncertainty. SIFT keypoints are found in each keyframe afresh, while
+    chained flow drifts, and its drift pulls the focal length short. With `select_distortion`
+    (camera model auto), a k1 within DISTORTION_SIGMAS of its uncertainty from 0 is not supported
+    by the data: it is held at 0 and the focal length adjusted again without it (a free k1 the
+    data do not determine trades against the focal length and bends the poses)."""
+    def fit(start, cam, extra, how):  # the adjustment and, where it kept enough points, its uncertainty
+        rec, stats, usable = sparse_model(start, cam, views, feature_tracks, options, adjust=True,
+                                          refine_focal=True, refine_extra=extra, advance=advance, init=how)
+        determined = usable and stats["points3D"] >= options.min_calibration_points
+        return rec, stats, usable, colmap.focal_uncertainty(rec, refine_extra=extra) if determined else None
+
+    rec, stats, usable, uncertainty = fit(world, camera, refine_extra, init)
+    report: dict = {}
+    if select_distortion and refine_extra and uncertainty is not None and uncertainty.get("distortion_std"):
+        k1, sigma = stats["camera"]["k1"], uncertainty["distortion_std"][0]
+        kept = sigma is not None and abs(k1) >= DISTORTION_SIGMAS * sigma
+        report["distortion_test"] = {"k1": k1, "k1_std": sigma, "kept": bool(kept),
+                                     "rule": f"k1 kept where |k1| >= {DISTORTION_SIGMAS:g} sigma"}
+        if not kept:
+            pinhole = colmap.copy_camera(colmap.read_camera(rec))
+            params = list(pinhole.params)
+            for i in pinhole.extra_params_idxs():
+                params[i] = 0.0
+            pinhole.params = params
+            rec, stats, usable, uncertainty = fit(colmap.read_model(rec, len(views.names))[0], pinhole, False, "triangulate")
+    report.update({"points3D": stats["points3D"], "rms_px": stats["rms_px"], "camera": stats["camera"]})
+    if not usable or stats["points3D"] < options.min_calibration_points:
+        report["rejected"] = f"the feature tracks alone gave no usable adjustment ({stats['points3D']} points)"
+        return None, report
+    report["focal_uncertainty"] = uncertainty
+    if uncertainty is None and rec.num_reg_images() <= colmap.MAX_COVARIANCE_IMAGES:
+        report["rejected"] = "the feature tracks alone leave the focal length undetermined"
+        return None, report
+    if uncertainty is not None and uncertainty["focal_std_pct"] > MAX_CALIBRATION_STD_PCT:
+        report["rejected"] = (f"the feature tracks alone leave the focal length uncertain by "
+                              f"{uncertainty['focal_std_pct']:.1f} %")
+        return None, report
+    return (colmap.read_model(rec, len(views.names))[0], colmap.read_camera(rec)), report
+
+
+def sparse_model(world_from_cam: np.ndarray, camera, views: Views, all_tracks: Tracks, options, *, adjust: bool,
+                 refine_focal: bool, refine_extra: bool, advance, init: str = "depth"):
+    """The sparse model from the tracks: with `adjust`, points from the network's depth (or, with
+    init="triangulate", triangulated from the given cameras) → bundle adjustment → every track
+    re-triangulated → adjustment → outliers removed → adjustment. Without: the points from the
+    depth, kept where they agree with the cameras. `camera` is a pycolmap camera at the working
+    size (distortion handled: our own geometry works on undistorted pixels). Returns the
+    pycolmap model, statistics and whether the adjustment was usable. `options` (the
+    reconstruction's) give the loss's scale and the outlier bound."""
+    names, images, outlier_px = views.names, views.images, options.outlier_px
+    frames = len(names)
+    pinhole, k = pinhole_tracks(all_tracks, camera)
+    if init == "triangulate":
+        points, ok = triangulate(pinhole, world_from_cam, k, max_error_px=4 * outlier_px)
+    else:
+        points, ok = initial_points(pinhole, world_from_cam, k, views.depth, views.size)
+    tracks = all_tracks.keep(ok)
+    observations = (tracks.point, tracks.frame, tracks.xy)
+    rec = colmap.build_reconstruction(world_from_cam, names, camera, observations, points[ok],
+                                      track_colors(tracks, images))
+    stats = {
+        "tracks": all_tracks.count,
+        "observations": int(len(all_tracks.point)),
+        "mean_track_length": float(len(all_tracks.point) / max(all_tracks.count, 1)),
+        "reprojection_error_px_before": colmap.mean_reprojection_error(rec),
+    }
+    usable = False
+    flags = {"refine_focal": refine_focal, "refine_extra": refine_extra, "loss_scale_px": options.loss_scale_px}
+    if adjust and tracks.count >= 10:
+        runs = [colmap.bundle_adjust(rec, **flags, max_iterations=BA_PASSES[0], on_iterations=advance)]
+        cameras, _, _, _ = colmap.read_model(rec, frames)
+        adjusted_camera = colmap.read_camera(rec)
+        pinhole, k = pinhole_tracks(all_tracks, adjusted_camera)
+        points, ok = triangulate(pinhole, cameras, k, max_error_px=outlier_px)
+        if ok.sum() >= 10:
+            tracks = all_tracks.keep(ok)
+            observations = (tracks.point, tracks.frame, tracks.xy)
+            rec = colmap.build_reconstruction(cameras, names, adjusted_camera, observations, points[ok],
+                                              track_colors(tracks, images))
+            runs.append(colmap.bundle_adjust(rec, **flags, max_iterations=BA_PASSES[1], on_iterations=advance))
+        stats["retriangulated"] = int(ok.sum())
+        stats["rms_px_before_outlier_removal"] = colmap.reprojection_rms(rec)
+        stats["observations_before_outlier_removal"] = int(colmap.observation_counts(rec, frames).sum())
+        stats["outliers_removed"] = colmap.remove_outliers(rec, outlier_px)
+        runs.append(colmap.bundle_adjust(rec, **flags, max_iterations=BA_PASSES[2], on_iterations=advance))
+        stats["outliers_removed"] += colmap.remove_outliers(rec, outlier_px)  # what the last pass broke
+        stats["bundle_adjustment"] = runs
+        usable = all(r["usable"] for r in runs)
+    else:
+        stats["outliers_removed"] = colmap.remove_outliers(rec, 4 * outlier_px)
+    stats["reprojection_error_px_after"] = colmap.mean_reprojection_error(rec)
+    stats["rms_px"] = colmap.reprojection_rms(rec)
+    stats["points3D"] = int(rec.num_points3D())
+    stats["observations_kept"] = int(colmap.observation_counts(rec, frames).sum())
+    stats["camera"] = colmap.camera_record(rec.cameras[1])
+    return rec, stats, usable

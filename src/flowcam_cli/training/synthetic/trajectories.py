@@ -1,0 +1,320 @@
+"""Camera paths through a scene (forward, orbit, pan, shake, static), a rendered sequence,
+and its ground truth written in the layout of the shared test sequences
+(`flowcam_cli.training.synthetic`)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from flowcam_cli.errors import ConfigError, ExportError
+
+from .rendering import render_views
+from .scenes import Scene, _look_at, _rot_x, _rot_y, _rot_z, _rotation_ypr, _se3, intrinsics_from_fov, make_scene
+
+TRAJECTORY_KINDS = ("forward", "orbit", "pan", "shake", "static")
+
+
+@dataclass
+class SyntheticSequence:
+    """A rendered sequence with exact ground truth.
+
+    images: (frame, height, width, 3) uint8 RGB.
+    depth: (frame, height, width) float32 z-depth, > 0 everywhere.
+    world_from_cam: (frame, 4, 4) float64, OpenCV camera axes.
+    intrinsics: (3, 3) float64 pixels at (height, width).
+    kind, scene, seed, fps, supersample, motion_scale: how it was made (`render_sequence`).
+    """
+
+    images: np.ndarray
+    depth: np.ndarray
+    world_from_cam: np.ndarray
+    intrinsics: np.ndarray
+    kind: str
+    scene: str
+    seed: int
+    fps: float
+    supersample: int = 1
+    motion_scale: float = 1.0
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.images.shape[0])
+
+    @property
+    def height(self) -> int:
+        return int(self.images.shape[1])
+
+    @property
+    def width(self) -> int:
+        return int(self.images.shape[2])
+
+
+
+# ----------------------------------------------------------------------------------------------
+# Trajectories
+# ----------------------------------------------------------------------------------------------
+
+
+def _free_position(scene: Scene, rng: np.random.Generator, shrink: float) -> np.ndarray:
+    """A random camera position in the free rectangle (shrunk by `shrink`), outside keep-out."""
+    half = scene.free_half - shrink
+    for _ in range(1000):
+        xz = rng.uniform(-half, half)
+        if np.hypot(*xz) >= scene.keep_out + 0.8:
+            break
+    return scene.center * [1, 0, 1] + np.array([xz[0], scene.eye_height, xz[1]])
+
+
+def _stadium(scene: Scene) -> tuple[np.ndarray, float]:
+    """Dense closed polyline (point, 2) of the walking loop around the centre (relative xz): two
+    long straight sides along z joined by half circles, with a gentle lateral sway; and the length
+    of one straight side. It starts at the beginning of the side x = +radius, heading +z."""
+    hx, hz = scene.free_half
+    radius = float(np.clip(hx - 0.5, scene.keep_out + 0.6, 2.0))
+    half = max(hz - 0.5 - radius, 0.5)
+    u = np.linspace(0.0, 1.0, 6001)[:-1] * (4 * half + 2 * np.pi * radius)
+    a, b = 2 * half, 2 * half + np.pi * radius
+    xz = np.empty((u.size, 2))
+    s1, s2, s3 = u < a, (u >= a) & (u < b), (u >= b) & (u < a + b)
+    s4 = u >= a + b
+    xz[s1] = np.stack([np.full(s1.sum(), radius), -half + u[s1]], 1)
+    ang = (u[s2] - a) / radius
+    xz[s2] = np.stack([radius * np.cos(ang), half + radius * np.sin(ang)], 1)
+    xz[s3] = np.stack([np.full(s3.sum(), -radius), half - (u[s3] - b)], 1)
+    ang = (u[s4] - a - b) / radius + np.pi
+    xz[s4] = np.stack([radius * np.cos(ang), -half + radius * np.sin(ang)], 1)
+    tangent = np.roll(xz, -1, axis=0) - np.roll(xz, 1, axis=0)
+    normal = np.stack([tangent[:, 1], -tangent[:, 0]], 1) / np.linalg.norm(tangent, axis=1, keepdims=True)
+    return xz + 0.1 * np.sin(2 * np.pi * u / 10.0)[:, None] * normal, 2 * half
+
+
+def _forward(scene: Scene, n: int, scale: float, rng: np.random.Generator) -> np.ndarray:
+    """Walk forward, looking ahead, round a loop whose long sides are gently curving (so clips of
+    the default length are mostly straight walking); small vertical bob and roll."""
+    curve, straight = _stadium(scene)
+    closed = np.concatenate([curve, curve[:1]])
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(closed, axis=0), axis=1))])
+    total = arc[-1]
+
+    def at(u):
+        u = np.mod(u, total)
+        return np.stack([np.interp(u, arc, closed[:, 0]), np.interp(u, arc, closed[:, 1])], axis=1)
+
+    direction = rng.choice([-1.0, 1.0])
+    start = rng.uniform(0.0, 0.5) if direction > 0 else straight - rng.uniform(0.0, 0.5)
+    start += rng.choice([0.0, total / 2])  # either long side
+    k = np.arange(n, dtype=np.float64)
+    u = start + direction * 0.1 * scale * k  # 1.5 m/s at 15 fps
+    xz = at(u)
+    ahead = at(u + direction * 1.0) - xz
+    yaw = np.unwrap(np.arctan2(ahead[:, 0], ahead[:, 1]))
+    phase = rng.uniform(0, 2 * np.pi, 3)
+    y = scene.eye_height + 0.012 * np.sin(2 * np.pi * k / 7.5 + phase[0])
+    pitch = -0.16 + 0.015 * np.sin(2 * np.pi * k / 30 + phase[1])
+    roll = 0.006 * np.sin(2 * np.pi * k / 15 + phase[2])
+    out = []
+    for i in range(n):
+        eye = scene.center * [1, 0, 1] + np.array([xz[i, 0], y[i], xz[i, 1]])
+        out.append(_se3(_rotation_ypr(yaw[i], pitch[i], roll[i]), eye))
+    return np.stack(out)
+
+
+def _orbit(scene: Scene, n: int, scale: float, rng: np.random.Generator) -> np.ndarray:
+    """Circle the central object, always looking at its centre."""
+    lo = scene.keep_out + 0.7
+    hi = max(lo, float(scene.free_half.min()) - 0.15)
+    radius = rng.uniform(lo, hi)
+    step = math.radians(1.5) * scale * rng.choice([-1.0, 1.0])
+    k = np.arange(n, dtype=np.float64)
+    angle = rng.uniform(0, 2 * np.pi) + step * k
+    y = scene.eye_height + 0.1 * np.sin(2 * np.pi * k / 90 + rng.uniform(0, 2 * np.pi))
+    out = []
+    for i in range(n):
+        eye = scene.center + np.array([radius * math.sin(angle[i]), 0.0, radius * math.cos(angle[i])])
+        eye[1] = y[i]
+        out.append(_se3(_look_at(eye, scene.center), eye))
+    return np.stack(out)
+
+
+def _heading_to_center(scene: Scene, eye: np.ndarray) -> float:
+    d = scene.center - eye
+    return math.atan2(d[0], d[2])
+
+
+def _pan(scene: Scene, n: int, scale: float, rng: np.random.Generator) -> np.ndarray:
+    """Turn on the spot (mostly yaw, never reversing) with a little sway of the position."""
+    p0 = _free_position(scene, rng, 0.6)
+    rate = math.radians(2.0) * scale * rng.choice([-1.0, 1.0])
+    k = np.arange(n, dtype=np.float64)
+    yaw = rng.uniform(0, 2 * np.pi) + rate * (k + 0.3 * 60 / (2 * np.pi) * np.sin(2 * np.pi * k / 60))
+    pitch = -0.08 + 0.05 * np.sin(2 * np.pi * k / 70 + rng.uniform(0, 2 * np.pi))
+    sway = 0.06 * scale
+    out = []
+    for i in range(n):
+        w = 2 * np.pi * k[i] / 100
+        eye = p0 + sway * np.array([math.cos(w) - 1, 0.2 * math.sin(2 * w), math.sin(w)])
+        out.append(_se3(_rotation_ypr(yaw[i], pitch[i]), eye))
+    return np.stack(out)
+
+
+def _ou(rng: np.random.Generator, n: int, dim: int, sigma: float, theta: float) -> np.ndarray:
+    """(n, dim) Ornstein-Uhlenbeck random walk starting at 0."""
+    out = np.zeros((n, dim))
+    for i in range(1, n):
+        out[i] = (1 - theta) * out[i - 1] + sigma * rng.standard_normal(dim)
+    return out
+
+
+def _shake(scene: Scene, n: int, scale: float, rng: np.random.Generator) -> np.ndarray:
+    """Hand-held: random-walk jitter of position and rotation around a slowly drifting view."""
+    p0 = _free_position(scene, rng, 0.6)
+    k = np.arange(n, dtype=np.float64)
+    ph = rng.uniform(0, 2 * np.pi, 5)
+    drift = 0.15 * np.stack([np.sin(2 * np.pi * k / 150 + ph[0]), 0.3 * np.sin(2 * np.pi * k / 110 + ph[1]),
+                             np.sin(2 * np.pi * k / 190 + ph[2])], axis=1)
+    jitter_t = _ou(rng, n, 3, 0.004 * scale, 0.15)
+    jitter_r = _ou(rng, n, 3, math.radians(0.4) * scale, 0.15)
+    yaw0 = _heading_to_center(scene, p0) + rng.uniform(-0.5, 0.5)
+    out = []
+    for i in range(n):
+        yaw = yaw0 + 0.15 * math.sin(2 * np.pi * k[i] / 200 + ph[3])
+        pitch = -0.1 + 0.03 * math.sin(2 * np.pi * k[i] / 130 + ph[4])
+        rotation = _rotation_ypr(yaw, pitch) @ _rot_x(jitter_r[i, 0]) @ _rot_y(jitter_r[i, 1]) @ _rot_z(jitter_r[i, 2])
+        out.append(_se3(rotation, p0 + drift[i] + jitter_t[i]))
+    return np.stack(out)
+
+
+def _static(scene: Scene, n: int, scale: float, rng: np.random.Generator) -> np.ndarray:
+    """No motion at all: n identical poses looking roughly at the centre."""
+    p0 = _free_position(scene, rng, 0.6)
+    pose = _se3(_rotation_ypr(_heading_to_center(scene, p0) + rng.uniform(-0.4, 0.4), -0.1), p0)
+    return np.repeat(pose[None], n, axis=0)
+
+
+_TRAJECTORIES = {"forward": _forward, "orbit": _orbit, "pan": _pan, "shake": _shake, "static": _static}
+
+
+def make_trajectory(scene: Scene, kind: str = "orbit", *, n_frames: int = 60, motion_scale: float = 1.0,
+                    seed: int = 0) -> np.ndarray:
+    """world_from_cam (frame, 4, 4) float64 of a camera path of `kind` through `scene`.
+
+    Default magnitudes give a few pixels (up to ~15) of flow per frame at 256 px width;
+    `motion_scale` multiplies the per-frame motion. Paths stay in the scene's free region, so
+    they never leave the room / go below the ground or pass through objects, for any length."""
+    if kind not in _TRAJECTORIES:
+        raise ConfigError(f"unknown synthetic trajectory {kind!r}", f"choose one of {', '.join(TRAJECTORY_KINDS)}")
+    if n_frames < 1:
+        raise ConfigError(f"n_frames must be >= 1, got {n_frames}")
+    rng = np.random.default_rng([int(seed), 7 + TRAJECTORY_KINDS.index(kind)])
+    return _TRAJECTORIES[kind](scene, int(n_frames), float(motion_scale), rng)
+
+
+def render_sequence(kind: str = "orbit", scene: str = "room", *, n_frames: int = 60, width: int = 256,
+                    height: int = 192, fov_deg: float = 60.0, seed: int = 0, motion_scale: float = 1.0,
+                    fps: float = 15.0, supersample: int = 1) -> SyntheticSequence:
+    """Render a random scene (`scene`, `seed`) seen along a trajectory of `kind`.
+
+    fov_deg is the horizontal field of view. Returns a SyntheticSequence with images
+    (frame, height, width, 3) uint8, z-depth (frame, height, width) float32, world_from_cam
+    (frame, 4, 4) and intrinsics (3, 3)."""
+    description = make_scene(scene, seed)
+    world_from_cam = make_trajectory(description, kind, n_frames=n_frames, motion_scale=motion_scale, seed=seed)
+    intrinsics = intrinsics_from_fov(width, height, fov_deg)
+    images, depth = render_views(description, world_from_cam, intrinsics, width, height, supersample=supersample)
+    return SyntheticSequence(images, depth, world_from_cam, intrinsics, kind, scene, int(seed), float(fps),
+                             int(supersample), float(motion_scale))
+
+
+# ----------------------------------------------------------------------------------------------
+# Writing the ground-truth layout
+# ----------------------------------------------------------------------------------------------
+
+
+def _quat_xyzw(rotation: np.ndarray) -> np.ndarray:
+    """Hamilton unit quaternion (x, y, z, w) with w >= 0 of a rotation matrix (Shepperd)."""
+    m = rotation
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    if tr > 0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s]
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
+        q = [0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s]
+    elif m[1, 1] > m[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
+        q = [(m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s]
+    else:
+        s = 2.0 * math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
+        q = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s]
+    q = np.array(q)
+    q /= np.linalg.norm(q)
+    return -q if q[3] < 0 else q
+
+
+def write_sequence(seq: SyntheticSequence, out_dir: str | Path, *, video: bool = True,
+                   video_name: str = "video.mp4", overwrite: bool = False) -> Path:
+    """Write `seq` in the layout of the shared real test sequences and return `out_dir`.
+
+    out_dir/frames/NNNNNN.png (RGB), depth/NNNNNN.npy (float32 z-depth), gt_poses.txt (TUM
+    `index tx ty tz qx qy qz qw`, camera-to-world, OpenCV axes), intrinsics.txt
+    (`fx fy cx cy width height`), frame_map.txt (`index name time_s`), SOURCE.md, and with
+    `video` an mp4 (`mp4v`, at seq.fps) whose decoded frame k is frames/k.
+
+    Refuses (ExportError) to write into a folder that already holds frames unless `overwrite`,
+    which then removes only the stale frames/ and depth/ files this function names; and refuses a
+    video of odd width or height (mp4v would silently crop it)."""
+    from flowcam_cli import video as video_io  # image and video files
+
+    n, height, width = seq.images.shape[:3]
+    if video and (width % 2 or height % 2):
+        raise ExportError(f"the mp4v video of a {width}x{height} sequence would be cropped to an even size",
+                          "render at an even width and height, or pass video=False")
+    out = Path(out_dir)
+    frames_dir, depth_dir = out / "frames", out / "depth"
+    if frames_dir.is_dir() and any(frames_dir.iterdir()):
+        if not overwrite:
+            raise ExportError(f"{frames_dir} already holds frames", "choose an empty folder or pass overwrite=True")
+        for old in [*frames_dir.glob("[0-9]" * 6 + ".png"), *depth_dir.glob("[0-9]" * 6 + ".npy")]:
+            old.unlink()
+    frames_dir.mkdir(parents=True, exist_ok=True)
+    depth_dir.mkdir(parents=True, exist_ok=True)
+
+    for i in range(n):
+        name = f"{i:06d}.png"
+        try:
+            video_io.write_image(frames_dir / name, seq.images[i])
+        except OSError as exc:
+            raise ExportError(f"could not write {frames_dir / name} ({exc})", "check the folder is writable") from None
+        np.save(depth_dir / f"{i:06d}.npy", seq.depth[i].astype(np.float32))
+
+    lines = []
+    for i, m in enumerate(seq.world_from_cam):
+        t = m[:3, 3]
+        q = _quat_xyzw(m[:3, :3])
+        lines.append(f"{i} " + " ".join(f"{v:.9f}" for v in (*t, *q)))
+    (out / "gt_poses.txt").write_text("\n".join(lines) + "\n")
+    k = seq.intrinsics
+    (out / "intrinsics.txt").write_text(f"{k[0, 0]:.6f} {k[1, 1]:.6f} {k[0, 2]:.6f} {k[1, 2]:.6f} {width} {height}\n")
+    frame_map = ["# index name time_s"] + [f"{i} {i:06d}.png {i / seq.fps:.6f}" for i in range(n)]
+    (out / "frame_map.txt").write_text("\n".join(frame_map) + "\n")
+    fov_deg = math.degrees(2.0 * math.atan(0.5 * width / k[0, 0]))
+    (out / "SOURCE.md").write_text(
+        "# Synthetic sequence\n\n"
+        f"Rendered by `flowcam_cli.synthetic.render_sequence({seq.kind!r}, {seq.scene!r}, n_frames={n}, "
+        f"width={width}, height={height}, fov_deg={fov_deg:.6g}, seed={seq.seed}, fps={seq.fps:g}, "
+        f"motion_scale={seq.motion_scale:g}, supersample={seq.supersample})`.\n\n"
+        "Exact ground truth, generated by flowcam-cli (no third-party data). gt_poses.txt: "
+        "camera-to-world, OpenCV camera axes; the world frame has y pointing down (gravity) and is in "
+        "metres. depth/NNNNNN.npy: float32 z-depth (camera-frame z, not ray distance) of the "
+        "pixel-centre rays, > 0 everywhere.\n"
+    )
+
+    if video:
+        path = out / video_name
+        video_io.write_video(path, seq.images, seq.fps)
+    return out
+

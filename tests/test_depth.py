@@ -1,0 +1,154 @@
+"""Depth maps: dense multi-view depth against the exact depth, the network's fill at the measured
+scale, confidence that flags occlusion borders, smaller maps."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from flowcam_cli import geometry, video
+from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
+from flowcam_cli.flow import FlowSet
+
+from conftest import keyframe_depth, load_model
+
+
+def test_depth_maps_agree_with_cameras_and_flow(orbit_result):
+    """Unproject keyframe i's depth, move it into keyframe i+1 with the estimated cameras,
+    project: the displacement must match the optical flow (the depth and poses are one model)."""
+    out, summary = orbit_result
+    rec = load_model(out)
+    flows = FlowSet.load(out / "work" / "flow").window(0, len(summary["keyframes"]["indices"]))
+    width, height = summary["working_size"]
+    k = summary["intrinsics_working"]
+    intrinsics = torch.tensor([[k["fx"], 0, k["cx"]], [0, k["fy"], k["cy"]], [0, 0, 1]], dtype=torch.float64)
+    world = read_trajectory(out)
+    indices = summary["keyframes"]["indices"]
+    errors = []
+    for i in range(len(indices) - 1):
+        depth = np.load(out / "depth" / f"frame_{indices[i]:06d}.npy")
+        assert depth.shape == (height, width) and depth.dtype == np.float32
+        next_from_this = geometry.relative(torch.tensor(world[indices[i + 1]]), torch.tensor(world[indices[i]]))
+        induced = geometry.pose_induced_flow(torch.tensor(depth, dtype=torch.float64), intrinsics, next_from_this)
+        valid = flows.forward_valid[i] & (depth > 0)
+        errors.append(np.linalg.norm(induced.numpy() - flows.forward_px[i], axis=-1)[valid])
+    errors = np.concatenate(errors)
+    motion = np.linalg.norm(flows.forward_px, axis=-1).mean()
+    # the network's depth is coarse (rendered at 64 px), so allow a fraction of the motion
+    assert np.median(errors) < max(1.5, 0.35 * motion), (np.median(errors), motion)
+    assert rec.num_points3D() > 0
+
+
+def test_the_network_fills_in_at_the_scale_of_the_measured_depth_around_it():
+    """A network depth whose scale drifts across the image (right about shapes, not about
+    distances across the image) fills the unmeasured pixels at the measured depth's local
+    scale: far closer to the truth there than one scale for the whole keyframe."""
+    from flowcam_cli.depth import network_fill
+
+    rng = np.random.default_rng(0)
+    height, width = 120, 160
+    ys, xs = np.mgrid[0:height, 0:width]
+    truth = 2.0 + np.sin(xs / 17.0) + 0.5 * np.cos(ys / 11.0)
+    network = truth * (0.5 + xs / width)  # its scale drifts from 0.5 to 1.5 across the image
+    measured = np.where(rng.random((height, width)) < 0.3, truth, 0.0)
+    measured[40:80, 60:100] = 0.0  # a hole: nothing measured there
+    unmeasured = measured == 0
+    local = network_fill(network, measured, 1.0)
+    one = network_fill(network, measured, 1.0, rows=1)  # a single cell: one scale per keyframe
+    error = lambda d: float(np.mean(np.abs(d[unmeasured] - truth[unmeasured]) / truth[unmeasured]))  # noqa: E731
+    assert error(local) < 0.03 and error(one) > 0.2, (error(local), error(one))
+    assert network_fill(network, np.zeros_like(truth), 0.7) == pytest.approx(network * 0.7)  # nothing measured
+
+
+def test_depth_edges_are_steps_not_slopes():
+    from flowcam_cli.depth import EDGE_SPAN, depth_edges
+
+    columns = np.arange(60, dtype=np.float32)
+    slope = np.tile(2.0 + 0.01 * columns, (20, 1))  # a wall seen obliquely: 0.5 % per pixel
+    step = slope.copy()
+    step[:, 30:] *= 1.5  # an object's silhouette against the wall behind it
+    assert not depth_edges(slope).any()
+    band = np.flatnonzero(depth_edges(step)[10])
+    assert band.min() >= 30 - 3 * EDGE_SPAN and band.max() < 30 + 3 * EDGE_SPAN, band
+    assert not depth_edges(np.where(columns < 30, 0.0, slope)).any()  # the edge of the valid depth is not one
+
+
+def test_dense_depth_matches_the_exact_depth_at_the_trajectorys_scale(orbit_result, orbit_sequence):
+    """Each keyframe's depth map, times the scale of the trajectory's Sim(3) alignment to the
+    ground truth (the one scale a user gets), against the renderer's exact z-depth: the
+    triangulated (confident) pixels within a few per cent, the map as a whole too, and the
+    confidence map lower where the depth is worse."""
+    out, summary = orbit_result
+    seq, _ = orbit_sequence
+    scale = evaluate_trajectory(read_trajectory(out), {i: p for i, p in enumerate(seq.world_from_cam)})["sim3_scale"]
+    measured, overall, confident_better = [], [], []
+    for estimate, confidence, truth in keyframe_depth(out, summary, seq):
+        estimate = estimate * scale
+        error = np.abs(estimate - truth) / truth
+        ok = estimate > 0
+        high = ok & (confidence > 0.5)
+        measured.append(np.median(error[high]))
+        overall.append(error[ok].mean())
+        confident_better.append(error[high].mean() < error[ok & (confidence <= 0.5)].mean())
+    # measured: median 1.0-1.6 % on the confident pixels, mean abs-rel 3.2-6.5 % per map
+    assert np.median(measured) < 0.03 and np.mean(overall) < 0.08, (measured, overall)
+    assert np.mean(confident_better) >= 0.8, confident_better
+
+
+def test_a_smaller_depth_size_keeps_the_dense_depths_accuracy(orbit_result, orbit_sequence):
+    """`--depth-size` at half the working size: the dense depth from the run's own stages comes
+    at that size (the aspect ratio kept), as accurate against the exact depth as the full-size
+    maps (the bounds of the full-size test), and the same threads-or-not."""
+    from flowcam_cli import colmap, depth
+    from flowcam_cli.inference import Inference
+    from flowcam_cli.reconstruction import Reconstruction
+
+    out, summary = orbit_result
+    seq, _ = orbit_sequence
+    work = out / "work"
+    flows, network = FlowSet.load(work / "flow"), Inference.load(work / "inference")
+    rec = Reconstruction.load(work / "reconstruction")
+    model = rec.model()
+    working = tuple(summary["working_size"])
+    half = depth.map_size(working, max(working) // 2)
+    assert half == (working[0] // 2, working[1] // 2) and depth.map_size(working, 10_000) == working
+    factors = [depth.point_scale(d, xy, z, working)
+               for d, (xy, z) in zip(network.depth, colmap.point_observations(model, len(network.depth)))]
+    options = depth.DepthOptions(depth_size=max(working) // 2)
+    maps = {workers: list(depth.dense_depth(flows, rec.world_from_cam, colmap.read_camera(model), network.depth,
+                                            factors, options, size=working, workers=workers)) for workers in (1, 2)}
+    assert all(np.array_equal(a, b) for one, two in zip(maps[1], maps[2]) for a, b in zip(one, two))
+    scale = evaluate_trajectory(read_trajectory(out), {i: p for i, p in enumerate(seq.world_from_cam)})["sim3_scale"]
+    unit = summary["scale"]["scene_scale"]  # the run's maps are in scene units, these in the model's
+    measured, overall = [], []
+    for (_, filled, confidence), index in zip(maps[2], summary["keyframes"]["indices"]):
+        assert filled.shape == (half[1], half[0]) and confidence.shape == filled.shape
+        truth = video.resize_nearest(seq.depth[index].astype(np.float32), half)
+        estimate = filled * unit * scale
+        error = np.abs(estimate - truth) / truth
+        ok = estimate > 0
+        measured.append(np.median(error[ok & (confidence > 0.5)]))
+        overall.append(error[ok].mean())
+    assert np.median(measured) < 0.03 and np.mean(overall) < 0.08, (measured, overall)
+
+
+def test_the_confidence_map_flags_occlusion_borders(orbit_result, orbit_sequence):
+    """Where the exact depth jumps (an object's silhouette against the wall behind it: one side
+    is hidden in the neighbouring views), the confidence is lower than on the surfaces."""
+    out, summary = orbit_result
+    seq, _ = orbit_sequence
+    border_conf, surface_conf = [], []
+    for _, confidence, truth in keyframe_depth(out, summary, seq):
+        truth = np.log(truth)
+        jump = np.zeros(truth.shape, bool)
+        jump[:, 1:] |= np.abs(np.diff(truth, axis=1)) > 0.1  # a 10 % step in depth between neighbours
+        jump[1:, :] |= np.abs(np.diff(truth, axis=0)) > 0.1
+        near = cv2.dilate(jump.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+        far = cv2.dilate(jump.astype(np.uint8), np.ones((31, 31), np.uint8)) == 0
+        if near.sum() > 100:
+            border_conf.append(confidence[near].mean())
+            surface_conf.append(confidence[far].mean())
+    # measured: 0.29 against 0.43 (0.46 against 0.44 before depth edges lowered the confidence)
+    assert len(border_conf) >= 3 and np.mean(border_conf) < 0.8 * np.mean(surface_conf), (border_conf, surface_conf)

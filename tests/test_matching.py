@@ -1,0 +1,58 @@
+"""Feature matches: SIFT verified by the essential matrix recovers a wide-baseline pose by PnP;
+retrieval pairs revisits whatever the block size."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from flowcam_cli import flow
+
+
+def _verified_matches(image_a, image_b, intrinsics):
+    """matching.py's verified SIFT matches between two images, as matched pixels xy_a, xy_b."""
+    from flowcam_cli import matching
+
+    (xy_a, desc_a), (xy_b, desc_b) = matching.extract_features(image_a), matching.extract_features(image_b)
+    m = matching.verify(xy_a, xy_b, matching.ratio_matches(desc_a, desc_b), intrinsics,
+                        (image_a.shape[1], image_a.shape[0]))
+    return xy_a[m[:, 0]].astype(np.float64), xy_b[m[:, 1]].astype(np.float64)
+
+
+def test_sift_matches_and_pnp_recover_a_wide_baseline_pose():
+    """Where flow fails (a jump), feature matches + the first view's depth give the pose."""
+    import torch
+
+    from flowcam_cli import geometry
+    from flowcam_cli.training import synthetic
+
+    seq = synthetic.render_sequence("orbit", "room", n_frames=24, width=256, height=192, seed=2, motion_scale=2.0)
+    a, b = 0, 12  # a wide jump: tens of pixels of motion
+    xy_a, xy_b = _verified_matches(seq.images[a], seq.images[b], seq.intrinsics)
+    assert len(xy_a) >= 30
+    rows = np.clip((xy_a[:, 1]).astype(int), 0, 191)
+    cols = np.clip((xy_a[:, 0]).astype(int), 0, 255)
+    rays = np.c_[xy_a, np.ones(len(xy_a))] @ np.linalg.inv(seq.intrinsics).T
+    points = rays * seq.depth[a][rows, cols][:, None]
+    b_from_a, inliers = flow.pose_from_matches(points, xy_b, seq.intrinsics)
+    truth = geometry.relative(torch.tensor(seq.world_from_cam[b]), torch.tensor(seq.world_from_cam[a])).numpy()
+    assert b_from_a is not None and len(inliers) >= 20
+    angle = np.degrees(np.arccos(np.clip((np.trace(b_from_a[:3, :3].T @ truth[:3, :3]) - 1) / 2, -1, 1)))
+    assert angle < 1.0
+    assert np.linalg.norm(b_from_a[:3, 3] - truth[:3, 3]) < 0.05 * np.linalg.norm(truth[:3, 3]) + 0.02
+    empty = _verified_matches(np.zeros((64, 64, 3), np.uint8), np.zeros((64, 64, 3), np.uint8), seq.intrinsics)
+    assert len(empty[0]) == 0
+
+
+def test_retrieval_pairs_revisits_and_does_not_depend_on_how_many_rows_are_scored_at_once(monkeypatch):
+    """Candidate pairs: the quadratic overlap (i, i + 2^k) and each keyframe's most similar ones
+    beyond LOCAL; a revisit (keyframe 29 looks like 1) is found, scored in blocks or at once."""
+    from flowcam_cli import matching
+
+    rng = np.random.default_rng(3)
+    bow = rng.random((30, 16)).astype(np.float32)
+    bow[29] = bow[1] + 1e-3
+    bow /= np.linalg.norm(bow, axis=1, keepdims=True)
+    at_once = matching.candidate_pairs(30, bow, retrieved=2)
+    assert matching.candidate_pairs(30, bow, retrieved=2, rows=7) == at_once
+    assert (1, 29) in at_once and (0, 2) in at_once and (0, 16) in at_once and (0, 1) not in at_once
+    assert all(b - a >= matching.LOCAL for a, b in set(at_once) - set(matching.candidate_pairs(30, None)))

@@ -1,0 +1,34 @@
+"""Threads: --threads bounds numpy's BLAS as well as OpenCV, torch and Ceres; the default never raises
+a count the user set."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from flowcam_cli.commands import batch
+
+_BLAS_THREADS = """
+import json, sys
+import numpy  # noqa: F401  (BLAS sizes its pool here, before any option is read)
+from threadpoolctl import threadpool_info
+from flowcam_cli.runtime import configure_threads
+configure_threads(None if sys.argv[1] == "default" else int(sys.argv[1]))
+print(json.dumps(sorted({pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"})))
+"""
+
+
+@pytest.mark.parametrize("threads, environment, expected", [
+    ("1", {}, [1]),  # poses --threads 1: numpy's BLAS too, not only OpenCV, torch and Ceres
+    ("default", {"OPENBLAS_NUM_THREADS": "1"}, [1]),  # the default never raises the user's count
+    ("3", {"OPENBLAS_NUM_THREADS": "1"}, [3]),  # an explicit --threads is what it says
+])
+def test_threads_bound_numpys_blas(threads, environment, expected):
+    env = {key: value for key, value in os.environ.items() if key not in batch.BLAS_THREAD_VARIABLES}
+    result = subprocess.run([sys.executable, "-c", _BLAS_THREADS, threads], env={**env, **environment},
+                            capture_output=True, text=True, check=True)
+    assert json.loads(result.stdout) == expected
