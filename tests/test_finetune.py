@@ -50,19 +50,26 @@ def test_a_few_steps_lower_the_loss_on_the_scene():
     assert loss() < 0.85 * before
 
 
-def test_finetune_rewrites_the_result_and_keeps_the_previous_numbers(scene):
+def test_finetune_rewrites_the_result_keeps_the_previous_numbers_and_reports_its_losses(scene):
+    """The loss it reports compares the means of the first and last steps (a quarter of them,
+    at least 1: here 2 of 4), not two single, noisy steps."""
     before = json.loads((scene / "summary.json").read_text())
-    result = runner.invoke(app, ["finetune", str(scene), "--steps", "3", "--checkpoint-every", "2"])
+    result = runner.invoke(app, ["finetune", str(scene), "--steps", "4", "--checkpoint-every", "3"])
     assert result.exit_code == 0, result.output
     after = json.loads((scene / "summary.json").read_text())
     assert after["command"] == "finetune"
     assert after["previous"]["refinement"] == before["refinement"]
-    assert after["finetune"]["steps"] == 3 and len(after["finetune"]["losses"]) == 3
+    assert after["finetune"]["steps"] == 4 and len(after["finetune"]["losses"]) == 4
     assert (scene / "finetune" / "checkpoint.pt").is_file()
     assert (scene / "sparse" / "0" / "images.bin").is_file()
     assert sorted(p.name for p in (scene / "images").iterdir()) == sorted(
         f"frame_{i:06d}.png" for i in before["keyframes"]["indices"])
-    assert load_checkpoint(scene / "finetune" / "checkpoint.pt").step == 3
+    assert load_checkpoint(scene / "finetune" / "checkpoint.pt").step == 4
+    info = after["finetune"]
+    first = np.mean([p["loss"] for p in info["losses"][:2]])
+    last = np.mean([p["loss"] for p in info["losses"][-2:]])
+    assert info["loss_window"] == 2 and info["loss_first"] == pytest.approx(first) and info["loss_last"] == pytest.approx(last)
+    assert f"loss {first:.4f} → {last:.4f}, means of the first and last 2 steps" in result.output
 
 
 def test_resume_continues_from_the_saved_step(scene):
@@ -126,18 +133,6 @@ def test_poses_with_inline_finetuning_keeps_the_adapted_weights(small_clip, tmp_
     summary = poses(small_clip, out, **QUICK, finetune_steps=2, refine="none")
     assert summary["finetune"]["steps"] == 2
     assert load_checkpoint(out / FINETUNE_CHECKPOINT).step == 2
-
-
-def test_finetune_losses_compare_different_steps(small_result, tmp_path):
-    out = tmp_path / "ft"
-    shutil.copytree(small_result, out)
-    result = runner.invoke(app, ["finetune", str(out), "--steps", "4", "--checkpoint-every", "10"])
-    assert result.exit_code == 0, result.output
-    info = json.loads((out / "summary.json").read_text())["finetune"]
-    first = np.mean([p["loss"] for p in info["losses"][:2]])
-    last = np.mean([p["loss"] for p in info["losses"][-2:]])
-    assert info["loss_window"] == 2 and info["loss_first"] == pytest.approx(first) and info["loss_last"] == pytest.approx(last)
-    assert f"loss {first:.4f} → {last:.4f}, means of the first and last 2 steps" in result.output
 
 
 def test_ctrl_c_during_inline_finetuning_leaves_nothing(small_clip, tmp_path, monkeypatch):

@@ -132,7 +132,7 @@ def _distort(images: np.ndarray, intrinsics: np.ndarray, k1: float) -> list[np.n
     return [cv2.remap(im, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT) for im in images]
 
 
-@pytest.mark.parametrize("known, frames, size", [(False, 48, (256, 192)), (True, 24, (160, 120))],
+@pytest.mark.parametrize("known, frames, size", [(False, 40, (256, 192)), (True, 24, (160, 120))],
                          ids=["intrinsics unknown", "nominal intrinsics"])
 def test_radial_distortion_is_recovered(tmp_path, known, frames, size):
     """(With the intrinsics known, the distortion alone is refined: a smaller clip does.)"""
@@ -142,7 +142,7 @@ def test_radial_distortion_is_recovered(tmp_path, known, frames, size):
     path = write_video(tmp_path / "lens.mp4", _distort(seq.images, seq.intrinsics, k1), fps=15.0)
     k = seq.intrinsics
     flags = {"intrinsics": (k[0, 0], k[1, 1], k[0, 2], k[1, 2]), "camera_model": "simple_radial"} if known else {}
-    summary = poses(path, tmp_path / "out", resolution=size[0], **flags)
+    summary = poses(path, tmp_path / "out", resolution=size[0], **flags, **GEOMETRY_ONLY)
     camera = pycolmap.Reconstruction(str(tmp_path / "out" / "sparse" / "0")).cameras[1]
     assert camera.model.name == "SIMPLE_RADIAL"
     assert camera.params[3] == pytest.approx(k1, abs=0.03)  # measured: within 0.01
