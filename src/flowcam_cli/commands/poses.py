@@ -107,7 +107,8 @@ class PosesOptions:
 STAGE_OPTIONS = {f.name: f.default_factory for f in fields(PosesOptions) if f.default_factory is not MISSING}
 RUN_FLAGS = tuple(f.name for f in fields(PosesOptions) if f.name not in STAGE_OPTIONS)
 FLAG_STAGE = {f.name: stage for stage, cls in STAGE_OPTIONS.items() for f in fields(cls)}
-assert len(FLAG_STAGE) == sum(len(fields(cls)) for cls in STAGE_OPTIONS.values()), "option names must be unique"
+if len(FLAG_STAGE) != sum(len(fields(cls)) for cls in STAGE_OPTIONS.values()):  # a developer's slip, said at import
+    raise TypeError("two stages have an option of the same name: from_flags and settings need them unique")
 
 
 def _version() -> str:
