@@ -57,7 +57,7 @@ def make_inputs(inputs: Path) -> None:
         synthetic.write_sequence(seq, folder)
 
 
-def run(work: Path, name: str, only: list[str] | None, against: Path | None) -> int:
+def run(work: Path, name: str, only: list[str] | None, against: Path | None, new_keys: bool = False) -> int:
     inputs = work / "inputs"
     make_inputs(inputs)
     target = work / name
@@ -75,7 +75,7 @@ def run(work: Path, name: str, only: list[str] | None, against: Path | None) -> 
         if done.returncode:
             row["stderr"] = done.stderr.strip().splitlines()[-1:]
         if against is not None:
-            problems = compare(against / case, out)
+            problems = compare(against / case, out, new_keys=new_keys)
             row["same"] = not problems
             row["differences"] = problems[:10]
             failures += bool(problems)
@@ -142,8 +142,10 @@ def _model_differences(a: Path, b: Path, tolerance: float) -> list[str]:
     return out
 
 
-def compare(a: Path, b: Path, tolerance: float = 1e-9) -> list[str]:
-    """What differs between two `flowcam poses` folders (empty: the same results)."""
+def compare(a: Path, b: Path, tolerance: float = 1e-9, new_keys: bool = False) -> list[str]:
+    """What differs between two `flowcam poses` folders (empty: the same results); with
+    `new_keys`, keys only the second's JSON files hold (a change that adds a figure) are not
+    differences."""
     if not (a / "summary.json").is_file() or not (b / "summary.json").is_file():
         return [f"{a if not (a / 'summary.json').is_file() else b}: no result"]
     out = []
@@ -161,7 +163,8 @@ def compare(a: Path, b: Path, tolerance: float = 1e-9) -> list[str]:
             continue
         if rel.suffix == ".json":
             left, right = (_strip(json.loads((root / rel).read_text())) for root in (a, b))
-            out += _json_differences(left, right, str(rel))
+            out += [d for d in _json_differences(left, right, str(rel))
+                    if not (new_keys and d.endswith("only in the second"))]
         elif (a / rel).read_bytes() != (b / rel).read_bytes():
             out.append(f"{rel}: bytes differ")
     for model in sorted(models):
@@ -177,16 +180,18 @@ def main() -> int:
     runner.add_argument("--name", required=True, help="this run's folder under --work")
     runner.add_argument("--cases", nargs="*", default=None, help="only these cases (example, orbit, orbit_k, ...)")
     runner.add_argument("--against", type=Path, default=None, help="compare each case with this earlier run")
+    runner.add_argument("--new-keys", action="store_true", help="keys only the new run's JSON holds are no difference")
     comparer = sub.add_parser("compare", help="compare two runs; exit 1 when anything differs")
     comparer.add_argument("first", type=Path)
     comparer.add_argument("second", type=Path)
     comparer.add_argument("--tolerance", type=float, default=1e-9)
+    comparer.add_argument("--new-keys", action="store_true", help="keys only the second run's JSON holds are no difference")
     args = parser.parse_args()
     if args.command == "run":
-        return 1 if run(args.work, args.name, args.cases, args.against) else 0
+        return 1 if run(args.work, args.name, args.cases, args.against, args.new_keys) else 0
     failures = 0
     for case in sorted(p.name for p in args.first.iterdir() if (p / "summary.json").is_file()):
-        problems = compare(args.first / case, args.second / case, args.tolerance)
+        problems = compare(args.first / case, args.second / case, args.tolerance, args.new_keys)
         print(json.dumps({"case": case, "same": not problems, "differences": problems[:20]}), flush=True)
         failures += bool(problems)
     return 1 if failures else 0

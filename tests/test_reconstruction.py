@@ -13,9 +13,10 @@ import pytest
 
 from flowcam_cli import colmap, reconstruction
 from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
+from flowcam_cli.reconstruction import ReconstructionOptions
 from flowcam_cli.training import synthetic
 
-from conftest import GEOMETRY_ONLY, known_intrinsics, poses, write_video
+from conftest import GEOMETRY_ONLY, QUICK, known_intrinsics, poses, write_video
 
 
 def test_a_cut_is_reconnected_in_one_model(tmp_path):
@@ -193,3 +194,25 @@ def test_the_focal_length_comes_from_the_feature_tracks_and_is_held(orbit_result
     assert again.focal_source.startswith("all tracks (the feature tracks alone gave no usable adjustment")
     assert again.camera["fx"] != pytest.approx(again.details["calibration"]["camera"]["fx"], rel=1e-6)
     assert again.focal_std_pct > 0
+
+
+def test_every_start_is_scored_on_held_out_tracks_and_the_rule_can_choose_by_them(small_clip, tmp_path):
+    """`init="all"` runs every start — the global mapper over flow and features, COLMAP's own
+    answer over the feature matches alone (as it is, and adjusted with the flow tracks), the
+    network's — and, with held-out feature tracks, scores each on them; `choose="held_out"`
+    takes the best score. Each start's cameras are kept for measuring."""
+    summary = poses(small_clip, tmp_path / "out", **{**QUICK, "resolution": 128}, init="all", held_out_share=0.2,
+                    choose="held_out")  # (at 64 px too few SIFT features for COLMAP to place every keyframe)
+    ref = summary["refinement"]
+    assert set(ref["starts"]) == {"global", "features", "features+tracks", "network"}
+    assert ref["held_out_tracks"] > 0 and ref["features_mapper"]["registered"] == summary["frames_total"]
+    scores = {name: start["held_out"] for name, start in ref["starts"].items()}
+    assert all(s["observations"] > 0 and 0 < s["within_px_share"] <= 1 for s in scores.values())
+    best = max(scores, key=lambda n: (round(scores[n]["within_px_share"], 3), -scores[n]["median_px"]))
+    assert ref["choice"] == {"rule": "held_out", "by_held_out": ref["start"], "by_observations": ref["choice"]["by_observations"]}
+    assert scores[ref["start"]]["within_px_share"] >= scores[best]["within_px_share"] - 1e-3
+    with np.load(tmp_path / "out" / "work" / "reconstruction" / "candidates.npz") as cameras:
+        assert sorted(cameras.files) == sorted(n.replace("+", "_plus_") for n in scores)
+        assert all(cameras[f].shape == (summary["frames_total"], 4, 4) for f in cameras.files)
+    default = ReconstructionOptions()
+    assert default.held_out_share == 0 and default.choose == "observations"  # measured not to tell the starts apart yet

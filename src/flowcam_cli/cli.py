@@ -197,8 +197,10 @@ def poses(
         str, typer.Option(help="Where bundle adjustment starts: 'auto' (COLMAP's global mapper over flow and "
                                "feature matches, and FlowCam's chained poses too where it fails or leaves doubts; "
                                "the one that keeps more observations within the outlier bound wins), 'global', "
-                               "'network'; for measuring what the network's start is worth, the network-free "
-                               "'constant-velocity' and 'essential' (essential-matrix odometry).")
+                               "'network', 'features' (COLMAP's global mapper over the feature matches alone, as "
+                               "it is and adjusted with the flow tracks); for measuring what each start is worth, "
+                               "'all' of those, and the network-free 'constant-velocity' and 'essential' "
+                               "(essential-matrix odometry).")
     ] = "auto",
     feature_matches: Annotated[
         bool, typer.Option("--feature-matches/--no-feature-matches",

@@ -533,15 +533,18 @@ GLOBAL_MAPPER_TRACKS = 2000
 
 def global_mapping(names: list[str], camera: pycolmap.Camera, keypoints: list[np.ndarray],
                    pairs: list[tuple[int, int]], matches: list[np.ndarray], *, intrinsics_known: bool,
-                   work: Path, seed: int = 0, trust_prior: bool = False) -> tuple[list[dict[int, np.ndarray]], pycolmap.Camera | None, dict]:
+                   work: Path, seed: int = 0, trust_prior: bool = False,
+                   as_colmap: bool = False) -> tuple[list[dict[int, np.ndarray]], pycolmap.Camera | None, dict]:
     """pycolmap's global mapper (rotation averaging, global positioning, bundle adjustment) on
     keyframes `names` with `keypoints` (frame → (n, 2) pixels of `camera`) and matches between
     keyframe `pairs` (keypoint indices, (m, 2)). One shared camera, held fixed when the
     intrinsics are known; otherwise calibrated over the view graph from the fundamental
     matrices first (its focal length only a starting value, unless `trust_prior`: an untrusted
     start far from the truth is corrected by the calibration, a trusted one is largely kept),
-    then refined with its distortion. Returns the models found (largest first), each
-    {frame: world_from_cam}, the refined camera of the largest, and a report."""
+    then refined with its distortion. By default a start for our own adjustment (a bounded set of
+    tracks, no retriangulation); `as_colmap`: the whole pipeline as COLMAP runs it, an answer of
+    its own. Returns the models found (largest first), each {frame: world_from_cam}, the
+    refined camera of the largest, and a report."""
     work.mkdir(parents=True, exist_ok=True)
     database = work / "database.db"
     database.unlink(missing_ok=True)
@@ -595,10 +598,11 @@ def global_mapping(names: list[str], camera: pycolmap.Camera, keypoints: list[np
         options.mapper.num_threads = threads
         options.mapper.bundle_adjustment.refine_focal_length = not intrinsics_known
         options.mapper.bundle_adjustment.refine_extra_params = not intrinsics_known
-        # a start for our own adjustment (which re-triangulates every track): positions from a
-        # bounded set of tracks are enough, and its retriangulation would be done twice
-        options.mapper.keep_max_num_tracks = GLOBAL_MAPPER_TRACKS
-        options.mapper.skip_retriangulation = True
+        if not as_colmap:
+            # a start for our own adjustment (which re-triangulates every track): positions from a
+            # bounded set of tracks are enough, and its retriangulation would be done twice
+            options.mapper.keep_max_num_tracks = GLOBAL_MAPPER_TRACKS
+            options.mapper.skip_retriangulation = True
         models = pycolmap.global_mapping(str(database), str(work), str(work / "models"), options)
     by_name = {name: frame for frame, name in enumerate(names)}
     found = []

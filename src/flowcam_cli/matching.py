@@ -148,6 +148,13 @@ def verify(xy_a: np.ndarray, xy_b: np.ndarray, matches: np.ndarray, intrinsics: 
 def feature_tracks(keypoints: list[np.ndarray], pairs: list[tuple[int, int]], matches: list[np.ndarray]) -> Tracks:
     """Chain verified matches into tracks (union-find over (keyframe, keypoint)); a track that
     would hold two keypoints of one keyframe is cut to its first."""
+    return track_nodes(keypoints, pairs, matches)[0]
+
+
+def track_nodes(keypoints: list[np.ndarray], pairs: list[tuple[int, int]],
+                matches: list[np.ndarray]) -> tuple[Tracks, np.ndarray]:
+    """`feature_tracks`, and per observation its keypoint as an index into all keyframes'
+    keypoints in order (keyframe 0's first)."""
     offsets = np.concatenate([[0], np.cumsum([len(k) for k in keypoints])])
     parent = np.arange(offsets[-1])
 
@@ -170,7 +177,7 @@ def feature_tracks(keypoints: list[np.ndarray], pairs: list[tuple[int, int]], ma
         used[offsets[b] + m[:, 1]] = True
     nodes = np.flatnonzero(used)
     if not len(nodes):
-        return Tracks(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2)), 0)
+        return Tracks(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2)), 0), np.zeros(0, np.int64)
     roots = np.array([find(n) for n in nodes])
     frame = np.searchsorted(offsets, nodes, side="right") - 1
     order = np.lexsort((frame, roots))
@@ -182,7 +189,7 @@ def feature_tracks(keypoints: list[np.ndarray], pairs: list[tuple[int, int]], ma
     keep = counts[point] >= 2
     remap = np.cumsum(counts >= 2) - 1
     xy = np.concatenate(keypoints)[nodes[keep]].astype(np.float64)
-    return Tracks(remap[point[keep]], frame[keep].astype(np.int64), xy, int((counts >= 2).sum()))
+    return Tracks(remap[point[keep]], frame[keep].astype(np.int64), xy, int((counts >= 2).sum())), nodes[keep]
 
 
 @dataclass

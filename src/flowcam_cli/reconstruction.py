@@ -12,8 +12,13 @@ FlowCam composes frame-to-frame poses, so it drifts. This stage runs in three ph
 2. `run_starts`: bundle adjustment (`adjustment.sparse_model`) from each start that `init` asks
    for — COLMAP's global mapper over flow and feature correspondences (on overlapping windows
    past `max_global_keyframes`, chained by the keyframes they share), and the network's chained
-   poses where the mapper fails or leaves doubts — then the start that keeps the most
-   observations within the outlier bound (then the lower error) is chosen. With unknown
+   poses where the mapper fails or leaves doubts; with `init="features"` (or "all") also
+   COLMAP's own answer on our keyframes, its global mapper over the feature matches alone, as
+   it is and adjusted with the flow tracks — then the start that keeps the most observations
+   within the outlier bound (then the lower error) is chosen. With `held_out_share`, that share
+   of the feature tracks is kept out of every adjustment and mapper and each start is scored on
+   it (`heldout`); `choose="held_out"` chooses by that score (measured so far not to tell the
+   starts apart: benchmarks/README.md, "Which start"). With unknown
    intrinsics (and `focal_from="features"`) the camera comes from an adjustment of the feature
    tracks alone where they determine it (`adjustment.feature_calibration`) and is held while
    all tracks adjust: chained flow pulls the focal length short.
@@ -32,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import colmap
+from . import colmap, heldout
 from .adjustment import (
     BA_ITERATIONS,
     CALIBRATION_OBSERVATIONS,
@@ -55,6 +60,7 @@ from .starts import (
     MAX_GLOBAL_KEYFRAMES,
     NETWORK_FREE_STARTS,
     bridge,
+    features_start,
     global_start,
     windowed_global_start,
 )
@@ -69,7 +75,8 @@ DEFAULT_MAX_OBSERVATIONS = 2_000_000  # about 3.5 GB of bundle adjustment; --max
 BYTES_PER_OBSERVATION = 2000  # peak memory per adjusted observation (global mapper, Ceres, covariance), with margin
 MEMORY_BASE = 750 * 2**20  # the resident memory before the adjustment (libraries and the other stages), with margin
 REFINE = ("ba", "none")
-INIT = ("auto", "network", "global") + tuple(NETWORK_FREE_STARTS)
+INIT = ("auto", "network", "global", "features", "all") + tuple(NETWORK_FREE_STARTS)
+CHOOSE = ("held_out", "observations")
 CAMERA_MODELS = ("auto",) + colmap.CAMERA_MODELS
 FOCAL_FROM = ("all", "features")
 
@@ -81,7 +88,8 @@ class ReconstructionOptions:
     constants of its rules (not flags: benchmarks and tests vary them with `dataclasses.replace`)."""
 
     refine: str = "ba"  # "ba": bundle adjustment over flow tracks; "none": feed-forward only
-    init: str = "auto"  # where the adjustment starts: "network", "global" (mapper), "auto" (both, the better)
+    init: str = "auto"  # where the adjustment starts: "network", "global" (mapper), "auto" (both, the better),
+    # "features" (COLMAP's global mapper over the feature matches alone), "all" (every start, for measuring)
     camera_model: str = "auto"  # auto (radial distortion estimated when the intrinsics are unknown), pinhole, ...
     distortion: tuple[float, ...] | None = None  # k1, k2[, p1, p2] with the given intrinsics
     flow_confidence: float = 0.0  # the share of each pair's flow-track steps the network trusts least, cut (0: off)
@@ -94,10 +102,12 @@ class ReconstructionOptions:
     max_global_keyframes: int = tuning(MAX_GLOBAL_KEYFRAMES)
     global_window: int = tuning(GLOBAL_WINDOW)
     global_window_overlap: int = tuning(GLOBAL_WINDOW_OVERLAP)
+    held_out_share: float = tuning(0.0)  # of the feature tracks, kept out of every adjustment to score the starts
+    choose: str = tuning("observations")  # the rule among the starts: "observations" (kept), or "held_out" (score)
 
     def check(self) -> None:
         for name, allowed in (("refine", REFINE), ("init", INIT), ("camera_model", CAMERA_MODELS),
-                              ("focal_from", FOCAL_FROM)):
+                              ("focal_from", FOCAL_FROM), ("choose", CHOOSE)):
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"--{name.replace('_', '-')} {getattr(self, name)!r}: choose one of {', '.join(allowed)}")
         if self.distortion is not None and (len(self.distortion) not in (1, 2, 4)
@@ -299,6 +309,8 @@ class PreparedTracks:
     all_tracks: Tracks  # flow and feature tracks with the bridges' links, thinned and bounded
     calibration_tracks: Tracks | None  # the feature tracks that set an unknown focal length
     unbridged: list[tuple[int, int]]  # broken pairs no feature match re-localised
+    features: object | None  # the feature matches the adjustments and mappers see (held-out ones removed)
+    held_out: Tracks  # the feature tracks no adjustment or mapper sees, to score the starts by
     max_observations: int
     stats: dict
     warnings: list[str]
@@ -333,7 +345,8 @@ def prepare_tracks(inputs: ReconstructionInputs, options: ReconstructionOptions)
         dropped = observations - len(tracks.point)
     if options.track_span:
         tracks = split_by_span(tracks, options.track_span)
-    features = inputs.features
+    features, held_out = (heldout.split(inputs.features, options.held_out_share) if inputs.features is not None
+                          else (None, heldout.empty()))
     world_from_cam, links, bridges, placed = bridge(inputs.world_from_cam, inputs.intrinsics, inputs.depth, size,
                                                     inputs.broken, features)
     for b in placed:
@@ -354,14 +367,15 @@ def prepare_tracks(inputs: ReconstructionInputs, options: ReconstructionOptions)
              "feature_tracks": features.tracks.count if features is not None else 0,
              "flow_confidence_share": options.flow_confidence, "flow_steps_cut_by_confidence": steps_cut,
              "flow_observations_dropped_by_confidence": dropped, "track_span": options.track_span,
-             "flow_observations_dropped_at_breaks": cut_at_breaks}
+             "flow_observations_dropped_at_breaks": cut_at_breaks, "held_out_tracks": held_out.count}
     if share < 1:
         stats["observations_share"] = share
         warnings.append(f"the bundle adjustment used {100 * share:.0f} % of the {uncapped} track observations, to "
                         f"stay within the memory bound (--max-memory)")
     return PreparedTracks(camera, refine_focal, refine_extra, options.camera_model == "auto", world_from_cam,
                           pose_source, tracks, all_tracks, calibration_tracks,
-                          [tuple(e["pair"]) for e in bridges if not e["bridged"]], cap, stats, warnings)
+                          [tuple(e["pair"]) for e in bridges if not e["bridged"]], features, held_out, cap, stats,
+                          warnings)
 
 
 # -- 2. the starts ----------------------------------------------------------------------------
@@ -421,19 +435,19 @@ def run_starts(prepared: PreparedTracks, inputs: ReconstructionInputs, options: 
     starts: dict = {}
     reasons: list[str] = []
     total = prepared.ba_iterations
-    if adjust and start in ("auto", "global") and frames >= 3:
+    if adjust and start in ("auto", "global", "all") and frames >= 3:
         # the mapper's input bounded like the adjustment's: its memory grows with the correspondences
         known = not prepared.refine_focal
         if frames > options.max_global_keyframes:
             world, mapped, report = windowed_global_start(
-                inputs.names, prepared.camera, prepared.flow_tracks, inputs.features, prepared.world_from_cam,
+                inputs.names, prepared.camera, prepared.flow_tracks, prepared.features, prepared.world_from_cam,
                 intrinsics_known=known, folder=folder, max_observations=prepared.max_observations, reporter=reporter,
                 size=options.global_window, overlap=options.global_window_overlap)
         else:
             with reporter.stage("global mapper", total=None):
                 world, mapped, report = global_start(inputs.names, prepared.camera,
                                                      bounded(prepared.flow_tracks, prepared.max_observations)[0],
-                                                     inputs.features, intrinsics_known=known, folder=folder)
+                                                     prepared.features, intrinsics_known=known, folder=folder)
         stats["global_mapper"] = report
         registered = 0 if world is None else int(np.isfinite(world[:, 0, 0]).sum())
         report["registered"] = registered
@@ -449,7 +463,19 @@ def run_starts(prepared: PreparedTracks, inputs: ReconstructionInputs, options: 
         else:
             reasons = [f"the global mapper registered {registered} of {frames} keyframes"
                        + (f" in {len(report['models'])} pieces" if len(report.get("models", [])) > 1 else "")]
-    if start == "network" or not adjust or (start == "auto" and (reasons or not starts)):
+    if (adjust and start in ("features", "all") and 3 <= frames <= options.max_global_keyframes
+            and prepared.features is not None and len(prepared.features.pairs)):
+        with reporter.stage("global mapper (features)", total=None):
+            world, mapped, report = features_start(inputs.names, prepared.camera, prepared.features,
+                                                   intrinsics_known=not prepared.refine_focal, folder=folder)
+        stats["features_mapper"] = report
+        report["registered"] = 0 if world is None else int(np.isfinite(world[:, 0, 0]).sum())
+        if report["registered"] == frames:
+            starts["features"] = _held(prepared, views, options, world, mapped)
+            with reporter.stage("bundle adjustment (features start)", total=total) as advance:
+                starts["features+tracks"] = adjust_start(prepared, views, options, world, mapped, advance,
+                                                         init="triangulate")
+    if start in ("network", "all") or not adjust or (start == "auto" and (reasons or not starts)):
         with reporter.stage("bundle adjustment (network start)" if adjust else "sparse points",
                             total=total if adjust else None) as advance:
             starts["network"] = adjust_start(prepared, views, options, prepared.world_from_cam, prepared.camera,
@@ -465,14 +491,43 @@ def run_starts(prepared: PreparedTracks, inputs: ReconstructionInputs, options: 
                         "kept the feed-forward poses")
         usable = {"network": _unadjusted(prepared, views, options)}
         adjust = False
-    scores = {name: (result[1]["observations_kept"], -result[1]["reprojection_error_px_after"])
-              for name, result in usable.items()}
-    chosen = max(scores, key=scores.get)
+    kept = {name: (result[1]["observations_kept"], -result[1]["reprojection_error_px_after"])
+            for name, result in usable.items()}
+    held = {name: heldout.score(colmap.read_model(result[0], frames)[0], colmap.read_camera(result[0]),
+                                prepared.held_out) for name, result in starts.items()}
+    by_held_out = None
+    for name in usable:
+        if by_held_out is None or heldout.better(held[name], held[by_held_out]):
+            by_held_out = name
+    by_observations = max(kept, key=kept.get)
+    rule = options.choose if held.get(by_held_out) is not None else "observations"
+    chosen = by_held_out if rule == "held_out" else by_observations
     stats["start"] = chosen
+    stats["choice"] = {"rule": rule, "by_held_out": by_held_out, "by_observations": by_observations}
     stats["starts"] = {name: {"observations_kept": r[1]["observations_kept"],
-                              "reprojection_error_px": r[1]["reprojection_error_px_after"]}
+                              "reprojection_error_px": r[1]["reprojection_error_px_after"], "held_out": held[name]}
                        for name, r in starts.items()}
+    _save_candidates(folder, {name: colmap.read_model(r[0], frames)[0] for name, r in starts.items()})
     return Starts(usable, chosen, adjust, stats, warnings)
+
+
+def _held(prepared: PreparedTracks, views: Views, options: ReconstructionOptions, world: np.ndarray, camera):
+    """A start as it is (COLMAP's own answer: its cameras and camera held): the tracks
+    triangulated from it, observations beyond the outlier bound dropped."""
+    rec, stats, _ = sparse_model(world, camera, views, prepared.all_tracks, options, adjust=False, refine_focal=False,
+                                 refine_extra=False, advance=lambda n=1: None, init="triangulate")
+    stats["outliers_removed"] += colmap.remove_outliers(rec, options.outlier_px)
+    frames = len(views.names)
+    stats.update(reprojection_error_px_after=colmap.mean_reprojection_error(rec), rms_px=colmap.reprojection_rms(rec),
+                 points3D=int(rec.num_points3D()), observations_kept=int(colmap.observation_counts(rec, frames).sum()))
+    if prepared.refine_focal:
+        stats["focal_source"] = "COLMAP's global mapper over the feature matches"
+    return rec, stats, True
+
+
+def _save_candidates(folder: Path, cameras: dict[str, np.ndarray]) -> None:
+    """Every start's cameras (work/reconstruction/candidates.npz), to measure what each is worth."""
+    np.savez(folder / "candidates.npz", **{name.replace("+", "_plus_"): world for name, world in cameras.items()})
 
 
 def _doubts(result, frames: int) -> list[str]:
@@ -565,6 +620,10 @@ def describe(prepared: PreparedTracks, starts: Starts, inputs: ReconstructionInp
                             "adjustment" if i in filled else
                             "global mapper over flow and feature matches, then bundle adjustment")
                            for i, s in enumerate(pose_source)]
+        elif starts.chosen.startswith("features"):
+            how = ("COLMAP's global mapper over the feature matches" if starts.chosen == "features" else
+                   "COLMAP's global mapper over the feature matches, then bundle adjustment with the flow tracks")
+            pose_source = [s if s.startswith("not registered") else how for s in pose_source]
         else:
             pose_source = [s if s == "static" or s.startswith("not registered") else
                            f"bundle adjustment (started from: {s})" for s in pose_source]

@@ -143,6 +143,24 @@ def global_models(names, camera, tracks, features, *, intrinsics_known, folder):
     return models, (camera if intrinsics_known else mapped_camera), report
 
 
+def features_start(names, camera, features, *, intrinsics_known, folder):
+    """COLMAP's own answer on our keyframes: its global mapper over the verified feature matches
+    alone, run as COLMAP runs it (all tracks, retriangulation). Returns the cameras (NaN where it
+    placed none; each model in a frame of its own), its camera and a report; None for the
+    cameras where it placed none."""
+    models, mapped, report = colmap.global_mapping(
+        names, camera, [k.astype(np.float64) for k in features.keypoints], list(features.pairs), list(features.matches),
+        intrinsics_known=intrinsics_known, work=folder / "features", as_colmap=True)
+    shutil.rmtree(folder / "features", ignore_errors=True)
+    if not models:
+        return None, None, report
+    world = np.full((len(names), 4, 4), np.nan)
+    for model in models:
+        for frame, matrix in model.items():
+            world[frame] = matrix
+    return world, (camera if intrinsics_known else mapped), report
+
+
 def global_start(names, camera, tracks, features, *, intrinsics_known, folder):
     """The keyframes placed by the global mapper (all its models, each in its own frame; NaN
     where none placed one), the camera and a report; None for the poses where it placed none."""

@@ -1,0 +1,107 @@
+"""An accuracy signal no adjustment optimises: feature tracks held out of every adjustment and of
+the global mapper, triangulated and reprojected under a candidate's cameras.
+
+A fixed share of the feature tracks seen by at least MIN_VIEWS keyframes (chosen by a hash of
+the track, so the same ones every run) is set aside before anything is solved: their matches
+leave the verified pairs the mappers read, their observations leave the tracks the adjustments
+read. A candidate's cameras are scored by triangulating each held-out track from them and
+reprojecting it into every keyframe that saw it: cameras that are wrong relative to each other
+(a wrong rotation, a baseline of the wrong length: scale drift) cannot place one point where
+three or more views saw it, while a solution that merely fits its own observations gains
+nothing. The score is the share of held-out observations within INLIER_PX (over all of them: a
+keyframe a candidate did not place counts against it), with the median error beside it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .tracks import Tracks
+
+HELD_OUT_SHARE = 0.2  # of the feature tracks seen by at least MIN_VIEWS keyframes
+MIN_VIEWS = 3  # a track of two views says nothing a pair's epipolar geometry does not
+INLIER_PX = 2.0  # a held-out observation within this reprojection error agrees with the cameras
+
+
+def _chosen(count: int, share: float) -> np.ndarray:
+    """Which of `count` tracks are held out: a fixed hash of the track's index."""
+    ids = np.arange(count, dtype=np.uint64)
+    hashed = (ids * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(40)
+    return (hashed % np.uint64(1000)) < np.uint64(round(1000 * share))
+
+
+def empty() -> Tracks:
+    return Tracks(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2)), 0)
+
+
+def split(features, share: float = HELD_OUT_SHARE):
+    """The feature matches without the held-out tracks (a `matching.FeatureMatches`: pairs, their
+    remaining matches and the tracks built again from them) and the held-out tracks (`Tracks`)."""
+    from .matching import FeatureMatches, feature_tracks, track_nodes
+
+    tracks, nodes = track_nodes(features.keypoints, features.pairs, features.matches)
+    if share <= 0 or not tracks.count:
+        return features, empty()
+    out = _chosen(tracks.count, share) & (tracks.lengths() >= MIN_VIEWS)
+    held = tracks.keep(out)
+    held_nodes = np.zeros(sum(len(k) for k in features.keypoints), bool)
+    held_nodes[nodes[out[tracks.point]]] = True
+    offsets = np.concatenate([[0], np.cumsum([len(k) for k in features.keypoints])])
+    kept = [m[~(held_nodes[offsets[a] + m[:, 0]] | held_nodes[offsets[b] + m[:, 1]])]
+            for (a, b), m in zip(features.pairs, features.matches)]
+    stats = {**features.stats, "held_out_tracks": held.count, "held_out_observations": int(len(held.point))}
+    return FeatureMatches(features.keypoints, features.pairs, kept, feature_tracks(features.keypoints, features.pairs,
+                                                                                  kept), stats), held
+
+
+def reprojection_px(world_from_cam: np.ndarray, intrinsics: np.ndarray, held: Tracks) -> np.ndarray:
+    """Per held-out observation (pinhole pixels), its reprojection error (pixels) after the track
+    is triangulated from the cameras (frame, 4, 4); inf where a camera is missing (NaN), the
+    track cannot be triangulated, or the point lies behind the camera."""
+    from .adjustment import triangulate
+
+    out = np.full(len(held.point), np.inf)
+    placed = np.isfinite(world_from_cam).all((1, 2))
+    usable = placed[held.frame]
+    if not usable.any():
+        return out
+    visible = Tracks(held.point[usable], held.frame[usable], held.xy[usable], held.count)
+    enough = np.bincount(visible.point, minlength=held.count) >= 2
+    world = np.where(placed[:, None, None], world_from_cam, np.eye(4))
+    points, _ = triangulate(visible, world, intrinsics, max_error_px=np.inf, min_angle_deg=0.0)
+    cam_from_world = np.linalg.inv(world)
+    local = np.einsum("nij,nj->ni", cam_from_world[held.frame, :3],
+                      np.concatenate([points[held.point], np.ones((len(held.point), 1))], 1))
+    front = local[:, 2] > 1e-9
+    projected = (local @ intrinsics.T)[:, :2] / np.where(front, local[:, 2], 1.0)[:, None]
+    error = np.linalg.norm(projected - held.xy, axis=1)
+    ok = usable & enough[held.point] & front & np.isfinite(error)
+    out[ok] = error[ok]
+    return out
+
+
+def score(world_from_cam: np.ndarray, camera, held: Tracks) -> dict | None:
+    """A candidate's score on the held-out tracks (`camera`: the pycolmap camera its cameras were
+    adjusted with; the observations are undistorted by it): the share within INLIER_PX over all
+    held-out observations, the median error of those it could score, and how many it scored.
+    None without held-out tracks."""
+    from . import colmap
+
+    if not len(held.point):
+        return None
+    pinhole = Tracks(held.point, held.frame, colmap.pinhole_pixels(camera, held.xy), held.count)
+    error = reprojection_px(world_from_cam, np.array(camera.calibration_matrix(), np.float64), pinhole)
+    scored = np.isfinite(error)
+    return {"tracks": int(held.count), "observations": int(len(held.point)), "scored": int(scored.sum()),
+            "within_px_share": float((error <= INLIER_PX).mean()),
+            "median_px": float(np.median(error[scored])) if scored.any() else float("inf"), "within_px": INLIER_PX}
+
+
+def better(a: dict | None, b: dict | None) -> bool:
+    """Whether score `a` is better than `b`: more held-out observations within the bound (to
+    within one in a thousand), then the smaller median error."""
+    if a is None or b is None:
+        return a is not None
+    if abs(a["within_px_share"] - b["within_px_share"]) > 1e-3:
+        return a["within_px_share"] > b["within_px_share"]
+    return a["median_px"] < b["median_px"]
