@@ -41,15 +41,23 @@ def default_sequences() -> list[str]:
     return shared + [f"synthetic_{k}" for k in SYNTHETIC_KINDS]
 
 
-def run(seq: dict, out: Path, known: bool, held_out_share: float) -> dict:
-    """One `flowcam poses --init all` run (in this process: the held-out share is no flag) and
-    every start's row."""
+CONFIGS = {  # the reconstruction's options of each way of choosing a start
+    "all": lambda share: {"init": "all", "held_out_share": share},  # every start, to measure each
+    "default": lambda share: {},  # today's: init auto, by observations kept
+    "answer": lambda share: {"auto_features": True, "held_out_share": share, "choose": "held_out"},  # auto and
+    # COLMAP's own answer, chosen by the held-out score
+}
+
+
+def run(seq: dict, out: Path, known: bool, held_out_share: float, config: str = "all") -> dict:
+    """One `flowcam poses` run with the reconstruction options of `config` (in this process: some
+    are no flags) and every start's row."""
     from flowcam_cli.commands.poses import PosesOptions, run_poses
     from flowcam_cli.errors import FlowcamError
     from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
     from flowcam_cli.summary import Summary
 
-    flags = {"init": "all", "held_out_share": held_out_share, "overwrite": True}
+    flags = {**CONFIGS[config](held_out_share), "overwrite": True}
     if known:
         flags["intrinsics"] = tuple(seq["K"])
     tick = time.perf_counter()
@@ -85,6 +93,9 @@ def main() -> int:
     parser.add_argument("--no-intrinsics", action="store_true", help="run without the true intrinsics")
     parser.add_argument("--runs", type=int, default=1, help="runs per sequence (the adjustment varies between runs)")
     parser.add_argument("--held-out-share", type=float, default=0.2, help="of the feature tracks, held out to score by")
+    parser.add_argument("--configs", nargs="+", default=["all"], choices=tuple(CONFIGS),
+                        help="ways of choosing the start to run: 'all' (every start, each scored), 'default' "
+                             "(today's auto), 'answer' (auto and COLMAP's own answer, by the held-out score)")
     parser.add_argument("--work", type=Path, default=None, help="scratch folder (kept)")
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
     args = parser.parse_args()
@@ -95,27 +106,39 @@ def main() -> int:
     print("|---|---|---|---|---|---|---|---|---|")
     for name in args.sequences or default_sequences():
         seq = prepare_sequence(name, work)
-        for k in range(args.runs):
-            result = run(seq, work / f"{seq['name']}_{'k' if not args.no_intrinsics else 'nok'}_{k}",
-                         not args.no_intrinsics, args.held_out_share)
-            result.update(sequence=seq["name"], run=k)
-            results.append(result)
-            if "error" in result:
-                print(f"| {seq['name']} | {k} | failed: {result['error'][0][:80]} ||||||")
-                continue
-            choice = result["choice"] or {}
-            for row in result["rows"]:
-                share = "-" if row["held_out_share"] is None else f"{row['held_out_share']:.4f}"
-                median = "-" if row["held_out_median_px"] is None else f"{row['held_out_median_px']:.3f}"
-                print(f"| {seq['name']} | {k} | {row['start']} | {row['ate_pct']:.3f} | {share} | {median} | "
-                      f"{row['observations_kept']} | {'yes' if choice.get('by_held_out') == row['start'] else ''} | "
-                      f"{'yes' if choice.get('by_observations') == row['start'] else ''} |", flush=True)
-            best = min(result["rows"], key=lambda r: r["ate_pct"])["start"]
-            result["held_out_picked_the_best"] = choice.get("by_held_out") == best
-            print(f"| {seq['name']} | {k} | final: {result['chosen']} ({result['verdict']}, {result['keyframes']} "
-                  f"keyframes, {result['seconds']:.0f} s) | {result['final_ate_pct']:.3f} | best: {best} ||||", flush=True)
-        if args.json:
-            args.json.write_text(json.dumps(results, indent=1, default=str))
+        for config in args.configs:
+            finals = []
+            for k in range(args.runs):
+                result = run(seq, work / f"{seq['name']}_{'nok' if args.no_intrinsics else 'k'}_{config}_{k}",
+                             not args.no_intrinsics, args.held_out_share, config)
+                result.update(sequence=seq["name"], run=k, config=config)
+                results.append(result)
+                if "error" in result:
+                    print(f"| {seq['name']} | {config} {k} | failed: {result['error'][0][:80]} ||||||")
+                    continue
+                finals.append((result["final_ate_pct"], result["seconds"], result["chosen"]))
+                if config != "all":
+                    continue
+                choice = result["choice"] or {}
+                for row in result["rows"]:
+                    share = "-" if row["held_out_share"] is None else f"{row['held_out_share']:.4f}"
+                    median = "-" if row["held_out_median_px"] is None else f"{row['held_out_median_px']:.3f}"
+                    print(f"| {seq['name']} | {k} | {row['start']} | {row['ate_pct']:.3f} | {share} | {median} | "
+                          f"{row['observations_kept']} | {'yes' if choice.get('by_held_out') == row['start'] else ''} | "
+                          f"{'yes' if choice.get('by_observations') == row['start'] else ''} |", flush=True)
+                best = min(result["rows"], key=lambda r: r["ate_pct"])["start"]
+                result["held_out_picked_the_best"] = choice.get("by_held_out") == best
+                print(f"| {seq['name']} | {k} | final: {result['chosen']} ({result['verdict']}, {result['keyframes']} "
+                      f"keyframes, {result['seconds']:.0f} s) | {result['final_ate_pct']:.3f} | best: {best} ||||",
+                      flush=True)
+            if config != "all" and finals:
+                ates, seconds = sorted(f[0] for f in finals), sorted(f[1] for f in finals)
+                print(f"| {seq['name']} | {config} | median of {len(finals)}: ATE {ates[len(ates) // 2]:.3f} % "
+                      f"({ates[0]:.3f}–{ates[-1]:.3f}), {seconds[len(seconds) // 2]:.0f} s "
+                      f"({seconds[0]:.0f}–{seconds[-1]:.0f}); starts {', '.join(f[2] for f in finals)} ||||||",
+                      flush=True)
+            if args.json:
+                args.json.write_text(json.dumps(results, indent=1, default=str))
     return 0
 
 

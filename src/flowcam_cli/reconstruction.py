@@ -104,6 +104,7 @@ class ReconstructionOptions:
     global_window_overlap: int = tuning(GLOBAL_WINDOW_OVERLAP)
     held_out_share: float = tuning(0.0)  # of the feature tracks, kept out of every adjustment to score the starts
     choose: str = tuning("observations")  # the rule among the starts: "observations" (kept), or "held_out" (score)
+    auto_features: bool = tuning(False)  # init "auto" also tries COLMAP's own answer (as it is, not adjusted)
 
     def check(self) -> None:
         for name, allowed in (("refine", REFINE), ("init", INIT), ("camera_model", CAMERA_MODELS),
@@ -463,7 +464,8 @@ def run_starts(prepared: PreparedTracks, inputs: ReconstructionInputs, options: 
         else:
             reasons = [f"the global mapper registered {registered} of {frames} keyframes"
                        + (f" in {len(report['models'])} pieces" if len(report.get("models", [])) > 1 else "")]
-    if (adjust and start in ("features", "all") and 3 <= frames <= options.max_global_keyframes
+    with_features = start in ("features", "all") or (start == "auto" and options.auto_features)
+    if (adjust and with_features and 3 <= frames <= options.max_global_keyframes
             and prepared.features is not None and len(prepared.features.pairs)):
         with reporter.stage("global mapper (features)", total=None):
             world, mapped, report = features_start(inputs.names, prepared.camera, prepared.features,
@@ -472,9 +474,10 @@ def run_starts(prepared: PreparedTracks, inputs: ReconstructionInputs, options: 
         report["registered"] = 0 if world is None else int(np.isfinite(world[:, 0, 0]).sum())
         if report["registered"] == frames:
             starts["features"] = _held(prepared, views, options, world, mapped)
-            with reporter.stage("bundle adjustment (features start)", total=total) as advance:
-                starts["features+tracks"] = adjust_start(prepared, views, options, world, mapped, advance,
-                                                         init="triangulate")
+            if start != "auto":
+                with reporter.stage("bundle adjustment (features start)", total=total) as advance:
+                    starts["features+tracks"] = adjust_start(prepared, views, options, world, mapped, advance,
+                                                             init="triangulate")
     if start in ("network", "all") or not adjust or (start == "auto" and (reasons or not starts)):
         with reporter.stage("bundle adjustment (network start)" if adjust else "sparse points",
                             total=total if adjust else None) as advance:
