@@ -74,7 +74,8 @@ def test_batch_statuses_skip_what_is_done_and_report_everything(videos, tmp_path
     statuses = {row["name"]: row["status"] for row in report["videos"]}
     assert statuses == {"orbit": "done", "forward": "done", "broken": "failed"}
     rows = {row["name"]: row for row in report["videos"]}
-    assert rows["orbit"]["keyframes"] > 3 and rows["orbit"]["verdict"] and rows["orbit"]["seconds"] > 0
+    orbit = rows["orbit"]
+    assert orbit["keyframes"] > 3 and orbit["verdict"] and orbit["depth_verdict"] and orbit["seconds"] > 0
     assert "cannot open" in rows["broken"]["error"]
     assert (root / "logs" / "broken.log").read_text().count("error") == 1
     stamp = (root / "orbit" / "summary.json").stat().st_mtime_ns

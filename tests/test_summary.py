@@ -21,6 +21,7 @@ def test_a_summary_reads_back_as_written_with_typed_figures(small_result):
     assert summary.refinement.observations_per_frame == written["refinement"]["observations_per_frame"]
     assert summary.refinement.adjusted == (written["refinement"]["mode"] == "ba")
     assert summary.verdict.overall == summary.overall == written["verdict"]["overall"]
+    assert summary.depth_verdict.overall == written["depth_verdict"]["overall"]
     assert summary.indices == written["keyframes"]["indices"] and summary.scene_scale == written["scale"]["scene_scale"]
     assert read_result(small_result).to_dict() == summary.to_dict()
 
@@ -47,6 +48,8 @@ def test_a_summary_of_another_layout_is_refused_with_the_reason(small_result, tm
         Summary.from_dict({k: v for k, v in record.items() if k != "images"})
     older = {k: v for k, v in record.items() if k != "schema_version"}  # before the layout had a version
     assert Summary.from_dict(older).schema_version == 1
+    first = {k: v for k, v in older.items() if k != "depth_verdict"}  # schema 1: one verdict, the poses'
+    assert Summary.from_dict(first).depth_verdict is None
     (tmp_path / "summary.json").write_text("{not json")
     with pytest.raises(InputError, match="unreadable"):
         Summary.read(tmp_path)

@@ -1,5 +1,7 @@
-"""The verdict: never good for an untrained network or an impossible focal length, weak where the
-motion does not determine the focal length."""
+"""The verdicts on the poses and on the depth: never good for an impossible focal length or
+unadjusted poses, weak where the motion does not determine the focal length; the network's
+disagreement is a note that lowers neither, and the depth is weak where an unreliable network
+fills most of it."""
 
 from __future__ import annotations
 
@@ -7,10 +9,11 @@ import numpy as np
 
 from flowcam_cli import colmap, verdict
 from flowcam_cli.errors import GeometryError
+from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
 from flowcam_cli.model import FlowCamModel, ModelConfig, save_checkpoint
 from flowcam_cli.training import synthetic
 
-from conftest import noisy_scene, poses, write_video
+from conftest import known_intrinsics, noisy_scene, poses, write_video
 
 
 def test_a_focal_length_the_motion_does_not_determine_is_called_weak():
@@ -32,17 +35,49 @@ def test_a_focal_length_the_motion_does_not_determine_is_called_weak():
     assert not any(undetermined in r for r in reasons["sideways", False] + reasons["ahead", True]), reasons
 
 
-def test_an_untrained_network_is_never_called_good(tmp_path):
+def test_an_untrained_networks_disagreement_is_a_note_that_lowers_neither_verdict(tmp_path):
+    """With an untrained checkpoint the global mapper still finds the poses: the network's
+    disagreement is reported as a note, no check of the poses names it, and the depth, filled
+    in by that network where geometry measured nothing, says so."""
     seq = synthetic.render_sequence("orbit", "room", n_frames=20, width=128, height=96, seed=16, motion_scale=1.5)
     path = write_video(tmp_path / "clip.mp4", list(seq.images), fps=15.0)
     checkpoint = tmp_path / "untrained.pt"
     save_checkpoint(checkpoint, FlowCamModel(ModelConfig()), metadata={"train_config": {"width": 128, "height": 96}})
-    try:
-        summary = poses(path, tmp_path / "out", model=checkpoint, resolution=96)
-    except GeometryError as exc:
-        assert "failed" in str(exc)
-        return
-    assert summary["verdict"]["overall"] in ("weak", "failed"), summary["verdict"]
+    out = tmp_path / "out"
+    summary = poses(path, out, model=checkpoint, resolution=96, intrinsics=known_intrinsics(seq))
+    notes, checks = summary["verdict"]["notes"], summary["verdict"]["checks"]
+    assert any("network" in note for note in notes), summary["verdict"]
+    assert not any("network" in check["reason"] for check in checks), checks
+    truth = {n: seq.world_from_cam[i] for n, i in enumerate(summary["keyframes"]["indices"])}
+    ate = evaluate_trajectory(read_trajectory(out), truth)["ate_pct_path"]
+    assert ate < 5.0, ate  # measured: 2.3 %, the same as with the shipped model (the poses are the mapper's)
+    assert summary["depth_verdict"]["overall"] == ("good" if summary["depth"]["measured_share"] >= 0.6 else "weak")
+
+
+def test_unadjusted_poses_are_weak_and_the_depth_no_better():
+    rec = noisy_scene(np.random.default_rng(5), 0.2)
+    world, k, _, _ = colmap.read_model(rec, 8)
+    common = dict(focal_prior=None, indices=list(range(8)), weak=[], static=False)
+    adjusted = verdict.assess({"mode": "ba", "rms_px": 0.2}, rec, world, k, world, (320, 240), **common)
+    unadjusted = verdict.assess({"mode": "none", "rms_px": 0.2}, rec, world, k, world, (320, 240), **common)
+    assert adjusted.overall == "good" and unadjusted.overall == "weak"
+    assert "not adjusted" in unadjusted.checks[0]["reason"]
+    assert verdict.assess_depth(unadjusted, {"measured_share": 0.9}, None).overall == "weak"
+    assert verdict.assess_depth(adjusted, {"measured_share": 0.9}, None).overall == "good"
+
+
+def test_the_depth_is_weak_where_an_unreliable_network_fills_most_of_it():
+    """Less than MIN_MEASURED_SHARE measured by geometry: the depth's verdict rests on the network
+    that fills the rest — good where its depth agrees with the points, weak where it does not or
+    was not compared; a failed pose verdict fails the depth too."""
+    good, failed = verdict.Verdict("good"), verdict.Verdict("failed")
+    low = verdict.MIN_MEASURED_SHARE - 0.1
+    assert verdict.assess_depth(good, {"measured_share": low}, 0.9).overall == "good"
+    weak = verdict.assess_depth(good, {"measured_share": low}, 0.1)
+    assert weak.overall == "weak" and "only 10 %" in weak.checks[0]["reason"]
+    assert verdict.assess_depth(good, {}, None).overall == "weak"  # the network's depth alone, not compared
+    assert verdict.assess_depth(good, {"measured_share": 0.9}, 0.1).overall == "good"
+    assert verdict.assess_depth(failed, {"measured_share": 0.9}, 0.9).overall == "failed"
 
 
 def test_a_broken_focal_is_never_called_good(tmp_path):

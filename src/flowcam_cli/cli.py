@@ -317,9 +317,12 @@ def poses_report(out: Path, summary) -> str:
         + ", ".join(f"{name} {value:.1f}" for name, value in summary.timings_s.items() if name != "total")
         + ")",
     ]
-    if summary.verdict is not None:
-        reasons = "; ".join(check["reason"] for check in summary.verdict.checks)
-        lines.append(f"  verdict        {summary.verdict.overall}" + (f" ({reasons})" if reasons else ""))
+    for label, verdict in (("poses", summary.verdict), ("depth", summary.depth_verdict)):
+        if verdict is not None:
+            reasons = "; ".join(check["reason"] for check in verdict.checks)
+            lines.append(f"  verdict        {label} {verdict.overall}" + (f" ({reasons})" if reasons else ""))
+    if summary.verdict is not None and summary.verdict.notes:
+        lines.append(f"  network        {'; '.join(summary.verdict.notes)}")
     if summary.resumed_stages:
         lines.append(f"  resumed        {', '.join(summary.resumed_stages)} from the interrupted run")
     if summary.warnings:

@@ -17,10 +17,10 @@ import numpy as np
 
 from .errors import InputError
 from .reconstruction import ReconstructionStats
-from .verdict import MAX_FOCAL_STD_PCT, Verdict
+from .verdict import MAX_FOCAL_STD_PCT, Verdict, assess_depth
 from .workspace import read_marker, write_json_atomic
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: the depth's own verdict, the verdicts' notes
 FILE = "summary.json"
 SCENE = "scene"  # the kind of result (in the folder's marker) that `poses` and `finetune` write
 OPTIONAL = ("images_written", "dense_workspace", "previous")  # keys written only where they have a value
@@ -55,7 +55,8 @@ class Summary:
     scale: dict  # scene_scale, network_to_scene, depth_png_unit
     windows: list | None  # the network's windows
     refinement: ReconstructionStats
-    verdict: Verdict | None
+    verdict: Verdict | None  # the poses' verdict
+    depth_verdict: Verdict | None  # the depth maps' (None in a summary of schema 1)
     matches: dict | None  # the feature matches' figures (None: not matched)
     pose_source: dict  # image name → where its pose came from
     depth: dict  # the depth stage's figures
@@ -114,6 +115,7 @@ class Summary:
         record["schema_version"] = version
         record["refinement"] = ReconstructionStats.from_dict(record["refinement"])
         record["verdict"] = Verdict.from_dict(record.get("verdict"))
+        record["depth_verdict"] = Verdict.from_dict(record.get("depth_verdict"))
         known = {f.name for f in fields(Summary)}
         unknown = sorted(set(record) - known)
         if unknown:
@@ -179,6 +181,7 @@ def scene_fields(keyframes, settings: dict, inference, reconstruction, maps, mat
         "windows": inference.diagnostics.get("windows"),
         "refinement": stats,
         "verdict": stats.verdict,
+        "depth_verdict": assess_depth(stats.verdict, maps.stats, stats.details.get("network_depth_agreement")),
         "matches": matches,
         "pose_source": dict(zip(names, reconstruction.pose_source)),
         "depth": maps.stats,

@@ -1,10 +1,18 @@
-"""The verdict on a reconstruction — "good", "weak" or "failed" — and the checks behind it.
+"""The verdicts on a result — "good", "weak" or "failed" — one for the poses and one for the
+depth, and the checks behind them.
 
-Each check compares one figure of the result with a stated bound (the constants below): the
-last adjustment's convergence, the reprojection error, the share of outliers, the focal length's
-plausibility and determinacy, how well every keyframe is seen and joined to the next, whether
-the video came apart, and whether the network's own poses and depth agree with the result.
-`failed` stops the run with its reasons; `weak` warns with them.
+The poses' checks compare one figure of the reconstruction with a stated bound (the constants
+below): the last adjustment's convergence, the reprojection error, the share of outliers, the
+focal length's plausibility and determinacy, how well every keyframe is seen and joined to the
+next, whether the video came apart, whether the poses were adjusted at all. `failed` stops the run with its reasons; `weak` warns with
+them. Whether the network's own poses and depth agree with the result is a note about the
+network: it lowers neither verdict (a network unsuited to a video says nothing about poses the
+global mapper found without it). The depth's verdict follows the poses' (its maps are made from
+those cameras), how much of it multi-view geometry measured and, for the rest, whether the
+network's depth describes the scene (`assess_depth`).
+
+The bounds were set on the sequences benchmarks/README.md reports ("The verdicts"), where a
+`good` run is within 2x of the better COLMAP mapper's ATE.
 """
 
 from __future__ import annotations
@@ -17,7 +25,7 @@ from . import colmap
 
 MIN_FRAME_OBSERVATIONS = 10  # a keyframe seen by fewer point tracks counts as not registered
 
-MAX_RMS_PX = (1.0, 2.0)  # reprojection RMS after outlier removal: above the first weak, the second failed
+MAX_RMS_PX = (1.5, 2.0)  # reprojection RMS after outlier removal: above the first weak, the second failed
 MAX_OUTLIER_SHARE = (0.15, 0.35)
 MIN_COVISIBLE = (20, 5)  # 3D points seen across a cut between keyframes: below the first weak, the second failed
 FOV_RANGE_DEG = (8.0, 150.0)  # a horizontal field of view outside it is not a camera's
@@ -57,32 +65,37 @@ def network_depth_agreement(rec, depth: np.ndarray, size: tuple[int, int]) -> fl
 
 
 MIN_DEPTH_AGREEMENT = 0.35  # below it, the network's depth maps do not describe the scene
+MIN_MEASURED_SHARE = 0.6  # of the depth maps' pixels measured by multi-view geometry: below it the network's share counts
 
 @dataclass
 class Verdict:
-    """The verdict: `overall` ("good", "weak", "failed"), the checks that fired (each {"level",
-    "reason"}), the result's field of view and reprojection RMS; `measured`: the figures the
-    checks computed (outlier share, fewest points across a cut, the network's disagreement)."""
+    """A verdict: `overall` ("good", "weak", "failed"), the checks that fired (each {"level",
+    "reason"}), `notes` that lower nothing (about the network), the result's field of view and
+    reprojection RMS; `measured`: the figures the checks computed (outlier share, fewest points
+    across a cut, the network's disagreement)."""
 
     overall: str
     checks: list[dict] = field(default_factory=list)
     fov_deg: float = float("nan")
     rms_px: float = float("nan")
     measured: dict = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
 
     def reasons(self, level: str) -> list[str]:
         return [c["reason"] for c in self.checks if c["level"] == level]
 
     def to_dict(self) -> dict:
-        """As summary.json holds it (the measured figures stand beside the reconstruction's)."""
-        return {k: v for k, v in asdict(self).items() if k != "measured"}
+        """As summary.json holds it (the measured figures stand beside the reconstruction's; a
+        figure not measured is left out)."""
+        return {k: v for k, v in asdict(self).items()
+                if k != "measured" and not (isinstance(v, float) and not np.isfinite(v))}
 
     @staticmethod
     def from_dict(record: dict | None) -> Verdict | None:
         if record is None:
             return None
         return Verdict(record["overall"], list(record.get("checks", [])), record.get("fov_deg", float("nan")),
-                       record.get("rms_px", float("nan")))
+                       record.get("rms_px", float("nan")), notes=list(record.get("notes", [])))
 
 
 def assess(stats: dict, rec, world_from_cam: np.ndarray, intrinsics: np.ndarray, feed_forward: np.ndarray,
@@ -92,16 +105,20 @@ def assess(stats: dict, rec, world_from_cam: np.ndarray, intrinsics: np.ndarray,
     run stops with the reason), from the adjustment's convergence, the reprojection error and
     the share of observations removed as outliers, the focal length's plausibility, how well
     each keyframe is seen and joined to the next within its piece, whether the video came apart
-    into pieces, and whether the network's own poses agree. `stats`: the adjustment's figures
+    into pieces; whether the network's own poses and depth agree is a note. `stats`: the adjustment's figures
     (`adjustment.sparse_model`'s, with "mode" and "focal_uncertainty"); what the checks measure
     on the way is in the verdict's `measured`."""
     checks: list[tuple[str, str]] = []
+    notes: list[str] = []
     measured: dict = {}
     frames = len(world_from_cam)
     runs = stats.get("bundle_adjustment") or []
     if stats.get("mode") == "ba" and runs and not runs[-1].get("converged"):
         checks.append(("weak", "the last bundle adjustment pass stopped before converging"))
     adjusted = stats.get("mode") == "ba"  # feed-forward poses (--refine none) are not failed for their error
+    if not adjusted and not static:
+        checks.append(("weak", "the poses are the network's feed-forward ones, not adjusted"
+                               + (" (the adjustment failed)" if stats.get("mode") == "none (fallback)" else "")))
     rms = stats.get("rms_px", float("nan"))
     if np.isfinite(rms) and rms > MAX_RMS_PX[0]:
         checks.append(("failed" if rms > MAX_RMS_PX[1] and adjusted else "weak",
@@ -149,11 +166,32 @@ def assess(stats: dict, rec, world_from_cam: np.ndarray, intrinsics: np.ndarray,
             agreement = network_depth_agreement(rec, depth, size)
             measured["network_depth_agreement"] = agreement
             if np.isfinite(agreement) and agreement < MIN_DEPTH_AGREEMENT:
-                checks.append(("weak", f"the network's depth agrees with the refined points for only "
-                                       f"{100 * agreement:.0f} % of them (within 25 %): its depth maps are unreliable "
-                                       "here (a model unsuited to this video, or an untrained checkpoint?)"))
+                notes.append(f"the network's depth agrees with the refined points for only {100 * agreement:.0f} % "
+                             "of them (within 25 %): its depth maps are unreliable here (a model unsuited to this "
+                             "video, or an untrained checkpoint?)")
         if gap > MAX_NETWORK_DISAGREEMENT_DEG:
-            checks.append(("weak", f"the network's feed-forward poses disagree with the result by {gap:.1f}° a "
-                                   "keyframe pair: a model unsuited to this video, or a damaged checkpoint?"))
+            notes.append(f"the network's feed-forward poses disagree with the result by {gap:.1f}° a keyframe pair: "
+                         "a model unsuited to this video, or a damaged checkpoint?")
     overall = "failed" if any(level == "failed" for level, _ in checks) else ("weak" if checks else "good")
-    return Verdict(overall, [{"level": level, "reason": reason} for level, reason in checks], fov, rms, measured)
+    return Verdict(overall, [{"level": level, "reason": reason} for level, reason in checks], fov, rms, measured,
+                   notes)
+
+
+def assess_depth(poses: Verdict, depth_stats: dict, agreement: float | None) -> Verdict:
+    """The depth maps' verdict: no better than the poses' (the maps are triangulated with those
+    cameras), and weak where the network's depth fills much of them and does not describe the
+    scene: multi-view geometry measured less than MIN_MEASURED_SHARE of the pixels (or none:
+    --depth-method network, a static camera) while the network's depth agrees with the refined
+    points for less than MIN_DEPTH_AGREEMENT of them (`agreement`; None: not compared)."""
+    checks = [{"level": "weak", "reason": f"the poses are {poses.overall}"}] if poses.overall != "good" else []
+    share = depth_stats.get("measured_share")
+    agreement = float("nan") if agreement is None else float(agreement)
+    trusted = bool(np.isfinite(agreement) and agreement >= MIN_DEPTH_AGREEMENT)
+    if (share is None or share < MIN_MEASURED_SHARE) and not trusted:
+        measured = ("no multi-view depth was measured" if share is None else
+                    f"multi-view geometry measured {100 * share:.0f} % of the pixels")
+        network = (f"agrees with the refined points for only {100 * agreement:.0f} % of them"
+                   if np.isfinite(agreement) else "was not compared with the refined points")
+        checks.append({"level": "weak", "reason": f"{measured}; the rest is the network's depth, which {network}"})
+    overall = "failed" if poses.overall == "failed" else ("weak" if checks else "good")
+    return Verdict(overall, checks, measured={"measured_share": share, "network_depth_agreement": agreement})

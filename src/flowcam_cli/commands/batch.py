@@ -38,8 +38,8 @@ from ..summary import SCENE
 from ..workspace import MAGIC, is_complete, read_marker, write_json_atomic
 from .poses import PosesOptions, run_poses
 
-REPORT_FIELDS = ("name", "input", "status", "frames", "keyframes", "registered", "models", "verdict", "seconds",
-                 "peak_memory_mb", "error")
+REPORT_FIELDS = ("name", "input", "status", "frames", "keyframes", "registered", "models", "verdict",
+                 "depth_verdict", "seconds", "peak_memory_mb", "error")
 BATCH = "batch"  # the kind of the ROOT marker
 MANIFEST_SUFFIXES = (".txt", ".lst", ".csv")
 
@@ -219,7 +219,8 @@ def run_job(job: dict, root: str, options: dict) -> dict:
     root_path = Path(root)
     out = root_path / job.name
     row = {"name": job.name, "input": job.input, "status": "failed", "frames": None, "keyframes": None,
-           "registered": None, "models": None, "verdict": None, "seconds": None, "peak_memory_mb": None, "error": job.error}
+           "registered": None, "models": None, "verdict": None, "depth_verdict": None, "seconds": None,
+           "peak_memory_mb": None, "error": job.error}
     if job.error:
         return row
     (root_path / "logs").mkdir(exist_ok=True)
@@ -232,7 +233,7 @@ def run_job(job: dict, root: str, options: dict) -> dict:
         summary = run_poses(Path(job.input), out, poses_options, log)
         row.update(status="done", frames=summary.input["frames_in_range"], keyframes=summary.frames_total,
                    registered=summary.frames_registered, models=len(summary.models), verdict=summary.overall,
-                   error=None)
+                   depth_verdict=summary.depth_verdict.overall if summary.depth_verdict else None, error=None)
         log.line("done")
     except Interrupted as exc:
         row.update(status="interrupted", error=f"stopped by {signal.Signals(exc.signum).name}")

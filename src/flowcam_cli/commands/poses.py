@@ -280,6 +280,8 @@ def estimate_scene(stages: Stages, keyframes: KeyframeSet, flows: FlowSet, infer
                             "know them (--fov, --focal), or check the video for cuts and motion blur")
     for check in verdict.checks:
         reporter.warn(f"weak: {check['reason']}")
+    for note in verdict.notes:
+        reporter.warn(f"note on the network: {note}")
     maps_folder = stages.folder.partial / "depth"
 
     def compute_depth(path: Path) -> DepthMaps:
