@@ -5,8 +5,8 @@
         [--json rows.json] [--work DIR] [--flowcam-args "..."] [--input frames|video]
 
 For every sequence (default: each real sequence in ../shared/data, then synthetic "room" scenes
-of the trajectory kinds forward, orbit, pan and shake, 60 frames at 320x240 rendered by
-flowcam_cli.synthetic) it runs
+of the trajectory kinds forward, orbit, pan and shake, 60 frames at 320x240, and handheld, 370
+frames at 540x360 with fast head turns and motion blur, rendered by flowcam_cli.synthetic) it runs
 
 - COLMAP, pycolmap 4.x: SIFT extraction on the CPU (one shared camera), sequential matching,
   then the incremental mapper and the global mapper (`pycolmap.global_mapping`, GLOMAP; without
@@ -79,7 +79,11 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
 TRAJEVAL = ROOT.parent / "shared" / "tools" / "trajeval.py"
 
-SYNTHETIC_KINDS = ("forward", "orbit", "pan", "shake")
+SYNTHETIC_KINDS = ("forward", "orbit", "pan", "shake", "handheld")
+# how each synthetic kind is rendered (room scene, seed SYNTHETIC_SEED); handheld is the stand-in for
+# real hand-held video with fast head turns (a median of ~4° a frame, up to ~14°) and motion blur
+SYNTHETIC_RENDER = {"handheld": {"n_frames": 370, "width": 540, "height": 360, "fps": 30.0, "shutter": 0.5}}
+SYNTHETIC_DEFAULT = {"n_frames": 60, "width": 320, "height": 240, "fps": 15.0}
 SYNTHETIC_SEED = 1
 FPS_BY_PREFIX = {"kitti": 10.0, "7scenes": 30.0, "euroc": 20.0}
 IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp"}
@@ -169,14 +173,15 @@ def prepare_sequence(name: str, work: Path, source: str = "frames") -> dict:
 
         name = f"synthetic_{kind}"
         seq_dir = work / "sequences" / name
+        render = SYNTHETIC_RENDER.get(kind, SYNTHETIC_DEFAULT)
         if not ((seq_dir / "video.mp4").exists() and (seq_dir / "gt_poses.txt").exists()):
-            log(f"[{name}] rendering 60 frames at 320x240 (room, seed {SYNTHETIC_SEED})")
-            seq = synthetic.render_sequence(kind, scene="room", n_frames=60, width=320, height=240,
-                                            seed=SYNTHETIC_SEED)
+            log(f"[{name}] rendering {render['n_frames']} frames at {render['width']}x{render['height']} "
+                f"(room, seed {SYNTHETIC_SEED})")
+            seq = synthetic.render_sequence(kind, scene="room", seed=SYNTHETIC_SEED, **render)
             synthetic.write_sequence(seq, seq_dir, overwrite=True)
         frames_dir = seq_dir / "frames"
         frames = frame_files(frames_dir)
-        fps = 15.0  # render_sequence's default, the rate write_sequence encodes video.mp4 at
+        fps = render["fps"]  # the rate write_sequence encodes video.mp4 at
         video_path = seq_dir / "video.mp4"
     else:
         raise SystemExit(f"unknown sequence {name!r}: not in {SHARED} and not a synthetic kind "

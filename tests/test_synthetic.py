@@ -276,12 +276,42 @@ def test_forward_moves_along_the_optical_axis():
     assert np.einsum("fi,fi->f", steps, poses[:-1, :3, 2]).min() > 0.9
 
 
+def test_handheld_turns_like_real_hand_held_video():
+    """The stand-in for hand-held video that defeats flow: a median of 3–5° of rotation a frame,
+    peaks of 10–17°, over 1 000° in 370 frames, on a slow walk (1–2 cm a frame)."""
+    for seed in (0, 1):
+        poses = S.make_trajectory(S.make_scene("room", seed), "handheld", n_frames=370, seed=seed)
+        angles = np.degrees([rotation_angle(poses[f, :3, :3], poses[f + 1, :3, :3]) for f in range(369)])
+        steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+        assert 3.0 < np.median(angles) < 5.0 and 10.0 < angles.max() < 17.0 and angles.sum() > 1000, seed
+        assert 0.01 < np.median(steps) < 0.03
+
+
+def test_rotational_blur_smears_along_the_turn_and_leaves_a_still_camera_sharp():
+    """With a shutter, a turning camera's frame is its sharp view averaged along the turn: the
+    blurred frame loses detail across the turn's direction (a yaw: along rows) far more than
+    along it, and a camera that does not turn stays exactly sharp."""
+    scene = S.make_scene("room", 3)
+    sharp = S.render_sequence("pan", "room", n_frames=3, width=96, height=64, seed=3, motion_scale=3.0)
+    blurred = S.render_sequence("pan", "room", n_frames=3, width=96, height=64, seed=3, motion_scale=3.0,
+                                shutter=0.8)
+    np.testing.assert_array_equal(blurred.world_from_cam, sharp.world_from_cam)
+    np.testing.assert_array_equal(blurred.depth, sharp.depth)
+    image, original = blurred.images[1].astype(float), sharp.images[1].astype(float)
+    across = lambda im: np.abs(np.diff(im, axis=1)).mean()  # between neighbouring columns
+    along = lambda im: np.abs(np.diff(im, axis=0)).mean()
+    assert across(image) < 0.5 * across(original) and along(image) > 0.7 * along(original)  # measured: 0.40, 0.77
+    still = S.make_trajectory(scene, "static", n_frames=3, seed=3)
+    images, _ = S.render_views(scene, still, sharp.intrinsics, 96, 64)
+    np.testing.assert_array_equal(S.rotational_blur(images, still, sharp.intrinsics, 0.8), images)
+
+
 @pytest.mark.parametrize("scene", S.SCENE_KINDS)
 def test_induced_pixel_motion_is_video_like_and_scales(scene):
     width, height = 64, 48
     k = S.intrinsics_from_fov(width, height, 60.0)
     description = S.make_scene(scene, 8)
-    for kind in S.TRAJECTORY_KINDS:
+    for kind in set(S.TRAJECTORY_KINDS) - {"handheld"}:  # (hand-held turns fast on purpose: below)
         flows = {}
         for scale in (1.0, 2.0):
             poses = S.make_trajectory(description, kind, n_frames=40, seed=8, motion_scale=scale)

@@ -1,4 +1,5 @@
-"""Camera paths through a scene (forward, orbit, pan, shake, static), a rendered sequence,
+"""Camera paths through a scene (forward, orbit, pan, shake, handheld, static), a rendered sequence
+(optionally with rotational motion blur),
 and its ground truth written in the layout of the shared test sequences
 (`flowcam_cli.training.synthetic`)."""
 
@@ -15,7 +16,7 @@ from flowcam_cli.errors import ConfigError, ExportError
 from .rendering import render_views
 from .scenes import Scene, _look_at, _rot_x, _rot_y, _rot_z, _rotation_ypr, _se3, intrinsics_from_fov, make_scene
 
-TRAJECTORY_KINDS = ("forward", "orbit", "pan", "shake", "static")
+TRAJECTORY_KINDS = ("forward", "orbit", "pan", "shake", "static", "handheld")
 
 
 @dataclass
@@ -26,7 +27,7 @@ class SyntheticSequence:
     depth: (frame, height, width) float32 z-depth, > 0 everywhere.
     world_from_cam: (frame, 4, 4) float64, OpenCV camera axes.
     intrinsics: (3, 3) float64 pixels at (height, width).
-    kind, scene, seed, fps, supersample, motion_scale: how it was made (`render_sequence`).
+    kind, scene, seed, fps, supersample, motion_scale, shutter: how it was made (`render_sequence`).
     """
 
     images: np.ndarray
@@ -39,6 +40,7 @@ class SyntheticSequence:
     fps: float
     supersample: int = 1
     motion_scale: float = 1.0
+    shutter: float = 0.0
 
     @property
     def n_frames(self) -> int:
@@ -188,6 +190,52 @@ def _shake(scene: Scene, n: int, scale: float, rng: np.random.Generator) -> np.n
     return np.stack(out)
 
 
+def _handheld(scene: Scene, n: int, scale: float, rng: np.random.Generator) -> np.ndarray:
+    """A hand-held phone carried on a slow walk (1.5 cm a frame, about 0.45 m/s at 30 fps) round
+    the room's loop while its holder looks around: quick head turns of 30–140° (raised-cosine
+    speed, up to about 16° a frame at motion_scale 1) to new directions relative to the walk,
+    held a few frames with a slow drift; some pitch and roll; the camera 8 cm in front of the
+    pivot it turns about (so turning moves it too); hand tremor on top. Its rotation is that of
+    real hand-held video that defeats flow: a median of about 4° a frame and well over 1 000° in
+    all over 370 frames."""
+    curve, _ = _stadium(scene)
+    closed = np.concatenate([curve, curve[:1]])
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(closed, axis=0), axis=1))])
+    k = np.arange(n, dtype=np.float64)
+    u = np.mod(rng.uniform(0, arc[-1]) + 0.015 * k, arc[-1])
+    xz = np.stack([np.interp(u, arc, closed[:, 0]), np.interp(u, arc, closed[:, 1])], axis=1)
+    ahead = np.stack([np.interp(np.mod(u + 0.5, arc[-1]), arc, closed[:, c]) for c in (0, 1)], axis=1) - xz
+    heading = np.unwrap(np.arctan2(ahead[:, 0], ahead[:, 1]))
+    look = np.zeros(n)  # the head's yaw relative to the walk
+    target, i = 0.0, 0
+    while i < n:
+        hold = int(rng.integers(2, 10))
+        look[i:i + hold] = target + np.radians(0.6) * np.arange(min(hold, n - i)) * rng.choice([-1.0, 1.0])
+        i += hold
+        if i >= n:
+            break
+        start = look[i - 1]
+        turn = np.radians(rng.uniform(30.0, 140.0)) * rng.choice([-1.0, 1.0])
+        if abs(start + turn) > np.radians(160.0):
+            turn = -turn
+        frames = max(2, int(round(abs(np.degrees(turn)) / rng.uniform(3.5, 9.5) / scale)))
+        ramp = 0.5 - 0.5 * np.cos(np.pi * np.arange(1, frames + 1) / frames)  # raised-cosine speed
+        look[i:i + frames] = (start + turn * ramp)[: max(0, n - i)]
+        target = start + turn
+        i += frames
+    phase = rng.uniform(0, 2 * np.pi, 2)
+    pitch = np.radians(-8.0 + 12.0 * np.sin(2 * np.pi * k / 90 + phase[0]))
+    roll = np.radians(3.0 * np.sin(2 * np.pi * k / 70 + phase[1]))
+    tremor = _ou(rng, n, 3, math.radians(0.25) * scale, 0.2)
+    out = []
+    for f in range(n):
+        rotation = (_rotation_ypr(heading[f] + look[f], pitch[f], roll[f])
+                    @ _rot_x(tremor[f, 0]) @ _rot_y(tremor[f, 1]) @ _rot_z(tremor[f, 2]))
+        pivot = scene.center * [1, 0, 1] + np.array([xz[f, 0], scene.eye_height, xz[f, 1]])
+        out.append(_se3(rotation, pivot + rotation @ np.array([0.0, 0.0, 0.08])))
+    return np.stack(out)
+
+
 def _static(scene: Scene, n: int, scale: float, rng: np.random.Generator) -> np.ndarray:
     """No motion at all: n identical poses looking roughly at the centre."""
     p0 = _free_position(scene, rng, 0.6)
@@ -195,7 +243,8 @@ def _static(scene: Scene, n: int, scale: float, rng: np.random.Generator) -> np.
     return np.repeat(pose[None], n, axis=0)
 
 
-_TRAJECTORIES = {"forward": _forward, "orbit": _orbit, "pan": _pan, "shake": _shake, "static": _static}
+_TRAJECTORIES = {"forward": _forward, "orbit": _orbit, "pan": _pan, "shake": _shake, "static": _static,
+                 "handheld": _handheld}
 
 
 def make_trajectory(scene: Scene, kind: str = "orbit", *, n_frames: int = 60, motion_scale: float = 1.0,
@@ -215,18 +264,82 @@ def make_trajectory(scene: Scene, kind: str = "orbit", *, n_frames: int = 60, mo
 
 def render_sequence(kind: str = "orbit", scene: str = "room", *, n_frames: int = 60, width: int = 256,
                     height: int = 192, fov_deg: float = 60.0, seed: int = 0, motion_scale: float = 1.0,
-                    fps: float = 15.0, supersample: int = 1) -> SyntheticSequence:
+                    fps: float = 15.0, supersample: int = 1, shutter: float = 0.0) -> SyntheticSequence:
     """Render a random scene (`scene`, `seed`) seen along a trajectory of `kind`.
 
-    fov_deg is the horizontal field of view. Returns a SyntheticSequence with images
-    (frame, height, width, 3) uint8, z-depth (frame, height, width) float32, world_from_cam
-    (frame, 4, 4) and intrinsics (3, 3)."""
+    fov_deg is the horizontal field of view. shutter > 0: each frame is exposed for that share
+    of the frame interval, centred on its pose, and blurred by the camera's rotation over it
+    (`rotational_blur`; translation's share of the blur is left out). Returns a
+    SyntheticSequence with images (frame, height, width, 3) uint8, z-depth (frame, height, width)
+    float32 (unblurred), world_from_cam (frame, 4, 4) and intrinsics (3, 3)."""
     description = make_scene(scene, seed)
     world_from_cam = make_trajectory(description, kind, n_frames=n_frames, motion_scale=motion_scale, seed=seed)
     intrinsics = intrinsics_from_fov(width, height, fov_deg)
-    images, depth = render_views(description, world_from_cam, intrinsics, width, height, supersample=supersample)
-    return SyntheticSequence(images, depth, world_from_cam, intrinsics, kind, scene, int(seed), float(fps),
-                             int(supersample), float(motion_scale))
+    margin = _blur_margin(world_from_cam, intrinsics, shutter, (width, height)) if shutter > 0 else 0
+    wide = intrinsics.copy()
+    wide[:2, 2] += margin
+    images, depth = render_views(description, world_from_cam, wide, width + 2 * margin, height + 2 * margin,
+                                 supersample=supersample)
+    if shutter > 0:
+        images = rotational_blur(images, world_from_cam, wide, shutter)
+    crop = (slice(None), slice(margin, margin + height), slice(margin, margin + width))
+    return SyntheticSequence(np.ascontiguousarray(images[crop]), np.ascontiguousarray(depth[crop]), world_from_cam,
+                             intrinsics, kind, scene, int(seed), float(fps), int(supersample), float(motion_scale),
+                             float(shutter))
+
+
+def _relative_rotations(world_from_cam: np.ndarray) -> np.ndarray:
+    """(frame, 2, 3) axis-angle of the camera's rotation to the previous and to the next frame,
+    in its own axes (zero at the ends)."""
+    import cv2
+
+    n = len(world_from_cam)
+    out = np.zeros((n, 2, 3))
+    for f in range(n):
+        for side, other in enumerate((f - 1, f + 1)):
+            if 0 <= other < n:
+                relative = world_from_cam[f, :3, :3].T @ world_from_cam[other, :3, :3]
+                out[f, side] = cv2.Rodrigues(relative)[0].ravel()
+    return out
+
+
+def _blur_margin(world_from_cam: np.ndarray, intrinsics: np.ndarray, shutter: float, size: tuple[int, int]) -> int:
+    """Pixels to render beyond each side so the blur's streaks near the border are rendered, not
+    made up: the farthest any pixel moves in half an exposure, with a little to spare."""
+    angle = np.linalg.norm(_relative_rotations(world_from_cam), axis=2).max(initial=0.0) * shutter / 2
+    reach = float(np.hypot(*size)) / 2  # the roll's lever arm at the corners
+    return int(np.ceil(np.tan(angle) * intrinsics[0, 0] + angle * reach)) + 2
+
+
+def rotational_blur(images: np.ndarray, world_from_cam: np.ndarray, intrinsics: np.ndarray,
+                    shutter: float) -> np.ndarray:
+    """Motion blur of a rotating camera: each frame averaged over the views it would see while
+    turning from half an exposure (`shutter` of the frame interval) before its pose to half
+    after, toward the previous and next frames' rotations. Pure rotation maps a view onto another
+    by the homography K R K^-1, so each sample is a warp of the sharp frame; samples are spaced at
+    most 1.5 px apart at the image's corners. Translation's parallax is not blurred."""
+    import cv2
+
+    k = np.asarray(intrinsics, np.float64)
+    k_inv = np.linalg.inv(k)
+    height, width = images.shape[1:3]
+    reach = float(np.hypot(width, height)) / 2 + k[0, 0]
+    out = np.empty_like(images)
+    for f, (before, after) in enumerate(_relative_rotations(world_from_cam)):
+        steps = max(2, int(np.ceil(max(np.linalg.norm(before), np.linalg.norm(after)) * shutter / 2 * reach / 1.5)))
+        total = np.zeros(images.shape[1:], np.float64)
+        samples = 0
+        for vector in (before, after):
+            for t in np.linspace(0.0, shutter / 2, steps + 1)[1:]:
+                rotation = cv2.Rodrigues(vector * t)[0]  # this frame's camera → the camera t frames away
+                warp = k @ rotation @ k_inv  # a pixel of the turned view → where this frame saw it
+                total += cv2.warpPerspective(images[f], warp, (width, height),
+                                             flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                             borderMode=cv2.BORDER_REPLICATE)
+                samples += 1
+        total += images[f]
+        out[f] = np.clip(np.round(total / (samples + 1)), 0, 255).astype(np.uint8)
+    return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -306,7 +419,7 @@ def write_sequence(seq: SyntheticSequence, out_dir: str | Path, *, video: bool =
         "# Synthetic sequence\n\n"
         f"Rendered by `flowcam_cli.synthetic.render_sequence({seq.kind!r}, {seq.scene!r}, n_frames={n}, "
         f"width={width}, height={height}, fov_deg={fov_deg:.6g}, seed={seq.seed}, fps={seq.fps:g}, "
-        f"motion_scale={seq.motion_scale:g}, supersample={seq.supersample})`.\n\n"
+        f"motion_scale={seq.motion_scale:g}, supersample={seq.supersample}, shutter={seq.shutter:g})`.\n\n"
         "Exact ground truth, generated by flowcam-cli (no third-party data). gt_poses.txt: "
         "camera-to-world, OpenCV camera axes; the world frame has y pointing down (gravity) and is in "
         "metres. depth/NNNNNN.npy: float32 z-depth (camera-frame z, not ray distance) of the "
