@@ -41,8 +41,14 @@ caster), `trajectories` (camera paths, `render_sequence`, `write_sequence`).
 
 from .rendering import render_views
 from .scenes import SCENE_KINDS, Material, Primitive, Scene, intrinsics_from_fov, make_scene, scene_clearance
-from .trajectories import (TRAJECTORY_KINDS, SyntheticSequence, make_trajectory, render_sequence, rotational_blur,
-                           write_sequence)
+from .trajectories import (
+    TRAJECTORY_KINDS,
+    SyntheticSequence,
+    make_trajectory,
+    render_sequence,
+    rotational_blur,
+    write_sequence,
+)
 
 __all__ = ["SCENE_KINDS", "TRAJECTORY_KINDS", "Material", "Primitive", "Scene", "SyntheticSequence", "intrinsics_from_fov",
            "make_scene", "make_trajectory", "render_sequence", "render_views", "rotational_blur", "scene_clearance",
