@@ -46,3 +46,27 @@ def test_colmap_reader_maps_by_name_and_pins_cam_from_world(tmp_path):
         np.testing.assert_allclose(image.projection_center(), traj[k][:3, 3], atol=1e-9)
     with pytest.raises(InputError, match="cannot read a COLMAP model"):
         read_world_from_cam(tmp_path / "missing")
+
+
+def _perturbed_scene(seed: int):
+    rec = noisy_scene(np.random.default_rng(seed), 1.0)
+    rng = np.random.default_rng(seed + 100)
+    for point in rec.points3D.values():  # off the truth, so the adjustment has work to do
+        point.xyz = point.xyz + rng.normal(0.0, 0.05, 3)
+    return rec
+
+
+def test_an_adjustment_pass_ends_converged_stalled_or_at_its_cap_and_says_which(monkeypatch):
+    """A pass stops when Ceres converges or when a chunk of iterations lowers the cost by less
+    than STALLED_REDUCTION of it (both `converged`); only a pass cut off by its iteration cap
+    while still making progress is NO_CONVERGENCE, which the verdict calls weak."""
+    flags = {"refine_focal": True, "loss_scale_px": 10.0}
+    run = colmap.bundle_adjust(_perturbed_scene(6), **flags, max_iterations=200)
+    assert run["converged"] and run["termination"] in ("CONVERGENCE", "STALLED") and run["iterations"] < 200
+    monkeypatch.setattr(colmap, "ITERATION_CHUNK", 1)  # too short to converge in
+    monkeypatch.setattr(colmap, "STALLED_REDUCTION", 1.0)  # any chunk lowers the cost by less than all of it
+    again = colmap.bundle_adjust(_perturbed_scene(6), **flags, max_iterations=200)
+    assert again["termination"] == "STALLED" and again["converged"] and again["iterations"] <= 2
+    monkeypatch.setattr(colmap, "STALLED_REDUCTION", 0.0)
+    capped = colmap.bundle_adjust(_perturbed_scene(7), **flags, max_iterations=1)
+    assert capped["termination"] == "NO_CONVERGENCE" and not capped["converged"]

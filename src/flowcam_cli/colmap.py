@@ -42,6 +42,7 @@ from flowcam_cli.errors import InputError  # noqa: E402
 from flowcam_cli.runtime import available_cores, configured_threads  # noqa: E402
 
 ITERATION_CHUNK = 10  # bundle adjustment runs in chunks of this many iterations, for progress
+STALLED_REDUCTION = 1e-4  # a chunk that lowers the cost by less than this share of it ends the pass: stalled
 
 
 def _ceres_threads() -> int:
@@ -233,8 +234,11 @@ def bundle_adjust(rec: pycolmap.Reconstruction, *, refine_focal: bool, loss_scal
     """Refine poses and points (and the focal length, the distortion coefficients when asked)
     with a robust (Cauchy) loss of scale `loss_scale_px` (the reconstruction's is LOSS_SCALE_PX).
     The first two cameras fix the gauge (the first pose, and the scale by the second's position).
-    Solved in chunks of ITERATION_CHUNK iterations until converged or `max_iterations` ran, so
-    that `on_iterations(n)` reports progress."""
+    Solved in chunks of ITERATION_CHUNK iterations, so that `on_iterations(n)` reports progress,
+    until Ceres converges (a step's relative cost change under 1e-6), a chunk lowers the cost by
+    less than STALLED_REDUCTION of it ("STALLED": the long tail of tiny steps changes the poses
+    by nothing measurable), the solution is unusable, or `max_iterations` ran (NO_CONVERGENCE,
+    which the verdict reports). `converged`: CONVERGENCE or STALLED."""
     options, config = _adjustment(rec, refine_focal=refine_focal, refine_extra=refine_extra)
     options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     options.ceres.loss_function_scale = loss_scale_px
@@ -257,9 +261,14 @@ def bundle_adjust(rec: pycolmap.Reconstruction, *, refine_focal: bool, loss_scal
             reports.append(report)
             if termination != "NO_CONVERGENCE" or not usable:
                 break
+            if ceres is not None and ceres.initial_cost - ceres.final_cost < STALLED_REDUCTION * ceres.initial_cost:
+                termination = "STALLED"
+                break
+    if on_iterations is not None and iterations < max_iterations:
+        on_iterations(max_iterations - iterations)  # the pass's share of the progress bar, done
     finite = all(np.isfinite(image.cam_from_world().matrix()).all() for image in rec.images.values())
     usable = usable and finite and all(np.isfinite(camera.params).all() for camera in rec.cameras.values())
-    return {"usable": usable, "termination": termination, "converged": termination == "CONVERGENCE",
+    return {"usable": usable, "termination": termination, "converged": termination in ("CONVERGENCE", "STALLED"),
             "iterations": int(steps), "report": reports[-1] if reports else ""}
 
 
