@@ -277,3 +277,16 @@ def sparse_model(world_from_cam: np.ndarray, camera, views: Views, all_tracks: T
     stats["observations_kept"] = int(colmap.observation_counts(rec, frames).sum())
     stats["camera"] = colmap.camera_record(rec.cameras[1])
     return rec, stats, usable
+
+
+def as_it_is(world_from_cam: np.ndarray, camera, views: Views, all_tracks: Tracks, options):
+    """A start kept as it is (COLMAP's own answer: its cameras and camera held): the tracks
+    triangulated from it, observations beyond the outlier bound dropped. Returns what
+    `sparse_model` does, usable."""
+    rec, stats, _ = sparse_model(world_from_cam, camera, views, all_tracks, options, adjust=False, refine_focal=False,
+                                 refine_extra=False, advance=lambda n=1: None, init="triangulate")
+    stats["outliers_removed"] += colmap.remove_outliers(rec, options.outlier_px)
+    stats.update(reprojection_error_px_after=colmap.mean_reprojection_error(rec), rms_px=colmap.reprojection_rms(rec),
+                 points3D=int(rec.num_points3D()),
+                 observations_kept=int(colmap.observation_counts(rec, len(views.names)).sum()))
+    return rec, stats, True

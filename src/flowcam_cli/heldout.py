@@ -105,3 +105,19 @@ def better(a: dict | None, b: dict | None) -> bool:
     if abs(a["within_px_share"] - b["within_px_share"]) > 1e-3:
         return a["within_px_share"] > b["within_px_share"]
     return a["median_px"] < b["median_px"]
+
+
+def choose(candidates: dict[str, tuple[dict, dict | None]], rule: str) -> tuple[str, dict]:
+    """The chosen start among usable `candidates` (name: (its adjustment's figures, its held-out
+    score)) by `rule` ("held_out": the better score, see `better`; "observations": the most
+    observations kept within the outlier bound, then the lower mean error) and the record of the
+    choice. Without held-out scores the rule falls back to observations."""
+    by_held_out = None
+    for name, (_, held) in candidates.items():
+        if by_held_out is None or better(held, candidates[by_held_out][1]):
+            by_held_out = name
+    by_observations = max(candidates, key=lambda n: (candidates[n][0]["observations_kept"],
+                                                      -candidates[n][0]["reprojection_error_px_after"]))
+    rule = rule if candidates[by_held_out][1] is not None else "observations"
+    chosen = by_held_out if rule == "held_out" else by_observations
+    return chosen, {"rule": rule, "by_held_out": by_held_out, "by_observations": by_observations}

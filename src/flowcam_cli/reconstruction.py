@@ -46,6 +46,7 @@ from .adjustment import (
     MIN_CALIBRATION_POINTS,
     OUTLIER_PX,
     Views,
+    as_it_is,
     bounded,
     feature_calibration,
     merge_tracks,
@@ -65,7 +66,7 @@ from .starts import (
     windowed_global_start,
 )
 from .tracks import Tracks, add_links, connected_pieces, split_at_pairs, split_by_span, split_unconfident
-from .verdict import MIN_COVISIBLE, MIN_FRAME_OBSERVATIONS, Verdict, assess
+from .verdict import MIN_COVISIBLE, MIN_FRAME_OBSERVATIONS, Verdict, assess, mapper_doubts
 from .workspace import parse_size, read_record, tuning
 
 VERSION = 7  # 2: the focal length's uncertainty; 3: pieces; 4: the global mapper on windows of long videos;
@@ -455,7 +456,7 @@ def run_starts(prepared: PreparedTracks, inputs: ReconstructionInputs, options: 
         if registered == frames:
             with reporter.stage("bundle adjustment", total=total) as advance:
                 starts["global"] = adjust_start(prepared, views, options, world, mapped, advance, init="triangulate")
-            reasons = _doubts(starts["global"], frames)
+            reasons = mapper_doubts(starts["global"][0], starts["global"][2], frames)
             if len(report.get("models", [])) > 1:  # our tracks may join what it left apart
                 reasons.append(f"the global mapper placed the keyframes in {len(report['models'])} pieces")
             if report.get("filled_from_network"):
@@ -473,7 +474,9 @@ def run_starts(prepared: PreparedTracks, inputs: ReconstructionInputs, options: 
         stats["features_mapper"] = report
         report["registered"] = 0 if world is None else int(np.isfinite(world[:, 0, 0]).sum())
         if report["registered"] == frames:
-            starts["features"] = _held(prepared, views, options, world, mapped)
+            starts["features"] = as_it_is(world, mapped, views, prepared.all_tracks, options)
+            if prepared.refine_focal:
+                starts["features"][1]["focal_source"] = "COLMAP's global mapper over the feature matches"
             if start != "auto":
                 with reporter.stage("bundle adjustment (features start)", total=total) as advance:
                     starts["features+tracks"] = adjust_start(prepared, views, options, world, mapped, advance,
@@ -494,19 +497,10 @@ def run_starts(prepared: PreparedTracks, inputs: ReconstructionInputs, options: 
                         "kept the feed-forward poses")
         usable = {"network": _unadjusted(prepared, views, options)}
         adjust = False
-    kept = {name: (result[1]["observations_kept"], -result[1]["reprojection_error_px_after"])
-            for name, result in usable.items()}
     held = {name: heldout.score(colmap.read_model(result[0], frames)[0], colmap.read_camera(result[0]),
-                                prepared.held_out) for name, result in starts.items()}
-    by_held_out = None
-    for name in usable:
-        if by_held_out is None or heldout.better(held[name], held[by_held_out]):
-            by_held_out = name
-    by_observations = max(kept, key=kept.get)
-    rule = options.choose if held.get(by_held_out) is not None else "observations"
-    chosen = by_held_out if rule == "held_out" else by_observations
+                                prepared.held_out) for name, result in {**starts, **usable}.items()}
+    chosen, stats["choice"] = heldout.choose({name: (r[1], held[name]) for name, r in usable.items()}, options.choose)
     stats["start"] = chosen
-    stats["choice"] = {"rule": rule, "by_held_out": by_held_out, "by_observations": by_observations}
     stats["starts"] = {name: {"observations_kept": r[1]["observations_kept"],
                               "reprojection_error_px": r[1]["reprojection_error_px_after"], "held_out": held[name]}
                        for name, r in starts.items()}
@@ -514,35 +508,9 @@ def run_starts(prepared: PreparedTracks, inputs: ReconstructionInputs, options: 
     return Starts(usable, chosen, adjust, stats, warnings)
 
 
-def _held(prepared: PreparedTracks, views: Views, options: ReconstructionOptions, world: np.ndarray, camera):
-    """A start as it is (COLMAP's own answer: its cameras and camera held): the tracks
-    triangulated from it, observations beyond the outlier bound dropped."""
-    rec, stats, _ = sparse_model(world, camera, views, prepared.all_tracks, options, adjust=False, refine_focal=False,
-                                 refine_extra=False, advance=lambda n=1: None, init="triangulate")
-    stats["outliers_removed"] += colmap.remove_outliers(rec, options.outlier_px)
-    frames = len(views.names)
-    stats.update(reprojection_error_px_after=colmap.mean_reprojection_error(rec), rms_px=colmap.reprojection_rms(rec),
-                 points3D=int(rec.num_points3D()), observations_kept=int(colmap.observation_counts(rec, frames).sum()))
-    if prepared.refine_focal:
-        stats["focal_source"] = "COLMAP's global mapper over the feature matches"
-    return rec, stats, True
-
-
 def _save_candidates(folder: Path, cameras: dict[str, np.ndarray]) -> None:
     """Every start's cameras (work/reconstruction/candidates.npz), to measure what each is worth."""
     np.savez(folder / "candidates.npz", **{name.replace("+", "_plus_"): world for name, world in cameras.items()})
-
-
-def _doubts(result, frames: int) -> list[str]:
-    """Why the global mapper's reconstruction may be wrong, so that `auto` also tries the
-    network's start: an unusable adjustment or weakly seen keyframes."""
-    rec, _, usable = result
-    reasons = []
-    if not usable:
-        reasons.append("the adjustment was not usable")
-    if (colmap.observation_counts(rec, frames) < MIN_FRAME_OBSERVATIONS).any():
-        reasons.append("some keyframes are weakly constrained")
-    return reasons
 
 
 # -- 3. the result ----------------------------------------------------------------------------

@@ -195,3 +195,14 @@ def assess_depth(poses: Verdict, depth_stats: dict, agreement: float | None) -> 
         checks.append({"level": "weak", "reason": f"{measured}; the rest is the network's depth, which {network}"})
     overall = "failed" if poses.overall == "failed" else ("weak" if checks else "good")
     return Verdict(overall, checks, measured={"measured_share": share, "network_depth_agreement": agreement})
+
+
+def mapper_doubts(rec, usable: bool, frames: int) -> list[str]:
+    """Why the adjusted global mapper's reconstruction `rec` may be wrong, so that `init="auto"`
+    also tries the network's start: an unusable adjustment or weakly seen keyframes."""
+    reasons = []
+    if not usable:
+        reasons.append("the adjustment was not usable")
+    if (colmap.observation_counts(rec, frames) < MIN_FRAME_OBSERVATIONS).any():
+        reasons.append("some keyframes are weakly constrained")
+    return reasons
