@@ -1,7 +1,7 @@
 """What each start of the reconstruction is worth, and whether the held-out signal can tell.
 
     python benchmarks/candidates.py [--sequences NAME ...] [--no-intrinsics] [--runs 3] [--held-out-share 0.2]
-        [--work DIR] [--json F]
+        [--configs all default before] [--colmap-runs 3] [--work DIR] [--json F]
 
 For every sequence (default: the real ones in ../shared/data but the static EuRoC clip, and the
 synthetic kinds forward, orbit, pan and shake of compare_colmap.py) it runs `flowcam poses
@@ -19,6 +19,13 @@ bundle adjustment of all tracks), `features` (COLMAP's global mapper over the ve
 matches alone, run as COLMAP runs it: its own answer on our keyframes), `features+tracks` (that
 start, then our adjustment of all tracks), `network` (our adjustment from the network's
 chained poses, where `auto` tries it).
+
+With --colmap-runs N, COLMAP 4 on the same frames beside it (SIFT at 640 px, sequential
+matching, the same intrinsics; `compare_colmap.run_colmap`): its global mapper on all frames and
+on the keyframes of flowcam's first run, N times each (it varies from run to run), and its
+incremental mapper once on all frames; per sequence the median (and range) of each, and every
+flowcam configuration's median ATE as a ratio to the better of the two mappers (the issue's
+yardstick: `good` only within 2x of it). COLMAP's runs are kept in WORK/colmap and reused.
 """
 
 from __future__ import annotations
@@ -43,9 +50,9 @@ def default_sequences() -> list[str]:
 
 CONFIGS = {  # the reconstruction's options of each way of choosing a start
     "all": lambda share: {"init": "all", "held_out_share": share},  # every start, to measure each
-    "default": lambda share: {},  # today's: init auto, by observations kept
-    "answer": lambda share: {"auto_features": True, "held_out_share": share, "choose": "held_out"},  # auto and
-    # COLMAP's own answer, chosen by the held-out score
+    "default": lambda share: {"held_out_share": share},  # init auto: COLMAP's own answer first, by the held-out score
+    "before": lambda share: {"anchor": False, "held_out_share": 0.0, "choose": "observations"},  # auto before
+    # issue 29: the global mapper over flow and features first, the start that keeps the most observations
 }
 
 
@@ -83,8 +90,48 @@ def run(seq: dict, out: Path, known: bool, held_out_share: float, config: str = 
                          "observations_kept": start.get("observations_kept")})
     final = evaluate_trajectory(read_trajectory(out), truth)["ate_pct_path"]
     return {"rows": rows, "final_ate_pct": final, "chosen": summary.refinement.start, "choice": details.get("choice"),
-            "keyframes": summary.frames_total, "seconds": seconds, "verdict": summary.overall,
+            "keyframes": summary.frames_total, "indices": list(summary.indices), "seconds": seconds,
+            "verdict": summary.overall,
+            "depth_verdict": summary.depth_verdict.overall if summary.depth_verdict else None,
             "timings_s": summary.timings_s}
+
+
+def _median(values: list[float]) -> float:
+    return sorted(values)[len(values) // 2] if values else float("nan")
+
+
+def colmap_side(seq: dict, work: Path, known: bool, runs: int, keyframes: list[int] | None) -> dict:
+    """COLMAP on the frames flowcam read: {label: {"ate": [...], "seconds": [...], "registered":
+    [...], "frames": n}} for the global mapper on all frames and on `keyframes` (`runs` times
+    each), the incremental mapper once on all frames. Runs already in WORK/colmap are reused."""
+    import hashlib
+    import re
+
+    from compare_colmap import run_colmap
+
+    sets = {"global, all frames": (seq["frames"], "global", runs),
+            "incremental, all frames": (seq["frames"], "incremental", 1)}
+    if keyframes:
+        wanted = set(keyframes)
+        sets["global, flowcam's keyframes"] = (
+            [f for f in seq["frames"] if int(re.findall(r"\d+", Path(f).stem)[-1]) in wanted], "global", runs)
+    out = {}
+    for label, (frames, mapper, count) in sets.items():
+        tag = hashlib.sha1(" ".join(Path(f).name for f in frames).encode()).hexdigest()[:8]
+        rows = out[label] = {"frames": len(frames), "ate": [], "seconds": [], "registered": []}
+        for k in range(count):
+            folder = work / "colmap" / f"{seq['name']}_{'k' if known else 'nok'}_{mapper}_{tag}_{k}"
+            cached = folder / "row.json"
+            if cached.is_file():
+                row = json.loads(cached.read_text())
+            else:
+                row = run_colmap({**seq, "frames": frames}, known, 640, folder, mapper=mapper)
+                cached.write_text(json.dumps(row, default=str))
+            ate = (row.get("eval") or {}).get("ate_pct_path")
+            rows["ate"].append(float("inf") if ate is None else ate)
+            rows["seconds"].append(row.get("wall_s"))
+            rows["registered"].append(row.get("est_registered", 0))
+    return out
 
 
 def main() -> int:
@@ -95,7 +142,9 @@ def main() -> int:
     parser.add_argument("--held-out-share", type=float, default=0.2, help="of the feature tracks, held out to score by")
     parser.add_argument("--configs", nargs="+", default=["all"], choices=tuple(CONFIGS),
                         help="ways of choosing the start to run: 'all' (every start, each scored), 'default' "
-                             "(today's auto), 'answer' (auto and COLMAP's own answer, by the held-out score)")
+                             "(COLMAP's own answer first, by the held-out score), 'before' (auto before issue 29)")
+    parser.add_argument("--colmap-runs", type=int, default=0, help="COLMAP's global mapper this many times on all "
+                        "frames and on flowcam's keyframes, its incremental mapper once (0: no COLMAP)")
     parser.add_argument("--work", type=Path, default=None, help="scratch folder (kept)")
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
     args = parser.parse_args()
@@ -106,6 +155,7 @@ def main() -> int:
     print("|---|---|---|---|---|---|---|---|---|")
     for name in args.sequences or default_sequences():
         seq = prepare_sequence(name, work)
+        medians, indices = {}, None
         for config in args.configs:
             finals = []
             for k in range(args.runs):
@@ -117,6 +167,7 @@ def main() -> int:
                     print(f"| {seq['name']} | {config} {k} | failed: {result['error'][0][:80]} ||||||")
                     continue
                 finals.append((result["final_ate_pct"], result["seconds"], result["chosen"]))
+                indices = indices or result["indices"]
                 if config != "all":
                     continue
                 choice = result["choice"] or {}
@@ -131,12 +182,30 @@ def main() -> int:
                 print(f"| {seq['name']} | {k} | final: {result['chosen']} ({result['verdict']}, {result['keyframes']} "
                       f"keyframes, {result['seconds']:.0f} s) | {result['final_ate_pct']:.3f} | best: {best} ||||",
                       flush=True)
+            if finals:
+                medians[config] = (_median([f[0] for f in finals]), _median([f[1] for f in finals]),
+                                   result.get("verdict"), result.get("depth_verdict"))
             if config != "all" and finals:
                 ates, seconds = sorted(f[0] for f in finals), sorted(f[1] for f in finals)
                 print(f"| {seq['name']} | {config} | median of {len(finals)}: ATE {ates[len(ates) // 2]:.3f} % "
                       f"({ates[0]:.3f}–{ates[-1]:.3f}), {seconds[len(seconds) // 2]:.0f} s "
                       f"({seconds[0]:.0f}–{seconds[-1]:.0f}); starts {', '.join(f[2] for f in finals)} ||||||",
                       flush=True)
+            if args.json:
+                args.json.write_text(json.dumps(results, indent=1, default=str))
+        if args.colmap_runs:
+            side = colmap_side(seq, work, not args.no_intrinsics, args.colmap_runs, indices)
+            for label, rows in side.items():
+                print(f"| {seq['name']} | COLMAP | {label} ({rows['frames']} frames): median of {len(rows['ate'])}: "
+                      f"ATE {_median(rows['ate']):.3f} % ({min(rows['ate']):.3f}–{max(rows['ate']):.3f}), "
+                      f"{_median(rows['seconds']):.0f} s, registered {rows['registered']} ||||||", flush=True)
+            better = min(_median(side["global, all frames"]["ate"]), _median(side["incremental, all frames"]["ate"]))
+            for config, (ate, seconds, verdict, depth) in medians.items():
+                print(f"| {seq['name']} | {config} | ATE {ate:.3f} % = {ate / better:.2f}x the better COLMAP mapper's "
+                      f"({better:.3f} %); verdict poses {verdict} / depth {depth}; {seconds:.0f} s ||||||", flush=True)
+            results.append({"sequence": seq["name"], "colmap": side, "better_colmap_ate_pct": better,
+                            "flowcam": {c: {"ate_pct": m[0], "seconds": m[1], "ratio": m[0] / better, "verdict": m[2],
+                                            "depth_verdict": m[3]} for c, m in medians.items()}})
             if args.json:
                 args.json.write_text(json.dumps(results, indent=1, default=str))
     return 0

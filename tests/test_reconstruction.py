@@ -11,7 +11,7 @@ import numpy as np
 import pycolmap
 import pytest
 
-from flowcam_cli import colmap, reconstruction
+from flowcam_cli import colmap, heldout, reconstruction
 from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
 from flowcam_cli.reconstruction import ReconstructionOptions
 from flowcam_cli.training import synthetic
@@ -215,4 +215,21 @@ def test_every_start_is_scored_on_held_out_tracks_and_the_rule_can_choose_by_the
         assert sorted(cameras.files) == sorted(n.replace("+", "_plus_") for n in scores)
         assert all(cameras[f].shape == (summary["frames_total"], 4, 4) for f in cameras.files)
     default = ReconstructionOptions()
-    assert default.held_out_share == 0 and default.choose == "observations"  # measured not to tell the starts apart yet
+    assert default.held_out_share > 0 and default.choose == "held_out" and default.init == "auto" and default.anchor
+
+
+def test_auto_starts_from_colmaps_own_answer_and_keeps_it_unless_the_flow_tracks_score_better(small_clip, tmp_path):
+    """With the intrinsics given and COLMAP's global mapper over the feature matches placing every
+    keyframe in one model, `auto` runs that one start — as it is and adjusted with all tracks —
+    and neither the mapper over flow and features nor the network's start; the chosen one is
+    never worse on the held-out tracks than COLMAP's own answer."""
+    summary = poses(small_clip, tmp_path / "out", **{**QUICK, "resolution": 128})
+    ref = summary["refinement"]
+    assert set(ref["starts"]) == {"features", "features+tracks"} and "global_mapper" not in ref
+    held = {name: start["held_out"] for name, start in ref["starts"].items()}
+    assert ref["choice"]["rule"] == "held_out" and ref["start"] == ref["choice"]["by_held_out"]
+    assert not heldout.better(held["features"], held[ref["start"]])
+    assert all(s.startswith("COLMAP's global mapper over the feature matches") for s in summary["pose_source"].values())
+    before = poses(small_clip, tmp_path / "before", **{**QUICK, "resolution": 128}, anchor=False, held_out_share=0.0,
+                   choose="observations")["refinement"]  # as before: the mapper over flow and features first
+    assert "global" in before["starts"] and "features" not in before["starts"] and before["choice"]["rule"] == "observations"

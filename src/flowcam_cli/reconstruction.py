@@ -9,16 +9,15 @@ FlowCam composes frame-to-frame poses, so it drifts. This stage runs in three ph
    keyframe by PnP (`starts.bridge`); flow and feature tracks thinned and merged, and bounded to
    the memory budget (whole tracks, chosen evenly by a fixed hash of their id, so every keyframe
    keeps its share).
-2. `run_starts`: bundle adjustment (`adjustment.sparse_model`) from each start that `init` asks
-   for — COLMAP's global mapper over flow and feature correspondences (on overlapping windows
-   past `max_global_keyframes`, chained by the keyframes they share), and the network's chained
-   poses where the mapper fails or leaves doubts; with `init="features"` (or "all") also
-   COLMAP's own answer on our keyframes, its global mapper over the feature matches alone, as
-   it is and adjusted with the flow tracks — then the start that keeps the most observations
-   within the outlier bound (then the lower error) is chosen. With `held_out_share`, that share
-   of the feature tracks is kept out of every adjustment and mapper and each start is scored on
-   it (`heldout`); `choose="held_out"` chooses by that score (measured so far not to tell the
-   starts apart: benchmarks/README.md, "Which start"). With unknown
+2. `run_starts`: the starts `init` asks for, each scored on the held-out feature tracks
+   (`heldout`: `held_out_share` of them kept out of every adjustment and mapper). `auto` starts
+   from COLMAP's own answer on our keyframes — its global mapper over the verified feature
+   matches alone (`starts.features_start`) — kept as it is and adjusted with all tracks
+   (`adjustment.sparse_model`); only where it fails (a keyframe unplaced, pieces, weak
+   keyframes) or the intrinsics are unknown, the global mapper over flow and features (windows past
+   `max_global_keyframes`) and the network's chained poses. The start with the better held-out
+   score is chosen (`heldout.choose`; `choose="observations"`: the most observations within the
+   outlier bound), so the result is never worse by it than COLMAP's own answer. With unknown
    intrinsics (and `focal_from="features"`) the camera comes from an adjustment of the feature
    tracks alone where they determine it (`adjustment.feature_calibration`) and is held while
    all tracks adjust: chained flow pulls the focal length short.
@@ -69,9 +68,8 @@ from .tracks import Tracks, add_links, connected_pieces, split_at_pairs, split_b
 from .verdict import MIN_COVISIBLE, MIN_FRAME_OBSERVATIONS, Verdict, assess, mapper_doubts
 from .workspace import parse_size, read_record, tuning
 
-VERSION = 7  # 2: the focal length's uncertainty; 3: pieces; 4: the global mapper on windows of long videos;
-# 5: the focal length from the feature tracks; 6: from them by default, k1 only where the data support it;
-# 7: the Cauchy loss's scale 2 -> 0.5 px
+VERSION = 8  # 2: focal uncertainty; 3: pieces; 4: windows; 5: focal from the feature tracks; 6: k1 where supported;
+# 7: the Cauchy loss's scale 2 -> 0.5 px; 8: COLMAP's own answer first, starts chosen by the held-out score
 DEFAULT_MAX_OBSERVATIONS = 2_000_000  # about 3.5 GB of bundle adjustment; --max-memory scales it
 BYTES_PER_OBSERVATION = 2000  # peak memory per adjusted observation (global mapper, Ceres, covariance), with margin
 MEMORY_BASE = 750 * 2**20  # the resident memory before the adjustment (libraries and the other stages), with margin
@@ -103,9 +101,11 @@ class ReconstructionOptions:
     max_global_keyframes: int = tuning(MAX_GLOBAL_KEYFRAMES)
     global_window: int = tuning(GLOBAL_WINDOW)
     global_window_overlap: int = tuning(GLOBAL_WINDOW_OVERLAP)
-    held_out_share: float = tuning(0.0)  # of the feature tracks, kept out of every adjustment to score the starts
-    choose: str = tuning("observations")  # the rule among the starts: "observations" (kept), or "held_out" (score)
-    auto_features: bool = tuning(False)  # init "auto" also tries COLMAP's own answer (as it is, not adjusted)
+    held_out_share: float = tuning(heldout.HELD_OUT_SHARE)  # of the feature tracks, kept out of every adjustment
+    # and mapper to score the starts by (0: none, then the starts are chosen by observations kept)
+    choose: str = tuning("held_out")  # the rule among the starts: "held_out" (score), or "observations" (kept)
+    anchor: bool = tuning(True)  # init "auto" starts from COLMAP's own answer, the flow-based starts only where
+    # it fails (False: the global mapper over flow and features first, as before issue 29)
 
     def check(self) -> None:
         for name, allowed in (("refine", REFINE), ("init", INIT), ("camera_model", CAMERA_MODELS),
@@ -437,7 +437,25 @@ def run_starts(prepared: PreparedTracks, inputs: ReconstructionInputs, options: 
     starts: dict = {}
     reasons: list[str] = []
     total = prepared.ba_iterations
-    if adjust and start in ("auto", "global", "all") and frames >= 3:
+    anchored = False  # COLMAP's own answer placed every keyframe in one model, without doubts
+    if (adjust and (start in ("features", "all") or (start == "auto" and options.anchor))
+            and 3 <= frames <= options.max_global_keyframes and prepared.features is not None
+            and len(prepared.features.pairs)):
+        with reporter.stage("global mapper (features)", total=None):
+            world, mapped, report = features_start(inputs.names, prepared.camera, prepared.features,
+                                                   intrinsics_known=not prepared.refine_focal, folder=folder)
+        stats["features_mapper"] = report
+        report["registered"] = 0 if world is None else int(np.isfinite(world[:, 0, 0]).sum())
+        if report["registered"] == frames and len(report.get("models", [])) <= 1:
+            starts["features"] = as_it_is(world, mapped, views, prepared.all_tracks, options)
+            if prepared.refine_focal:
+                starts["features"][1]["focal_source"] = "COLMAP's global mapper over the feature matches"
+            with reporter.stage("bundle adjustment (features start)", total=total) as advance:
+                starts["features+tracks"] = adjust_start(prepared, views, options, world, mapped, advance,
+                                                         init="triangulate")
+            # unknown intrinsics: the camera its mapper estimates can be far off (k1 of the wrong sign)
+            anchored = not prepared.refine_focal and not mapper_doubts(starts["features"][0], True, frames)
+    if adjust and (start in ("global", "all") or (start == "auto" and not anchored)) and frames >= 3:
         # the mapper's input bounded like the adjustment's: its memory grows with the correspondences
         known = not prepared.refine_focal
         if frames > options.max_global_keyframes:
@@ -465,23 +483,7 @@ def run_starts(prepared: PreparedTracks, inputs: ReconstructionInputs, options: 
         else:
             reasons = [f"the global mapper registered {registered} of {frames} keyframes"
                        + (f" in {len(report['models'])} pieces" if len(report.get("models", [])) > 1 else "")]
-    with_features = start in ("features", "all") or (start == "auto" and options.auto_features)
-    if (adjust and with_features and 3 <= frames <= options.max_global_keyframes
-            and prepared.features is not None and len(prepared.features.pairs)):
-        with reporter.stage("global mapper (features)", total=None):
-            world, mapped, report = features_start(inputs.names, prepared.camera, prepared.features,
-                                                   intrinsics_known=not prepared.refine_focal, folder=folder)
-        stats["features_mapper"] = report
-        report["registered"] = 0 if world is None else int(np.isfinite(world[:, 0, 0]).sum())
-        if report["registered"] == frames:
-            starts["features"] = as_it_is(world, mapped, views, prepared.all_tracks, options)
-            if prepared.refine_focal:
-                starts["features"][1]["focal_source"] = "COLMAP's global mapper over the feature matches"
-            if start != "auto":
-                with reporter.stage("bundle adjustment (features start)", total=total) as advance:
-                    starts["features+tracks"] = adjust_start(prepared, views, options, world, mapped, advance,
-                                                             init="triangulate")
-    if start in ("network", "all") or not adjust or (start == "auto" and (reasons or not starts)):
+    if start in ("network", "all") or not adjust or (start == "auto" and not anchored and (reasons or not starts)):
         with reporter.stage("bundle adjustment (network start)" if adjust else "sparse points",
                             total=total if adjust else None) as advance:
             starts["network"] = adjust_start(prepared, views, options, prepared.world_from_cam, prepared.camera,
