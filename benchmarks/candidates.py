@@ -56,15 +56,15 @@ CONFIGS = {  # the reconstruction's options of each way of choosing a start
 }
 
 
-def run(seq: dict, out: Path, known: bool, held_out_share: float, config: str = "all") -> dict:
+def run(seq: dict, out: Path, known: bool, held_out_share: float, config: str = "all", model: Path | None = None) -> dict:
     """One `flowcam poses` run with the reconstruction options of `config` (in this process: some
-    are no flags) and every start's row."""
+    are no flags; `model`: another checkpoint than the shipped one) and every start's row."""
     from flowcam_cli.commands.poses import PosesOptions, run_poses
     from flowcam_cli.errors import FlowcamError
     from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
     from flowcam_cli.summary import Summary
 
-    flags = {**CONFIGS[config](held_out_share), "overwrite": True}
+    flags = {**CONFIGS[config](held_out_share), "overwrite": True, **({"model": model} if model else {})}
     if known:
         flags["intrinsics"] = tuple(seq["K"])
     tick = time.perf_counter()
@@ -145,6 +145,8 @@ def main() -> int:
                              "(COLMAP's own answer first, by the held-out score), 'before' (auto before issue 29)")
     parser.add_argument("--colmap-runs", type=int, default=0, help="COLMAP's global mapper this many times on all "
                         "frames and on flowcam's keyframes, its incremental mapper once (0: no COLMAP)")
+    parser.add_argument("--model", type=Path, default=None, help="a checkpoint instead of the shipped model (e.g. an "
+                        "untrained one, to see what the verdicts say with a damaged network)")
     parser.add_argument("--work", type=Path, default=None, help="scratch folder (kept)")
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
     args = parser.parse_args()
@@ -159,8 +161,9 @@ def main() -> int:
         for config in args.configs:
             finals = []
             for k in range(args.runs):
-                result = run(seq, work / f"{seq['name']}_{'nok' if args.no_intrinsics else 'k'}_{config}_{k}",
-                             not args.no_intrinsics, args.held_out_share, config)
+                tag = f"_{args.model.stem}" if args.model else ""
+                result = run(seq, work / f"{seq['name']}_{'nok' if args.no_intrinsics else 'k'}{tag}_{config}_{k}",
+                             not args.no_intrinsics, args.held_out_share, config, args.model)
                 result.update(sequence=seq["name"], run=k, config=config)
                 results.append(result)
                 if "error" in result:

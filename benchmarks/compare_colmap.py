@@ -82,7 +82,9 @@ TRAJEVAL = ROOT.parent / "shared" / "tools" / "trajeval.py"
 SYNTHETIC_KINDS = ("forward", "orbit", "pan", "shake", "handheld")
 # how each synthetic kind is rendered (room scene, seed SYNTHETIC_SEED); handheld is the stand-in for
 # real hand-held video with fast head turns (a median of ~4° a frame, up to ~14°) and motion blur
-SYNTHETIC_RENDER = {"handheld": {"n_frames": 370, "width": 540, "height": 360, "fps": 30.0, "shutter": 0.5}}
+SYNTHETIC_RENDER = {"handheld": {"n_frames": 370, "width": 540, "height": 360, "fps": 30.0, "shutter": 0.1}}
+# (a shutter of half the frame interval blurred nearly every SIFT feature of the fine textures away on the fast
+# turns, and COLMAP failed on it too: not the failure of issue 29, where COLMAP succeeds)
 SYNTHETIC_DEFAULT = {"n_frames": 60, "width": 320, "height": 240, "fps": 15.0}
 SYNTHETIC_SEED = 1
 FPS_BY_PREFIX = {"kitti": 10.0, "7scenes": 30.0, "euroc": 20.0}

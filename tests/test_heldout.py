@@ -91,3 +91,17 @@ def test_held_out_tracks_leave_the_matches_the_adjustment_and_mapper_see():
     assert np.array_equal(held.xy, held_again.xy)
     untouched, none = heldout.split(features, 0.0)
     assert untouched is features and none.count == 0
+
+
+def test_the_choice_goes_by_the_held_out_score_and_falls_back_to_observations_without_one():
+    figures = {"a": {"observations_kept": 900, "reprojection_error_px_after": 0.5},
+               "b": {"observations_kept": 700, "reprojection_error_px_after": 0.4}}
+    good = {"within_px_share": 0.95, "median_px": 0.2}
+    worse = {"within_px_share": 0.80, "median_px": 0.2}
+    tied_sharper = {"within_px_share": 0.9505, "median_px": 0.1}  # the same share to within 1e-3: the median decides
+    chosen, record = heldout.choose({"a": (figures["a"], worse), "b": (figures["b"], good)}, "held_out")
+    assert chosen == "b" and record == {"rule": "held_out", "by_held_out": "b", "by_observations": "a"}
+    assert heldout.choose({"a": (figures["a"], good), "b": (figures["b"], tied_sharper)}, "held_out")[0] == "b"
+    assert heldout.choose({"a": (figures["a"], worse), "b": (figures["b"], good)}, "observations")[0] == "a"
+    chosen, record = heldout.choose({"a": (figures["a"], None), "b": (figures["b"], None)}, "held_out")
+    assert chosen == "a" and record["rule"] == "observations"  # nothing held out: the figures decide

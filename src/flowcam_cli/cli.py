@@ -194,12 +194,13 @@ def poses(
     refine: Annotated[str, typer.Option(
         help="'ba': bundle adjustment over flow tracks (removes drift); 'none': feed-forward poses.")] = "ba",
     init: Annotated[
-        str, typer.Option(help="Where bundle adjustment starts: 'auto' (COLMAP's global mapper over flow and "
-                               "feature matches, and FlowCam's chained poses too where it fails or leaves doubts; "
-                               "the one that keeps more observations within the outlier bound wins), 'global', "
-                               "'network', 'features' (COLMAP's global mapper over the feature matches alone, as "
-                               "it is and adjusted with the flow tracks); for measuring what each start is worth, "
-                               "'all' of those, and the network-free 'constant-velocity' and 'essential' "
+        str, typer.Option(help="Where bundle adjustment starts: 'auto' (COLMAP's global mapper over the verified "
+                               "feature matches alone, kept as it is or adjusted with the flow tracks, whichever "
+                               "reprojects the held-out feature tracks better; where it leaves a keyframe out or "
+                               "doubts, or the intrinsics are unknown, also its mapper over flow and feature "
+                               "matches and FlowCam's chained poses), 'features' (that first start only), 'global' "
+                               "(the mapper over flow and features), 'network'; for measuring what each start is "
+                               "worth, 'all' of those, and the network-free 'constant-velocity' and 'essential' "
                                "(essential-matrix odometry).")
     ] = "auto",
     feature_matches: Annotated[
