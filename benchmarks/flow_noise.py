@@ -10,7 +10,7 @@ triangulated from the true cameras of the keyframes that saw it and reprojected 
 them: the residual is what that observation disagrees with the true geometry by (its
 localisation error, and for a flow track the drift of the flow it was chained through). Printed
 per sequence: tracks, observations, median / 90th percentile residual and the share beyond 2 and
-4 px for each kind, the flow's residual by track length and by the rotation between the
+4 px for each kind, both kinds' residual by track length, the flow's by the rotation between the
 keyframes (the faster the turn, the more DIS flow breaks), and the information each kind brings
 to the adjustment (observations / median residual squared).
 """
@@ -63,10 +63,13 @@ def measure(run: Path) -> dict:
         features = inputs.features.tracks
         feature_error = reprojection_px(world, k, features)
         result.update(feature_tracks=int(features.count), features=_figures(feature_error))
+    bins = (("2", 2, 2), ("3-5", 3, 5), ("6-10", 6, 10), ("11+", 11, 10**9))
     lengths = np.bincount(flow.point, minlength=flow.count)[flow.point]
-    result["flow_by_length"] = {label: _figures(flow_error[(lengths >= lo) & (lengths <= hi)])
-                                for label, lo, hi in (("2", 2, 2), ("3-5", 3, 5), ("6-10", 6, 10),
-                                                      ("11+", 11, 10**9))}
+    result["flow_by_length"] = {label: _figures(flow_error[(lengths >= lo) & (lengths <= hi)]) for label, lo, hi in bins}
+    if inputs.features is not None:  # a longer track's triangulation fits each view less closely: compare like with like
+        lengths = np.bincount(features.point, minlength=features.count)[features.point]
+        result["features_by_length"] = {label: _figures(feature_error[(lengths >= lo) & (lengths <= hi)])
+                                        for label, lo, hi in bins}
     turn = np.zeros(len(world))  # per keyframe, the larger true rotation to a neighbour
     step = rotation_angle_deg(np.einsum("nji,njk->nik", world[:-1, :3, :3], world[1:, :3, :3]))
     turn[:-1] = np.maximum(turn[:-1], np.nan_to_num(step))
@@ -97,7 +100,9 @@ def main() -> int:
               f"{100 * f['over_4px']:.1f} % | {r.get('feature_tracks', 0)} / {g.get('observations', 0)} | "
               f"{g.get('median_px', float('nan')):.2f} / {g.get('p90_px', float('nan')):.2f}, "
               f"{100 * g.get('over_4px', float('nan')):.1f} % | {r.get('flow_share_of_information', float('nan')):.2f} |")
-        for key in ("flow_by_length", "flow_by_turn_deg"):
+        for key in ("flow_by_length", "features_by_length", "flow_by_turn_deg"):
+            if key not in r:
+                continue
             print("    " + key + ": " + ", ".join(f"{label}: {v.get('median_px', float('nan')):.2f} px "
                                                f"({v['observations']})" for label, v in r[key].items()))
         sys.stdout.flush()
