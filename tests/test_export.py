@@ -4,6 +4,7 @@ trajectories, the images with their names and EXIF."""
 from __future__ import annotations
 
 import json
+import os
 
 import cv2
 import numpy as np
@@ -118,6 +119,17 @@ def test_the_written_points_are_seen_under_a_real_triangulation_angle(orbit_resu
             assert np.degrees(np.arccos(np.clip(rays @ rays.T, -1, 1).min())) >= export.MIN_POINT_ANGLE_DEG - 1e-6
 
 
+def test_no_point_is_written_twice(orbit_result):
+    """Two points at one position with the same keypoints would count their observations twice
+    in a consumer's bundle adjustment."""
+    rec = load_model(orbit_result[0])
+    xyz = np.array([p.xyz for p in rec.points3D.values()])
+    seen = {(e.image_id, tuple(np.round(rec.images[e.image_id].points2D[e.point2D_idx].xy, 6)))
+            for p in rec.points3D.values() for e in p.track.elements}
+    assert len(np.unique(xyz, axis=0)) == len(xyz) > 0
+    assert len(seen) == sum(p.track.length() for p in rec.points3D.values())  # no keypoint seen twice
+
+
 def test_transforms_json_is_the_inverse_and_axis_flip_of_images_bin(orbit_result):
     out, _ = orbit_result
     rec = load_model(out)
@@ -193,8 +205,9 @@ def test_depth_png_reads_as_the_npy_with_nerfstudios_rule(orbit_result):
     for frame in transforms["frames"][:3]:
         png = cv2.imread(str(out / frame["depth_file_path"]), cv2.IMREAD_UNCHANGED)
         npy = np.load(out / frame["depth_file_path"].replace(".png", ".npy"))
-        assert png.dtype == np.uint16 and png.shape == npy.shape
-        assert np.allclose(png * 1e-3, npy, atol=0.5e-3 + 1e-6)  # depth_unit_scale_factor 1e-3
+        assert png.dtype == np.uint16 and png.shape[::-1] == _size(out / frame["file_path"])
+        # depth_unit_scale_factor 1e-3; the .npy at the maps' size, the PNG enlarged to the image's
+        assert np.allclose(png * 1e-3, video.resize_nearest(npy, png.shape[::-1]), atol=0.5e-3 + 1e-6)
 
 
 def test_pieces_and_unregistered_keyframes_are_written_as_separate_models(tmp_path):
@@ -253,3 +266,71 @@ def test_points_seen_under_a_small_triangulation_angle_are_left_out_of_the_writt
     mostly_far = model(np.array([2.0, 9.0, 12.0, 20.0]))
     kept, left_out = colmap.without_low_angle_points(mostly_far, 1.5, 0.5)
     assert left_out == 0 and kept.num_points3D() == 4
+
+
+# -- each consumer's loader at its defaults, as its (public) source reads the folder ----------
+
+
+def _size(path):
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    return image.shape[1], image.shape[0]
+
+
+def test_nerfstudio_colmap_parser_finds_the_model_and_the_downscaled_images(small_result, tmp_path):
+    """ColmapDataParser reads DATA/colmap/sparse/0 and DATA/images/NAME, and with a downscale
+    factor f DATA/images_f/NAME at floor(w / f) x floor(h / f); the model link survives a move."""
+    import shutil
+
+    moved = tmp_path / "moved"
+    shutil.copytree(small_result, moved, symlinks=True)
+    model = moved / "colmap" / "sparse" / "0"
+    assert model.is_symlink() and model.resolve() == (moved / "sparse" / "0").resolve()  # relative: moves along
+    rec = pycolmap.Reconstruction(str(model))
+    camera = rec.cameras[1]
+    layout = json.loads((moved / "summary.json").read_text())["consumer_layout"]
+    assert layout["nerfstudio_colmap_path"] == "colmap/sparse/0 (link to sparse/0)"
+    assert sorted(layout["downscaled_images"]) == ["images_2", "images_4", "images_8"]
+    for image in rec.images.values():
+        assert _size(moved / "images" / image.name) == (camera.width, camera.height)
+        for factor in (2, 4, 8):
+            assert _size(moved / f"images_{factor}" / image.name) == (camera.width // factor, camera.height // factor)
+
+
+def test_the_model_is_copied_where_no_link_can_be_made(tmp_path, monkeypatch):
+    (tmp_path / "sparse" / "0").mkdir(parents=True)
+    (tmp_path / "sparse" / "0" / "cameras.bin").write_bytes(b"model")
+
+    def no_links(*args, **kwargs):
+        raise OSError("symbolic links are not supported")
+
+    monkeypatch.setattr(os, "symlink", no_links)
+    assert export.link_nerfstudio_model(tmp_path) == "copy"
+    assert (tmp_path / "colmap" / "sparse" / "0" / "cameras.bin").read_bytes() == b"model"
+
+
+def test_gsplat_parser_pairs_every_image_with_its_downscaled_copy(small_result):
+    """gsplat's Parser(factor=4) reads DATA/sparse/0, pairs the sorted files of images/ and
+    images_4/ by position and scales the intrinsics by the file's size over the model's // 4."""
+    rec = pycolmap.Reconstruction(str(small_result / "sparse" / "0"))
+    camera = rec.cameras[1]
+    originals = sorted(p.name for p in (small_result / "images").iterdir())
+    smaller = sorted(p.name for p in (small_result / "images_4").iterdir())
+    assert originals == smaller and {i.name for i in rec.images.values()} <= set(originals)
+    width, height = _size(small_result / "images_4" / smaller[0])
+    assert (width / (camera.width // 4), height / (camera.height // 4)) == (1.0, 1.0)
+
+
+def test_instant_ngp_reads_depth_at_the_image_size_and_the_field_of_view(small_result):
+    """instant-ngp refuses a depth image whose resolution is not its colour image's; loaders that
+    read only camera_angle_x get the focal length from it."""
+    transforms = json.loads((small_result / "transforms.json").read_text())
+    assert abs(transforms["w"] / (2 * np.tan(transforms["camera_angle_x"] / 2)) - transforms["fl_x"]) < 1e-9
+    assert abs(transforms["h"] / (2 * np.tan(transforms["camera_angle_y"] / 2)) - transforms["fl_y"]) < 1e-9
+    for frame in transforms["frames"]:
+        size = _size(small_result / frame["file_path"])
+        png = cv2.imread(str(small_result / frame["depth_file_path"]), cv2.IMREAD_UNCHANGED)
+        assert (png.shape[1], png.shape[0]) == size == (transforms["w"], transforms["h"])
+        confidence = small_result / frame["depth_file_path"].replace(".png", ".confidence.png")
+        assert _size(confidence) == size
+        npy = np.load(small_result / frame["depth_file_path"].replace(".png", ".npy"))
+        assert npy.shape[::-1] != size  # the maps are smaller here: the PNGs were enlarged

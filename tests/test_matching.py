@@ -56,3 +56,20 @@ def test_retrieval_pairs_revisits_and_does_not_depend_on_how_many_rows_are_score
     assert matching.candidate_pairs(30, bow, retrieved=2, rows=7) == at_once
     assert (1, 29) in at_once and (0, 2) in at_once and (0, 16) in at_once and (0, 1) not in at_once
     assert all(b - a >= matching.LOCAL for a, b in set(at_once) - set(matching.candidate_pairs(30, None)))
+
+
+def test_keypoints_are_one_per_position_so_no_3d_point_is_written_twice():
+    """OpenCV's SIFT repeats a keypoint for every dominant orientation; matched on both sides,
+    such a pair became two 3D points with the same position and separate observations."""
+    import cv2
+
+    from flowcam_cli import matching
+    from flowcam_cli.training import synthetic
+
+    image = synthetic.render_sequence("orbit", "room", n_frames=2, width=320, height=240, seed=1).images[0]
+    raw = cv2.SIFT_create(nfeatures=matching.MAX_FEATURES, contrastThreshold=0.02).detect(
+        cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), None)
+    raw_xy = np.array([k.pt for k in raw])
+    assert len(np.unique(raw_xy, axis=0)) < len(raw_xy)  # the image does hold repeated keypoints
+    xy, desc = matching.extract_features(image)
+    assert len(np.unique(xy, axis=0)) == len(xy) == len(desc) == len(np.unique(raw_xy, axis=0))

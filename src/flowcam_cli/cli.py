@@ -232,6 +232,10 @@ def poses(
                                "EXIF kept where possible), 'frame' (frame_000123.png by source frame number), or "
                                "'auto' (source for image folders, frame for videos).")
     ] = "auto",
+    downscales: Annotated[int, typer.Option(min=0, max=4, help="Also write the images downscaled by 2, 4, … 2^N into "
+                                                               "images_2/, images_4/, … (as ns-process-data does; "
+                                                               "gsplat's and nerfstudio's loaders read them by "
+                                                               "default); 0: none.")] = 3,
     depth_method: Annotated[
         str, typer.Option(help="'dense': every pixel triangulated from its flow to neighbouring keyframes with the "
                                "refined cameras, checked across views, the network's depth where geometry cannot "
@@ -259,8 +263,9 @@ def poses(
     verbose: Verbose = False,
 ) -> None:
     """Estimate camera poses, intrinsics and depth for VIDEO and write them to --out: the COLMAP
-    model in sparse/0 (and sparse/1, … if the video comes apart into pieces that nothing joins),
-    images, depth maps, transforms.json, trajectory.tum and summary.json.
+    model in sparse/0 (and sparse/1, … if the video comes apart into pieces that nothing joins;
+    colmap/sparse/0 links to it for nerfstudio), images (and images_2/4/8), depth maps,
+    transforms.json, trajectory.tum and summary.json.
 
     Stages: decode and keyframes, optical flow, the network (intrinsics, feed-forward poses and
     depth), flow tracks, bundle adjustment, depth maps, export. Each stage's result is kept in
@@ -277,7 +282,7 @@ def poses(
             model=model, device=device, window=window, overlap=overlap,
             refine=refine, init=init, feature_matches=feature_matches,
             flow_confidence=flow_confidence, track_span=track_span, focal_from=focal_from, finetune_steps=finetune_steps, image_size=image_size, image_names=image_names,
-            depth_method=depth_method, depth_size=depth_size, network_depth_size=network_depth_size, text=text, dense_depth=dense_depth, overwrite=overwrite, resume=resume,
+            downscales=downscales, depth_method=depth_method, depth_size=depth_size, network_depth_size=network_depth_size, text=text, dense_depth=dense_depth, overwrite=overwrite, resume=resume,
             threads=threads, max_memory=max_memory,
         )
         summary = run_poses(video_path, out, options, reporter)

@@ -28,7 +28,8 @@ nerfstudio reads by default (`depth_unit_scale_factor` 1e-3).
 
 Written per keyframe into the output's depth/ folder: STEM.npy (float32 z-depth, 0 = invalid),
 STEM.png (uint16, thousandths of a unit, 0 = invalid), STEM.confidence.png (uint8, confidence
-× 255) and preview/STEM.png (colours, not data).
+× 255) and preview/STEM.png (colours, not data); the export rewrites the two PNGs at the written
+images' size where that differs (`depth_pngs_at`).
 """
 
 from __future__ import annotations
@@ -395,6 +396,21 @@ def depth_edges(depth: np.ndarray, span: int = EDGE_SPAN, step: float = EDGE_STE
     edge[span:-span] |= both & (np.abs(log[2 * span:] - log[:-2 * span]) > step)
     size = 2 * span + 1
     return cv2.dilate(edge.astype(np.uint8), np.ones((size, size), np.uint8)) > 0
+
+
+def depth_pngs_at(folder: Path, names: list[str], size: tuple[int, int]) -> None:
+    """Rewrite each keyframe's 16-bit depth PNG and confidence PNG in `folder` at `size` (the
+    written images'; instant-ngp refuses a depth image of another size), nearest pixel from the
+    .npy and the confidence at the maps' size, which stay as they are."""
+    import cv2
+
+    for name in names:
+        data, png, conf, _ = depth_names(name)
+        depth = video.resize_nearest(np.load(folder / data), size)
+        millis = np.round(depth / PNG_UNIT)
+        video.write_image(folder / png, np.where(millis > 65535, 0, millis).astype(np.uint16))
+        confidence = cv2.imdecode(np.fromfile(str(folder / conf), np.uint8), cv2.IMREAD_UNCHANGED)
+        video.write_image(folder / conf, video.resize_nearest(confidence, size))
 
 
 def piece_of_frames(pieces: list[list[int]] | None, frames: int) -> np.ndarray | None:

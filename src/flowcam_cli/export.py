@@ -2,10 +2,15 @@
 
     DIR/images/NAME                          keyframes (frame_000123.png, or the source file names
                                              of an image folder, bytes and EXIF kept where possible)
+    DIR/images_2/NAME, images_4/, images_8/  the same downscaled (--downscales; ns-process-data's layout,
+                                             width and height divided and rounded down)
     DIR/sparse/0/{cameras,images,points3D}.bin  COLMAP model (+ .txt with --text), written pixels;
                                              sparse/1, … when the video came apart into pieces
+    DIR/colmap/sparse/0                      a relative link to sparse/0 (a copy where links cannot be
+                                             made): where nerfstudio's ColmapDataParser looks
     DIR/sparse_pc.ply                        the sparse points (nerfstudio's ply_file_path)
-    DIR/depth/STEM.npy, STEM.png, preview/   z-depth (float32; 16-bit PNG in thousandths of a unit)
+    DIR/depth/STEM.npy, STEM.png, preview/   z-depth: .npy float32 at the depth maps' size, the 16-bit PNG
+                                             (thousandths of a unit) and confidence at the images' size
     DIR/dense/                               a COLMAP dense workspace, fused.ply (with --dense-depth)
     DIR/undistorted/{images,sparse,stereo}   undistorted images and a PINHOLE model (with --undistort)
     DIR/transforms.json                      nerfstudio / instant-ngp: OpenGL camera-to-world
@@ -28,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from . import colmap, video
-from .depth import depth_names
+from .depth import depth_names, depth_pngs_at
 from .errors import ConfigError, ExportError
 from .evaluation import plot_trajectories
 from .workspace import write_json_atomic
@@ -39,20 +44,25 @@ MIN_POINT_SHARE = 0.5  # unless fewer than this share of the points would be lef
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 IMAGE_SIZES = ("original", "working")
 IMAGE_NAMES = ("auto", "source", "frame")
+MAX_DOWNSCALES = 4  # images_16 at most
+NERFSTUDIO_COLMAP = Path("colmap") / "sparse" / "0"  # ColmapDataParser's default colmap_path
 
 
 @dataclass(frozen=True)
 class ExportOptions:
-    """What is written beside the model (`flowcam poses --image-size, --image-names, --text,
-    --dense-depth, --undistort`)."""
+    """What is written beside the model (`flowcam poses --image-size, --image-names, --downscales,
+    --text, --dense-depth, --undistort`)."""
 
     image_size: str = "original"  # written images: "original" input size or "working" size
     image_names: str = "auto"  # "source" file names (image folders), "frame" numbers, or auto
+    downscales: int = 3  # also images_2, images_4, … images_{2^n} (gsplat's and nerfstudio's defaults read them)
     text: bool = False  # also write the COLMAP model as text
     dense_depth: bool = False  # also write COLMAP dense depth maps (stereo/depth_maps/*.bin)
     undistort: bool = False  # also write undistorted images with a PINHOLE model (DIR/undistorted)
 
     def check(self) -> None:
+        if not 0 <= self.downscales <= MAX_DOWNSCALES:
+            raise ConfigError(f"--downscales {self.downscales}: choose 0 (none) to {MAX_DOWNSCALES}")
         for name, allowed in (("image_size", IMAGE_SIZES), ("image_names", IMAGE_NAMES)):
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"--{name.replace('_', '-')} {getattr(self, name)!r}: choose one of {', '.join(allowed)}")
@@ -60,6 +70,17 @@ class ExportOptions:
     def written_size(self, working: tuple[int, int], original: tuple[int, int]) -> tuple[int, int]:
         """(width, height) of the written images and camera."""
         return tuple(working) if self.image_size == "working" else tuple(original)
+
+
+def downscaled_sizes(size: tuple[int, int], downscales: int) -> dict[int, tuple[int, int]]:
+    """factor -> (width, height) of images_{factor}: 2, 4, … 2^downscales, rounded down as
+    ns-process-data and nerfstudio's ColmapDataParser do (a factor that leaves no pixel is left out)."""
+    out = {}
+    for n in range(1, downscales + 1):
+        factor = 2 ** n
+        if size[0] // factor >= 1 and size[1] // factor >= 1:
+            out[factor] = (size[0] // factor, size[1] // factor)
+    return out
 
 
 def image_name(index: int) -> str:
@@ -146,6 +167,8 @@ def transforms_json(names: list[str], world_from_cam: np.ndarray, camera: dict, 
         "camera_model": "OPENCV",
         "fl_x": camera["fx"], "fl_y": camera["fy"], "cx": camera["cx"], "cy": camera["cy"],
         "w": int(size[0]), "h": int(size[1]),
+        "camera_angle_x": 2 * math.atan(size[0] / (2 * camera["fx"])),  # for loaders that read only these
+        "camera_angle_y": 2 * math.atan(size[1] / (2 * camera["fy"])),
         "k1": camera.get("k1", 0.0), "k2": camera.get("k2", 0.0), "p1": camera.get("p1", 0.0),
         "p2": camera.get("p2", 0.0),  # the real coefficients (zero for a pinhole camera)
         "applied_transform": np.eye(4)[:3].tolist(),
@@ -156,15 +179,20 @@ def transforms_json(names: list[str], world_from_cam: np.ndarray, camera: dict, 
 
 
 def write_images(folder: Path, names: list[str], images, source_files: list[Path | None] | None, size_out,
-                 on_image=None) -> dict:
-    """Keyframe images (an iterable of RGB uint8 in keyframe order) into folder/images."""
-    (folder / "images").mkdir(parents=True, exist_ok=True)
+                 on_image=None, downscales: int = 0) -> dict:
+    """Keyframe images (an iterable of RGB uint8 in keyframe order) into folder/images, and
+    downscaled into folder/images_2, … (`downscaled_sizes`), under the same names."""
+    smaller = downscaled_sizes(size_out, downscales)
+    for sub in ["images"] + [f"images_{f}" for f in smaller]:
+        (folder / sub).mkdir(parents=True, exist_ok=True)
     written, how = 0, {}
     for k, (name, image) in enumerate(zip(names, images)):
         if (image.shape[1], image.shape[0]) != tuple(size_out):
             image = video.resize(image, size_out)
         source = source_files[k] if source_files else None
         kind = video.write_keyframe_image(folder / "images" / name, image, source)
+        for factor, size in smaller.items():
+            video.write_image(folder / f"images_{factor}" / name, video.resize(image, size))
         how[kind] = how.get(kind, 0) + 1
         written += 1
         if on_image is not None:
@@ -204,6 +232,7 @@ def write_scene(folder: Path, *, names: list[str], indices: list[int], times: tu
     models = [model] if whole else [colmap.piece_model(model, piece) for piece in pieces]
     for n, piece_model in enumerate(models):
         colmap.write_model(piece_model, folder / "sparse" / str(n), text=options.text)
+    link_nerfstudio_model(folder)
     model_main = models[0]
     colmap.write_ply(model_main, folder / "sparse_pc.ply")
     if options.undistort:  # a PINHOLE copy for consumers that need one (3D Gaussian Splatting)
@@ -222,6 +251,23 @@ def write_scene(folder: Path, *, names: list[str], indices: list[int], times: tu
     plot_trajectories(world[:, :3, 3], None, folder / "trajectory.png", title=title, unit="scene units",
                       labels=("estimated camera centres", ""))
     return written
+
+
+def link_nerfstudio_model(folder: Path) -> str:
+    """folder/colmap/sparse/0, where nerfstudio's ColmapDataParser looks by default: a relative
+    link to sparse/0 (it moves with the folder), or a copy where the file system makes no links.
+    Returns "link" or "copy"."""
+    import os
+    import shutil
+
+    target = folder / NERFSTUDIO_COLMAP
+    target.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        os.symlink(os.path.relpath(folder / "sparse" / "0", target.parent), target, target_is_directory=True)
+        return "link"
+    except (OSError, NotImplementedError):  # Windows without the privilege, some network file systems
+        shutil.copytree(folder / "sparse" / "0", target)
+        return "copy"
 
 
 def write_summary(folder: Path, summary: dict) -> None:
@@ -246,18 +292,26 @@ def export_scene(folder: Path, keyframes, names: list[str], reconstruction, maps
                 f"depth is hardly determined), unless under {100 * MIN_POINT_SHARE:.0f} % would be left"}}
     with reporter.stage("export", total=len(names)) as advance:
         how = None if images is None else write_images(folder, names, images, source_files, size_out,
-                                                       on_image=lambda: advance(1))
+                                                       on_image=lambda: advance(1), downscales=options.downscales)
         pieces = reconstruction.pieces
         written = write_scene(
             folder, names=names, indices=keyframes.indices,
             times=trajectory_times(keyframes.indices, keyframes.timestamps, keyframes.source.get("fps")),
             model_working=model, size_out=size_out, world_from_cam=world, pieces=pieces, options=options)
+        if tuple(maps.size) != tuple(size_out):  # the PNGs a consumer reads beside the images, at their size
+            depth_pngs_at(folder / "depth", names, size_out)
         if options.dense_depth:  # of sparse/0
             main = pieces[0]
             record["dense_workspace"] = {"folder": "dense", "fused_points": write_dense_workspace(
                 folder, colmap.piece_model(model, main) if len(main) < len(names) else model,
                 (keyframes.images[k] for k in main), [names[k] for k in main], folder / "depth")}
     record["intrinsics_written"] = written
+    record["consumer_layout"] = {
+        "nerfstudio_colmap_path": f"{NERFSTUDIO_COLMAP.as_posix()} "
+                                  f"({'link to' if (folder / NERFSTUDIO_COLMAP).is_symlink() else 'copy of'} sparse/0)",
+        "downscaled_images": {f"images_{f}": list(s) for f, s in downscaled_sizes(size_out, MAX_DOWNSCALES).items()
+                              if (folder / f"images_{f}").is_dir()},
+        "depth_png_size": list(size_out)}
     if how is not None:
         record["images_written"] = how
     return record

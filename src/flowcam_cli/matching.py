@@ -33,7 +33,7 @@ from .runtime import available_cores
 from .tracks import Tracks
 from .workspace import tuning
 
-VERSION = 1
+VERSION = 2  # 2: one keypoint per position
 MAX_FEATURES = 1536  # SIFT keypoints per keyframe
 RATIO = 0.8  # Lowe's ratio test
 MAX_ERROR_PX = 2.0  # RANSAC: epipolar error of an inlier at the working size
@@ -47,13 +47,19 @@ LOCAL = 3  # keyframes closer than this in the sequence are left to the flow (an
 
 def extract_features(image: np.ndarray, max_features: int = MAX_FEATURES) -> tuple[np.ndarray, np.ndarray]:
     """SIFT keypoints (n, 2) in the project's pixel convention (centres at +0.5) and descriptors
-    (n, 128) uint8 of an RGB image."""
+    (n, 128) uint8 of an RGB image, one per position: OpenCV repeats a keypoint for each of its
+    dominant orientations, and two keypoints at one place matched to two at another would become
+    two identical 3D points, their observations counted twice by any later adjustment. The
+    one with the strongest response is kept."""
     sift = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=0.02)  # more features in low texture
     keys, desc = sift.detectAndCompute(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), None)
     if desc is None or not keys:
         return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.uint8)
     xy = np.array([k.pt for k in keys], np.float32) + 0.5
-    return xy, np.clip(np.round(desc), 0, 255).astype(np.uint8)
+    order = np.argsort(-np.array([k.response for k in keys]), kind="stable")
+    _, first = np.unique(xy[order], axis=0, return_index=True)
+    keep = np.sort(order[first])
+    return xy[keep], np.clip(np.round(desc[keep]), 0, 255).astype(np.uint8)
 
 
 def vocabulary(descriptors: list[np.ndarray], words: int = VOCABULARY_WORDS, sample: int = 30_000,

@@ -200,7 +200,8 @@ def run_finetune(folder: Path, command: FinetuneCommand, reporter: Reporter = Re
                                                           "refinement", "finetune", "timings_s")},
             "finetune": {**info, "losses": state.losses[-200:]},
         })
-        link_tree(folder / "images", out.partial / "images")
+        for images in [folder / "images", *sorted(folder.glob("images_[0-9]*"))]:  # and the downscaled copies
+            link_tree(images, out.partial / images.name)
         tick = time.perf_counter()
         written = export_scene(out.partial, keyframes, names, scene.reconstruction, scene.depth,
                                tuple(previous.written_image_size), options.export, reporter)

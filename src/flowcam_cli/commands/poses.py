@@ -118,8 +118,9 @@ def _version() -> str:
 
 
 def disk_estimate(frames: int, working: tuple[int, int], written: tuple[int, int]) -> float:
-    """Bytes a result of `frames` keyframes needs: images, flow, depth (work and export)."""
-    return frames * (working[0] * working[1] * 21 + written[0] * written[1] * 2) + 20 * 2**20
+    """Bytes a result of `frames` keyframes needs: images (and their downscaled copies), flow,
+    depth (work and export; its PNGs at the images' size)."""
+    return frames * (working[0] * working[1] * 21 + written[0] * written[1] * 5) + 20 * 2**20
 
 
 # -- the command ------------------------------------------------------------------------------
