@@ -3,6 +3,7 @@ works with odd output folders, and leaves a killed run to be found and cleaned."
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import shutil
@@ -18,7 +19,7 @@ from flowcam_cli.cli import app
 from flowcam_cli.errors import ConfigError, ExportError, InputError
 from flowcam_cli.workspace import FolderLock
 
-from conftest import QUICK, QUICK_FLAGS, files_of, flowcam, poses, sliding_frames, start_flowcam, wait_for
+from conftest import QUICK, QUICK_FLAGS, files_of, flowcam, poses, same_cameras, sliding_frames, start_flowcam, wait_for
 
 runner = CliRunner()
 
@@ -175,3 +176,83 @@ def test_existing_output_is_refused_then_replaced_with_overwrite(small_clip, tmp
     result = runner.invoke(app, ["poses", str(small_clip), "--out", str(out), "--overwrite"])
     assert result.exit_code == 1 and "not written by flowcam" in result.output
     assert (out / "mine.txt").read_text() == "user data"  # never deleted
+
+
+def test_a_full_disk_keeps_the_finished_stages_and_resume_finishes_the_run(small_clip, small_result, tmp_path,
+                                                                          monkeypatch):
+    """A disk that fills during the depth stage: a user's error naming the folder, the stage, the
+    room it needs and --resume; the stages before it stay, the half-written one goes; once there
+    is room, --resume reuses them and gives the result a whole run gives."""
+    from flowcam_cli import depth
+
+    real = depth.run_depth
+
+    def fills_the_disk(*args, **kwargs):
+        (tmp_path / "out" / ".flowcam-partial" / "work" / "depth" / "half.npy").write_bytes(b"x" * 100)
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(depth, "run_depth", fills_the_disk)
+    out = tmp_path / "out"
+    with pytest.raises(ExportError) as error:
+        poses(small_clip, out, **QUICK)
+    message = str(error.value)
+    assert "ran out of space during the depth stage" in message and str(out) in message
+    assert "--resume" in message and "free about" in message and "reconstruction" in message
+    work = out / ".flowcam-partial" / "work"
+    assert (work / "flow" / "stage.json").exists() and (work / "reconstruction" / "stage.json").exists()
+    assert not (work / "depth").exists()  # the stage being written leaves nothing that could pass for done
+    assert not (out / ".flowcam.json").exists()
+    monkeypatch.setattr(depth, "run_depth", real)
+    summary = poses(small_clip, out, **QUICK, resume=True)
+    assert {"keyframes", "flow", "inference", "tracks", "reconstruction"} <= set(summary["resumed_stages"])
+    assert "depth" not in summary["resumed_stages"]
+    assert same_cameras(small_result, out)
+    assert sorted(p.name for p in (out / "depth").iterdir()) == sorted(p.name for p in (small_result / "depth").iterdir())
+
+
+def test_a_full_disk_while_writing_the_images_is_said_as_such_by_the_cli(small_clip, tmp_path, monkeypatch):
+    from flowcam_cli import export
+
+    def fills_the_disk(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(export, "write_images", fills_the_disk)
+    out = tmp_path / "out"
+    result = CliRunner().invoke(app, ["poses", str(small_clip), "--out", str(out), *QUICK_FLAGS, "--quiet"])
+    assert result.exit_code == 1
+    assert "internal error" not in result.output
+    assert "ran out of space during the export stage" in result.output and "--resume" in result.output
+    assert (out / ".flowcam-partial" / "work" / "depth" / "stage.json").exists()  # every stage is kept
+
+
+def test_only_write_errors_on_a_full_disk_count_as_one(tmp_path):
+    from flowcam_cli.workspace import out_of_space
+
+    assert out_of_space(OSError(errno.ENOSPC, "No space left on device"))
+    assert out_of_space(OSError(errno.EDQUOT, "Disk quota exceeded"))
+    assert not out_of_space(OSError(errno.EACCES, "Permission denied"), tmp_path)
+    assert not out_of_space(RuntimeError("cannot open file"), tmp_path)  # the disk has room
+    assert not out_of_space(KeyboardInterrupt())
+
+
+def test_a_resumed_run_counts_what_it_has_and_keeps_it_when_the_room_is_short(tmp_path, monkeypatch):
+    from collections import namedtuple
+
+    from flowcam_cli import workspace
+
+    out = tmp_path / "out"
+    partial = out / workspace.PARTIAL
+    (partial / "work" / "flow").mkdir(parents=True)
+    (partial / "run.json").write_text(json.dumps({"settings_hash": "s"}))
+    (partial / "work" / "flow" / "flow.npy").write_bytes(b"x" * 10_000)
+    usage = namedtuple("usage", "total used free")
+    folder = workspace.OutputFolder(out, "scene", settings="s", resume=True).open()
+    monkeypatch.setattr(workspace.shutil, "disk_usage", lambda path: usage(10**9, 0, 5_000))
+    with folder:
+        folder.check_free_space(14_000)  # 10 000 of them are there already
+    monkeypatch.undo()
+    folder = workspace.OutputFolder(out, "scene", settings="s", resume=True).open()
+    monkeypatch.setattr(workspace.shutil, "disk_usage", lambda path: usage(10**9, 0, 5_000))
+    with pytest.raises(ExportError, match="kept for --resume"), folder:
+        folder.check_free_space(20_000)
+    assert (partial / "work" / "flow" / "flow.npy").exists()

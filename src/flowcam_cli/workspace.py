@@ -9,6 +9,8 @@ An output folder DIR that flowcam writes holds, beside the results:
     DIR/.flowcam-partial/    the run in progress: stage results under work/<stage>/ and the
                              export being built. A killed run leaves it; `--resume` continues from
                              its last completed stage, any other run removes it (and says so).
+                             A run that fills the disk keeps it (less the stage it was writing)
+                             and says how much more room `--resume` needs.
 
 Everything is built inside DIR and moved into place at the end, so DIR may be a mount point
 (`docker -v $PWD/out:/out`) or a symbolic link (the link stays, its target is filled). A
@@ -21,6 +23,7 @@ Nothing here imports torch: these checks run before the heavy work starts.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import fcntl
 import functools
@@ -44,6 +47,21 @@ TRASH_PREFIX = ".flowcam-old-"
 MAGIC = "flowcam-cli output"  # the marker's "written_by": a file that merely exists proves nothing
 MARKER_VERSION = 1
 OWN_NAMES = (MARKER, LOCK, PARTIAL)
+NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
+LOW_SPACE = 2**20  # bytes free under which any failure to write counts as a full disk (C++ writers say less)
+
+
+def out_of_space(exc: BaseException, folder: Path | None = None) -> bool:
+    """Whether `exc` is a full disk or quota: an OSError saying so, or (for writers that raise
+    other errors, as pycolmap's and torch's do) any error while `folder` has almost no room left."""
+    if isinstance(exc, OSError) and exc.errno in NO_SPACE:
+        return True
+    if not isinstance(exc, Exception) or folder is None:
+        return False
+    try:
+        return shutil.disk_usage(folder).free < LOW_SPACE
+    except OSError:
+        return False
 
 
 def _version() -> str:
@@ -318,6 +336,7 @@ class OutputFolder:
     inputs: tuple = ()
     notices: list[str] = field(default_factory=list)  # what the checks found (stale runs removed, user files kept)
     keep_partial_on_error: bool = False
+    resumable: bool = True  # the command has --resume (a full disk keeps the finished stages for it)
 
     def __post_init__(self):
         self.shown = Path(self.out)
@@ -328,6 +347,7 @@ class OutputFolder:
         self._created = False
         self.resumed = False
         self.previous: dict | None = None  # the marker of the result being replaced
+        self.expected_bytes = 0.0  # the room the run said it needs (check_free_space)
 
     # -- checks and setup ------------------------------------------------------------------
     def open(self) -> OutputFolder:
@@ -427,14 +447,55 @@ class OutputFolder:
                                      "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "flowcam_version": _version()})
 
     def check_free_space(self, needed_bytes: float, what: str = "the results") -> None:
-        """Refuse to go on when the file system of DIR has less room than `needed_bytes`."""
+        """Refuse to go on when the file system of DIR has less room than `needed_bytes`, less what a
+        resumed run has already written (which stays for the next `--resume`)."""
+        self.expected_bytes = max(self.expected_bytes, needed_bytes)
         try:
             free = shutil.disk_usage(self.path).free
         except OSError:
             return
-        if free < needed_bytes:
-            raise ExportError(f"{self.shown} has {human_bytes(free)} free; {what} need about {human_bytes(needed_bytes)}",
+        written = folder_bytes(self.partial) if self.resumed else 0
+        if free < needed_bytes - written:
+            self.keep_partial_on_error = self.keep_partial_on_error or self.resumed
+            more = f" more (besides the {human_bytes(written)} already written, kept for --resume)" if written else ""
+            raise ExportError(f"{self.shown} has {human_bytes(free)} free; {what} need about "
+                              f"{human_bytes(needed_bytes - written)}{more}",
                               "free some space, choose another --out, or lower --resolution / --max-frames")
+
+    def space_error(self, stage: str, exc: BaseException) -> ExportError:
+        """The user's error for a disk that filled during `stage`: the stage's half-written files go
+        (work/STAGE, or the export's), the finished stages stay for `--resume`."""
+        if (self.work / stage).is_dir():
+            shutil.rmtree(self.work / stage, ignore_errors=True)
+        self.keep_partial_on_error = self.keep_partial_on_error or self.resumable
+        written = folder_bytes(self.partial)
+        try:
+            free = shutil.disk_usage(self.path).free
+        except OSError:
+            free = 0
+        more = max(self.expected_bytes - written - free, 0.1 * self.expected_bytes, 50 * 2**20)
+        records = sorted(self.work.glob("*/stage.json"), key=lambda p: p.stat().st_mtime)
+        done = [p.parent.name for p in records]  # in the order they finished
+        if not self.resumable:
+            then = f"then run the command again ({self.shown} is as it was before)"
+        elif done:
+            then = f"then rerun the same command with --resume: the finished stages ({', '.join(done)}) are kept"
+        else:
+            then = "then rerun the same command (with --resume: nothing had finished yet)"
+        return ExportError(
+            f"{self.shown} ran out of space during the {stage} stage ({human_bytes(free)} free; "
+            f"{human_bytes(written)} written so far): {getattr(exc, 'strerror', None) or exc}",
+            f"free about {human_bytes(more)} more on that disk, {then}")
+
+    @contextlib.contextmanager
+    def guard(self, stage: str):
+        """A full disk during `stage` becomes the user's error (`space_error`); other errors pass."""
+        try:
+            yield
+        except Exception as exc:
+            if not out_of_space(exc, self.path):
+                raise
+            raise self.space_error(stage, exc) from exc
 
     # -- stage results ---------------------------------------------------------------------
     def stage_dir(self, name: str) -> Path:
@@ -529,11 +590,16 @@ class Stages:
             result = load(self.folder.work / name)
             self.resumed.append(name)
         else:
-            result = compute(self.folder.reset_stage(name))
-            self.folder.finish_stage(name, key)
+            with self.guard(name):
+                result = compute(self.folder.reset_stage(name))
+                self.folder.finish_stage(name, key)
             release_memory()
         self.timings[name] = round(time.perf_counter() - tick, 3)
         return result
+
+    def guard(self, name: str):
+        """A full disk during step `name` becomes the user's error (`OutputFolder.space_error`)."""
+        return self.folder.guard(name)
 
     def key(self, name: str) -> str:
         """The key of a stage: this run's, else the one its work/NAME/stage.json holds ("" if none)."""

@@ -123,7 +123,8 @@ def run_finetune(folder: Path, command: FinetuneCommand, reporter: Reporter = Re
         raise ConfigError(f"--resume: no fine-tuning checkpoint at {checkpoint_path}")
     marker = read_marker(folder)
     out = OutputFolder(folder, SCENE, settings=settings_hash("finetune", marker.get("settings_hash"), command.steps,
-                                                               command.time, command.lr), overwrite=True).open()
+                                                               command.time, command.lr), overwrite=True,
+                       resumable=False).open()
     for notice in out.notices:
         reporter.warn(notice)
     with out:
@@ -203,12 +204,13 @@ def run_finetune(folder: Path, command: FinetuneCommand, reporter: Reporter = Re
         for images in [folder / "images", *sorted(folder.glob("images_[0-9]*"))]:  # and the downscaled copies
             link_tree(images, out.partial / images.name)
         tick = time.perf_counter()
-        written = export_scene(out.partial, keyframes, names, scene.reconstruction, scene.depth,
-                               tuple(previous.written_image_size), options.export, reporter)
-        for name, value in written.items():
-            setattr(summary, name, value)
-        stages.time("export", tick)
-        summary.timings_s = {**stages.timings, "total": round(time.perf_counter() - started, 3)}
-        summary.write(out.partial)
+        with stages.guard("export"):
+            written = export_scene(out.partial, keyframes, names, scene.reconstruction, scene.depth,
+                                   tuple(previous.written_image_size), options.export, reporter)
+            for name, value in written.items():
+                setattr(summary, name, value)
+            stages.time("export", tick)
+            summary.timings_s = {**stages.timings, "total": round(time.perf_counter() - started, 3)}
+            summary.write(out.partial)
         out.commit(keep=("finetune", "render"), extra={"summary": FILE})
     return FinetuneResult(summary, summary.finetune, folder)

@@ -183,13 +183,14 @@ def run_poses(video_path: Path, out: Path, options: PosesOptions, reporter: Repo
         files = None
         if keyframes.source["kind"] == "images":
             files = [Path(keyframes.source["path"]) / n for n in keyframes.names]
-        written = export.export_scene(folder.partial, keyframes, names, scene.reconstruction, scene.depth, size_out,
-                                      options.export, reporter, images=images, source_files=files)
-        for name, value in written.items():
-            setattr(summary, name, value)
-        stages.time("export", tick)
-        summary.timings_s = {**stages.timings, "total": round(time.perf_counter() - started, 3)}
-        summary.write(folder.partial)
+        with stages.guard("export"):
+            written = export.export_scene(folder.partial, keyframes, names, scene.reconstruction, scene.depth,
+                                          size_out, options.export, reporter, images=images, source_files=files)
+            for name, value in written.items():
+                setattr(summary, name, value)
+            stages.time("export", tick)
+            summary.timings_s = {**stages.timings, "total": round(time.perf_counter() - started, 3)}
+            summary.write(folder.partial)
         folder.commit(extra={"summary": FILE})
     return summary
 

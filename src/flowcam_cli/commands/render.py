@@ -118,7 +118,7 @@ def run_render(folder: Path, command: RenderCommand, reporter: Reporter = Report
     path, degrees, warnings = camera_path(command, world)
     if out.resolve().is_relative_to(folder.resolve()):
         adopt(folder, out.resolve().relative_to(folder.resolve()).parts[0])
-    target = OutputFolder(out, RENDER, overwrite=command.overwrite).open()
+    target = OutputFolder(out, RENDER, overwrite=command.overwrite, resumable=False).open()
     for message in target.notices + warnings:
         reporter.warn(message)
     with target:
@@ -151,9 +151,10 @@ def run_render(folder: Path, command: RenderCommand, reporter: Reporter = Report
                 checkpoint.model, clips, contexts, world_all, recon.intrinsics, path, render_k, render_size,
                 summary.network_to_scene or 1.0, reporter)
         seconds = time.perf_counter() - tick
-        written = _write_views(target.partial, frames_rgb, frames_depth, command.fps)
-        (target.partial / "cameras.tum").write_text(export.tum_lines(list(range(len(path))), path,
-                                                                     "time = rendered frame number"))
+        with target.guard("render"):
+            written = _write_views(target.partial, frames_rgb, frames_depth, command.fps)
+            (target.partial / "cameras.tum").write_text(export.tum_lines(list(range(len(path))), path,
+                                                                         "time = rendered frame number"))
         record = {
             "command": "render",
             "scene": str(folder.resolve()),
