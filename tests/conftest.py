@@ -197,14 +197,15 @@ def load_model(out):
 
 
 def keyframe_depth(out, summary, seq):
-    """Per keyframe of a run: its written depth map, its confidence in [0, 1] and the exact
-    depth at the map's size."""
+    """Per keyframe of a run: its written depth map, its confidence in [0, 1] (at the map's size:
+    the PNG is at the image size) and the exact depth at the map's size."""
     from flowcam_cli import video
 
     for name, index in zip(summary["images"], summary["keyframes"]["indices"]):
         stem = name.rsplit(".", 1)[0]
         estimate = np.load(out / "depth" / f"{stem}.npy")
         confidence = cv2.imread(str(out / "depth" / f"{stem}.confidence.png"), cv2.IMREAD_UNCHANGED) / 255
+        confidence = video.resize_nearest(confidence, estimate.shape[::-1])
         yield estimate, confidence, video.resize_nearest(seq.depth[index].astype(np.float32), estimate.shape[::-1])
 
 

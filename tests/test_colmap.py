@@ -70,3 +70,51 @@ def test_an_adjustment_pass_ends_converged_stalled_or_at_its_cap_and_says_which(
     monkeypatch.setattr(colmap, "STALLED_REDUCTION", 0.0)
     capped = colmap.bundle_adjust(_perturbed_scene(7), **flags, max_iterations=1)
     assert capped["termination"] == "NO_CONVERGENCE" and not capped["converged"]
+
+
+def test_an_image_is_registered_from_its_2d_3d_correspondences():
+    from flowcam_cli.colmap import make_camera, register_image
+
+    rng = np.random.default_rng(4)
+    camera = make_camera("pinhole", (320, 240), np.array([[200.0, 0, 160], [0, 200, 120], [0, 0, 1]]))
+    angle = np.radians(7.0)
+    truth = np.eye(4)
+    truth[:3, :3] = [[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]]
+    truth[:3, 3] = [0.3, -0.1, 0.2]
+    world = rng.uniform([-2, -1.5, 3], [2, 1.5, 6], (300, 3))
+    local = world @ truth[:3, :3].T + truth[:3, 3]
+    pixels = local[:, :2] / local[:, 2:] * 200 + [160, 120] + rng.normal(0, 0.3, (300, 2))
+    pixels[:60] += rng.uniform(-40, 40, (60, 2))  # outliers
+    pose, inliers = register_image(pixels, world, camera, max_error_px=2.0)
+    assert np.abs(pose - truth).max() < 5e-3
+    assert inliers[60:].mean() > 0.95 and inliers[:60].mean() < 0.2
+
+
+def test_images_added_to_a_model_keep_every_observation():
+    from flowcam_cli.colmap import build_reconstruction, make_camera, with_images
+
+    rng = np.random.default_rng(0)
+    camera = make_camera("pinhole", (320, 240), np.array([[200.0, 0, 160], [0, 200, 120], [0, 0, 1]]))
+    world_from_cam = np.stack([np.eye(4)] * 3)
+    world_from_cam[:, 0, 3] = [0.0, 0.2, 0.4]
+    points = rng.uniform([-1, -1, 4], [1, 1, 6], (50, 3))
+    point_of, frame_of, xy = [], [], []
+    for frame in range(3):
+        local = points - world_from_cam[frame, :3, 3]
+        point_of += list(range(50))
+        frame_of += [frame] * 50
+        xy.append(local[:, :2] / local[:, 2:] * 200 + [160, 120])
+    rec = build_reconstruction(world_from_cam, ["a.png", "b.png", "c.png"], camera,
+                               (np.array(point_of), np.array(frame_of), np.concatenate(xy)), points,
+                               np.zeros((50, 3), np.uint8))
+    rec.update_point_3d_errors()
+    between = np.eye(4)
+    between[0, 3] = -0.1
+    order = [(1, "a.png", np.linalg.inv(world_from_cam[0])), (None, "ab.png", between),
+             (2, "b.png", np.linalg.inv(world_from_cam[1])), (3, "c.png", np.linalg.inv(world_from_cam[2]))]
+    merged = with_images(rec, order)
+    assert [merged.images[i].name for i in sorted(merged.images)] == ["a.png", "ab.png", "b.png", "c.png"]
+    assert merged.images[2].num_points2D() == 0 and merged.images[4].num_points3D == 50
+    assert merged.num_points3D() == 50
+    assert np.allclose(merged.images[2].cam_from_world().matrix(), between[:3])
+    assert merged.compute_mean_reprojection_error() < 1e-6

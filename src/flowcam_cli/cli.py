@@ -236,6 +236,13 @@ def poses(
                                                                "images_2/, images_4/, … (as ns-process-data does; "
                                                                "gsplat's and nerfstudio's loaders read them by "
                                                                "default); 0: none.")] = 3,
+    frames: Annotated[str, typer.Option(help="Which frames get a pose, an image and a depth map: 'keyframes', or "
+                                             "'all' (every decoded frame, each registered against the keyframe "
+                                             "model from its flow to the neighbouring keyframes; frames it cannot "
+                                             "register are left out and listed in summary.json, never "
+                                             "interpolated).")] = "keyframes",
+    every: Annotated[int, typer.Option(min=1, help="With --frames all: every N-th frame (and every keyframe); "
+                                                   "N > 1 implies --frames all.")] = 1,
     depth_method: Annotated[
         str, typer.Option(help="'dense': every pixel triangulated from its flow to neighbouring keyframes with the "
                                "refined cameras, checked across views, the network's depth where geometry cannot "
@@ -268,8 +275,9 @@ def poses(
     transforms.json, trajectory.tum and summary.json.
 
     Stages: decode and keyframes, optical flow, the network (intrinsics, feed-forward poses and
-    depth), flow tracks, bundle adjustment, depth maps, export. Each stage's result is kept in
-    the output's work area; after a kill, --resume continues from the last complete stage.
+    depth), flow tracks, bundle adjustment, depth maps, every frame (with --frames all), export.
+    Each stage's result is kept in the output's work area; after a kill, --resume continues from
+    the last complete stage.
     """
     from .commands.poses import run_poses
 
@@ -282,7 +290,7 @@ def poses(
             model=model, device=device, window=window, overlap=overlap,
             refine=refine, init=init, feature_matches=feature_matches,
             flow_confidence=flow_confidence, track_span=track_span, focal_from=focal_from, finetune_steps=finetune_steps, image_size=image_size, image_names=image_names,
-            downscales=downscales, depth_method=depth_method, depth_size=depth_size, network_depth_size=network_depth_size, text=text, dense_depth=dense_depth, overwrite=overwrite, resume=resume,
+            downscales=downscales, frames=frames, every=every, depth_method=depth_method, depth_size=depth_size, network_depth_size=network_depth_size, text=text, dense_depth=dense_depth, overwrite=overwrite, resume=resume,
             threads=threads, max_memory=max_memory,
         )
         summary = run_poses(video_path, out, options, reporter)
@@ -304,6 +312,8 @@ def poses_report(out: Path, summary) -> str:
         f"wrote {out}/",
         f"  keyframes      {len(k['indices'])} of {summary.input['frames_in_range']} frames ({k['method']}), "
         f"{summary.frames_registered} registered"
+        + (f"; {summary.frames['registered']} of {summary.frames['requested']} other frames registered"
+           if summary.frames else "")
         + (f" in sparse/0 (the video came apart into {len(models)} models: "
            + ", ".join(f"sparse/{n} {m['keyframes']}" for n, m in enumerate(models[:4]))
            + (", …" if len(models) > 4 else "") + ")" if len(models) > 1 else ""),

@@ -431,6 +431,48 @@ def piece_model(rec: pycolmap.Reconstruction, frames: list[int]) -> pycolmap.Rec
     return out
 
 
+def register_image(points2d: np.ndarray, points3d: np.ndarray, camera: pycolmap.Camera, max_error_px: float,
+                   seed: int = 0) -> tuple[np.ndarray, np.ndarray] | None:
+    """One camera from 2D-3D correspondences (pixels of `camera`, centres at +0.5; world points)
+    with the intrinsics held: COLMAP's LO-RANSAC absolute pose, then its refinement of the
+    inliers. Returns cam_from_world (4, 4) and the inlier mask, or None where no pose is found."""
+    options = pycolmap.AbsolutePoseEstimationOptions()
+    options.ransac.max_error = max_error_px
+    options.ransac.random_seed = seed
+    with _quiet():
+        result = pycolmap.estimate_and_refine_absolute_pose(np.asarray(points2d, np.float64),
+                                                            np.asarray(points3d, np.float64), camera, options)
+    if result is None:
+        return None
+    pose = np.eye(4)
+    pose[:3] = result["cam_from_world"].matrix()
+    return pose, np.asarray(result["inlier_mask"], bool)
+
+
+def with_images(rec: pycolmap.Reconstruction, order: list[tuple[int | None, str, np.ndarray]]) -> pycolmap.Reconstruction:
+    """The model with images added: `order` lists every image of the new model in turn (image id
+    = position + 1) as (its image id in `rec`, or None for a new image without keypoints; its
+    name; its cam_from_world (4, 4)); the points keep their observations, renumbered."""
+    out = pycolmap.Reconstruction()
+    out.add_camera_with_trivial_rig(copy_camera(rec.cameras[1]))
+    new_id = {}
+    for position, (old, name, cam_from_world) in enumerate(order):
+        xy = np.zeros((0, 2))
+        if old is not None:
+            xy = np.array([p.xy for p in rec.images[old].points2D], np.float64).reshape(-1, 2)
+            new_id[old] = position + 1
+        rigid = pycolmap.Rigid3d(pycolmap.Rotation3d(cam_from_world[:3, :3]), cam_from_world[:3, 3])
+        out.add_image_with_trivial_frame(pycolmap.Image(name=name, keypoints=xy, camera_id=1, image_id=position + 1),
+                                         rigid)
+    for p in rec.points3D.values():
+        track = pycolmap.Track()
+        for e in p.track.elements:
+            track.add_element(new_id[e.image_id], e.point2D_idx)
+        out.add_point3D(p.xyz, track, p.color)
+    out.update_point_3d_errors()
+    return out
+
+
 def mean_reprojection_error(rec: pycolmap.Reconstruction) -> float:
     rec.update_point_3d_errors()
     return float(rec.compute_mean_reprojection_error())

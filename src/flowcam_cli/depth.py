@@ -398,6 +398,18 @@ def depth_edges(depth: np.ndarray, span: int = EDGE_SPAN, step: float = EDGE_STE
     return cv2.dilate(edge.astype(np.uint8), np.ones((size, size), np.uint8)) > 0
 
 
+def save_map(out: Path, name: str, depth: np.ndarray, confidence: np.ndarray) -> int:
+    """One map's four files into `out` (see the module docstring); returns the pixels too deep for
+    the 16-bit PNG (written there as 0)."""
+    data, png, conf, preview = depth_names(name)
+    np.save(out / data, depth.astype(np.float32))
+    millis = np.round(depth / PNG_UNIT)
+    video.write_image(out / png, np.where(millis > 65535, 0, millis).astype(np.uint16))
+    video.write_image(out / conf, np.round(np.clip(confidence, 0, 1) * 255).astype(np.uint8))
+    video.write_image(out / preview, video.colorize_depth(depth))
+    return int((millis > 65535).sum())
+
+
 def depth_pngs_at(folder: Path, names: list[str], size: tuple[int, int]) -> None:
     """Rewrite each keyframe's 16-bit depth PNG and confidence PNG in `folder` at `size` (the
     written images'; instant-ngp refuses a depth image of another size), nearest pixel from the
@@ -479,13 +491,7 @@ def write_depth(depth_low: np.ndarray, observations: list[tuple[np.ndarray, np.n
                 confidence = np.where(depth > 0, FILL_CONFIDENCE, 0.0).astype(np.float32)
             if measured is not None:
                 measured_share.append(float((measured > 0).mean()))
-            data, png, conf, preview = depth_names(name)
-            np.save(out / data, depth.astype(np.float32))
-            millis = np.round(depth / PNG_UNIT)
-            clipped += int((millis > 65535).sum())
-            video.write_image(out / png, np.where(millis > 65535, 0, millis).astype(np.uint16))
-            video.write_image(out / conf, np.round(np.clip(confidence, 0, 1) * 255).astype(np.uint8))
-            video.write_image(out / preview, video.colorize_depth(depth))
+            clipped += save_map(out, name, depth, confidence)
             advance(1)
     stats = {"method": ("dense: flow to neighbouring keyframes triangulated with the refined cameras, checked "
                         "across views, the network's depth where not measured") if dense else

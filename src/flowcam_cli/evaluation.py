@@ -135,7 +135,9 @@ def _flowcam_frame_numbers(folder: Path) -> dict[str, int] | None:
 
     try:
         summary = json.loads((folder / "summary.json").read_text())
-        return dict(zip(summary["images"], summary["keyframes"]["indices"]))
+        frames = summary.get("frames") or {}  # --frames all: the frames registered beside the keyframes
+        return dict(zip(summary["images"], summary["keyframes"]["indices"])) | dict(
+            zip(frames.get("images", []), frames.get("indices", [])))
     except (OSError, ValueError, KeyError, TypeError):
         return None
 
@@ -147,7 +149,8 @@ def estimated_frame_count(path: str | Path) -> int | None:
     path = Path(path)
     if path.is_dir():
         try:
-            return int(json.loads((path / "summary.json").read_text())["frames_total"])
+            summary = json.loads((path / "summary.json").read_text())
+            return int(summary["frames_total"]) + int((summary.get("frames") or {}).get("requested", 0))
         except (OSError, ValueError, KeyError, TypeError):
             pass
         model_dir = _colmap_model_dir(path)

@@ -253,6 +253,30 @@ def write_scene(folder: Path, *, names: list[str], indices: list[int], times: tu
     return written
 
 
+def _with_frames(names, indices, timestamps, world, pieces, model, frames, frame_names, scale):
+    """The keyframes' lists, cameras (scene units), pieces and model with the registered frames
+    merged in, in frame order."""
+    if len(set(n.lower() for n in names) | set(n.lower() for n in frame_names)) != len(names) + len(frame_names):
+        raise ExportError("two frames would be written under the same image name",
+                          "pass --image-names frame (names from the frame numbers)")
+    extra = frames.world_from_cam.copy()
+    extra[:, :3, 3] *= scale
+    entries = [(i, k, None) for k, i in enumerate(indices)] + [(i, None, n) for n, i in enumerate(frames.indices)]
+    entries.sort(key=lambda e: e[0])
+    position = {("k", k) if k is not None else ("f", n): p for p, (_, k, n) in enumerate(entries)}
+    all_world = np.stack([world[k] if k is not None else extra[n] for _, k, n in entries])
+    order = [(k + 1 if k is not None else None, names[k] if k is not None else frame_names[n],
+              np.linalg.inv(all_world[p])) for p, (_, k, n) in enumerate(entries)]
+    merged_pieces = []
+    for number, piece in enumerate(pieces):
+        members = [position[("k", k)] for k in piece] + [position[("f", n)] for n, p in enumerate(frames.piece)
+                                                         if p == number]
+        merged_pieces.append(sorted(members))
+    return ([o[1] for o in order], [e[0] for e in entries],
+            [timestamps[k] if k is not None else frames.timestamps[n] for _, k, n in entries],
+            all_world, merged_pieces, colmap.with_images(model, order))
+
+
 def link_nerfstudio_model(folder: Path) -> str:
     """folder/colmap/sparse/0, where nerfstudio's ColmapDataParser looks by default: a relative
     link to sparse/0 (it moves with the folder), or a copy where the file system makes no links.
@@ -276,16 +300,23 @@ def write_summary(folder: Path, summary: dict) -> None:
 
 
 def export_scene(folder: Path, keyframes, names: list[str], reconstruction, maps, size_out: tuple[int, int],
-                 options: ExportOptions, reporter, images=None, source_files: list[Path] | None = None) -> dict:
+                 options: ExportOptions, reporter, images=None, source_files: list[Path] | None = None,
+                 frames=None, frame_names: list[str] | None = None) -> dict:
     """The stage, into `folder` (the run's partial result): the images (`images`, an iterable of RGB
-    keyframes in order; None: already there), the model in scene units (points seen under less
+    images in frame order; None: already there), the model in scene units (points seen under less
     than MIN_POINT_ANGLE_DEG of triangulation angle left out, unless under MIN_POINT_SHARE would
     be left), transforms.json, the trajectories, and COLMAP's dense workspace with
-    `options.dense_depth`. Returns what summary.json records of it."""
+    `options.dense_depth`. With `frames` (a `frames.FrameSet`, named `frame_names`), its frames
+    join the keyframes in frame order: in the model (images without keypoints), transforms.json,
+    the trajectories and the images. Returns what summary.json records of it."""
     world = reconstruction.world_from_cam.copy()
     world[:, :3, 3] *= maps.scene_scale
     model, left_out = colmap.without_low_angle_points(colmap.scaled(reconstruction.model(), maps.scene_scale),
                                                       MIN_POINT_ANGLE_DEG, MIN_POINT_SHARE)
+    indices, timestamps, pieces = list(keyframes.indices), list(keyframes.timestamps), reconstruction.pieces
+    if frames is not None and len(frames):
+        names, indices, timestamps, world, pieces, model = _with_frames(
+            names, indices, timestamps, world, pieces, model, frames, frame_names, maps.scene_scale)
     record: dict = {"points_written": {
         "points3D": model.num_points3D(), "left_out": left_out, "min_angle_deg": MIN_POINT_ANGLE_DEG,
         "rule": f"points whose observing rays meet at under {MIN_POINT_ANGLE_DEG:g}° are left out (their "
@@ -293,10 +324,9 @@ def export_scene(folder: Path, keyframes, names: list[str], reconstruction, maps
     with reporter.stage("export", total=len(names)) as advance:
         how = None if images is None else write_images(folder, names, images, source_files, size_out,
                                                        on_image=lambda: advance(1), downscales=options.downscales)
-        pieces = reconstruction.pieces
         written = write_scene(
-            folder, names=names, indices=keyframes.indices,
-            times=trajectory_times(keyframes.indices, keyframes.timestamps, keyframes.source.get("fps")),
+            folder, names=names, indices=indices,
+            times=trajectory_times(indices, timestamps, keyframes.source.get("fps")),
             model_working=model, size_out=size_out, world_from_cam=world, pieces=pieces, options=options)
         if tuple(maps.size) != tuple(size_out):  # the PNGs a consumer reads beside the images, at their size
             depth_pngs_at(folder / "depth", names, size_out)

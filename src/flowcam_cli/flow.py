@@ -31,7 +31,7 @@ import numpy as np
 from .arrays import DiskArray, array_path
 from .errors import CheckpointError, ConfigError, InputError
 from .runtime import available_cores
-from .video import write_npz
+from .video import sample_bilinear, write_npz
 from .workspace import read_record
 
 VERSION = 1  # of the stage's result
@@ -164,6 +164,18 @@ def consistency_mask(flow_ab: np.ndarray, flow_ba: np.ndarray) -> np.ndarray:
     grid_x, grid_y = np.meshgrid(np.arange(width), np.arange(height))
     target_x, target_y = grid_x + flow_ab[..., 0], grid_y + flow_ab[..., 1]
     inside = (target_x >= -0.5) & (target_x <= width - 0.5) & (target_y >= -0.5) & (target_y <= height - 0.5)
+    return ((loop**2).sum(-1) < bound) & inside
+
+
+def consistent_at(flow_ab: np.ndarray, flow_ba: np.ndarray, pixels: np.ndarray) -> np.ndarray:
+    """`consistency_mask` at some pixels only (m, 2: integer column, row): (m,) bool."""
+    height, width = flow_ab.shape[:2]
+    forward = flow_ab[pixels[:, 1], pixels[:, 0]]
+    target = pixels + 0.5 + forward  # project convention: centres at +0.5
+    back = sample_bilinear(np.ascontiguousarray(flow_ba, np.float32), target)
+    loop = forward + back
+    bound = FB_ALPHA * ((forward**2).sum(-1) + (back**2).sum(-1)) + FB_BETA
+    inside = (target[:, 0] >= 0) & (target[:, 0] <= width) & (target[:, 1] >= 0) & (target[:, 1] <= height)
     return ((loop**2).sum(-1) < bound) & inside
 
 

@@ -68,6 +68,7 @@ class Summary:
     intrinsics_written: dict = field(default_factory=dict)  # the written camera
     images_written: dict | None = None  # how the images were written (encoded, copied, ...)
     consumer_layout: dict = field(default_factory=dict)  # colmap/sparse/0, images_N, the depth PNGs' size
+    frames: dict | None = None  # --frames all / --every: the frames registered beside the keyframes
     dense_workspace: dict | None = None  # with --dense-depth
     previous: dict | None = None  # finetune: the key figures of the result it replaced
     timings_s: dict = field(default_factory=dict)

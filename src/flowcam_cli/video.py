@@ -360,9 +360,13 @@ def _frame_time(capture: cv2.VideoCapture, index: int, fps: float | None, previo
 def sample_bilinear(field: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """Bilinear samples of field (height, width, c) float32 at pixel positions xy (m, 2) in the
     project convention (pixel centres at +0.5); positions outside take the border. (m, c)."""
-    maps = (xy - 0.5).astype(np.float32).reshape(-1, 1, 2)
+    count = len(xy)
+    columns = 1024  # laid out as rows of this many: remap takes under 32 767 rows
+    maps = np.zeros((-(-count // columns) * columns, 2), np.float32)
+    maps[:count] = xy - 0.5
+    maps = maps.reshape(-1, columns, 2)
     out = cv2.remap(field, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return out.reshape(len(xy), -1)
+    return out.reshape(-1, *field.shape[2:])[:count].reshape(count, -1)
 
 
 # -- writing ---------------------------------------------------------------------------------

@@ -23,6 +23,7 @@ from ..depth import DepthMaps, DepthOptions
 from ..errors import ConfigError, GeometryError, InputError, Interrupted
 from ..export import ExportOptions
 from ..flow import FlowOptions, FlowSet, run_flow
+from ..frames import FrameSet, FramesOptions
 from ..inference import Inference, InferenceOptions
 from ..keyframes import KeyframeOptions, KeyframeSet, decode_keyframes
 from ..matching import MatchingOptions
@@ -52,6 +53,7 @@ class PosesOptions:
     reconstruction: ReconstructionOptions = field(default_factory=ReconstructionOptions)
     depth: DepthOptions = field(default_factory=DepthOptions)
     export: ExportOptions = field(default_factory=ExportOptions)
+    frames: FramesOptions = field(default_factory=FramesOptions)
     # how the run goes, not what it computes (not in the result's key)
     device: str = "auto"
     threads: int | None = None  # CPU threads (flow, torch, Ceres); None = the cores this process may use
@@ -94,6 +96,9 @@ class PosesOptions:
             getattr(self, stage).check()
         if self.reconstruction.distortion is not None and not self.inference.intrinsics_given:
             raise ConfigError("--distortion needs the intrinsics too", "give --intrinsics fx,fy,cx,cy (or --focal)")
+        if self.frames.wanted and self.export.dense_depth:
+            raise ConfigError("--dense-depth writes the keyframes' dense workspace only",
+                              "leave out --frames all / --every, or --dense-depth")
         if self.threads is not None and self.threads < 1:
             raise ConfigError(f"--threads {self.threads}: at least 1")
 
@@ -174,18 +179,32 @@ def run_poses(video_path: Path, out: Path, options: PosesOptions, reporter: Repo
             finetune=inference.diagnostics.get("finetune"), resumed_stages=stages.resumed,
             **scene_fields(keyframes, options.settings(), inference, scene.reconstruction, scene.depth, scene.matches,
                            names, size_out, given is not None, scene.warnings))
+        frame_range = video.FrameRange.parse(options.keyframes.start, options.keyframes.end)
+        frames, frame_names = None, []
+        if options.frames.wanted and not keyframes.static:
+            name_of = frame_namer(keyframes, names)
+            frame_flow = estimator if options.flow.flow != "dis" else \
+                replace(options.flow, flow_preset=options.frames.frames_flow_preset).estimator(options.device)
+            frames = register(stages, source, frame_range, keyframes, scene, name_of, frame_flow, options, reporter)
+            frame_names = [name_of(i, n) for i, n in zip(frames.indices, frames.names)]
+            summary.frames = {**frames.stats, "indices": frames.indices, "images": frame_names}
         tick = time.perf_counter()
+        wanted = sorted(set(keyframes.indices) | set(frames.indices if frames else []))
         if options.export.image_size == "original":
-            frame_range = video.FrameRange.parse(options.keyframes.start, options.keyframes.end)
-            images = (f.image for f in source.frames(frame_range, only=set(keyframes.indices)))
+            images = (f.image for f in source.frames(frame_range, only=set(wanted)))
+        elif frames:
+            images = (video.resize(f.image, keyframes.working_size) for f in source.frames(frame_range, only=set(wanted)))
         else:
             images = (keyframes.images[k] for k in range(len(keyframes)))
         files = None
         if keyframes.source["kind"] == "images":
-            files = [Path(keyframes.source["path"]) / n for n in keyframes.names]
+            by_index = dict(zip(keyframes.indices, keyframes.names)) | dict(zip(frames.indices, frames.names) if frames
+                                                                            else {})
+            files = [Path(keyframes.source["path"]) / by_index[i] for i in wanted]
         with stages.guard("export"):
             written = export.export_scene(folder.partial, keyframes, names, scene.reconstruction, scene.depth,
-                                          size_out, options.export, reporter, images=images, source_files=files)
+                                          size_out, options.export, reporter, images=images, source_files=files,
+                                          frames=frames, frame_names=frame_names)
             for name, value in written.items():
                 setattr(summary, name, value)
             stages.time("export", tick)
@@ -193,6 +212,32 @@ def run_poses(video_path: Path, out: Path, options: PosesOptions, reporter: Repo
             summary.write(folder.partial)
         folder.commit(extra={"summary": FILE})
     return summary
+
+
+def frame_namer(keyframes: KeyframeSet, names: list[str]):
+    """The written name of a registered frame (number, source name), by the rule that named the
+    keyframes `names` (`export.image_names`: frame numbers, or an image folder's own names)."""
+    kind = keyframes.source["kind"]
+    mode = "frame" if names == export.image_names(keyframes.indices, keyframes.names, kind, "frame") else "source"
+    return lambda index, source_name: export.image_names([index], [source_name], kind, mode)[0]
+
+
+def register(stages: Stages, source, frame_range, keyframes: KeyframeSet, scene, name_of, estimator,
+             options: PosesOptions, reporter) -> FrameSet:
+    """The frames stage (`frames.register_frames`), its depth maps beside the keyframes'."""
+    from .. import frames as frames_stage
+
+    maps_folder = stages.folder.partial / "depth"
+
+    def compute(path: Path) -> FrameSet:
+        result = frames_stage.register_frames(
+            source, frame_range, keyframes, scene.reconstruction, scene.depth, maps_folder,
+            name_of, estimator, options.frames, reporter, workers=threads())
+        result.save(path)
+        return result
+
+    return stages.run("frames", stage_key("frames", frames_stage.VERSION, options.frames, stages.key("depth"),
+                                          options.export.image_names), compute, FrameSet.load)
 
 
 def _inference(folder: OutputFolder, path: Path, keyframes: KeyframeSet, flows: FlowSet, options: PosesOptions,

@@ -1,0 +1,91 @@
+"""`--frames all` against the keyframe run: registered share, ATE over every frame, time.
+
+    python benchmarks/all_frames.py [--sequences NAME ...] [--every N] [--runs 3] [--work DIR] [--json F]
+
+For every sequence (default: kitti06, ingp_fox, 7scenes and the synthetic forward and orbit) it
+runs `flowcam poses` twice on the same frames, with the true intrinsics, in this process and one
+after the other: at its defaults (keyframes only) and with `--frames all` (or `--every N`). It
+prints, per sequence, the frames registered, the Sim(3)-aligned ATE (% of the ground-truth path,
+`evaluation.evaluate_trajectory`, which agrees with ../shared/tools/trajeval.py) of the keyframe
+run over its keyframes, of the all-frames run over every frame and over its keyframes alone, and
+both wall times with their ratio; with --runs N the median (and range) of N runs each. Issue 30's
+targets: every frame registered, the ATE over all frames within 10 % of the keyframes' own, the
+time at most 1.5x the keyframe run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from common import work_folder
+from compare_colmap import prepare_sequence
+
+DEFAULT = ["kitti06_f0000-0050", "ingp_fox", "7scenes_redkitchen_f0000-0299", "synthetic_forward", "synthetic_orbit"]
+
+
+def run(seq: dict, out: Path, flags: dict) -> dict:
+    from flowcam_cli.commands.poses import PosesOptions, run_poses
+    from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
+
+    tick = time.perf_counter()
+    summary = run_poses(Path(seq["flowcam_input"]), out, PosesOptions.from_flags(
+        intrinsics=tuple(seq["K"]), overwrite=True, **flags))
+    seconds = time.perf_counter() - tick
+    truth = read_trajectory(seq["seq_dir"])
+    estimate = read_trajectory(out)
+    keyframes = set(summary.keyframes["indices"])
+    frames = summary.frames or {}
+    return {"seconds": seconds, "ate_pct": evaluate_trajectory(estimate, truth)["ate_pct_path"],
+            "ate_pct_keyframes": evaluate_trajectory({i: m for i, m in estimate.items() if i in keyframes},
+                                                     truth)["ate_pct_path"],
+            "registered": len(estimate), "keyframes": len(keyframes),
+            "requested": len(keyframes) + frames.get("requested", 0), "left_out": frames.get("left_out", []),
+            "frames_stage_s": summary.timings_s.get("frames")}
+
+
+def _median(values: list[float]) -> tuple[float, float, float]:
+    ordered = sorted(values)
+    return ordered[len(ordered) // 2], ordered[0], ordered[-1]
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--sequences", nargs="+", default=DEFAULT)
+    parser.add_argument("--every", type=int, default=1, help="every N-th frame instead of all")
+    parser.add_argument("--runs", type=int, default=1)
+    parser.add_argument("--work", type=Path, default=None)
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args()
+    work = work_folder(args.work, "flowcam-all-frames-")
+    wanted = {"frames": "all", "every": args.every}
+    print("| sequence | keyframe run: registered, ATE % | all frames: registered of asked, ATE % over all "
+          "(over its keyframes) | time keyframes → all (frames stage) | ratio |")
+    print("|---|---|---|---|---|")
+    results = {}
+    for name in args.sequences:
+        seq = prepare_sequence(name, work)
+        runs = {"keyframes": [], "all": []}
+        for n in range(args.runs):
+            for label, flags in (("keyframes", {}), ("all", wanted)):
+                runs[label].append(run(seq, work / name / f"{label}{n}", flags))
+        key, every = runs["keyframes"], runs["all"]
+        ate_k, ate_a = _median([r["ate_pct"] for r in key]), _median([r["ate_pct"] for r in every])
+        ate_ak = _median([r["ate_pct_keyframes"] for r in every])
+        time_k, time_a = _median([r["seconds"] for r in key]), _median([r["seconds"] for r in every])
+        stage = _median([r["frames_stage_s"] or 0.0 for r in every])
+        spread = (lambda m: f" ({m[1]:.3f}–{m[2]:.3f})" if args.runs > 1 else "")
+        print(f"| {name} | {key[0]['registered']}, {ate_k[0]:.3f}{spread(ate_k)} | {every[0]['registered']} of "
+              f"{every[0]['requested']}, {ate_a[0]:.3f}{spread(ate_a)} ({ate_ak[0]:.3f}) | {time_k[0]:.1f} s → "
+              f"{time_a[0]:.1f} s ({stage[0]:.1f} s) | {time_a[0] / time_k[0]:.2f}x |", flush=True)
+        results[name] = runs
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

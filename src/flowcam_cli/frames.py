@@ -1,0 +1,346 @@
+"""Stage 7, every frame (`--frames all`, `--every N`): a pose and a depth map for the frames
+between the keyframes, each registered against the keyframe model, never interpolated.
+
+A frame's neighbours are the nearest keyframe before it and the nearest after it in the same
+model (two on one side at the ends of the video). DIS flow from each neighbour to the frame
+carries the neighbour's dense depth — its confident pixels, on a grid of about SAMPLES points —
+into the frame (the nearer neighbour's flow checked forward-backward, the other's left to
+RANSAC): 3D points of the model's frame seen at 2D positions in the frame. The frame's camera is
+their absolute pose (COLMAP's LO-RANSAC within MAX_ERROR_PX, then its refinement of the inliers)
+with the keyframes, the intrinsics and the points held as they are: a bounded adjustment of that
+one camera. A frame is left out, with its reason in summary.json, when fewer than MIN_INLIERS
+correspondences or under MIN_INLIER_SHARE of them agree, or when its camera centre lies farther
+from the segment between its neighbours' centres than MAX_OFF_PATH times their distance (a
+solution that jumped).
+
+Its depth map is the nearer neighbour's depth carried by the frame's consistent flow to it and
+moved into the frame's camera, with that neighbour's confidence. The maps go into the output's
+depth/ folder beside the keyframes'; the stage's record (work/frames/) holds the cameras, in
+reconstruction units.
+"""
+
+from __future__ import annotations
+
+import itertools
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import video
+from .errors import ConfigError
+from .workspace import read_record, tuning, write_json_atomic
+
+VERSION = 1
+FRAME_CHOICES = ("keyframes", "all")
+SAMPLES = 3000  # correspondences per neighbour (a grid over its confident depth)
+MAX_ERROR_PX = 2.0  # RANSAC's inlier bound, in working pixels
+MIN_INLIERS = 40
+MIN_INLIER_SHARE = 0.25
+MAX_OFF_PATH = 1.0
+MEASURED = 0.25  # a depth confidence above the depth stage's fill (0.2): measured by multi-view geometry
+
+
+@dataclass(frozen=True)
+class FramesOptions:
+    frames: str = "keyframes"  # keyframes | all: which frames get a pose, an image and a depth map
+    every: int = 1  # with frames "all" (implied by every > 1): every N-th decoded frame, and every keyframe
+    frames_flow_preset: str = tuning("medium")  # the DIS preset of the frames' flow (keyframes: --flow-preset)
+
+    def check(self) -> None:
+        if self.frames not in FRAME_CHOICES:
+            raise ConfigError(f"--frames {self.frames!r}: choose keyframes or all")
+        if self.every < 1:
+            raise ConfigError(f"--every {self.every}: at least 1")
+        from .flow import DIS_PRESETS
+
+        if self.frames_flow_preset not in DIS_PRESETS:
+            raise ConfigError(f"frames_flow_preset {self.frames_flow_preset!r}: choose one of {', '.join(DIS_PRESETS)}")
+
+    @property
+    def wanted(self) -> bool:
+        return self.frames == "all" or self.every > 1
+
+
+@dataclass
+class FrameSet:
+    """The frames registered between the keyframes (the stage's result, in work/frames/)."""
+
+    indices: list[int] = field(default_factory=list)  # source frame numbers, in order
+    names: list[str] = field(default_factory=list)  # their source names (as KeyframeSet.names)
+    timestamps: list[float | None] = field(default_factory=list)
+    piece: list[int] = field(default_factory=list)  # the model (position in reconstruction.pieces) of each
+    world_from_cam: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))  # reconstruction units
+    stats: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def save(self, folder: Path) -> None:
+        np.save(Path(folder) / "world_from_cam.npy", self.world_from_cam)
+        write_json_atomic(Path(folder) / "frames.json", {"version": VERSION, **{
+            k: v for k, v in asdict(self).items() if k != "world_from_cam"}})
+
+    @staticmethod
+    def load(folder: Path) -> FrameSet:
+        record = read_record(Path(folder) / "frames.json", "the registered frames", VERSION)
+        record.pop("version")
+        return FrameSet(**record, world_from_cam=np.load(Path(folder) / "world_from_cam.npy"))
+
+
+# -- geometry (pure functions) -----------------------------------------------------------------
+
+
+def neighbours(frame: int, keyframe_indices: list[int], allowed: list[int]) -> list[int]:
+    """The keyframes (positions among `keyframe_indices`, only those in `allowed`) a frame is
+    registered against: the nearest before and the nearest after, or the two nearest on the
+    one side there is."""
+    chosen = sorted(allowed, key=lambda k: keyframe_indices[k])
+    before = [k for k in chosen if keyframe_indices[k] < frame]
+    after = [k for k in chosen if keyframe_indices[k] > frame]
+    if before and after:
+        return [before[-1], after[0]]
+    return before[-2:][::-1] if before else after[:2]
+
+
+def distance_to_segment(point: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    ab = b - a
+    t = float(np.clip(np.dot(point - a, ab) / max(float(np.dot(ab, ab)), 1e-30), 0.0, 1.0))
+    return float(np.linalg.norm(point - (a + t * ab)))
+
+
+def lift(depth: np.ndarray, pixels: np.ndarray, world_from_cam: np.ndarray, k_inv: np.ndarray,
+         working: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """World points (n, 3) at pinhole `pixels` (n, 2; working pixels, centres at +0.5) of a camera
+    whose depth map `depth` may be smaller than the working size (nearest sample), and whether
+    each has depth."""
+    h, w = depth.shape
+    col = np.clip((pixels[:, 0] * w / working[0]).astype(np.int64), 0, w - 1)
+    row = np.clip((pixels[:, 1] * h / working[1]).astype(np.int64), 0, h - 1)
+    z = depth[row, col]
+    rays = np.c_[pixels, np.ones(len(pixels))] @ k_inv.T
+    local = rays * z[:, None]
+    return local @ world_from_cam[:3, :3].T + world_from_cam[:3, 3], z > 0
+
+
+# -- the stage --------------------------------------------------------------------------------
+
+
+def register_frames(source, frame_range, keyframes, reconstruction, maps, depth_folder: Path, name_of,
+                    estimator, options: FramesOptions, reporter, workers: int = 1) -> FrameSet:
+    """The stage (see the module docstring): every `options.every`-th frame of `frame_range` that
+    is no keyframe and not blank, decoded at the working size from `source` and registered, in
+    `workers` threads (a few frames at a time: the memory stays bounded); its depth map goes into
+    `depth_folder` under `name_of(frame number, source name)`."""
+    from contextlib import nullcontext
+
+    import cv2
+    from threadpoolctl import threadpool_limits
+
+    from .depth import save_map
+
+    tick = time.perf_counter()
+    context = _Context(keyframes, reconstruction, maps, depth_folder)
+    skip = set(keyframes.indices) | set(keyframes.blank_frames)
+    expected = (keyframes.frames_in_range + options.every - 1) // options.every
+    out = FrameSet()
+    left_out: list[dict] = []
+    inlier_counts, shares = [], []
+    local = threading.local()
+
+    def solve(frame):
+        if not hasattr(local, "estimator"):
+            local.estimator = estimator.copy() if workers > 1 and hasattr(estimator, "copy") else estimator
+        result = context.register(frame, local.estimator)
+        if result[0] is None:  # its depth map, written in the thread
+            save_map(depth_folder, name_of(frame.index, frame.name), result[3], result[4])
+        return frame, result
+
+    def keep(frame, result) -> None:
+        reason, piece, pose, _, _, counts = result
+        if counts is not None:
+            inlier_counts.append(counts[0])
+            shares.append(counts[1])
+        if reason is not None:
+            left_out.append({"frame": frame.index, "reason": reason})
+            return
+        world_from_cam = np.linalg.inv(pose)
+        world_from_cam[:3, 3] /= context.scale
+        out.indices.append(frame.index)
+        out.names.append(frame.name)
+        out.timestamps.append(frame.timestamp_s)
+        out.piece.append(piece)
+        out.world_from_cam = np.concatenate([out.world_from_cam, world_from_cam[None]])
+
+    wanted = (frame for position, frame in enumerate(source.frames(frame_range))
+              if not position % options.every and frame.index not in skip)
+    requested = 0
+    opencv_threads = cv2.getNumThreads()
+    if workers > 1:
+        cv2.setNumThreads(1)
+    pool = ThreadPoolExecutor(max(workers, 1), thread_name_prefix="frames")
+    single_blas = threadpool_limits(1, user_api="blas") if workers > 1 else nullcontext()  # small products, many threads
+    try:
+        with single_blas, reporter.stage("register frames", total=max(expected - len(keyframes), 0)) as advance:
+            while True:
+                batch = list(itertools.islice(wanted, 2 * max(workers, 1)))
+                if not batch:
+                    break
+                requested += len(batch)
+                for frame, result in pool.map(solve, batch):
+                    keep(frame, result)
+                    advance(1)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+        cv2.setNumThreads(opencv_threads)
+    out.stats = {
+        "requested": requested, "registered": len(out), "left_out": left_out,
+        "every": options.every,
+        "median_inliers": float(np.median(inlier_counts)) if inlier_counts else None,
+        "median_inlier_share": float(np.median(shares)) if shares else None,
+        "rule": f"absolute pose from the two neighbouring keyframes' depth carried by the flow, within "
+                f"{MAX_ERROR_PX:g} px; left out under {MIN_INLIERS} inliers or {100 * MIN_INLIER_SHARE:.0f} % of "
+                f"the correspondences, or off the neighbours' path",
+        "seconds_per_frame": round((time.perf_counter() - tick) / max(requested, 1), 3)}
+    return out
+
+
+class _Context:
+    """What registering one frame reads: the keyframe model's cameras (scene units), the camera,
+    the keyframes' images, depth and confidence (a few kept, shared by the threads)."""
+
+    def __init__(self, keyframes, reconstruction, maps, depth_folder: Path):
+        from . import colmap
+
+        self.keyframes, self.reconstruction, self.maps, self.depth_folder = keyframes, reconstruction, maps, depth_folder
+        self.camera = colmap.read_camera(reconstruction.model())
+        self.k_inv = np.linalg.inv(np.array(self.camera.calibration_matrix(), np.float64))
+        self.working = tuple(keyframes.working_size)
+        self.scale = maps.scene_scale
+        self.world = reconstruction.world_from_cam.copy()
+        self.world[:, :3, 3] *= self.scale  # scene units, as the depth maps
+        self.piece_of = {kf: p for p, piece in enumerate(reconstruction.pieces) for kf in piece}
+        width, height = self.working
+        step = max(2, int(round(np.sqrt(width * height / SAMPLES))))
+        gy, gx = np.mgrid[step // 2:height:step, step // 2:width:step]
+        self.grid = np.c_[gx.ravel(), gy.ravel()]  # integer pixel indices (column, row)
+        self._cache: dict[int, tuple] = {}
+        self._lock = threading.Lock()
+
+    def keyframe(self, kf: int) -> tuple:
+        with self._lock:
+            if kf not in self._cache:
+                if len(self._cache) > 6:
+                    self._cache.pop(next(iter(self._cache)))
+                name = self.maps.names[kf]
+                depth = np.load(self.depth_folder / f"{Path(name).stem}.npy")
+                self._cache[kf] = (self.keyframes.images[kf], depth,
+                                   _confidence(self.depth_folder, name, depth.shape))
+            return self._cache[kf]
+
+    def register(self, frame, estimator) -> tuple:
+        """(reason left out or None, piece, cam_from_world, depth, confidence, (inliers, share) or None)."""
+        from . import colmap
+        from .flow import consistent_at
+
+        indices = self.keyframes.indices
+        image = video.resize(frame.image, self.working)
+        nearest = min(range(len(indices)), key=lambda kf: abs(indices[kf] - frame.index))
+        piece = self.piece_of.get(nearest, 0)
+        near = neighbours(frame.index, indices, self.reconstruction.pieces[piece])
+        grid, centres = self.grid, self.grid + 0.5
+        pairs, points2d, points3d = [], [], []
+        width, height = self.working
+        for n, kf in enumerate(sorted(near, key=lambda j: abs(indices[j] - frame.index))):
+            kf_image, depth, confidence = self.keyframe(kf)
+            to_frame = estimator(kf_image, image)
+            if n == 0:  # the nearer neighbour: both ways, its depth is carried into the frame
+                to_keyframe = estimator(image, kf_image)
+                pairs.append((kf, to_frame, to_keyframe))
+                ok = consistent_at(to_frame, to_keyframe, grid)
+            else:  # the other: one way only, RANSAC keeps what agrees
+                moved = centres + to_frame[grid[:, 1], grid[:, 0]]
+                ok = (moved[:, 0] >= 0) & (moved[:, 0] <= width) & (moved[:, 1] >= 0) & (moved[:, 1] <= height)
+            xyz, has = lift(depth, colmap.pinhole_pixels(self.camera, centres), self.world[kf], self.k_inv,
+                            self.working)
+            measured = has & (_sample(confidence, centres, self.working) > MEASURED)
+            use = ok & (measured if measured.sum() >= 4 * MIN_INLIERS else has)
+            points2d.append(centres[use] + to_frame[grid[use, 1], grid[use, 0]])
+            points3d.append(xyz[use])
+        reason, pose, counts = _solve(np.concatenate(points2d), np.concatenate(points3d), self.camera,
+                                      self.world, near)
+        if reason is not None:
+            return reason, piece, None, None, None, counts
+        depth_map, confidence_map = _carried_depth(pairs[0], pose, self)
+        return None, piece, pose, depth_map, confidence_map, counts
+
+
+def _confidence(folder: Path, name: str, shape: tuple[int, int]) -> np.ndarray:
+    """A keyframe's confidence in [0, 1] at its depth map's size (the PNG may have been rewritten
+    at the image size by an export)."""
+    from .depth import depth_names
+
+    image = video.read_image(folder / depth_names(name)[2])
+    if image is None:
+        return np.ones(shape, np.float32)
+    image = image[..., 0]
+    if image.shape != shape:
+        image = video.resize_nearest(image, (shape[1], shape[0]))
+    return image.astype(np.float32) / 255.0
+
+
+def _sample(values: np.ndarray, pixels: np.ndarray, working: tuple[int, int]) -> np.ndarray:
+    h, w = values.shape
+    col = np.clip((pixels[:, 0] * w / working[0]).astype(np.int64), 0, w - 1)
+    row = np.clip((pixels[:, 1] * h / working[1]).astype(np.int64), 0, h - 1)
+    return values[row, col]
+
+
+def _solve(points2d, points3d, camera, world, near):
+    """(None, cam_from_world, (inliers, share)) or (the reason it is left out, None, counts or None)."""
+    from . import colmap
+
+    if len(points2d) < MIN_INLIERS:
+        return f"{len(points2d)} correspondences (the neighbouring keyframes' depth and flow)", None, None
+    found = colmap.register_image(points2d, points3d, camera, MAX_ERROR_PX)
+    if found is None:
+        return "no pose found", None, None
+    pose, inliers = found
+    counts = (int(inliers.sum()), float(inliers.mean()))
+    if counts[0] < MIN_INLIERS or counts[1] < MIN_INLIER_SHARE:
+        return f"{counts[0]} of {len(points2d)} correspondences agree", None, counts
+    centre = -pose[:3, :3].T @ pose[:3, 3]
+    a, b = world[near[0], :3, 3], world[near[-1], :3, 3]
+    span = float(np.linalg.norm(a - b))
+    depth_scale = float(np.median(np.linalg.norm(points3d - centre, axis=1)))
+    if distance_to_segment(centre, a, b) > MAX_OFF_PATH * max(span, 0.01 * depth_scale):
+        return "its camera lies off its neighbours' path", None, counts
+    return None, pose, counts
+
+
+def _carried_depth(pair, cam_from_world, context: _Context) -> tuple[np.ndarray, np.ndarray]:
+    """The frame's depth (at the keyframes' map size) and confidence: the neighbour's depth at the
+    pixel the frame's consistent flow leads to, moved into the frame's camera (0: none)."""
+    from . import colmap
+    from .flow import consistent_at
+
+    kf, to_frame, to_keyframe = pair
+    _, kf_depth, kf_confidence = context.keyframe(kf)
+    working = context.working
+    h, w = kf_depth.shape
+    rows, cols = np.mgrid[0:h, 0:w]
+    centres = np.c_[(cols.ravel() + 0.5) * working[0] / w, (rows.ravel() + 0.5) * working[1] / h]
+    pixels = np.c_[np.clip(centres[:, 0].astype(np.int64), 0, working[0] - 1),
+                   np.clip(centres[:, 1].astype(np.int64), 0, working[1] - 1)]
+    ok = consistent_at(to_keyframe, to_frame, pixels)
+    target = centres + to_keyframe[pixels[:, 1], pixels[:, 0]]
+    xyz, has = lift(kf_depth, colmap.pinhole_pixels(context.camera, target), context.world[kf], context.k_inv,
+                    working)
+    z = xyz @ cam_from_world[2, :3] + cam_from_world[2, 3]
+    good = ok & has & (z > 0)
+    depth = np.where(good, z, 0.0).reshape(h, w).astype(np.float32)
+    confidence = np.where(good, _sample(kf_confidence, target, working), 0.0).reshape(h, w).astype(np.float32)
+    return depth, confidence

@@ -1,0 +1,108 @@
+"""`--frames all` / `--every N`: the frames between the keyframes, registered against the keyframe
+model (frames.py), and what the export writes of them."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pycolmap
+import pytest
+
+from flowcam_cli import frames, video
+from flowcam_cli.commands.poses import PosesOptions
+from flowcam_cli.errors import ConfigError
+from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
+from flowcam_cli.flow import consistency_mask, consistent_at
+
+from conftest import QUICK, poses
+
+
+def test_a_frame_is_registered_against_a_keyframe_on_each_side_or_the_two_nearest():
+    indices = [0, 4, 9, 15]
+    assert frames.neighbours(6, indices, [0, 1, 2, 3]) == [1, 2]
+    assert frames.neighbours(17, indices, [0, 1, 2, 3]) == [3, 2]  # past the last keyframe
+    assert frames.neighbours(2, indices, [1, 2, 3]) == [1, 2]  # keyframe 0 is in another model
+    assert frames.distance_to_segment(np.array([0.5, 1.0, 0]), np.zeros(3), np.array([1.0, 0, 0])) == 1.0
+    assert frames.distance_to_segment(np.array([3.0, 0, 0]), np.zeros(3), np.array([1.0, 0, 0])) == 2.0
+
+
+def test_the_consistency_at_some_pixels_is_the_masks_there():
+    rng = np.random.default_rng(0)
+    ab = (np.array([2.3, -1.2]) + rng.normal(size=(40, 50, 2)) * 0.3).astype(np.float32)
+    ba = (-ab + rng.normal(size=ab.shape) * 0.5).astype(np.float32)
+    pixels = np.c_[rng.integers(0, 50, 800), rng.integers(0, 40, 800)]
+    mask = consistency_mask(ab, ba)
+    assert 0.1 < mask.mean() < 0.9  # both kinds of pixel are there
+    assert np.array_equal(consistent_at(ab, ba, pixels), mask[pixels[:, 1], pixels[:, 0]])
+
+
+def test_bilinear_samples_of_many_points_are_exact():
+    """remap takes under 32 767 rows: 100 000 samples (a whole depth map's pixels) still come back in order."""
+    field = np.arange(300 * 400, dtype=np.float32).reshape(300, 400, 1)
+    rows, cols = np.divmod(np.arange(100_000), 400)
+    samples = video.sample_bilinear(field, np.c_[cols + 0.5, rows + 0.5])
+    assert samples.shape == (100_000, 1)
+    assert np.array_equal(samples[:, 0], np.arange(100_000, dtype=np.float32))
+
+
+def test_frames_options_are_checked():
+    with pytest.raises(ConfigError, match="--frames"):
+        PosesOptions.from_flags(frames="some").check()
+    with pytest.raises(ConfigError, match="dense-depth"):
+        PosesOptions.from_flags(frames="all", dense_depth=True).check()
+    assert PosesOptions.from_flags(every=3).frames.wanted and not PosesOptions().frames.wanted
+
+
+@pytest.fixture(scope="module")
+def all_frames(small_clip, tmp_path_factory):
+    out = tmp_path_factory.mktemp("all_frames") / "out"
+    return out, poses(small_clip, out, **QUICK, frames="all")
+
+
+def test_every_frame_gets_a_pose_an_image_and_a_depth_map(all_frames, small_clip, small_result):
+    out, summary = all_frames
+    folder = small_clip.parent
+    model = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    assert model.num_reg_images() == 24 and summary["frames"]["registered"] == 24 - len(summary["keyframes"]["indices"])
+    assert sorted(p.name for p in (out / "images").iterdir()) == [f"frame_{i:06d}.png" for i in range(24)]
+    assert len(list((out / "images_2").iterdir())) == 24
+    assert len(json.loads((out / "transforms.json").read_text())["frames"]) == 24
+    assert len(list((out / "depth").glob("*.npy"))) == 24
+    truth = read_trajectory(folder)
+    everything = evaluate_trajectory(read_trajectory(out), truth)
+    keyframes_only = evaluate_trajectory(read_trajectory(small_result), truth)
+    assert len(everything["matched_frames"]) == 24
+    assert everything["ate_pct_path"] <= 1.25 * keyframes_only["ate_pct_path"] + 0.05  # the frames between are as good
+    # the keyframes' own cameras are those of the keyframe run: the frames are added, nothing moved
+    same = {i: read_trajectory(out)[i] for i in summary["keyframes"]["indices"]}
+    before = read_trajectory(small_result)
+    assert max(np.abs(same[i][:3, 3] - before[i][:3, 3]).max() for i in same) < 1e-6
+
+
+def test_a_registered_frames_depth_is_as_good_as_the_keyframes(all_frames, small_clip):
+    """Against the exact depth (one scale per map): the frames' depth, carried from their
+    neighbours, is as close as the keyframes' own and covers as much."""
+    out, summary = all_frames
+
+    def error(index: int) -> tuple[float, float]:
+        estimate = np.load(out / "depth" / f"frame_{index:06d}.npy")
+        truth = video.resize_nearest(np.load(small_clip.parent / "depth" / f"{index:06d}.npy").astype(np.float32),
+                                     estimate.shape[::-1])
+        valid = (estimate > 0) & (truth > 0)
+        scaled = estimate[valid] / np.median(estimate[valid] / truth[valid])
+        return float(np.median(np.abs(scaled - truth[valid]) / truth[valid])), float(valid.mean())
+
+    keyframes = np.array([error(i) for i in summary["keyframes"]["indices"]])
+    between = np.array([error(i) for i in summary["frames"]["indices"]])
+    assert np.median(between[:, 0]) <= 1.2 * np.median(keyframes[:, 0]) + 0.01
+    assert np.median(between[:, 1]) >= 0.9 * np.median(keyframes[:, 1])
+
+
+def test_every_nth_frame(small_clip, tmp_path):
+    summary = poses(small_clip, tmp_path / "out", **QUICK, every=3)
+    extra = summary["frames"]["indices"]
+    assert extra and all(i % 3 == 0 for i in extra)
+    assert not set(extra) & set(summary["keyframes"]["indices"])
+    model = pycolmap.Reconstruction(str(tmp_path / "out" / "sparse" / "0"))
+    assert model.num_reg_images() == len(extra) + len(summary["keyframes"]["indices"])
