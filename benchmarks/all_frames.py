@@ -8,7 +8,11 @@ after the other: at its defaults (keyframes only) and with `--frames all` (or `-
 prints, per sequence, the frames registered, the Sim(3)-aligned ATE (% of the ground-truth path,
 `evaluation.evaluate_trajectory`, which agrees with ../shared/tools/trajeval.py) of the keyframe
 run over its keyframes, of the all-frames run over every frame and over its keyframes alone, and
-both wall times with their ratio; with --runs N the median (and range) of N runs each. Issue 30's
+both wall times with their ratio; with --runs N the median (and range) of N runs each. Beside it,
+the ATE over every frame had the frames between the keyframes been interpolated instead (the
+all-frames run's keyframe cameras, rotations slerped and centres linear in the frame number): what
+registering them is worth, and the yardstick for the ATE over all frames, which weights the path
+by frames, not by motion as the keyframes do. Issue 30's
 targets: every frame registered, the ATE over all frames within 10 % of the keyframes' own, the
 time at most 1.5x the keyframe run.
 """
@@ -44,7 +48,41 @@ def run(seq: dict, out: Path, flags: dict) -> dict:
                                                      truth)["ate_pct_path"],
             "registered": len(estimate), "keyframes": len(keyframes),
             "requested": len(keyframes) + frames.get("requested", 0), "left_out": frames.get("left_out", []),
-            "frames_stage_s": summary.timings_s.get("frames")}
+            "frames_stage_s": summary.timings_s.get("frames"),
+            "ate_pct_interpolated": evaluate_trajectory(interpolated(estimate, sorted(keyframes)), truth)["ate_pct_path"]}
+
+
+def interpolated(estimate: dict, keyframes: list[int]) -> dict:
+    """Every frame of `estimate` with its camera interpolated between the keyframes' (before the
+    first and after the last: the nearest keyframe's)."""
+    import numpy as np
+
+    def log(rotation):
+        angle = np.arccos(np.clip((np.trace(rotation) - 1) / 2, -1, 1))
+        if angle < 1e-9:
+            return np.zeros(3)
+        axis = np.array([rotation[2, 1] - rotation[1, 2], rotation[0, 2] - rotation[2, 0], rotation[1, 0] - rotation[0, 1]])
+        return axis / (2 * np.sin(angle)) * angle
+
+    def exp(vector):
+        angle = np.linalg.norm(vector)
+        if angle < 1e-12:
+            return np.eye(3)
+        k = vector / angle
+        cross = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+        return np.eye(3) + np.sin(angle) * cross + (1 - np.cos(angle)) * cross @ cross
+
+    out = {}
+    for frame in estimate:
+        before = max([k for k in keyframes if k <= frame], default=keyframes[0])
+        after = min([k for k in keyframes if k >= frame], default=keyframes[-1])
+        t = 0.0 if after == before else (frame - before) / (after - before)
+        a, b = estimate[before], estimate[after]
+        matrix = np.eye(4)
+        matrix[:3, :3] = a[:3, :3] @ exp(t * log(a[:3, :3].T @ b[:3, :3]))
+        matrix[:3, 3] = (1 - t) * a[:3, 3] + t * b[:3, 3]
+        out[frame] = matrix
+    return out
 
 
 def _median(values: list[float]) -> tuple[float, float, float]:
@@ -63,8 +101,8 @@ def main() -> int:
     work = work_folder(args.work, "flowcam-all-frames-")
     wanted = {"frames": "all", "every": args.every}
     print("| sequence | keyframe run: registered, ATE % | all frames: registered of asked, ATE % over all "
-          "(over its keyframes) | time keyframes → all (frames stage) | ratio |")
-    print("|---|---|---|---|---|")
+          "(over its keyframes) | interpolated instead | time keyframes → all (frames stage) | ratio |")
+    print("|---|---|---|---|---|---|")
     results = {}
     for name in args.sequences:
         seq = prepare_sequence(name, work)
@@ -75,11 +113,12 @@ def main() -> int:
         key, every = runs["keyframes"], runs["all"]
         ate_k, ate_a = _median([r["ate_pct"] for r in key]), _median([r["ate_pct"] for r in every])
         ate_ak = _median([r["ate_pct_keyframes"] for r in every])
+        ate_i = _median([r["ate_pct_interpolated"] for r in every])
         time_k, time_a = _median([r["seconds"] for r in key]), _median([r["seconds"] for r in every])
         stage = _median([r["frames_stage_s"] or 0.0 for r in every])
         spread = (lambda m: f" ({m[1]:.3f}–{m[2]:.3f})" if args.runs > 1 else "")
         print(f"| {name} | {key[0]['registered']}, {ate_k[0]:.3f}{spread(ate_k)} | {every[0]['registered']} of "
-              f"{every[0]['requested']}, {ate_a[0]:.3f}{spread(ate_a)} ({ate_ak[0]:.3f}) | {time_k[0]:.1f} s → "
+              f"{every[0]['requested']}, {ate_a[0]:.3f}{spread(ate_a)} ({ate_ak[0]:.3f}) | {ate_i[0]:.3f} | {time_k[0]:.1f} s → "
               f"{time_a[0]:.1f} s ({stage[0]:.1f} s) | {time_a[0] / time_k[0]:.2f}x |", flush=True)
         results[name] = runs
     if args.json:
