@@ -1,7 +1,7 @@
-"""Stage 7, the export: the files NeRF, Gaussian-splatting and photogrammetry tools read.
+"""Stage 8, the export: the files NeRF, Gaussian-splatting and photogrammetry tools read.
 
-    DIR/images/NAME                          keyframes (frame_000123.png, or the source file names
-                                             of an image folder, bytes and EXIF kept where possible)
+    DIR/images/NAME                          keyframes (every frame with --frames all): frame_000123.png,
+                                             or an image folder's file names, bytes and EXIF kept where possible
     DIR/images_2/NAME, images_4/, images_8/  the same downscaled (--downscales; ns-process-data's layout,
                                              width and height divided and rounded down)
     DIR/sparse/0/{cameras,images,points3D}.bin  COLMAP model (+ .txt with --text), written pixels;

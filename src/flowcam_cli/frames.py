@@ -46,6 +46,8 @@ MEASURED = 0.25  # a depth confidence above the depth stage's fill (0.2): measur
 
 @dataclass(frozen=True)
 class FramesOptions:
+    """Which frames get a pose (`flowcam poses --frames, --every`)."""
+
     frames: str = "keyframes"  # keyframes | all: which frames get a pose, an image and a depth map
     every: int = 1  # with frames "all" (implied by every > 1): every N-th decoded frame, and every keyframe
     frames_flow_preset: str = tuning("medium")  # the DIS preset of the frames' flow (keyframes: --flow-preset)

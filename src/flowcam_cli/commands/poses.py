@@ -155,8 +155,10 @@ def run_poses(video_path: Path, out: Path, options: PosesOptions, reporter: Repo
                 "need at least 3", "use a longer clip, or lower --flow-target (or --stride 1) to take more frames")
         original = (source.info.width, source.info.height)
         size_out = options.export.written_size(keyframes.working_size, original)
-        folder.check_free_space(disk_estimate(len(keyframes), keyframes.working_size, size_out),
-                                f"{len(keyframes)} keyframes")
+        written_frames = len(keyframes) if not options.frames.wanted else \
+            max(len(keyframes), -(-keyframes.frames_in_range // options.frames.every))
+        folder.check_free_space(disk_estimate(written_frames, keyframes.working_size, size_out),
+                                f"{written_frames} {'keyframes' if written_frames == len(keyframes) else 'frames'}")
         flows = stages.run(
             "flow", stage_key("flow", flow_stage.VERSION, options.flow, stages.key("keyframes"),
                               file_identity(options.flow.flow_weights)),
