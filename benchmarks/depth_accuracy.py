@@ -105,22 +105,35 @@ def truth_depth(sequence: Path, index: int, shape: tuple[int, int]) -> np.ndarra
 
 
 def score_maps(maps, sequence: Path, sim3_scale: float) -> dict:
-    """maps: (frame index, estimated depth) pairs -> the global/median-scale scores and the scale gap."""
-    rows = {"global": [], "median": []}
-    gaps = []
-    for index, estimate in maps:
+    """maps: (frame index, estimated depth[, confidence in [0, 1]]) -> the global/median-scale
+    scores and the scale gap; with confidences also "confident": the global-scale scores of the
+    pixels at or above `depth.CONFIDENT` and their share of the valid pixels."""
+    from flowcam_cli.depth import CONFIDENT
+
+    rows = {"global": [], "median": [], "confident": []}
+    gaps, shares = [], []
+    for index, estimate, *confidence in maps:
         truth = truth_depth(sequence, index, estimate.shape)
         ok = (estimate > 0) & (truth > 0)
         if ok.sum() < 100:
             continue
         median_scale = float(np.median(truth[ok] / estimate[ok]))
         gaps.append(median_scale / sim3_scale)
-        for kind in rows:
-            factor = sim3_scale if kind == "global" else median_scale
-            e, g = estimate[ok] * factor, truth[ok]
+        masks = {"global": ok, "median": ok}
+        if confidence:
+            masks["confident"] = ok & (confidence[0] >= CONFIDENT)
+            shares.append(float(masks["confident"].sum() / ok.sum()))
+        for kind, mask in masks.items():
+            if not mask.any():
+                continue
+            factor = median_scale if kind == "median" else sim3_scale
+            e, g = estimate[mask] * factor, truth[mask]
             rows[kind].append((float(np.mean(np.abs(e - g) / g)), float(np.sqrt(np.mean((e - g) ** 2))),
                                float(np.mean(np.maximum(e / g, g / e) < 1.25))))
-    result = {kind: dict(zip(("abs_rel", "rmse", "delta_125"), np.mean(r, axis=0).tolist())) for kind, r in rows.items()}
+    result = {kind: dict(zip(("abs_rel", "rmse", "delta_125"), np.mean(r, axis=0).tolist())) for kind, r in rows.items()
+              if r}
+    if shares:
+        result["confident"]["share"] = float(np.mean(shares))
     return {**result, "scale_gap": float(np.median(gaps))}
 
 
@@ -168,10 +181,18 @@ def colmap_points(sequence: Path, work: Path, known: bool) -> dict:
             "keyframes": row["colmap"]["registered"]}
 
 
+def _confidence(out: Path, name: str) -> np.ndarray:
+    """A keyframe's confidence in [0, 1] at its depth map's size (the PNG is at the image size)."""
+    stem = Path(name).stem
+    shape = np.load(out / "depth" / f"{stem}.npy", mmap_mode="r").shape
+    confidence = video.read_image(out / "depth" / f"{stem}.confidence.png")[..., 0].astype(np.float32)
+    return video.resize_nearest(confidence, (shape[1], shape[0])) / 255
+
+
 def scores(out: Path, sequence: Path) -> dict:
     summary = Summary.read(out)
     alignment = evaluate_trajectory(read_trajectory(out), read_trajectory(sequence))
-    maps = ((index, np.load(out / "depth" / f"{Path(name).stem}.npy"))
+    maps = ((index, np.load(out / "depth" / f"{Path(name).stem}.npy"), _confidence(out, name))
             for name, index in zip(summary.images, summary.indices))
     depth = summary.depth
     return {**score_maps(maps, sequence, alignment["sim3_scale"]),
@@ -300,15 +321,18 @@ def main() -> None:
                        **scores(out, sequence)}
                 rows.add(row)
     print("\n| sequence | depth | fine-tune steps | abs-rel (global scale) | RMSE | δ<1.25 | abs-rel (median scale) | "
-          "δ<1.25 | scale gap | measured pixels | s per keyframe |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "δ<1.25 | scale gap | measured pixels | confident pixels: share, abs-rel, δ<1.25 (global scale) | "
+          "s per keyframe |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         g, m = r["global"], r["median"]
         measured = f"{100 * r['measured_share']:.0f} %" if r.get("measured_share") is not None else "–"
         seconds = f"{r['seconds_per_keyframe']:.2f}" if r.get("seconds_per_keyframe") is not None else "–"
+        c = r.get("confident")
+        confident = f"{100 * c['share']:.0f} %, {c['abs_rel']:.3f}, {c['delta_125']:.3f}" if c else "–"
         print(f"| {r['sequence']} | {r['depth']} | {r['finetune_steps']} | {g['abs_rel']:.3f} | {g['rmse']:.3f} | "
               f"{g['delta_125']:.3f} | {m['abs_rel']:.3f} | {m['delta_125']:.3f} | {r['scale_gap']:.3f} | {measured} | "
-              f"{seconds} |")
+              f"{confident} | {seconds} |")
 
 
 if __name__ == "__main__":

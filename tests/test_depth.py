@@ -152,3 +152,12 @@ def test_the_confidence_map_flags_occlusion_borders(orbit_result, orbit_sequence
             surface_conf.append(confidence[far].mean())
     # measured: 0.29 against 0.43 (0.46 against 0.44 before depth edges lowered the confidence)
     assert len(border_conf) >= 3 and np.mean(border_conf) < 0.8 * np.mean(surface_conf), (border_conf, surface_conf)
+
+
+def test_the_summary_says_how_much_of_the_depth_is_confident(orbit_result, orbit_sequence):
+    out, summary = orbit_result
+    seq, _ = orbit_sequence
+    shares = [float((confidence >= 0.5).mean()) for _, confidence, _ in keyframe_depth(out, summary, seq)]
+    assert summary["depth"]["confident_from"] == 0.5
+    assert abs(summary["depth"]["confident_share"] - np.mean(shares)) < 0.02  # the PNG rounds to 1/255
+    assert 0.2 < summary["depth"]["confident_share"] < 1.0

@@ -54,6 +54,7 @@ GOOD_ANGLE_DEG = 5.0  # at and above, the angle no longer lowers the confidence
 MAX_REPROJECTION_PX = 1.5
 CONSISTENCY = 0.02  # relative depth difference a neighbour's measured depth may have
 FILL_CONFIDENCE = 0.2
+CONFIDENT = 0.5  # the confidence from which a pixel counts as confident (summary.json's confident_share, the benchmark)
 EDGE_SPAN = 2  # px: a depth edge is a step of EDGE_STEP in log depth across 2 * EDGE_SPAN pixels
 EDGE_STEP = 0.15
 EDGE_CONFIDENCE = 0.25  # the confidence within EDGE_SPAN of a depth edge is multiplied by this
@@ -473,7 +474,7 @@ def write_depth(depth_low: np.ndarray, observations: list[tuple[np.ndarray, np.n
     (out / "preview").mkdir(parents=True, exist_ok=True)
     frames = len(image_names)
     dense = flows is not None and cameras is not None and frames >= 2
-    measured_share = []
+    measured_share, confident_share = [], []
     # the unit is chosen from a first, cheap look (the network's depth at the points' scale)
     scene_scale = choose_scene_scale([d * f for d, f in zip(depth_low, factors)])
     clipped = 0
@@ -491,6 +492,7 @@ def write_depth(depth_low: np.ndarray, observations: list[tuple[np.ndarray, np.n
                 confidence = np.where(depth > 0, FILL_CONFIDENCE, 0.0).astype(np.float32)
             if measured is not None:
                 measured_share.append(float((measured > 0).mean()))
+            confident_share.append(float((confidence >= CONFIDENT).mean()))
             clipped += save_map(out, name, depth, confidence)
             advance(1)
     stats = {"method": ("dense: flow to neighbouring keyframes triangulated with the refined cameras, checked "
@@ -500,4 +502,7 @@ def write_depth(depth_low: np.ndarray, observations: list[tuple[np.ndarray, np.n
              "seconds_per_keyframe": round((time.perf_counter() - tick) / max(frames, 1), 3)}
     if measured_share:
         stats["measured_share"] = float(np.mean(measured_share))
+    if confident_share:
+        stats["confident_share"] = float(np.mean(confident_share))
+        stats["confident_from"] = CONFIDENT
     return DepthMaps(scene_scale, factors, list(image_names), stats, list(out_size))

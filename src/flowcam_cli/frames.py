@@ -233,12 +233,14 @@ class _Context:
         self._lock = threading.Lock()
 
     def keyframe(self, kf: int) -> tuple:
+        from .depth import depth_names
+
         with self._lock:
             if kf not in self._cache:
                 if len(self._cache) > 6:
                     self._cache.pop(next(iter(self._cache)))
                 name = self.maps.names[kf]
-                depth = np.load(self.depth_folder / f"{Path(name).stem}.npy")
+                depth = np.load(self.depth_folder / depth_names(name)[0])
                 self._cache[kf] = (self.keyframes.images[kf], depth,
                                    _confidence(self.depth_folder, name, depth.shape))
             return self._cache[kf]

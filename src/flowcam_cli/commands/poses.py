@@ -183,7 +183,9 @@ def run_poses(video_path: Path, out: Path, options: PosesOptions, reporter: Repo
                            names, size_out, given is not None, scene.warnings))
         frame_range = video.FrameRange.parse(options.keyframes.start, options.keyframes.end)
         frames, frame_names = None, []
-        if options.frames.wanted and not keyframes.static:
+        if options.frames.wanted and keyframes.static:
+            reporter.warn("--frames all: the camera does not move; only the keyframes are written")
+        elif options.frames.wanted:
             name_of = frame_namer(keyframes, names)
             frame_flow = estimator if options.flow.flow != "dis" else \
                 replace(options.flow, flow_preset=options.frames.frames_flow_preset).estimator(options.device)
