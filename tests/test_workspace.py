@@ -225,13 +225,19 @@ def test_a_full_disk_while_writing_the_images_is_said_as_such_by_the_cli(small_c
     assert (out / ".flowcam-partial" / "work" / "depth" / "stage.json").exists()  # every stage is kept
 
 
-def test_only_write_errors_on_a_full_disk_count_as_one(tmp_path):
+def test_only_write_errors_on_a_full_disk_count_as_one(tmp_path, monkeypatch):
+    from collections import namedtuple
+
+    from flowcam_cli import workspace
     from flowcam_cli.workspace import out_of_space
 
     assert out_of_space(OSError(errno.ENOSPC, "No space left on device"))
     assert out_of_space(OSError(errno.EDQUOT, "Disk quota exceeded"))
     assert not out_of_space(OSError(errno.EACCES, "Permission denied"), tmp_path)
     assert not out_of_space(RuntimeError("cannot open file"), tmp_path)  # the disk has room
+    monkeypatch.setattr(workspace.shutil, "disk_usage", lambda path: namedtuple("usage", "total used free")(1, 1, 0))
+    assert out_of_space(RuntimeError("cannot write points3D.bin"), tmp_path)  # a C++ writer on a full disk
+    assert not out_of_space(InputError("a bad frame"), tmp_path)  # the tool's own errors pass as they are
     assert not out_of_space(KeyboardInterrupt())
 
 

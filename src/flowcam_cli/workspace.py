@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ConfigError, ExportError, InputError
+from .errors import ConfigError, ExportError, FlowcamError, InputError
 
 MARKER = ".flowcam.json"
 LOCK = ".flowcam.lock"
@@ -56,7 +56,7 @@ def out_of_space(exc: BaseException, folder: Path | None = None) -> bool:
     other errors, as pycolmap's and torch's do) any error while `folder` has almost no room left."""
     if isinstance(exc, OSError) and exc.errno in NO_SPACE:
         return True
-    if not isinstance(exc, Exception) or folder is None:
+    if not isinstance(exc, Exception) or isinstance(exc, FlowcamError) or folder is None:
         return False
     try:
         return shutil.disk_usage(folder).free < LOW_SPACE
@@ -463,8 +463,8 @@ class OutputFolder:
                               "free some space, choose another --out, or lower --resolution / --max-frames")
 
     def space_error(self, stage: str, exc: BaseException) -> ExportError:
-        """The user's error for a disk that filled during `stage`: the stage's half-written files go
-        (work/STAGE, or the export's), the finished stages stay for `--resume`."""
+        """The user's error for a disk that filled during `stage`: the stage's half-written work/STAGE
+        goes (an export is rewritten whole by the next run), the finished stages stay for `--resume`."""
         if (self.work / stage).is_dir():
             shutil.rmtree(self.work / stage, ignore_errors=True)
         self.keep_partial_on_error = self.keep_partial_on_error or self.resumable
