@@ -48,6 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from flowcam_cli import video
+from flowcam_cli.depth import read_confidence
 from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
 from flowcam_cli.summary import Summary
 
@@ -181,19 +182,14 @@ def colmap_points(sequence: Path, work: Path, known: bool) -> dict:
             "keyframes": row["colmap"]["registered"]}
 
 
-def _confidence(out: Path, name: str) -> np.ndarray:
-    """A keyframe's confidence in [0, 1] at its depth map's size (the PNG is at the image size)."""
-    stem = Path(name).stem
-    shape = np.load(out / "depth" / f"{stem}.npy", mmap_mode="r").shape
-    confidence = video.read_image(out / "depth" / f"{stem}.confidence.png")[..., 0].astype(np.float32)
-    return video.resize_nearest(confidence, (shape[1], shape[0])) / 255
-
-
 def scores(out: Path, sequence: Path) -> dict:
     summary = Summary.read(out)
     alignment = evaluate_trajectory(read_trajectory(out), read_trajectory(sequence))
-    maps = ((index, np.load(out / "depth" / f"{Path(name).stem}.npy"), _confidence(out, name))
-            for name, index in zip(summary.images, summary.indices))
+    def keyframe(name: str, index: int) -> tuple:
+        depth = np.load(out / "depth" / f"{Path(name).stem}.npy")
+        return index, depth, read_confidence(out / "depth", name, depth.shape)
+
+    maps = (keyframe(name, index) for name, index in zip(summary.images, summary.indices))
     depth = summary.depth
     return {**score_maps(maps, sequence, alignment["sim3_scale"]),
             "seconds_per_keyframe": depth.get("seconds_per_keyframe"), "measured_share": depth.get("measured_share"),

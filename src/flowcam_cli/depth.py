@@ -404,26 +404,50 @@ def save_map(out: Path, name: str, depth: np.ndarray, confidence: np.ndarray) ->
     the 16-bit PNG (written there as 0)."""
     data, png, conf, preview = depth_names(name)
     np.save(out / data, depth.astype(np.float32))
-    millis = np.round(depth / PNG_UNIT)
-    video.write_image(out / png, np.where(millis > 65535, 0, millis).astype(np.uint16))
+    millis, clipped = _png_millis(depth)
+    video.write_image(out / png, millis)
     video.write_image(out / conf, np.round(np.clip(confidence, 0, 1) * 255).astype(np.uint8))
     video.write_image(out / preview, video.colorize_depth(depth))
-    return int((millis > 65535).sum())
+    return clipped
+
+
+def _png_millis(depth: np.ndarray) -> tuple[np.ndarray, int]:
+    """The 16-bit PNG's values of a depth map (thousandths of a unit, 0 where too deep) and how
+    many pixels were too deep."""
+    millis = np.round(depth / PNG_UNIT)
+    return np.where(millis > 65535, 0, millis).astype(np.uint16), int((millis > 65535).sum())
+
+
+def _read_confidence_png(folder: Path, name: str) -> np.ndarray | None:
+    """A map's confidence PNG as written (uint8), None where it is missing or unreadable."""
+    import cv2
+
+    try:
+        data = np.fromfile(str(folder / depth_names(name)[2]), np.uint8)
+    except OSError:
+        return None
+    return cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+
+
+def read_confidence(folder: Path, name: str, shape: tuple[int, int]) -> np.ndarray | None:
+    """A map's confidence in [0, 1] at `shape` (height, width) — its PNG may be at the image size
+    (`depth_pngs_at`) — by nearest neighbour; None where its PNG is missing."""
+    confidence = _read_confidence_png(folder, name)
+    if confidence is None:
+        return None
+    if confidence.shape != tuple(shape):
+        confidence = video.resize_nearest(confidence, (shape[1], shape[0]))
+    return confidence.astype(np.float32) / 255.0
 
 
 def depth_pngs_at(folder: Path, names: list[str], size: tuple[int, int]) -> None:
     """Rewrite each keyframe's 16-bit depth PNG and confidence PNG in `folder` at `size` (the
     written images'; instant-ngp refuses a depth image of another size), nearest pixel from the
     .npy and the confidence at the maps' size, which stay as they are."""
-    import cv2
-
     for name in names:
         data, png, conf, _ = depth_names(name)
-        depth = video.resize_nearest(np.load(folder / data), size)
-        millis = np.round(depth / PNG_UNIT)
-        video.write_image(folder / png, np.where(millis > 65535, 0, millis).astype(np.uint16))
-        confidence = cv2.imdecode(np.fromfile(str(folder / conf), np.uint8), cv2.IMREAD_UNCHANGED)
-        video.write_image(folder / conf, video.resize_nearest(confidence, size))
+        video.write_image(folder / png, _png_millis(video.resize_nearest(np.load(folder / data), size))[0])
+        video.write_image(folder / conf, video.resize_nearest(_read_confidence_png(folder, name), size))
 
 
 def piece_of_frames(pieces: list[list[int]] | None, frames: int) -> np.ndarray | None:

@@ -158,25 +158,26 @@ def warp(image: np.ndarray, flow_px: np.ndarray) -> np.ndarray:
 def consistency_mask(flow_ab: np.ndarray, flow_ba: np.ndarray) -> np.ndarray:
     """(height, width) bool: pixels of a whose flow lands inside b and comes back to itself."""
     height, width = flow_ab.shape[:2]
-    back = warp(flow_ba, flow_ab)
-    loop = flow_ab + back
-    bound = FB_ALPHA * ((flow_ab**2).sum(-1) + (back**2).sum(-1)) + FB_BETA
     grid_x, grid_y = np.meshgrid(np.arange(width), np.arange(height))
-    target_x, target_y = grid_x + flow_ab[..., 0], grid_y + flow_ab[..., 1]
-    inside = (target_x >= -0.5) & (target_x <= width - 0.5) & (target_y >= -0.5) & (target_y <= height - 0.5)
-    return ((loop**2).sum(-1) < bound) & inside
+    return _comes_back(flow_ab, warp(flow_ba, flow_ab), grid_x + flow_ab[..., 0], grid_y + flow_ab[..., 1],
+                       (width, height))
 
 
 def consistent_at(flow_ab: np.ndarray, flow_ba: np.ndarray, pixels: np.ndarray) -> np.ndarray:
     """`consistency_mask` at some pixels only (m, 2: integer column, row): (m,) bool."""
     height, width = flow_ab.shape[:2]
     forward = flow_ab[pixels[:, 1], pixels[:, 0]]
-    target = pixels + 0.5 + forward  # project convention: centres at +0.5
-    back = sample_bilinear(np.ascontiguousarray(flow_ba, np.float32), target)
-    loop = forward + back
+    back = sample_bilinear(np.ascontiguousarray(flow_ba, np.float32), pixels + 0.5 + forward)  # centres at +0.5
+    return _comes_back(forward, back, pixels[:, 0] + forward[:, 0], pixels[:, 1] + forward[:, 1], (width, height))
+
+
+def _comes_back(forward: np.ndarray, back: np.ndarray, target_x, target_y, size: tuple[int, int]) -> np.ndarray:
+    """Whether flow steps `forward` (..., 2) land inside the other image (targets in pixel
+    indices) and the flow `back` from where they land cancels them within the bound."""
+    width, height = size
     bound = FB_ALPHA * ((forward**2).sum(-1) + (back**2).sum(-1)) + FB_BETA
-    inside = (target[:, 0] >= 0) & (target[:, 0] <= width) & (target[:, 1] >= 0) & (target[:, 1] <= height)
-    return ((loop**2).sum(-1) < bound) & inside
+    inside = (target_x >= -0.5) & (target_x <= width - 0.5) & (target_y >= -0.5) & (target_y <= height - 0.5)
+    return (((forward + back) ** 2).sum(-1) < bound) & inside
 
 
 @dataclass

@@ -114,15 +114,21 @@ def distance_to_segment(point: np.ndarray, a: np.ndarray, b: np.ndarray) -> floa
     return float(np.linalg.norm(point - (a + t * ab)))
 
 
+def _sample(values: np.ndarray, pixels: np.ndarray, working: tuple[int, int]) -> np.ndarray:
+    """`values` (a map that may be smaller than the working size) at working `pixels` (n, 2,
+    centres at +0.5), nearest sample."""
+    h, w = values.shape
+    col = np.clip((pixels[:, 0] * w / working[0]).astype(np.int64), 0, w - 1)
+    row = np.clip((pixels[:, 1] * h / working[1]).astype(np.int64), 0, h - 1)
+    return values[row, col]
+
+
 def lift(depth: np.ndarray, pixels: np.ndarray, world_from_cam: np.ndarray, k_inv: np.ndarray,
          working: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """World points (n, 3) at pinhole `pixels` (n, 2; working pixels, centres at +0.5) of a camera
     whose depth map `depth` may be smaller than the working size (nearest sample), and whether
     each has depth."""
-    h, w = depth.shape
-    col = np.clip((pixels[:, 0] * w / working[0]).astype(np.int64), 0, w - 1)
-    row = np.clip((pixels[:, 1] * h / working[1]).astype(np.int64), 0, h - 1)
-    z = depth[row, col]
+    z = _sample(depth, pixels, working)
     rays = np.c_[pixels, np.ones(len(pixels))] @ k_inv.T
     local = rays * z[:, None]
     return local @ world_from_cam[:3, :3].T + world_from_cam[:3, 3], z > 0
@@ -149,6 +155,7 @@ def register_frames(source, frame_range, keyframes, reconstruction, maps, depth_
     skip = set(keyframes.indices) | set(keyframes.blank_frames)
     expected = (keyframes.frames_in_range + options.every - 1) // options.every
     out = FrameSet()
+    cameras: list[np.ndarray] = []  # world_from_cam of the registered frames, reconstruction units
     left_out: list[dict] = []
     inlier_counts, shares = [], []
     local = threading.local()
@@ -175,7 +182,7 @@ def register_frames(source, frame_range, keyframes, reconstruction, maps, depth_
         out.names.append(frame.name)
         out.timestamps.append(frame.timestamp_s)
         out.piece.append(piece)
-        out.world_from_cam = np.concatenate([out.world_from_cam, world_from_cam[None]])
+        cameras.append(world_from_cam)
 
     wanted = (frame for position, frame in enumerate(source.frames(frame_range))
               if not position % options.every and frame.index not in skip)
@@ -198,6 +205,7 @@ def register_frames(source, frame_range, keyframes, reconstruction, maps, depth_
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
         cv2.setNumThreads(opencv_threads)
+    out.world_from_cam = np.stack(cameras) if cameras else np.zeros((0, 4, 4))
     out.stats = {
         "requested": requested, "registered": len(out), "left_out": left_out,
         "every": options.every,
@@ -233,7 +241,7 @@ class _Context:
         self._lock = threading.Lock()
 
     def keyframe(self, kf: int) -> tuple:
-        from .depth import depth_names
+        from .depth import depth_names, read_confidence
 
         with self._lock:
             if kf not in self._cache:
@@ -241,8 +249,9 @@ class _Context:
                     self._cache.pop(next(iter(self._cache)))
                 name = self.maps.names[kf]
                 depth = np.load(self.depth_folder / depth_names(name)[0])
+                confidence = read_confidence(self.depth_folder, name, depth.shape)
                 self._cache[kf] = (self.keyframes.images[kf], depth,
-                                   _confidence(self.depth_folder, name, depth.shape))
+                                   np.ones(depth.shape, np.float32) if confidence is None else confidence)
             return self._cache[kf]
 
     def register(self, frame, estimator) -> tuple:
@@ -280,27 +289,6 @@ class _Context:
             return reason, piece, None, None, None, counts
         depth_map, confidence_map = _carried_depth(pairs[0], pose, self)
         return None, piece, pose, depth_map, confidence_map, counts
-
-
-def _confidence(folder: Path, name: str, shape: tuple[int, int]) -> np.ndarray:
-    """A keyframe's confidence in [0, 1] at its depth map's size (the PNG may have been rewritten
-    at the image size by an export)."""
-    from .depth import depth_names
-
-    image = video.read_image(folder / depth_names(name)[2])
-    if image is None:
-        return np.ones(shape, np.float32)
-    image = image[..., 0]
-    if image.shape != shape:
-        image = video.resize_nearest(image, (shape[1], shape[0]))
-    return image.astype(np.float32) / 255.0
-
-
-def _sample(values: np.ndarray, pixels: np.ndarray, working: tuple[int, int]) -> np.ndarray:
-    h, w = values.shape
-    col = np.clip((pixels[:, 0] * w / working[0]).astype(np.int64), 0, w - 1)
-    row = np.clip((pixels[:, 1] * h / working[1]).astype(np.int64), 0, h - 1)
-    return values[row, col]
 
 
 def _solve(points2d, points3d, camera, world, near):

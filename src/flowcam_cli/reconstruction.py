@@ -87,8 +87,8 @@ class ReconstructionOptions:
     constants of its rules (not flags: benchmarks and tests vary them with `dataclasses.replace`)."""
 
     refine: str = "ba"  # "ba": bundle adjustment over flow tracks; "none": feed-forward only
-    init: str = "auto"  # where the adjustment starts: "network", "global" (mapper), "auto" (both, the better),
-    # "features" (COLMAP's global mapper over the feature matches alone), "all" (every start, for measuring)
+    init: str = "auto"  # where the adjustment starts: "auto" (COLMAP's own answer first, see run_starts), "network",
+    # "global" (mapper over flow and features), "features" (over the feature matches alone), "all" (for measuring)
     camera_model: str = "auto"  # auto (radial distortion estimated when the intrinsics are unknown), pinhole, ...
     distortion: tuple[float, ...] | None = None  # k1, k2[, p1, p2] with the given intrinsics
     flow_confidence: float = 0.0  # the share of each pair's flow-track steps the network trusts least, cut (0: off)
@@ -499,20 +499,18 @@ def run_starts(prepared: PreparedTracks, inputs: ReconstructionInputs, options: 
                         "kept the feed-forward poses")
         usable = {"network": _unadjusted(prepared, views, options)}
         adjust = False
-    held = {name: heldout.score(colmap.read_model(result[0], frames)[0], colmap.read_camera(result[0]),
-                                prepared.held_out) for name, result in {**starts, **usable}.items()}
+    models = {name: result[0] for name, result in {**starts, **usable}.items()}
+    cameras = {name: colmap.read_model(rec, frames)[0] for name, rec in models.items()}
+    held = {name: heldout.score(cameras[name], colmap.read_camera(rec), prepared.held_out)
+            for name, rec in models.items()}
     chosen, stats["choice"] = heldout.choose({name: (r[1], held[name]) for name, r in usable.items()}, options.choose)
     stats["start"] = chosen
     stats["starts"] = {name: {"observations_kept": r[1]["observations_kept"],
                               "reprojection_error_px": r[1]["reprojection_error_px_after"], "held_out": held[name]}
                        for name, r in starts.items()}
-    _save_candidates(folder, {name: colmap.read_model(r[0], frames)[0] for name, r in starts.items()})
+    # every start's cameras (work/reconstruction/candidates.npz), to measure what each is worth
+    np.savez(folder / "candidates.npz", **{name.replace("+", "_plus_"): cameras[name] for name in starts})
     return Starts(usable, chosen, adjust, stats, warnings)
-
-
-def _save_candidates(folder: Path, cameras: dict[str, np.ndarray]) -> None:
-    """Every start's cameras (work/reconstruction/candidates.npz), to measure what each is worth."""
-    np.savez(folder / "candidates.npz", **{name.replace("+", "_plus_"): world for name, world in cameras.items()})
 
 
 # -- 3. the result ----------------------------------------------------------------------------

@@ -4,8 +4,8 @@ depth, and the checks behind them.
 The poses' checks compare one figure of the reconstruction with a stated bound (the constants
 below): the last adjustment's convergence, the reprojection error, the share of outliers, the
 focal length's plausibility and determinacy, how well every keyframe is seen and joined to the
-next, whether the video came apart, whether the poses were adjusted at all. `failed` stops the run with its reasons; `weak` warns with
-them. Whether the network's own poses and depth agree with the result is a note about the
+next, whether the video came apart, whether the poses were adjusted at all. `failed` stops the
+run with its reasons; `weak` warns with them. Whether the network's own poses and depth agree with the result is a note about the
 network: it lowers neither verdict (a network unsuited to a video says nothing about poses the
 global mapper found without it). The depth's verdict follows the poses' (its maps are made from
 those cameras), how much of it multi-view geometry measured and, for the rest, whether the
