@@ -1,16 +1,19 @@
 """What the benchmark scripts share: where the shared data and the referee are, the scratch
-folder and JSON options, result rows printed as they come and kept as JSON, and a child
-process's own time and peak memory."""
+folder and JSON options, result rows printed as they come and kept as JSON, a child
+process's own time and peak memory, and image scores (PSNR, SSIM)."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 TRAJEVAL = SHARED.parent / "tools" / "trajeval.py"
@@ -84,3 +87,25 @@ def run_child(cmd: list[str], **popen) -> dict:
         code, rss, cpu = json.loads(report.read_text()) if report.exists() else (process.returncode, 0, 0.0)
     peak_mb = rss / 2**20 if sys.platform == "darwin" else rss / 1024
     return {"rc": code, "wall_s": wall, "peak_mb": peak_mb, "cpu_s": cpu, "stdout": stdout, "stderr": stderr}
+
+
+def psnr(a: np.ndarray, b: np.ndarray) -> float:
+    mse = float(np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2))
+    return 10 * math.log10(255.0**2 / max(mse, 1e-12))
+
+
+def ssim(a: np.ndarray, b: np.ndarray) -> float:
+    """Mean SSIM over the grey images (Gaussian window, sigma 1.5; Wang et al. 2004 constants)."""
+    import cv2
+
+    from flowcam_cli import video
+
+    x = video.to_gray(a).astype(np.float64)
+    y = video.to_gray(b).astype(np.float64)
+    c1, c2 = (0.01 * 255) ** 2, (0.03 * 255) ** 2
+    blur = lambda z: cv2.GaussianBlur(z, (11, 11), 1.5)  # noqa: E731
+    mx, my = blur(x), blur(y)
+    sxx, syy, sxy = blur(x * x) - mx**2, blur(y * y) - my**2, blur(x * y) - mx * my
+    num = (2 * mx * my + c1) * (2 * sxy + c2)
+    den = (mx**2 + my**2 + c1) * (sxx + syy + c2)
+    return float((num / den).mean())

@@ -23,13 +23,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import shutil
 import tempfile
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from flowcam_cli import video
@@ -40,26 +38,10 @@ from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
 from flowcam_cli.summary import read_result
 from flowcam_cli.training import synthetic
 
+from common import psnr, ssim
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data"
-
-
-def psnr(a: np.ndarray, b: np.ndarray) -> float:
-    mse = float(np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2))
-    return 10 * math.log10(255.0**2 / max(mse, 1e-12))
-
-
-def ssim(a: np.ndarray, b: np.ndarray) -> float:
-    """Mean SSIM over the grey images (Gaussian window, sigma 1.5; Wang et al. 2004 constants)."""
-    x = video.to_gray(a).astype(np.float64)
-    y = video.to_gray(b).astype(np.float64)
-    c1, c2 = (0.01 * 255) ** 2, (0.03 * 255) ** 2
-    blur = lambda z: cv2.GaussianBlur(z, (11, 11), 1.5)  # noqa: E731
-    mx, my = blur(x), blur(y)
-    sxx, syy, sxy = blur(x * x) - mx**2, blur(y * y) - my**2, blur(x * y) - mx * my
-    num = (2 * mx * my + c1) * (2 * sxy + c2)
-    den = (mx**2 + my**2 + c1) * (sxx + syy + c2)
-    return float((num / den).mean())
 
 
 def prepare(name: str, work: Path) -> tuple[Path, Path, str | None]:

@@ -18,12 +18,12 @@ from flowcam_cli.summary import read_result
 runner = CliRunner()
 
 
-def cameras_around(n=8, radius=3.0):
-    """Cameras on a circle looking at the origin (y down = world up is -y)."""
+def cameras_around(n=8, radius=3.0, height=-0.5):
+    """Cameras on a quarter circle looking at the origin (y down = world up is -y)."""
     up = np.array([0.0, -1.0, 0.0])
     out = []
     for t in np.linspace(0, math.pi / 2, n):
-        eye = np.array([radius * math.sin(t), -0.5, -radius * math.cos(t)])
+        eye = np.array([radius * math.sin(t), height, -radius * math.cos(t)])
         out.append(render.look_at(eye, np.zeros(3), up))
     return np.stack(out)
 
@@ -68,7 +68,7 @@ def psnr(a, b):
     return 10 * math.log10(255**2 / max(mse, 1e-12))
 
 
-@pytest.mark.parametrize("renderer", ["points", "nerf"])
+@pytest.mark.parametrize("renderer", ["ibr", "points", "nerf"])
 def test_input_renders_reproduce_the_keyframes_better_than_a_constant_image(small_result, tmp_path, renderer):
     scene = small_result
     record = run_render(scene, RenderCommand(trajectory="input", renderer=renderer,
@@ -142,3 +142,79 @@ def test_the_default_orbit_of_an_arc_capture_stays_on_the_arc(small_result, tmp_
     record = run_render(small_result, RenderCommand(renderer="points", frames=4, resolution=48,
                                                               degrees=360, out=tmp_path / "r360"))
     assert any("beyond" in w for w in record["warnings"])
+
+
+def test_the_orbit_follows_the_cameras_in_the_order_they_were_filmed():
+    cams = cameras_around(8, height=0.0)  # level with their focus point: the mean up is the world's
+    for ordered in (cams, cams[::-1]):
+        start, span = render.filmed_arc(ordered)
+        assert abs(span) == pytest.approx(90.0, abs=1e-6)
+        path = render.orbit_path(ordered, 9, degrees=90)
+        assert np.allclose(path[0][:3, 3], ordered[0][:3, 3], atol=1e-6)  # from the first camera …
+        assert np.allclose(path[-1][:3, 3], ordered[-1][:3, 3], atol=1e-6)  # … to the last
+    wider = render.orbit_path(cams, 9, degrees=120)  # centred on the filmed arc: 15 degrees beyond each end
+    middle = cams[:, :3, 3].mean(0)
+    assert np.dot(wider[4][:3, 3], middle) / (np.linalg.norm(wider[4][:3, 3]) * np.linalg.norm(middle)) \
+        == pytest.approx(1.0, abs=1e-6)
+
+
+def test_blend_paths_goes_from_one_path_to_the_other():
+    a, b = cameras_around(4), render.orbit_path(cameras_around(4), 4, degrees=45, radius_scale=2.0)
+    assert np.allclose(render.blend_paths(a, b, 0.0), a, atol=1e-9)
+    assert np.allclose(render.blend_paths(a, b, 1.0), b, atol=1e-9)
+    half = render.blend_paths(a, b, 0.5)
+    assert_valid_rotations(half)
+    assert np.allclose(half[:, :3, 3], (a[:, :3, 3] + b[:, :3, 3]) / 2)
+
+
+def test_size_is_a_long_side_or_width_by_height_with_square_pixels():
+    from flowcam_cli.commands.render import render_intrinsics, scaled_size
+
+    assert scaled_size((640, 480), "320") == (320, 240)
+    assert scaled_size((640, 480), "1280") == (1280, 960)  # enlarging too
+    assert scaled_size((640, 480), "300x300") == (300, 300)
+    for bad in ("big", "0", "10x", "4x4"):
+        with pytest.raises(ConfigError):
+            scaled_size((640, 480), bad)
+    k = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    square = render_intrinsics(k, (640, 480), (320, 320))
+    assert square[0, 0] == square[1, 1] == 250.0  # the width's scale in both axes
+    assert square[0, 2] == 160.0 and square[1, 2] == 160.0  # the centre stays the centre
+
+
+def test_the_default_orbit_keeps_to_what_was_filmed_and_a_wider_one_is_marked(small_result, tmp_path):
+    from flowcam_cli.commands.render import UNSEEN_LIMIT
+
+    record = run_render(small_result, RenderCommand(frames=6, out=tmp_path / "fit"))
+    assert record["renderer"] == "ibr" and len(record["unseen_share"]) == 6
+    if record["path_kept"] < 1.0:
+        assert any("unfilmed" in w for w in record["warnings"])
+    wide = run_render(small_result, RenderCommand(frames=6, degrees=360, out=tmp_path / "wide"))
+    assert wide["path_kept"] == 1.0  # asked for: rendered as asked
+    marked = [i for i, share in enumerate(wide["unseen_share"]) if share > UNSEEN_LIMIT]
+    assert marked, wide["unseen_share"]
+    capture = cv2.VideoCapture(str(tmp_path / "wide" / "render.mp4"))
+    frames = []
+    while True:
+        ok, frame = capture.read()
+        if not ok:
+            break
+        frames.append(frame)
+    assert len(frames) == 6
+    for i in range(6):
+        png = cv2.imread(str(tmp_path / "wide" / "frames" / f"{i:06d}.png")).astype(float)
+        corner = (slice(-6, None), slice(0, 20))
+        darker = png[corner].mean() - frames[i][corner].astype(float).mean()
+        assert (darker > 20) == (i in marked), (i, darker)
+
+
+def test_size_and_renderer_options_on_the_command_line(small_result, tmp_path):
+    result = runner.invoke(app, ["render", str(small_result), "--frames", "2", "--size", "40x30",
+                                 "--out", str(tmp_path / "s")])
+    assert result.exit_code == 0, result.output
+    assert video.read_image(tmp_path / "s" / "frames" / "000000.png").shape == (30, 40, 3)
+    result = runner.invoke(app, ["render", str(small_result), "--size", "huge", "--out", str(tmp_path / "t")])
+    assert result.exit_code == 2 and "--size" in result.output
+    assert not (tmp_path / "t").exists()  # refused before anything is written
+    result = runner.invoke(app, ["render", str(small_result), "--renderer", "gaussians", "--out", str(tmp_path / "u")])
+    assert result.exit_code == 2 and "ibr" in result.output

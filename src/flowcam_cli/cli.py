@@ -648,23 +648,29 @@ def render(
     frames: Annotated[int, typer.Option(min=1, help="Frames on generated paths.")] = 120,
     degrees: Annotated[Optional[float], typer.Option(show_default=False, help="Orbit: the arc in degrees. Default: "
                                                      "the arc the cameras cover (360 for a full circle).")] = None,
-    radius_scale: Annotated[float, typer.Option(help="Orbit/spiral: scale of the radius taken from the cameras.")] = 1.0,
+    radius_scale: Annotated[Optional[float], typer.Option(show_default=False, help="Orbit/spiral: scale of the "
+                                                          "radius taken from the cameras. Default: 1.")] = None,
     elevation: Annotated[
         Optional[float], typer.Option(show_default=False, help="Orbit: elevation in degrees above the focus point. "
                                                                "Default: the cameras' mean.")
     ] = None,
-    resolution: Annotated[int, typer.Option(min=16, help="Long side of the rendered frames in pixels.")] = 128,
+    size: Annotated[
+        Optional[str], typer.Option(show_default=False, help="Frame size: WIDTHxHEIGHT or a long side in pixels. "
+                                                             "Default: the working size (128 px for nerf).")
+    ] = None,
+    resolution: Annotated[Optional[int], typer.Option(min=16, hidden=True, help="The long side (use --size).")] = None,
     fps: Annotated[float, typer.Option(help="Frame rate of the written videos.")] = 24.0,
     context: Annotated[
         Optional[str], typer.Option(show_default=False, help="Context keyframes for --renderer nerf: source frame "
                                                              "numbers, e.g. 0,40,80. Default: first, middle, last.")
     ] = None,
     renderer: Annotated[
-        str, typer.Option(help="'nerf': the multi-context radiance field; 'points': depth maps splatted as points (fast preview).")
-    ] = "nerf",
+        str, typer.Option(help="'ibr': the nearest keyframes warped by their depth and blended (sharp, about 0.3 s "
+                               "a frame); 'nerf': the radiance field (slow, soft); 'points': depth maps splatted.")
+    ] = "ibr",
     out: Annotated[Optional[Path], typer.Option("--out", "-o", show_default=False,
-                                                help="Output folder. Default: DIR/render/TRAJECTORY, or "
-                                                     "TRAJECTORY_points with --renderer points.")] = None,
+                                                help="Output folder. Default: DIR/render/TRAJECTORY "
+                                                     "(TRAJECTORY_nerf, TRAJECTORY_points for those renderers).")] = None,
     device: Device = "auto",
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing render folder.")] = False,
     json_out: JsonOut = False,
@@ -672,14 +678,17 @@ def render(
     verbose: Verbose = False,
 ) -> None:
     """Render novel views of the scene in DIR along a camera path: render.mp4, depth.mp4
-    (colour-mapped), frames/*.png, depth/*.npy (z-depth) and cameras.tum."""
+    (colour-mapped), frames/*.png, depth/*.npy (z-depth) and cameras.tum. A generated orbit or
+    spiral is drawn toward the filmed cameras until no view shows more than 5% of space nobody
+    filmed; with --degrees, --radius-scale or --elevation it goes where asked, and the video
+    marks each view where more was never filmed."""
     from .commands.render import RenderCommand, run_render
 
     reporter = TerminalReporter(quiet)
     with _errors(verbose):
         command = RenderCommand(
             trajectory=trajectory, frames=frames, degrees=_number("degrees", degrees), radius_scale=radius_scale,
-            elevation=elevation, resolution=resolution, fps=fps, context=context, renderer=renderer, out=out,
+            elevation=elevation, size=size, resolution=resolution, fps=fps, context=context, renderer=renderer, out=out,
             device=device, overwrite=overwrite,
         )
         record = run_render(folder, command, reporter)

@@ -9,9 +9,10 @@ OpenCV axes):
 - `interp_path`: a smooth path through the estimated cameras;
 - the keyframe cameras themselves (`input`) or a TUM file.
 
-Renderers: `nerf` re-renders with the multi-context radiance field (context = first, middle and
-last keyframes by default); `points` splats the depth maps as coloured points with a z-buffer
-(a fast preview).
+Renderers (each a generator of views): `ibr` (the default) blends the nearest keyframes warped
+by their dense depth (`ibr.py`); `nerf` re-renders with the multi-context radiance field
+(context = first, middle and last keyframes by default); `points` splats the depth maps as
+coloured points with a z-buffer.
 """
 
 from __future__ import annotations
@@ -66,31 +67,54 @@ def mean_up(world_from_cam: np.ndarray) -> np.ndarray:
     return up / np.linalg.norm(up)
 
 
-def camera_arc_deg(world_from_cam: np.ndarray) -> float:
-    """How far around the focus point the cameras reach (degrees of azimuth about the mean up):
-    360 minus the largest empty gap between their directions."""
+def _azimuths(world_from_cam: np.ndarray):
+    """The focus point, the mean up, an in-plane basis (e1 toward the first camera that is off
+    the up axis through the focus point) and the cameras' azimuths about the up axis (degrees in
+    (-180, 180], NaN for a camera on that axis)."""
     centre = focus_point(world_from_cam)
     up = mean_up(world_from_cam)
     offsets = world_from_cam[:, :3, 3] - centre
     planar = offsets - (offsets @ up)[:, None] * up
-    keep = np.linalg.norm(planar, axis=1) > 1e-9
-    if keep.sum() < 2:
-        return 0.0
-    e1 = planar[keep][0] / np.linalg.norm(planar[keep][0])
+    off_axis = np.linalg.norm(planar, axis=1) > 1e-9
+    first = planar[off_axis][0] if off_axis.any() else np.cross(up, [1.0, 0.0, 0.0])
+    e1 = first / np.linalg.norm(first)
     e2 = np.cross(up, e1)
-    angles = np.sort(np.degrees(np.arctan2(planar[keep] @ e2, planar[keep] @ e1)) % 360)
-    gaps = np.diff(np.concatenate([angles, angles[:1] + 360]))
-    return float(360 - gaps.max())
+    azimuths = np.where(off_axis, np.degrees(np.arctan2(planar @ e2, planar @ e1)), np.nan)
+    return centre, up, e1, e2, azimuths
+
+
+def filmed_arc(world_from_cam: np.ndarray) -> tuple[float, float]:
+    """(start, span) in degrees of azimuth (`_azimuths`' basis): the arc the cameras cover, 360
+    minus the largest empty gap between their directions, signed (span < 0: clockwise) so that
+    sweeping from `start` by `span` follows the cameras in the video's order."""
+    azimuths = _azimuths(world_from_cam)[4]
+    seen = azimuths[np.isfinite(azimuths)]
+    if len(seen) < 2:
+        return 0.0, 0.0
+    ordered = np.sort(seen % 360)
+    gaps = np.diff(np.concatenate([ordered, ordered[:1] + 360]))
+    widest = int(np.argmax(gaps))
+    start, span = float(ordered[(widest + 1) % len(ordered)]), float(360 - gaps[widest])
+    travel = np.unwrap(np.radians(seen))
+    if travel[-1] < travel[0]:  # the cameras went clockwise: start at the arc's other end
+        return start + span, -span
+    return start, span
+
+
+def camera_arc_deg(world_from_cam: np.ndarray) -> float:
+    """How far around the focus point the cameras reach (degrees of azimuth about the mean up):
+    360 minus the largest empty gap between their directions."""
+    return abs(filmed_arc(world_from_cam)[1])
 
 
 def orbit_path(world_from_cam: np.ndarray, frames: int = 120, *, degrees: float = 360.0, radius_scale: float = 1.0,
                elevation_deg: float | None = None) -> np.ndarray:
-    """(frames, 4, 4) cameras on a circle about the focus point, looking at it, starting at the
-    first camera's azimuth."""
+    """(frames, 4, 4) cameras on a circle about the focus point, looking at it, in the cameras'
+    direction of travel: a full circle from the first camera's azimuth, or an arc of `degrees`
+    centred on the arc the cameras cover (`filmed_arc`)."""
     if frames < 1:
         raise ConfigError("--frames must be at least 1")
-    centre = focus_point(world_from_cam)
-    up = mean_up(world_from_cam)
+    centre, up, e1, e2, _ = _azimuths(world_from_cam)
     offsets = world_from_cam[:, :3, 3] - centre
     heights = offsets @ up
     planar = offsets - heights[:, None] * up
@@ -99,11 +123,11 @@ def orbit_path(world_from_cam: np.ndarray, frames: int = 120, *, degrees: float 
         raise GeometryError("the cameras sit on their focus point: no orbit radius")
     elevation = (math.degrees(math.atan2(float(heights.mean()), float(np.linalg.norm(planar, axis=1).mean())))
                  if elevation_deg is None else elevation_deg)
-    first = planar[0] if np.linalg.norm(planar[0]) > 1e-9 else np.cross(up, [1.0, 0.0, 0.0])
-    e1 = first / np.linalg.norm(first)
-    e2 = np.cross(up, e1)
+    start, span = filmed_arc(world_from_cam)
+    sign = -1.0 if span < 0 else 1.0
+    first = 0.0 if abs(degrees) >= 360.0 else start + span / 2 - sign * degrees / 2
     out = []
-    for t in np.linspace(0.0, math.radians(degrees), frames, endpoint=abs(degrees) < 360.0):
+    for t in np.radians(first + sign * np.linspace(0.0, degrees, frames, endpoint=abs(degrees) < 360.0)):
         direction = math.cos(t) * e1 + math.sin(t) * e2
         el = math.radians(elevation)
         eye = centre + radius * (math.cos(el) * direction + math.sin(el) * up)
@@ -137,6 +161,16 @@ def interp_path(world_from_cam: np.ndarray, frames: int = 120) -> np.ndarray:
         return np.repeat(world_from_cam[:1], frames, 0)
     times = torch.linspace(0, len(world_from_cam) - 1, frames, dtype=torch.float64)
     return geometry.interpolate_path(torch.from_numpy(world_from_cam), times).numpy()
+
+
+def blend_paths(toward: np.ndarray, path: np.ndarray, amount: float) -> np.ndarray:
+    """Frame by frame from `toward` (frame, 4, 4) to `path` (same frames): centres linear,
+    rotations slerped; `amount` 0 gives `toward`, 1 gives `path`."""
+    a, b = torch.from_numpy(toward), torch.from_numpy(path)
+    q = geometry.slerp(geometry.quat_wxyz_from_rotation(a[:, :3, :3]), geometry.quat_wxyz_from_rotation(b[:, :3, :3]),
+                       amount)
+    centre = (1 - amount) * a[:, :3, 3] + amount * b[:, :3, 3]
+    return geometry.make_transform(geometry.rotation_from_quat_wxyz(q), centre).numpy()
 
 
 def camera_path(kind: str, world_from_cam: np.ndarray, *, frames: int, degrees: float, radius_scale: float,
@@ -234,29 +268,22 @@ def point_stride(keyframes: int, size: tuple[int, int]) -> int:
 
 
 def render_points(images, depth_maps, world_from_cam: np.ndarray, intrinsics: np.ndarray, path: np.ndarray,
-                  render_k: np.ndarray, size: tuple[int, int], reporter, stride: int = 1) -> tuple[list, list]:
+                  render_k: np.ndarray, size: tuple[int, int], stride: int = 1):
     """Views along `path` (camera, 4, 4) splatted from the keyframes' depth maps: `images` and
     `depth_maps` are iterables of the keyframes' RGB images and z-depth in scene units (one in
     memory at a time), with their cameras `world_from_cam` and `intrinsics`; every stride-th
-    pixel is a point (`point_stride`). Returns the views' RGB and depth."""
+    pixel is a point (`point_stride`). Yields each view's RGB and depth."""
     points, colors = depth_point_cloud(images, depth_maps, world_from_cam, intrinsics, stride=stride)
-    frames_rgb, frames_depth = [], []
-    with reporter.stage("render (points)", total=len(path)) as advance:
-        for camera in path:
-            rgb, z = splat_points(points, colors, camera, render_k, size, radius=max(1, round(size[0] / 256)))
-            frames_rgb.append(rgb)
-            frames_depth.append(z)
-            advance(1)
-    return frames_rgb, frames_depth
+    for camera in path:
+        yield splat_points(points, colors, camera, render_k, size, radius=max(1, round(size[0] / 256)))
 
 
 def render_radiance_field(model, clips, contexts: list[int], world_from_cam: np.ndarray, intrinsics: np.ndarray,
-                          path: np.ndarray, render_k: np.ndarray, size: tuple[int, int], unit: float,
-                          reporter) -> tuple[list, list]:
+                          path: np.ndarray, render_k: np.ndarray, size: tuple[int, int], unit: float):
     """Views along `path` from the radiance field conditioned on the context keyframes (positions
     into `clips`, `network.NetworkClips`, each encoded with its neighbours' flow). The network
     works in its own depth units: `unit` scene units per network unit carries the cameras
-    (scene units) there and the rendered depth back. Returns the views' RGB and depth."""
+    (scene units) there and the rendered depth back. Yields each view's RGB and depth."""
     world_net = world_from_cam.copy()
     world_net[:, :3, 3] /= unit
     path_net = path.copy()
@@ -274,12 +301,20 @@ def render_radiance_field(model, clips, contexts: list[int], world_from_cam: np.
     context_images = torch.stack(images_ctx)
     world_from_context = torch.from_numpy(world_net[contexts]).to(context_features)
     k_render = torch.from_numpy(render_k).to(context_features)
-    frames_rgb, frames_depth = [], []
-    with reporter.stage("render (nerf)", total=len(path)) as advance:
-        for camera in path_net:
-            rgb, z = render_nerf(model, context_features, context_images, world_from_context, ks, camera, k_render,
-                                 size)
-            frames_rgb.append(rgb)
-            frames_depth.append(z * unit)
-            advance(1)
-    return frames_rgb, frames_depth
+    for camera in path_net:
+        rgb, z = render_nerf(model, context_features, context_images, world_from_context, ks, camera, k_render, size)
+        yield rgb, z * unit
+
+
+def render_blended(load_source, world_from_sources: np.ndarray, path: np.ndarray, render_k: np.ndarray,
+                   size: tuple[int, int], options=None):
+    """Views along `path` by image-based rendering (`ibr`): `load_source(i)` gives the `ibr.Source`
+    of source i (cameras `world_from_sources`; cache it, a smooth path reuses its sources).
+    Yields each view's `ibr.View`."""
+    from . import ibr
+
+    options = options or ibr.ViewOptions()
+    spacing = ibr.source_spacing(world_from_sources)
+    for camera in path:
+        chosen = ibr.nearest_sources(world_from_sources, camera, options.sources, spacing)
+        yield ibr.render_view([load_source(i) for i in chosen], camera, render_k, size, options)
