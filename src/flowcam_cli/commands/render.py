@@ -292,8 +292,8 @@ def run_render(folder: Path, command: RenderCommand, reporter: Reporter = Report
             views = render.render_radiance_field(checkpoint.model, clips, contexts, scene.world, scene.intrinsics,
                                                  path, render_k, size, scene.summary.network_to_scene or 1.0)
         with target.guard("render"), reporter.stage(f"render ({command.renderer})", total=len(path)) as advance:
-            written = ViewWriter(target.partial, command.fps, unseen=command.renderer != "nerf")
-            written.write(views, advance)  # one view in memory at a time
+            writer = ViewWriter(target.partial, command.fps, unseen=command.renderer == "ibr")
+            writer.write(views, advance)  # one view in memory at a time
             (target.partial / "cameras.tum").write_text(export.tum_lines(list(range(len(path))), path,
                                                                          "time = rendered frame number"))
         record = {
@@ -304,11 +304,11 @@ def run_render(folder: Path, command: RenderCommand, reporter: Reporter = Report
             "degrees": degrees,
             "path_kept": kept,
             "context_keyframes": [scene.keyframes.indices[c] for c in contexts],
-            "frames": written.count,
+            "frames": writer.count,
             "size": list(size),
-            "seconds_per_frame": round(written.seconds / max(written.count, 1), 4),
+            "seconds_per_frame": round(writer.seconds / max(writer.count, 1), 4),
             "seconds_total": round(time.perf_counter() - started, 3),
-            "unseen_share": [round(v, 4) for v in written.unseen],
+            "unseen_share": [round(v, 4) for v in writer.unseen],  # ibr only
             "unseen_limit": UNSEEN_LIMIT,
             "warnings": warnings,
             "files": {"video": "render.mp4", "depth_video": "depth.mp4", "frames": "frames/", "depth": "depth/",
@@ -322,8 +322,9 @@ def run_render(folder: Path, command: RenderCommand, reporter: Reporter = Report
 
 class ViewWriter:
     """Views written as they come (one in memory at a time): frames/*.png and depth/*.npy as
-    rendered, render.mp4 with each view whose unfilmed share is over UNSEEN_LIMIT marked on
-    screen, then depth.mp4 (colours from the 2nd to the 98th percentile of all views' depth)."""
+    rendered, render.mp4 (with `unseen`, for `ibr.View`s: each view whose unfilmed share is over
+    UNSEEN_LIMIT marked on screen), then depth.mp4 (colours from the 2nd to the 98th percentile
+    of all views' depth)."""
 
     def __init__(self, root: Path, fps: float, unseen: bool = True):
         self.root, self.fps, self.measure_unseen = root, fps, unseen
@@ -340,17 +341,16 @@ class ViewWriter:
             self.seconds += time.perf_counter() - tick
             if view is None:
                 return
-            rgb, depth = (view.rgb, view.depth) if hasattr(view, "rgb") else view
-            unseen = view.unseen_share if hasattr(view, "unseen_share") else float((depth <= 0).mean())
+            rgb, depth = (view.rgb, view.depth) if hasattr(view, "rgb") else view  # an ibr.View or (rgb, depth)
             video.write_image(self.root / "frames" / f"{self.count:06d}.png", rgb)
             np.save(self.root / "depth" / f"{self.count:06d}.npy", depth.astype(np.float32))
             self._depth_sample.append(depth[::4, ::4][depth[::4, ::4] > 0])
             self.count += 1
             advance(1)
             if self.measure_unseen:
-                self.unseen.append(unseen)
-                if unseen > UNSEEN_LIMIT:
-                    rgb = mark(rgb, f"not filmed: {unseen * 100:.0f}% of this view")
+                self.unseen.append(view.unseen_share)
+                if view.unseen_share > UNSEEN_LIMIT:
+                    rgb = mark(rgb, f"not filmed: {view.unseen_share * 100:.0f}% of this view")
             yield rgb
 
     def write(self, views, advance=lambda n=1: None) -> None:
