@@ -66,6 +66,30 @@ def test_inputs_are_listed_with_unique_readable_names(tmp_path):
         batch.list_jobs([str(bad)])
 
 
+def test_manifest_and_flags_carry_every_frame_and_the_downscales(tmp_path, monkeypatch):
+    from flowcam_cli.commands.poses import PosesOptions
+
+    (tmp_path / "clip.mp4").write_bytes(b"x")
+    manifest = tmp_path / "list.csv"
+    manifest.write_text("path,frames,every,downscales\nclip.mp4,all,2,1\n")
+    job, = batch.list_jobs([str(manifest)])
+    assert job.overrides == {"frames": "all", "every": 2, "downscales": 1}
+    options = PosesOptions.from_flags().with_flags(**job.overrides)
+    assert (options.frames.frames, options.frames.every, options.export.downscales) == ("all", 2, 1)
+    seen = {}
+
+    def run_batch(inputs, out, options, batch_options, reporter):
+        seen["options"] = options
+        return {"counts": {}, "inputs": 0, "seconds": 0, "videos": []}
+
+    monkeypatch.setattr("flowcam_cli.commands.batch.run_batch", run_batch)
+    result = runner.invoke(app, ["batch", str(tmp_path / "clip.mp4"), "--out", str(tmp_path / "root"),
+                                 "--frames", "all", "--every", "3", "--downscales", "0", "--quiet"])
+    assert result.exit_code == 0, result.output
+    chosen = seen["options"]
+    assert (chosen.frames.frames, chosen.frames.every, chosen.export.downscales) == ("all", 3, 0)
+
+
 def test_batch_statuses_skip_what_is_done_and_report_everything(videos, tmp_path):
     root = tmp_path / "root"
     first = runner.invoke(app, ["batch", str(videos), "--out", str(root), *BATCH_FLAGS, "--quiet", "--json"])

@@ -162,6 +162,17 @@ def poses_options(**values):
     return PosesOptions.from_flags(**values)
 
 
+Downscales = Annotated[int, typer.Option(min=0, max=4, help="Also write the images downscaled by 2, 4, … 2^N into "
+                                                          "images_2/, images_4/, … (as ns-process-data does; gsplat's "
+                                                          "and nerfstudio's loaders read them by default); 0: none.")]
+Frames = Annotated[str, typer.Option(help="Which frames get a pose, an image and a depth map: 'keyframes', or 'all' "
+                                          "(every decoded frame, each registered against the keyframe model from its "
+                                          "flow to the neighbouring keyframes; frames it cannot register are left out "
+                                          "and listed in summary.json, never interpolated).")]
+Every = Annotated[int, typer.Option(min=1, help="With --frames all: every N-th frame (and every keyframe); N > 1 "
+                                                "implies --frames all.")]
+
+
 @app.command()
 def poses(
     video_path: Annotated[Path, typer.Argument(metavar="VIDEO", help="A video file or a folder of images.")],
@@ -232,17 +243,9 @@ def poses(
                                "EXIF kept where possible), 'frame' (frame_000123.png by source frame number), or "
                                "'auto' (source for image folders, frame for videos).")
     ] = "auto",
-    downscales: Annotated[int, typer.Option(min=0, max=4, help="Also write the images downscaled by 2, 4, … 2^N into "
-                                                               "images_2/, images_4/, … (as ns-process-data does; "
-                                                               "gsplat's and nerfstudio's loaders read them by "
-                                                               "default); 0: none.")] = 3,
-    frames: Annotated[str, typer.Option(help="Which frames get a pose, an image and a depth map: 'keyframes', or "
-                                             "'all' (every decoded frame, each registered against the keyframe "
-                                             "model from its flow to the neighbouring keyframes; frames it cannot "
-                                             "register are left out and listed in summary.json, never "
-                                             "interpolated).")] = "keyframes",
-    every: Annotated[int, typer.Option(min=1, help="With --frames all: every N-th frame (and every keyframe); "
-                                                   "N > 1 implies --frames all.")] = 1,
+    downscales: Downscales = 3,
+    frames: Frames = "keyframes",
+    every: Every = 1,
     depth_method: Annotated[
         str, typer.Option(help="'dense': every pixel triangulated from its flow to neighbouring keyframes with the "
                                "refined cameras, checked across views, the network's depth where geometry cannot "
@@ -352,7 +355,8 @@ def batch(
                                                 "glob patterns (quoted), or manifests: a .txt with one path per line, "
                                                 "or a .csv with a 'path' column and optional 'name' and per-video "
                                                 "options (focal, fov, intrinsics, start, end, stride, max_frames, "
-                                                "resolution, flow_target, image_names, refine).")],
+                                                "resolution, flow_target, image_names, refine, frames, every, "
+                                                "downscales).")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Batch folder: one result folder per input, logs/, and "
                                                           "the report batch.json + batch.csv.")],
     jobs: Annotated[int, typer.Option(min=1, help="Videos processed at once (worker processes, each loading the "
@@ -377,6 +381,9 @@ def batch(
     dense_depth: Annotated[bool, typer.Option("--dense-depth", help="Also write COLMAP dense depth maps.")] = False,
     depth_size: Annotated[int, typer.Option(min=0, help="Long side of the written depth maps, as for poses "
                                                         "(0: the working size).")] = 0,
+    downscales: Downscales = 3,
+    frames: Frames = "keyframes",
+    every: Every = 1,
     max_memory: MaxMemory = None,
     device: Device = "cpu",
     json_out: JsonOut = False,
@@ -395,7 +402,8 @@ def batch(
         options = poses_options(start=start, end=end, max_frames=max_frames, resolution=resolution, stride=stride,
                                 flow_target=flow_target, focal=focal, fov=fov, model=model, refine=refine,
                                 image_size=image_size, image_names=image_names, dense_depth=dense_depth,
-                                depth_size=depth_size, max_memory=max_memory, device=device)
+                                depth_size=depth_size, downscales=downscales, frames=frames, every=every,
+                                max_memory=max_memory, device=device)
         report = run_batch(inputs, out, options, BatchOptions(jobs=jobs, threads=threads, shard=shard, engine=engine,
                                                               ray_address=ray_address, retry_failed=retry_failed),
                            reporter)

@@ -7,7 +7,8 @@
 
 Inputs are videos, image folders, folders of those, glob patterns, or manifests: a .txt file
 with one path per line, or a .csv file with a `path` column and optional `name` and per-video
-`poses` options (focal, fov, intrinsics, start, end, stride, max_frames, resolution, ...).
+`poses` options (focal, fov, intrinsics, start, end, stride, max_frames, resolution, frames,
+every, downscales, ...).
 
 A result that is complete and was made with the same settings is skipped; a killed one resumes
 from its last complete stage; one that failed in an earlier batch is skipped unless
@@ -91,7 +92,8 @@ def _intrinsics(text: str) -> tuple[float, float, float, float]:
 
 
 POSES_COLUMNS = {"focal": float, "fov": float, "intrinsics": _intrinsics, "start": str, "end": str, "stride": int,
-                 "max_frames": int, "resolution": int, "flow_target": float, "image_names": str, "refine": str}
+                 "max_frames": int, "resolution": int, "flow_target": float, "image_names": str, "refine": str,
+                 "frames": str, "every": int, "downscales": int}
 
 
 def _read_manifest(path: Path) -> list[tuple[Path, str | None, dict]]:
