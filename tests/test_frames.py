@@ -106,3 +106,22 @@ def test_every_nth_frame(small_clip, tmp_path):
     assert not set(extra) & set(summary["keyframes"]["indices"])
     model = pycolmap.Reconstruction(str(tmp_path / "out" / "sparse" / "0"))
     assert model.num_reg_images() == len(extra) + len(summary["keyframes"]["indices"])
+
+
+def test_finetune_of_an_all_frames_result_says_the_frames_are_gone(all_frames, tmp_path):
+    import shutil
+
+    from flowcam_cli.commands.finetune import FinetuneCommand, run_finetune
+    from flowcam_cli.summary import read_result
+
+    out, _ = all_frames
+    summary = read_result(out)
+    assert summary.frames and summary.frames["indices"]
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy, symlinks=True)
+    result = run_finetune(copy, FinetuneCommand(steps=1, checkpoint_every=1))
+    after = read_result(copy)
+    assert after.frames is None and result.summary.frames is None
+    assert any("--frames all" in w and "not in this result" in w for w in after.warnings)
+    assert after.previous["frames"]["indices"] == summary.frames["indices"]
+    assert len(after.images) == len(summary.images)  # the keyframes, exported again

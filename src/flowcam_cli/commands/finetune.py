@@ -198,9 +198,16 @@ def run_finetune(folder: Path, command: FinetuneCommand, reporter: Reporter = Re
             **{k: v.to_dict() if hasattr(v, "to_dict") else v for k, v in fields_now.items()},
             "command": "finetune",
             "previous": {key: before.get(key) for key in ("command", "frames_registered", "intrinsics_written",
-                                                          "refinement", "finetune", "timings_s")},
+                                                          "refinement", "finetune", "timings_s", "frames")},
             "finetune": {**info, "losses": state.losses[-200:]},
         })
+        if previous.frames:  # the frames stage needs the input video, which fine-tuning does not read
+            summary.frames = None
+            summary.warnings = summary.warnings + [
+                f"the {len(previous.frames.get('indices', []))} frames 'poses --frames all' registered are not in this "
+                "result: fine-tuning re-estimates and exports the keyframes only (run 'flowcam poses' with --frames "
+                "all again to register them)"]
+            reporter.warn(summary.warnings[-1])
         for images in [folder / "images", *sorted(folder.glob("images_[0-9]*"))]:  # and the downscaled copies
             link_tree(images, out.partial / images.name)
         tick = time.perf_counter()
