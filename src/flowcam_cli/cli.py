@@ -673,7 +673,7 @@ def render(
                                                              "numbers, e.g. 0,40,80. Default: first, middle, last.")
     ] = None,
     renderer: Annotated[
-        str, typer.Option(help="'ibr': the nearest keyframes warped by their depth and blended (sharp, about 0.3 s "
+        str, typer.Option(help="'ibr': the nearest keyframes warped by their depth and blended (sharp, about 0.2 s "
                                "a frame); 'nerf': the radiance field (slow, soft); 'points': depth maps splatted.")
     ] = "ibr",
     out: Annotated[Optional[Path], typer.Option("--out", "-o", show_default=False,
