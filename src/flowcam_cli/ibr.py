@@ -57,12 +57,17 @@ class ViewOptions:
 class Source:
     """One keyframe ready to render from."""
 
-    image: torch.Tensor  # (h, w, 3) float32 in [0, 1]
-    depth: torch.Tensor  # (h, w) float32 z-depth in scene units, 0 = none
-    confidence: torch.Tensor  # (h, w) float32 in [0, 1]
+    channels: torch.Tensor  # (5, h, w) float32: RGB in [0, 1], z-depth in scene units (0 = none), confidence
     world_from_cam: torch.Tensor  # (4, 4) float64
     intrinsics: torch.Tensor  # (3, 3) float64, at the image's size
     points: torch.Tensor  # (n, 3) float32 world points of the pixels that warp forward
+
+    def __post_init__(self):
+        self.cam_from_world = geometry.invert(self.world_from_cam).float()
+
+    @property
+    def depth(self) -> torch.Tensor:
+        return self.channels[3]
 
 
 @dataclass
@@ -99,8 +104,9 @@ def make_source(image: np.ndarray, depth: np.ndarray, confidence: np.ndarray | N
     warp = torch.from_numpy((depth > 0) & ~depth_edges(depth))
     local = geometry.unproject_depth(z.double(), k)[warp]
     points = geometry.transform_points(pose, local).float()
-    return Source(torch.from_numpy(image.astype(np.float32) / 255.0), z,
-                  torch.from_numpy(np.asarray(confidence, np.float32)), pose, k, points)
+    channels = torch.cat([torch.from_numpy(image.astype(np.float32) / 255.0).permute(2, 0, 1), z[None],
+                          torch.from_numpy(np.asarray(confidence, np.float32))[None]])
+    return Source(channels, pose, k, points)
 
 
 def source_spacing(world_from_cam: np.ndarray) -> float:
@@ -128,13 +134,8 @@ def nearest_sources(world_from_sources: np.ndarray, world_from_cam: np.ndarray, 
 
 def _project(points: torch.Tensor, cam_from_world: torch.Tensor, k: torch.Tensor):
     """World points (n, 3) float32 → camera z (n,) and pixel (u, v) (n,) in one camera."""
-    rotation = cam_from_world[:3, :3].float()
-    local = points @ rotation.T + cam_from_world[:3, 3].float()
-    z = local[:, 2]
-    safe = z.clamp(min=1e-6)
-    u = k[0, 0].item() * local[:, 0] / safe + k[0, 1].item() * local[:, 1] / safe + k[0, 2].item()
-    v = k[1, 1].item() * local[:, 1] / safe + k[1, 2].item()
-    return z, u, v
+    pixels, z = geometry.project_points(geometry.transform_points(cam_from_world.float(), points), k.float())
+    return z, pixels[:, 0], pixels[:, 1]
 
 
 def forward_depth(points: list[torch.Tensor], cam_from_world: torch.Tensor, k: torch.Tensor,
@@ -215,18 +216,22 @@ def _fade(rgb: torch.Tensor, filled: torch.Tensor) -> torch.Tensor:
     return torch.where(filled[..., None], rgb, guess)
 
 
-def unseen_share(points: list[torch.Tensor], world_from_cam: np.ndarray, intrinsics: np.ndarray, size: tuple[int, int],
-                 options: ViewOptions = ViewOptions()) -> float:
-    """The share of a view (intrinsics at `size`) that the sources' surfaces (their world points,
-    `Source.points`, or every n-th of them) leave empty after the crack and hole fills — what
-    `render_view` fades to grey: the forward warp alone, a cheap look before rendering (at a
-    small `size`, with the fills scaled to it)."""
+def view_depth(points: list[torch.Tensor], world_from_cam: np.ndarray, intrinsics: np.ndarray, size: tuple[int, int],
+               options: ViewOptions = ViewOptions()) -> torch.Tensor:
+    """The view's depth (height, width; 0 = empty) from the sources' world points
+    (`Source.points`, or every n-th of them): forward warp, crack fill, the depth vote, hole fill."""
     cam_from_world = geometry.invert(torch.as_tensor(world_from_cam, dtype=torch.float64))
     zbuf = close_cracks(forward_depth(points, cam_from_world, torch.as_tensor(intrinsics, dtype=torch.float64), size),
                         options.crack_passes)
-    nearest = zbuf.min(0).values
-    depth = fill_holes(torch.where(torch.isinf(nearest), torch.zeros_like(nearest), nearest), options.hole_fill)
-    return float((depth == 0).float().mean())
+    fused = fuse_depth(zbuf, options.agreement)
+    return fill_holes(torch.where(torch.isinf(fused), torch.zeros_like(fused), fused), options.hole_fill)
+
+
+def unseen_share(points: list[torch.Tensor], world_from_cam: np.ndarray, intrinsics: np.ndarray, size: tuple[int, int],
+                 options: ViewOptions = ViewOptions()) -> float:
+    """The share of a view that `view_depth` leaves empty — what `render_view` fades to grey: a
+    cheap look before rendering (at a small `size`, every n-th point, the fills scaled to it)."""
+    return float((view_depth(points, world_from_cam, intrinsics, size, options) == 0).float().mean())
 
 
 def render_view(sources: list[Source], world_from_cam: np.ndarray, intrinsics: np.ndarray, size: tuple[int, int],
@@ -234,12 +239,8 @@ def render_view(sources: list[Source], world_from_cam: np.ndarray, intrinsics: n
     """One view (intrinsics at `size` = (width, height)) from `sources` (see the module docstring)."""
     width, height = size
     pose = torch.as_tensor(world_from_cam, dtype=torch.float64)
-    cam_from_world = geometry.invert(pose)
     k = torch.as_tensor(intrinsics, dtype=torch.float64)
-    fused = fuse_depth(close_cracks(forward_depth([s.points for s in sources], cam_from_world, k, size),
-                                    options.crack_passes),
-                       options.agreement)
-    depth = fill_holes(torch.where(torch.isinf(fused), torch.zeros_like(fused), fused), options.hole_fill)
+    depth = view_depth([s.points for s in sources], world_from_cam, intrinsics, size, options)
     has = depth > 0
     local = geometry.unproject_depth(depth.double(), k)[has]
     points = geometry.transform_points(pose, local).float()  # (m, 3) world points of the view's pixels
@@ -252,10 +253,10 @@ def render_view(sources: list[Source], world_from_cam: np.ndarray, intrinsics: n
     falloff = np.radians(options.angle_falloff_deg)
     for source in sources:
         sh, sw = source.depth.shape
-        z, u, v = _project(points, geometry.invert(source.world_from_cam), source.intrinsics)
+        z, u, v = _project(points, source.cam_from_world, source.intrinsics)
         grid = torch.stack([u / sw * 2 - 1, v / sh * 2 - 1], -1)[None, None]
-        stacked = torch.cat([source.image.permute(2, 0, 1), source.depth[None], source.confidence[None]])[None]
-        sampled = F.grid_sample(stacked, grid, mode="bilinear", padding_mode="zeros", align_corners=False)[0, :, 0]
+        sampled = F.grid_sample(source.channels[None], grid, mode="bilinear", padding_mode="zeros",
+                                align_corners=False)[0, :, 0]
         inside = (z > 1e-6) & (u >= 0) & (u < sw) & (v >= 0) & (v < sh) & (sampled[3] > 0)
         error = torch.where(inside, (sampled[3] - z).abs() / z.clamp(min=1e-6), torch.full_like(z, float("inf")))
         to_source = source.world_from_cam[:3, 3].float() - points
