@@ -105,14 +105,20 @@ def truth_depth(sequence: Path, index: int, shape: tuple[int, int]) -> np.ndarra
     return cv2.remap(truth, *lookup, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
+CONFIDENCE_BINS = (0.0, 0.15, 0.25, 0.5, 0.75, 1.01)  # 0.15–0.25 holds the network's fill (0.2)
+
+
 def score_maps(maps, sequence: Path, sim3_scale: float) -> dict:
     """maps: (frame index, estimated depth[, confidence in [0, 1]]) -> the global/median-scale
     scores and the scale gap; with confidences also "confident": the global-scale scores of the
-    pixels at or above `depth.CONFIDENT` and their share of the valid pixels."""
+    pixels at or above `depth.CONFIDENT` and their share of the valid pixels, and
+    "by_confidence": the share and global-scale abs-rel of the pixels in each of CONFIDENCE_BINS
+    (does a higher confidence mean a smaller error?)."""
     from flowcam_cli.depth import CONFIDENT
 
     rows = {"global": [], "median": [], "confident": []}
     gaps, shares = [], []
+    binned = [[] for _ in CONFIDENCE_BINS[:-1]]  # (pixels, summed abs-rel) per confidence bin, global scale
     for index, estimate, *confidence in maps:
         truth = truth_depth(sequence, index, estimate.shape)
         ok = (estimate > 0) & (truth > 0)
@@ -124,6 +130,10 @@ def score_maps(maps, sequence: Path, sim3_scale: float) -> dict:
         if confidence:
             masks["confident"] = ok & (confidence[0] >= CONFIDENT)
             shares.append(float(masks["confident"].sum() / ok.sum()))
+            error = np.abs(estimate * sim3_scale - truth) / np.maximum(truth, 1e-9)
+            for n, (low, high) in enumerate(zip(CONFIDENCE_BINS[:-1], CONFIDENCE_BINS[1:])):
+                inside = ok & (confidence[0] >= low) & (confidence[0] < high)
+                binned[n].append((int(inside.sum()), float(error[inside].sum()), int(ok.sum())))
         for kind, mask in masks.items():
             if not mask.any():
                 continue
@@ -134,7 +144,12 @@ def score_maps(maps, sequence: Path, sim3_scale: float) -> dict:
     result = {kind: dict(zip(("abs_rel", "rmse", "delta_125"), np.mean(r, axis=0).tolist())) for kind, r in rows.items()
               if r}
     if shares:
-        result["confident"]["share"] = float(np.mean(shares))
+        none = dict.fromkeys(("abs_rel", "rmse", "delta_125"), float("nan"))  # no confident pixel anywhere
+        result["confident"] = {**result.get("confident", none), "share": float(np.mean(shares))}
+        result["by_confidence"] = [
+            {"from": low, "below": high, "share": sum(c for c, _, _ in b) / max(sum(t for _, _, t in b), 1),
+             "abs_rel": sum(e for _, e, _ in b) / sum(c for c, _, _ in b) if sum(c for c, _, _ in b) else None}
+            for low, high, b in zip(CONFIDENCE_BINS[:-1], CONFIDENCE_BINS[1:], binned)]
     return {**result, "scale_gap": float(np.median(gaps))}
 
 
@@ -225,16 +240,15 @@ def variant(out: Path, sequence: Path, *, angle: float | None = None, long_side:
         options = replace(options, min_angle_deg=angle)
     tick = time.perf_counter()
     with threadpool_limits(1, user_api="blas"):  # as the depth stage runs it
-        maps = [(measured, filled) for measured, filled, _ in
-                depth.dense_depth(flows, rec.world_from_cam, colmap.read_camera(model), inference.depth, factors,
+        maps = list(depth.dense_depth(flows, rec.world_from_cam, colmap.read_camera(model), inference.depth, factors,
                                   options, size=size, piece=depth.piece_of_frames(rec.pieces, len(keyframes.indices)),
-                                  workers=available_cores())]
+                                  workers=available_cores()))
     seconds = (time.perf_counter() - tick) / max(len(maps), 1)
     estimate = {index: rec.world_from_cam[n] for n, index in enumerate(keyframes.indices)}
     alignment = evaluate_trajectory(estimate, read_trajectory(sequence))
-    return {**score_maps(((index, filled) for index, (_, filled) in zip(keyframes.indices, maps)), sequence,
-                         alignment["sim3_scale"]),
-            "seconds_per_keyframe": seconds, "measured_share": float(np.mean([(m > 0).mean() for m, _ in maps])),
+    return {**score_maps(((index, filled, confidence) for index, (_, filled, confidence) in zip(keyframes.indices, maps)),
+                         sequence, alignment["sim3_scale"]),
+            "seconds_per_keyframe": seconds, "measured_share": float(np.mean([(m > 0).mean() for m, *_ in maps])),
             "ate_pct": alignment["ate_pct_path"], "keyframes": len(keyframes.indices)}
 
 
@@ -329,6 +343,21 @@ def main() -> None:
         print(f"| {r['sequence']} | {r['depth']} | {r['finetune_steps']} | {g['abs_rel']:.3f} | {g['rmse']:.3f} | "
               f"{g['delta_125']:.3f} | {m['abs_rel']:.3f} | {m['delta_125']:.3f} | {r['scale_gap']:.3f} | {measured} | "
               f"{confident} | {seconds} |")
+    print_confidence_bins(rows)
+
+
+def print_confidence_bins(rows) -> None:
+    """The global-scale abs-rel and share of the pixels in each confidence bin, per row."""
+    with_bins = [r for r in rows if r.get("by_confidence")]
+    if not with_bins:
+        return
+    bins = with_bins[0]["by_confidence"]
+    print("\n| sequence | depth | " + " | ".join(f"confidence {b['from']:g}–{min(b['below'], 1):g}" for b in bins) + " |")
+    print("|---|---|" + "---|" * len(bins))
+    for r in with_bins:
+        cells = [f"{b['abs_rel']:.3f} ({100 * b['share']:.0f} %)" if b["abs_rel"] is not None else "–"
+                 for b in r["by_confidence"]]
+        print(f"| {r['sequence']} | {r['depth']} | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":

@@ -150,7 +150,8 @@ def test_the_confidence_map_flags_occlusion_borders(orbit_result, orbit_sequence
         if near.sum() > 100:
             border_conf.append(confidence[near].mean())
             surface_conf.append(confidence[far].mean())
-    # measured: 0.29 against 0.43 (0.46 against 0.44 before depth edges lowered the confidence)
+    # measured: 0.34 against 0.68 (0.29 against 0.43 with the angle-ramp confidence; 0.46 against 0.44 before depth
+    # edges lowered it)
     assert len(border_conf) >= 3 and np.mean(border_conf) < 0.8 * np.mean(surface_conf), (border_conf, surface_conf)
 
 
@@ -161,3 +162,63 @@ def test_the_summary_says_how_much_of_the_depth_is_confident(orbit_result, orbit
     assert summary["depth"]["confident_from"] == 0.5
     assert abs(summary["depth"]["confident_share"] - np.mean(shares)) < 0.02  # the PNG rounds to 1/255
     assert 0.2 < summary["depth"]["confident_share"] < 1.0
+
+
+def _two_view_triangulation(z: np.ndarray, baseline: float, noise_px: float, seed: int = 0):
+    """Pixels at depths z (n,) on the optical axis's plane seen from a camera moved `baseline`
+    sideways and one moved -baseline, their matches disturbed by Gaussian noise of noise_px."""
+    from flowcam_cli import depth
+
+    rng = np.random.default_rng(seed)
+    k = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    pixels = np.stack([rng.uniform(100, 540, len(z)), rng.uniform(80, 400, len(z))], 1)
+    rays = np.concatenate([pixels, np.ones((len(z), 1))], 1) @ np.linalg.inv(k).T
+    points = rays * z[:, None]
+    matched, poses = [], []
+    for shift in (baseline, -baseline):
+        pose = np.eye(4)
+        pose[0, 3] = -shift  # cam_j_from_cam: camera j sits `shift` to the right
+        projected = (points + pose[:3, 3]) @ k.T
+        matched.append(projected[:, :2] / projected[:, 2:] + rng.normal(0, noise_px, (len(z), 2)))
+        poses.append(pose)
+    valid = [np.ones(len(z), bool)] * 2
+    return depth.triangulate_pixels(rays, matched, poses, k, valid), k
+
+
+def test_the_triangulation_knows_how_its_depth_is_conditioned():
+    """Sideways by b at depth z, a relative depth change moves each reprojection by f b / z
+    pixels: over two such neighbours the sensitivity is sqrt(2) f b / z; the flow's noise comes
+    back from the residuals."""
+    from flowcam_cli import depth
+
+    z = np.linspace(2.0, 20.0, 4000)
+    found, k = _two_view_triangulation(z, baseline=0.2, noise_px=0.0)
+    ok = found.agree == 2
+    assert ok.all()
+    np.testing.assert_allclose(found.z, z, rtol=1e-6)
+    np.testing.assert_allclose(found.sensitivity, np.sqrt(2) * 500 * 0.2 / z, rtol=1e-3)
+    found, _ = _two_view_triangulation(z, baseline=0.2, noise_px=0.5)
+    assert abs(depth.flow_noise_px(found, found.agree == 2) - 0.5) < 0.05
+
+
+def test_a_confident_pixel_is_one_whose_predicted_depth_error_is_small():
+    """The confidence is 0.5 where the predicted relative error is CONFIDENT_ERROR, and falls
+    where neighbours disagree; with real noise the confident pixels' actual error is within it,
+    the others' above it."""
+    from flowcam_cli import depth
+
+    error = np.array([depth.CONFIDENT_ERROR])
+    all_agree = depth.pixel_confidence(error, np.array([2]), np.array([2]))
+    none_agree = depth.pixel_confidence(error, np.array([0]), np.array([2]))
+    np.testing.assert_allclose(all_agree, 0.5)
+    np.testing.assert_allclose(none_agree, 0.5 * (1 - depth.AGREE_WEIGHT))
+
+    z = np.linspace(2.0, 12.0, 20000)
+    found, _ = _two_view_triangulation(z, baseline=0.1, noise_px=0.5, seed=1)
+    measured = found.agree == 2
+    confidence = depth.pixel_confidence(depth.predicted_error(found, measured), np.full(len(z), 2), np.full(len(z), 2))
+    error = np.abs(found.z - z) / z
+    confident = measured & (confidence >= depth.CONFIDENT)
+    doubtful = measured & (confidence < depth.CONFIDENT)
+    assert 0.2 < confident.mean() < 0.8
+    assert error[confident].mean() < depth.CONFIDENT_ERROR < error[doubtful].mean()

@@ -8,18 +8,23 @@ forward-backward consistent only), by linear least squares in its depth, with th
 cameras (undistorted). A pixel's depth counts as measured where it reprojects within
 MAX_REPROJECTION_PX into at least one neighbour under a triangulation angle of MIN_ANGLE_DEG,
 and where the neighbours' own measured depth agrees with it (COLMAP's geometric consistency:
-the point moved into a neighbour must land at that neighbour's depth within CONSISTENCY). The
-consistency check, not the angle, is what rejects ill-conditioned depth: pixels of small angle
-that pass it are still far better triangulated than the network fills them in, so the angle
-floor is only a guard against degenerate rays; small angles lower the confidence instead.
+the point moved into a neighbour must land at that neighbour's depth within CONSISTENCY, or
+within CONSISTENCY_SIGMAS times the two depths' predicted errors combined where that is more,
+up to CONFIDENT_ERROR). The consistency check, not the angle, is what rejects ill-conditioned
+depth: pixels of small angle that pass it are still far better triangulated than the network
+fills them in, so the angle floor is only a guard against degenerate rays; a poorly
+conditioned depth lowers the confidence instead.
 Where it is not measured (little parallax, occlusion, no texture, a single view), the network's
 depth fills in, scaled to the measured pixels of that keyframe around it (a scale per cell of a
 coarse grid, `network_fill`) — never the other way round.
 
-Each keyframe gets a confidence in [0, 1]: for measured pixels the share of neighbours that
-agree, scaled by how well the triangulation angle conditions the depth; FILL_CONFIDENCE for
-filled pixels; either lowered by EDGE_CONFIDENCE near a depth discontinuity (`depth_edges`:
-occlusion borders, where flow blends the two surfaces); 0 where there is no depth.
+Each keyframe gets a confidence in [0, 1]. A measured pixel's is the relative depth error its
+triangulation predicts — the keyframe's flow noise (estimated from its own reprojection
+residuals) over how far the pixel's reprojections move per unit of relative depth — mapped so
+that CONFIDENT (0.5) falls at CONFIDENT_ERROR, lowered where some of the neighbours that measured
+it disagree (`pixel_confidence`); FILL_CONFIDENCE for filled pixels; either lowered by
+EDGE_CONFIDENCE near a depth discontinuity (`depth_edges`: occlusion borders, where flow blends
+the two surfaces); 0 where there is no depth.
 
 The scene unit is chosen here: poses, points and depth are all multiplied by `scene_scale` so
 that the 99th percentile of the depth is DEPTH_UNIT_TARGET units. Then depth in thousandths of a
@@ -36,6 +41,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -43,16 +49,19 @@ from . import video
 from .errors import ConfigError, InputError
 from .workspace import read_record, tuning, write_json_atomic
 
-VERSION = 5  # 3: the network's depth scaled locally where it fills in; 4: measured from 0.5° of triangulation angle;
-# 5: from 0.02°, confidence lowered at depth edges
+VERSION = 6  # 3: the network's depth scaled locally where it fills in; 4: measured from 0.5° of triangulation angle;
+# 5: from 0.02°, confidence lowered at depth edges; 6: confidence from the predicted depth error
 DEPTH_UNIT_TARGET = 20.0  # the 99th percentile of the depth, in scene units
 PNG_UNIT = 1e-3  # a 16-bit depth PNG counts thousandths of a scene unit
 NEIGHBOURS = 2  # keyframes on each side the flow is chained to
 MIN_ANGLE_DEG = 0.02  # below, a triangulated depth is too ill-conditioned to count as measured (at 640 px, its
 # reprojection moves by about 0.1 px when its depth doubles: no flow resolves that)
-GOOD_ANGLE_DEG = 5.0  # at and above, the angle no longer lowers the confidence
+CONFIDENT_ERROR = 0.04  # the relative depth error the flow's noise predicts where the confidence is CONFIDENT
+AGREE_WEIGHT = 0.5  # a measured pixel none of its checking neighbours agrees with keeps 1 - this of its confidence
+MIN_FLOW_NOISE_PX = 0.05  # the least flow error a keyframe's residuals may claim
 MAX_REPROJECTION_PX = 1.5
-CONSISTENCY = 0.02  # relative depth difference a neighbour's measured depth may have
+CONSISTENCY = 0.02  # relative depth difference a neighbour's measured depth may have, or
+CONSISTENCY_SIGMAS = 2.0  # this many times the two depths' predicted errors combined, up to CONFIDENT_ERROR
 FILL_CONFIDENCE = 0.2
 CONFIDENT = 0.5  # the confidence from which a pixel counts as confident (summary.json's confident_share, the benchmark)
 EDGE_SPAN = 2  # px: a depth edge is a step of EDGE_STEP in log depth across 2 * EDGE_SPAN pixels
@@ -186,18 +195,32 @@ def _project(points: np.ndarray, pose: np.ndarray, k: np.ndarray) -> tuple[np.nd
     return local, front, pixel
 
 
+class Triangulation(NamedTuple):
+    """Per pixel of a keyframe (n,): what `triangulate_pixels` found."""
+
+    z: np.ndarray  # depth along the ray (0: none)
+    angle: np.ndarray  # the best triangulation angle, degrees
+    agree: np.ndarray  # neighbours it reprojects into within MAX_REPROJECTION_PX
+    sensitivity: np.ndarray  # px: how far its reprojections move, in all, per unit of relative depth
+    residual: np.ndarray  # px²: its squared reprojection residuals, summed over those neighbours
+
+
 def triangulate_pixels(rays: np.ndarray, matched: list[np.ndarray], neighbours_from_cam: list[np.ndarray],
-                       k: np.ndarray, valid: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                       k: np.ndarray, valid: list[np.ndarray]) -> Triangulation:
     """Depth along each ray (n, 3: z = 1 directions in the keyframe's camera) from its matched
     pixels (n, 2) in the neighbours (cam_j_from_cam (4, 4) each; pinhole K), by least squares
-    over the neighbours where `valid`. Returns z (n,) (0 where none), the best triangulation angle
-    (n,) in degrees and the number of neighbours it reprojects into within MAX_REPROJECTION_PX."""
+    over the neighbours where `valid`, with what conditions it (`Triangulation`): over the
+    neighbours it reprojects into within MAX_REPROJECTION_PX, the root of the summed squared
+    motion of its reprojection per unit of log depth (a flow error of s px then moves the depth
+    by about s / sensitivity of itself) and the summed squared residuals."""
     n = len(rays)
     a_sum = np.zeros(n)
     b_sum = np.zeros(n)
+    directions = []
     for q, pose, ok in zip(matched, neighbours_from_cam, valid):
         rot, t = pose[:3, :3], pose[:3, 3]
-        projected_dir = rays @ (k @ rot).T  # (n, 3): K R r
+        projected_dir = rays @ (k @ rot).T  # (n, 3): K R r; the point at depth z projects to z K R r + K t
+        directions.append(projected_dir)
         kt = k @ t
         for axis in (0, 1):
             a = q[:, axis] * projected_dir[:, 2] - projected_dir[:, axis]
@@ -207,20 +230,58 @@ def triangulate_pixels(rays: np.ndarray, matched: list[np.ndarray], neighbours_f
     z = np.where(a_sum > 1e-12, -b_sum / np.maximum(a_sum, 1e-12), 0.0)
     angle = np.zeros(n)
     agree = np.zeros(n, np.int64)
+    sensitivity, residual = np.zeros(n), np.zeros(n)
     points = rays * z[:, None]
-    for q, pose, ok in zip(matched, neighbours_from_cam, valid):
-        _, front, pixel = _project(points, pose, k)
-        fits = ok & front & (np.linalg.norm(pixel - q, axis=1) <= MAX_REPROJECTION_PX)
+    length2 = np.einsum("ij,ij->i", points, points)
+    for q, pose, ok, projected_dir in zip(matched, neighbours_from_cam, valid, directions):
+        moved = projected_dir * z[:, None]  # d(projection) / d(log z)
+        projection = moved + k @ pose[:3, 3]
+        front = projection[:, 2] > 1e-9
+        w = np.where(front, projection[:, 2], 1.0)
+        u, v = projection[:, 0] / w, projection[:, 1] / w
+        squared = (u - q[:, 0]) ** 2 + (v - q[:, 1]) ** 2
+        fits = ok & front & (squared <= MAX_REPROJECTION_PX ** 2)
+        du, dv = (moved[:, 0] - u * moved[:, 2]) / w, (moved[:, 1] - v * moved[:, 2]) / w
+        sensitivity += np.where(fits, du * du + dv * dv, 0.0)
+        residual += np.where(fits, squared, 0.0)
         centre = -pose[:3, :3].T @ pose[:3, 3]  # the neighbour's centre in this camera
-        to_j = centre[None] - points
-        cos = np.einsum("ij,ij->i", points, to_j) / (np.linalg.norm(points, axis=1) * np.linalg.norm(to_j, axis=1)
-                                                     + 1e-12)
+        along = points @ centre  # cos of the angle between p and c - p, without forming c - p
+        cos = (along - length2) / (np.sqrt(length2 * np.maximum(centre @ centre - 2 * along + length2, 0)) + 1e-12)
         theta = np.degrees(np.arccos(np.clip(-cos, -1, 1)))  # angle between the two rays at the point
         theta = np.minimum(theta, 180 - theta)
         angle = np.where(fits, np.maximum(angle, theta), angle)
         agree += fits
     z = np.where(z > 0, z, 0.0)
-    return z, angle, agree
+    return Triangulation(z, angle, agree, np.sqrt(sensitivity), residual)
+
+
+def flow_noise_px(found: Triangulation, measured: np.ndarray) -> float:
+    """The flow's error in one keyframe, estimated from its measured pixels' reprojection
+    residuals: a pixel seen in m neighbours fits 2m coordinates with one depth, so its summed
+    squared residual has 2m - 1 degrees of freedom (at least MIN_FLOW_NOISE_PX)."""
+    if not measured.any():
+        return MIN_FLOW_NOISE_PX
+    dof = np.maximum(2 * found.agree[measured] - 1, 1).sum()
+    return max(float(np.sqrt(found.residual[measured].sum() / dof)), MIN_FLOW_NOISE_PX)
+
+
+def predicted_error(found: Triangulation, measured: np.ndarray) -> np.ndarray:
+    """(n,): the relative depth error the keyframe's flow noise predicts for each pixel (the
+    noise over its sensitivity; infinite where it has none)."""
+    noise = flow_noise_px(found, measured)
+    return np.where(found.sensitivity > 0, noise / np.maximum(found.sensitivity, 1e-12), np.inf)
+
+
+def pixel_confidence(error: np.ndarray, consistent: np.ndarray, checked: np.ndarray) -> np.ndarray:
+    """(n,) in [0, 1] for measured pixels: 1 / (1 + (e / CONFIDENT_ERROR)²) of the relative
+    depth error e the flow's noise predicts (`predicted_error`), so CONFIDENT (0.5) falls
+    where that error is CONFIDENT_ERROR; times 1 - AGREE_WEIGHT (1 - share) for the share of
+    the neighbours whose own measured depth was there to check (`checked`) that disagree with it
+    (`consistent`: those that agree). The prediction is about right on the synthetic clips: in
+    bins of predicted error the measured pixels' actual error is about as large
+    (benchmarks/README.md, "Confident pixels")."""
+    agreeing = consistent / np.maximum(checked, 1)
+    return (1 - AGREE_WEIGHT + AGREE_WEIGHT * agreeing) / (1.0 + (error / CONFIDENT_ERROR) ** 2)
 
 
 @dataclass
@@ -322,10 +383,12 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
             valid.append(ok.ravel())
             near.append(j)
         if matched:
-            z, angle, agree = triangulate_pixels(rays, matched, poses, k, valid)
+            found = triangulate_pixels(rays, matched, poses, k, valid)
         else:
-            z, angle, agree = np.zeros(len(grid)), np.zeros(len(grid)), np.zeros(len(grid), np.int64)
-        return z, angle, agree, near
+            empty = np.zeros(len(grid))
+            found = Triangulation(empty, empty, np.zeros(len(grid), np.int64), empty, empty)
+        measured = (found.z > 0) & (found.agree >= 1) & (found.angle >= min_angle)
+        return found, near, measured, predicted_error(found, measured)
 
     pool = ThreadPoolExecutor(workers - 1, thread_name_prefix="depth") if workers > 1 else None
     raw: dict = {}  # keyframe → its triangulation, or the future of it
@@ -345,13 +408,13 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
             if pool is not None:
                 for ahead in range(f, min(frames, f + neighbours + workers)):
                     start(ahead)
-            z, angle, agree, near = measure(f)
-            measured = (z > 0) & (agree >= 1) & (angle >= min_angle)
-            consistent = np.zeros(len(z), np.int64)
+            found, near, measured, error = measure(f)
+            z = found.z
+            consistent, checked = np.zeros(len(z), np.int64), np.zeros(len(z), np.int64)
             points = rays * z[:, None]
             for j in near:
-                zj, angle_j, agree_j, _ = measure(j)
-                ok_j = (zj > 0) & (agree_j >= 1) & (angle_j >= min_angle)
+                other, _, ok_j, error_j = measure(j)
+                zj = other.z
                 pose = cam_from_world[j] @ world_from_cam[f]
                 local, front, pixel = _project(points, pose, k)
                 distorted = colmap.distorted_pixels(camera, pixel)
@@ -360,16 +423,17 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
                 inside = front & (col >= 0) & (col < width) & (row >= 0) & (row < height)
                 flat = np.where(inside, row * width + col, 0)
                 there = np.where(inside & ok_j[flat], zj[flat], 0.0)
-                agrees = np.abs(there - local[:, 2]) <= CONSISTENCY * np.maximum(local[:, 2], 1e-9)
+                tolerance = np.clip(CONSISTENCY_SIGMAS * np.sqrt(error ** 2 + error_j[flat] ** 2), CONSISTENCY,
+                                    CONFIDENT_ERROR)
+                agrees = np.abs(there - local[:, 2]) <= tolerance * np.maximum(local[:, 2], 1e-9)
                 consistent += (there > 0) & agrees
+                checked += there > 0
             keep = measured & (consistent >= 1)
             depth = np.where(keep, z, 0.0).reshape(height, width)
             network = upsample_depth(network_depth[f], out_size)
             fill = network_fill(network, depth, point_scales[f] if f < len(point_scales) else 1.0)
             filled = np.where(depth > 0, depth, fill).astype(np.float32)
-            conditioning = np.clip((angle - min_angle) / (GOOD_ANGLE_DEG - min_angle), 0.25, 1.0)
-            share = consistent / max(len(near), 1)
-            confidence = np.where(keep, np.clip(share, 0, 1) * conditioning, 0.0).reshape(height, width)
+            confidence = np.where(keep, pixel_confidence(error, consistent, checked), 0.0).reshape(height, width)
             confidence = np.where((depth <= 0) & (fill > 0), FILL_CONFIDENCE, confidence)
             confidence = np.where(depth_edges(filled), confidence * EDGE_CONFIDENCE, confidence).astype(np.float32)
             if on_frame is not None:

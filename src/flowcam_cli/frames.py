@@ -41,7 +41,8 @@ MAX_ERROR_PX = 2.0  # RANSAC's inlier bound, in working pixels
 MIN_INLIERS = 40
 MIN_INLIER_SHARE = 0.25
 MAX_OFF_PATH = 1.0
-MEASURED = 0.25  # a depth confidence above the depth stage's fill (0.2): measured by multi-view geometry
+MEASURED = 0.25  # a depth confidence above the depth stage's fill (0.2): measured by multi-view geometry, its
+# predicted error under about 7 % (depth.pixel_confidence)
 
 
 @dataclass(frozen=True)
