@@ -108,7 +108,33 @@ def test_every_nth_frame(small_clip, tmp_path):
     assert model.num_reg_images() == len(extra) + len(summary["keyframes"]["indices"])
 
 
-def test_finetune_of_an_all_frames_result_says_the_frames_are_gone(all_frames, tmp_path):
+def test_finetune_of_an_all_frames_result_registers_the_frames_again(all_frames, tmp_path):
+    """Fine-tuning moves the keyframe cameras, so the frames are registered again against them,
+    from the input video: the same frames, in the model and transforms.json, each with its depth."""
+    import shutil
+
+    from flowcam_cli.commands.finetune import FinetuneCommand, run_finetune
+    from flowcam_cli.summary import read_result
+
+    out, _ = all_frames
+    summary = read_result(out)
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy, symlinks=True)
+    result = run_finetune(copy, FinetuneCommand(steps=1, checkpoint_every=1))
+    after = read_result(copy)
+    assert result.summary.frames and after.frames["indices"] == summary.frames["indices"]
+    assert not any("--frames all" in w for w in after.warnings)
+    model = pycolmap.Reconstruction(str(copy / "sparse" / "0"))
+    written = {image.name for image in model.images.values()}
+    assert written == set(after.images) | set(after.frames["images"])
+    transforms = json.loads((copy / "transforms.json").read_text())
+    assert len(transforms["frames"]) == len(written)
+    for name in after.frames["images"]:
+        stem = name.rsplit(".", 1)[0]
+        assert (copy / "depth" / f"{stem}.npy").is_file() and (copy / "images" / name).is_file()
+
+
+def test_finetune_of_an_all_frames_result_without_its_video_says_the_frames_are_gone(all_frames, tmp_path):
     import shutil
 
     from flowcam_cli.commands.finetune import FinetuneCommand, run_finetune
@@ -119,9 +145,12 @@ def test_finetune_of_an_all_frames_result_says_the_frames_are_gone(all_frames, t
     assert summary.frames and summary.frames["indices"]
     copy = tmp_path / "copy"
     shutil.copytree(out, copy, symlinks=True)
+    record = json.loads((copy / "summary.json").read_text())
+    record["input"]["path"] = str(tmp_path / "moved.mp4")  # the video is not where it was
+    (copy / "summary.json").write_text(json.dumps(record))
     result = run_finetune(copy, FinetuneCommand(steps=1, checkpoint_every=1))
     after = read_result(copy)
     assert after.frames is None and result.summary.frames is None
-    assert any("--frames all" in w and "not in this result" in w for w in after.warnings)
+    assert any("--frames all" in w and "not in this result" in w and "moved.mp4" in w for w in after.warnings)
     assert after.previous["frames"]["indices"] == summary.frames["indices"]
     assert len(after.images) == len(summary.images)  # the keyframes, exported again

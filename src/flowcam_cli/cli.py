@@ -605,9 +605,10 @@ def finetune(
     verbose: Verbose = False,
 ) -> None:
     """Fine-tune the network on the scene in DIR (test-time adaptation, FlowCam §3.5), then
-    re-estimate and rewrite poses, depth and every export. The previous result stays in place
-    until the new one is complete; summary.json records both and the losses. Ctrl-C (or
-    SIGTERM) saves the checkpoint and leaves DIR as it was (continue with --resume)."""
+    re-estimate and rewrite poses, depth and every export (a --frames all result's frames are
+    registered again, from its input video). The previous result stays in place until the new
+    one is complete; summary.json records both and the losses. Ctrl-C (or SIGTERM) saves the
+    checkpoint and leaves DIR as it was (continue with --resume)."""
     from .commands.finetune import FinetuneCommand, run_finetune
 
     reporter = TerminalReporter(quiet)

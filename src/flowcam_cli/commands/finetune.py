@@ -1,7 +1,8 @@
 """`flowcam finetune DIR`: adapt the network to the scene in a `poses` result, then rewrite it.
 
     the result's keyframes, flow, tracks, matches (kept) → adapt the network → inference →
-    reconstruction → depth → export
+    reconstruction → depth → (the frames of a `--frames all` result, registered again from the
+    input video) → export
 
 The adapted checkpoint is saved to DIR/finetune/checkpoint.pt every `checkpoint_every` steps
 (and on Ctrl-C or SIGTERM, after which DIR's results stay as they were: resume with
@@ -17,6 +18,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from .. import video
 from ..errors import ConfigError
 from ..export import export_scene
 from ..flow import FlowSet
@@ -25,7 +27,7 @@ from ..progress import Reporter
 from ..runtime import configure_threads, configured_threads, model_path
 from ..summary import FILE, SCENE, Summary, read_result, scene_fields
 from ..workspace import OutputFolder, Stages, adopt, read_marker, settings_hash
-from .poses import FINETUNE_CHECKPOINT, PosesOptions, estimate_scene
+from .poses import FINETUNE_CHECKPOINT, PosesOptions, estimate_scene, register_all_frames
 
 
 @dataclass
@@ -91,6 +93,21 @@ def link_tree(source: Path, target: Path) -> None:
             dest.hardlink_to(path)
         except OSError:
             shutil.copy2(path, dest)
+
+
+def input_changed(summary: Summary, options: PosesOptions, stages: Stages) -> str | None:
+    """Why a result's input video cannot be read again as it was (None: it can): it is gone, or
+    it is not the file its keyframes were decoded from (the keyframe stage's key, which holds
+    the file's size and time, differs)."""
+    from .. import keyframes as keyframes_stage
+    from ..workspace import file_identity, stage_key
+
+    path = Path((summary.input or {}).get("path") or "")
+    if not path.name or not path.exists():
+        return f"its input {path} is not there any more"
+    if stage_key("keyframes", keyframes_stage.VERSION, options.keyframes, file_identity(path)) != stages.key("keyframes"):
+        return f"its input {path} has changed since the keyframes were taken from it"
+    return None
 
 
 def result_options(summary: Summary) -> PosesOptions:
@@ -201,19 +218,29 @@ def run_finetune(folder: Path, command: FinetuneCommand, reporter: Reporter = Re
                                                           "refinement", "finetune", "timings_s", "frames")},
             "finetune": {**info, "losses": state.losses[-200:]},
         })
-        if previous.frames:  # the frames stage needs the input video, which fine-tuning does not read
-            summary.frames = None
-            summary.warnings = summary.warnings + [
-                f"the {len(previous.frames.get('indices', []))} frames 'poses --frames all' registered are not in this "
-                "result: fine-tuning re-estimates and exports the keyframes only (run 'flowcam poses' with --frames "
-                "all again to register them)"]
-            reporter.warn(summary.warnings[-1])
+        frames, frame_names = None, []
+        if previous.frames:  # registered again against the new keyframe cameras, from the input video
+            gone = input_changed(previous, options, stages)
+            if gone is None:
+                frames, frame_names = register_all_frames(
+                    stages, video.FrameSource(Path(previous.input["path"])),
+                    video.FrameRange.parse(options.keyframes.start, options.keyframes.end), keyframes, scene, names,
+                    options, reporter)
+                summary.frames = {**frames.stats, "indices": frames.indices, "images": frame_names}
+            else:
+                summary.frames = None
+                summary.warnings = summary.warnings + [
+                    f"the {len(previous.frames.get('indices', []))} frames 'poses --frames all' registered are not in "
+                    f"this result: {gone}, so only the keyframes are exported again (run 'flowcam poses' with "
+                    "--frames all to register them)"]
+                reporter.warn(summary.warnings[-1])
         for images in [folder / "images", *sorted(folder.glob("images_[0-9]*"))]:  # and the downscaled copies
             link_tree(images, out.partial / images.name)
         tick = time.perf_counter()
         with stages.guard("export"):
             written = export_scene(out.partial, keyframes, names, scene.reconstruction, scene.depth,
-                                   tuple(previous.written_image_size), options.export, reporter)
+                                   tuple(previous.written_image_size), options.export, reporter, frames=frames,
+                                   frame_names=frame_names)
             for name, value in written.items():
                 setattr(summary, name, value)
             stages.time("export", tick)

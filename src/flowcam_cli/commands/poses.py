@@ -186,11 +186,8 @@ def run_poses(video_path: Path, out: Path, options: PosesOptions, reporter: Repo
         if options.frames.wanted and keyframes.static:
             reporter.warn("--frames all: the camera does not move; only the keyframes are written")
         elif options.frames.wanted:
-            name_of = frame_namer(keyframes, names)
-            frame_flow = estimator if options.flow.flow != "dis" else \
-                replace(options.flow, flow_preset=options.frames.frames_flow_preset).estimator(options.device)
-            frames = register(stages, source, frame_range, keyframes, scene, name_of, frame_flow, options, reporter)
-            frame_names = [name_of(i, n) for i, n in zip(frames.indices, frames.names)]
+            frames, frame_names = register_all_frames(stages, source, frame_range, keyframes, scene, names, options,
+                                                      reporter, keyframe_flow=estimator)
             summary.frames = {**frames.stats, "indices": frames.indices, "images": frame_names}
         tick = time.perf_counter()
         wanted = sorted(set(keyframes.indices) | set(frames.indices if frames else []))
@@ -224,6 +221,20 @@ def frame_namer(keyframes: KeyframeSet, names: list[str]):
     kind = keyframes.source["kind"]
     mode = "frame" if names == export.image_names(keyframes.indices, keyframes.names, kind, "frame") else "source"
     return lambda index, source_name: export.image_names([index], [source_name], kind, mode)[0]
+
+
+def register_all_frames(stages: Stages, source, frame_range, keyframes: KeyframeSet, scene, names: list[str],
+                        options: PosesOptions, reporter, keyframe_flow=None) -> tuple[FrameSet, list[str]]:
+    """`--frames all`: every frame of `source` in `frame_range` registered against the scene's
+    keyframe model (`register`), and the names they are written under. The frames' flow is DIS at
+    `frames_flow_preset`, or the keyframes' learned flow (`keyframe_flow`, if loaded already)."""
+    name_of = frame_namer(keyframes, names)
+    if options.flow.flow == "dis":
+        estimator = replace(options.flow, flow_preset=options.frames.frames_flow_preset).estimator(options.device)
+    else:
+        estimator = keyframe_flow or options.flow.estimator(options.device)
+    frames = register(stages, source, frame_range, keyframes, scene, name_of, estimator, options, reporter)
+    return frames, [name_of(i, n) for i, n in zip(frames.indices, frames.names)]
 
 
 def register(stages: Stages, source, frame_range, keyframes: KeyframeSet, scene, name_of, estimator,
