@@ -187,12 +187,12 @@ def neighbour_flows(flows, frame: int, frames: int, neighbours: int = NEIGHBOURS
 
 
 def _project(points: np.ndarray, pose: np.ndarray, k: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Points (n, 3) moved by `pose` (4, 4) into another camera: their coordinates there, whether
-    they lie in front of it, and their pinhole pixels (n, 2) under K."""
-    local = points @ pose[:3, :3].T + pose[:3, 3]
-    front = local[:, 2] > 1e-9
-    pixel = (local @ k.T)[:, :2] / np.where(front, local[:, 2], 1.0)[:, None]
-    return local, front, pixel
+    """Points (n, 3) moved by `pose` (4, 4) into another camera: their depth there (n,), whether
+    they lie in front of it, and their pinhole pixels (n, 2) under K (whose last row is 0 0 1)."""
+    projection = points @ (k @ pose[:3, :3]).T + k @ pose[:3, 3]
+    depth = projection[:, 2]
+    front = depth > 1e-9
+    return depth, front, projection[:, :2] / np.where(front, depth, 1.0)[:, None]
 
 
 class Triangulation(NamedTuple):
@@ -416,7 +416,7 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
                 other, _, ok_j, error_j = measure(j)
                 zj = other.z
                 pose = cam_from_world[j] @ world_from_cam[f]
-                local, front, pixel = _project(points, pose, k)
+                seen_at, front, pixel = _project(points, pose, k)
                 distorted = colmap.distorted_pixels(camera, pixel)
                 col = np.floor(distorted[:, 0] * sx).astype(np.int64)
                 row = np.floor(distorted[:, 1] * sy).astype(np.int64)
@@ -425,7 +425,7 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
                 there = np.where(inside & ok_j[flat], zj[flat], 0.0)
                 tolerance = np.clip(CONSISTENCY_SIGMAS * np.sqrt(error ** 2 + error_j[flat] ** 2), CONSISTENCY,
                                     CONFIDENT_ERROR)
-                agrees = np.abs(there - local[:, 2]) <= tolerance * np.maximum(local[:, 2], 1e-9)
+                agrees = np.abs(there - seen_at) <= tolerance * np.maximum(seen_at, 1e-9)
                 consistent += (there > 0) & agrees
                 checked += there > 0
             keep = measured & (consistent >= 1)
