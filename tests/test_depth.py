@@ -159,7 +159,7 @@ def test_the_summary_says_how_much_of_the_depth_is_confident(orbit_result, orbit
     out, summary = orbit_result
     seq, _ = orbit_sequence
     shares = [float((confidence >= 0.5).mean()) for _, confidence, _ in keyframe_depth(out, summary, seq)]
-    assert summary["depth"]["confident_from"] == 0.5
+    assert summary["depth"]["confident_from"] == 0.5 and summary["depth"]["confident_predicted_error"] == 0.04
     assert abs(summary["depth"]["confident_share"] - np.mean(shares)) < 0.02  # the PNG rounds to 1/255
     assert 0.2 < summary["depth"]["confident_share"] < 1.0
 

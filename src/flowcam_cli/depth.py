@@ -593,4 +593,6 @@ def write_depth(depth_low: np.ndarray, observations: list[tuple[np.ndarray, np.n
     if confident_share:
         stats["confident_share"] = float(np.mean(confident_share))
         stats["confident_from"] = CONFIDENT
+        if dense:  # what that confidence means for a measured pixel
+            stats["confident_predicted_error"] = CONFIDENT_ERROR
     return DepthMaps(scene_scale, factors, list(image_names), stats, list(out_size))
