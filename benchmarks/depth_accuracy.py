@@ -118,7 +118,8 @@ def score_maps(maps, sequence: Path, sim3_scale: float) -> dict:
 
     rows = {"global": [], "median": [], "confident": []}
     gaps, shares = [], []
-    binned = [[] for _ in CONFIDENCE_BINS[:-1]]  # (pixels, summed abs-rel) per confidence bin, global scale
+    binned = [[] for _ in CONFIDENCE_BINS[:-1]]  # per confidence bin, per map: (its pixels, their summed
+    # abs-rel at the global scale, the map's valid pixels)
     for index, estimate, *confidence in maps:
         truth = truth_depth(sequence, index, estimate.shape)
         ok = (estimate > 0) & (truth > 0)
@@ -146,10 +147,11 @@ def score_maps(maps, sequence: Path, sim3_scale: float) -> dict:
     if shares:
         none = dict.fromkeys(("abs_rel", "rmse", "delta_125"), float("nan"))  # no confident pixel anywhere
         result["confident"] = {**result.get("confident", none), "share": float(np.mean(shares))}
-        result["by_confidence"] = [
-            {"from": low, "below": high, "share": sum(c for c, _, _ in b) / max(sum(t for _, _, t in b), 1),
-             "abs_rel": sum(e for _, e, _ in b) / sum(c for c, _, _ in b) if sum(c for c, _, _ in b) else None}
-            for low, high, b in zip(CONFIDENCE_BINS[:-1], CONFIDENCE_BINS[1:], binned)]
+        result["by_confidence"] = []
+        for low, high, per_map in zip(CONFIDENCE_BINS[:-1], CONFIDENCE_BINS[1:], binned):
+            pixels, error, valid = (sum(values) for values in zip(*per_map))
+            result["by_confidence"].append({"from": low, "below": high, "share": pixels / max(valid, 1),
+                                            "abs_rel": error / pixels if pixels else None})
     return {**result, "scale_gap": float(np.median(gaps))}
 
 

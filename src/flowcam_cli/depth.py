@@ -275,11 +275,10 @@ def predicted_error(found: Triangulation, measured: np.ndarray) -> np.ndarray:
 def pixel_confidence(error: np.ndarray, consistent: np.ndarray, checked: np.ndarray) -> np.ndarray:
     """(n,) in [0, 1] for measured pixels: 1 / (1 + (e / CONFIDENT_ERROR)²) of the relative
     depth error e the flow's noise predicts (`predicted_error`), so CONFIDENT (0.5) falls
-    where that error is CONFIDENT_ERROR; times 1 - AGREE_WEIGHT (1 - share) for the share of
-    the neighbours whose own measured depth was there to check (`checked`) that disagree with it
-    (`consistent`: those that agree). The prediction is about right on the synthetic clips: in
-    bins of predicted error the measured pixels' actual error is about as large
-    (benchmarks/README.md, "Confident pixels")."""
+    where that error is CONFIDENT_ERROR; times 1 - AGREE_WEIGHT x the share of the checking
+    neighbours (`checked`: those whose own measured depth was there) that disagree with it
+    (`consistent`: those that agree). On the synthetic clips the pixels' actual error falls
+    steadily with this confidence (benchmarks/README.md, "Confident pixels")."""
     agreeing = consistent / np.maximum(checked, 1)
     return (1 - AGREE_WEIGHT + AGREE_WEIGHT * agreeing) / (1.0 + (error / CONFIDENT_ERROR) ** 2)
 
