@@ -32,9 +32,9 @@ unit fits a 16-bit PNG (up to 65.5 units) with 1 % precision down to 0.1 unit, w
 nerfstudio reads by default (`depth_unit_scale_factor` 1e-3).
 
 Written per keyframe into the output's depth/ folder: STEM.npy (float32 z-depth, 0 = invalid),
-STEM.png (uint16, thousandths of a unit, 0 = invalid), STEM.confidence.png (uint8, confidence
-× 255) and preview/STEM.png (colours, not data); the export rewrites the two PNGs at the written
-images' size where that differs (`depth_pngs_at`).
+STEM.confidence.png (uint8, confidence × 255) and preview/STEM.png (colours, not data); the
+export adds STEM.png (uint16, thousandths of a unit, 0 = invalid) at the written images' size
+and rewrites the confidence PNG at that size where it differs (`depth_pngs_at`).
 """
 
 from __future__ import annotations
@@ -463,15 +463,14 @@ def depth_edges(depth: np.ndarray, span: int = EDGE_SPAN, step: float = EDGE_STE
 
 
 def save_map(out: Path, name: str, depth: np.ndarray, confidence: np.ndarray) -> int:
-    """One map's four files into `out` (see the module docstring); returns the pixels too deep for
-    the 16-bit PNG (written there as 0)."""
-    data, png, conf, preview = depth_names(name)
+    """One map's data, confidence and preview into `out` at the map's size (see the module
+    docstring; its 16-bit PNG is the export's, `depth_pngs_at`); returns the pixels too deep for
+    that PNG (written there as 0)."""
+    data, _, conf, preview = depth_names(name)
     np.save(out / data, depth.astype(np.float32))
-    millis, clipped = _png_millis(depth)
-    video.write_image(out / png, millis)
     video.write_image(out / conf, np.round(np.clip(confidence, 0, 1) * 255).astype(np.uint8))
     video.write_image(out / preview, video.colorize_depth(depth))
-    return clipped
+    return _png_millis(depth)[1]
 
 
 def _png_millis(depth: np.ndarray) -> tuple[np.ndarray, int]:
@@ -504,13 +503,18 @@ def read_confidence(folder: Path, name: str, shape: tuple[int, int]) -> np.ndarr
 
 
 def depth_pngs_at(folder: Path, names: list[str], size: tuple[int, int]) -> None:
-    """Rewrite each keyframe's 16-bit depth PNG and confidence PNG in `folder` at `size` (the
-    written images'; instant-ngp refuses a depth image of another size), nearest pixel from the
-    .npy and the confidence at the maps' size, which stay as they are."""
+    """Write each map's 16-bit depth PNG in `folder` at `size` (the written images'; instant-ngp
+    refuses a depth image of another size), nearest pixel from its .npy, and rewrite its
+    confidence PNG at that size where it is not; the .npy stays at the map's size."""
     for name in names:
         data, png, conf, _ = depth_names(name)
-        video.write_image(folder / png, _png_millis(video.resize_nearest(np.load(folder / data), size))[0])
-        video.write_image(folder / conf, video.resize_nearest(_read_confidence_png(folder, name), size))
+        depth = np.load(folder / data)
+        if depth.shape != (size[1], size[0]):
+            depth = video.resize_nearest(depth, size)
+        video.write_image(folder / png, _png_millis(depth)[0])
+        confidence = _read_confidence_png(folder, name)
+        if confidence is not None and confidence.shape != (size[1], size[0]):
+            video.write_image(folder / conf, video.resize_nearest(confidence, size))
 
 
 def piece_of_frames(pieces: list[list[int]] | None, frames: int) -> np.ndarray | None:

@@ -328,8 +328,7 @@ def export_scene(folder: Path, keyframes, names: list[str], reconstruction, maps
             folder, names=names, indices=indices,
             times=trajectory_times(indices, timestamps, keyframes.source.get("fps")),
             model_working=model, size_out=size_out, world_from_cam=world, pieces=pieces, options=options)
-        if tuple(maps.size) != tuple(size_out):  # the PNGs a consumer reads beside the images, at their size
-            depth_pngs_at(folder / "depth", names, size_out)
+        depth_pngs_at(folder / "depth", names, size_out)  # the PNGs a consumer reads beside the images, at their size
         if options.dense_depth:  # of sparse/0
             main = pieces[0]
             record["dense_workspace"] = {"folder": "dense", "fused_points": write_dense_workspace(
