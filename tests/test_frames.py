@@ -134,23 +134,25 @@ def test_finetune_of_an_all_frames_result_registers_the_frames_again(all_frames,
         assert (copy / "depth" / f"{stem}.npy").is_file() and (copy / "images" / name).is_file()
 
 
-def test_finetune_of_an_all_frames_result_without_its_video_says_the_frames_are_gone(all_frames, tmp_path):
+def test_finetune_knows_when_the_video_of_an_all_frames_result_is_not_the_one_it_was(all_frames, small_clip,
+                                                                                     tmp_path):
+    """Its frames are registered again only from the very file the keyframes came from: a moved
+    or rewritten video is named, and fine-tuning then exports the keyframes alone (and says so)."""
+    import os
     import shutil
 
-    from flowcam_cli.commands.finetune import FinetuneCommand, run_finetune
+    from flowcam_cli.commands.finetune import input_changed, result_options
     from flowcam_cli.summary import read_result
 
     out, _ = all_frames
     summary = read_result(out)
-    assert summary.frames and summary.frames["indices"]
-    copy = tmp_path / "copy"
-    shutil.copytree(out, copy, symlinks=True)
-    record = json.loads((copy / "summary.json").read_text())
-    record["input"]["path"] = str(tmp_path / "moved.mp4")  # the video is not where it was
-    (copy / "summary.json").write_text(json.dumps(record))
-    result = run_finetune(copy, FinetuneCommand(steps=1, checkpoint_every=1))
-    after = read_result(copy)
-    assert after.frames is None and result.summary.frames is None
-    assert any("--frames all" in w and "not in this result" in w and "moved.mp4" in w for w in after.warnings)
-    assert after.previous["frames"]["indices"] == summary.frames["indices"]
-    assert len(after.images) == len(summary.images)  # the keyframes, exported again
+    options = result_options(summary)
+    key = json.loads((out / "work" / "keyframes" / "stage.json").read_text())["key"]
+    assert input_changed(summary, options, key) is None
+    copy = tmp_path / "clip.mp4"
+    shutil.copy2(small_clip, copy)
+    summary.input = {**summary.input, "path": str(tmp_path / "moved.mp4")}
+    assert "moved.mp4 is not there" in input_changed(summary, options, key)
+    os.utime(copy, ns=(0, 0))  # the same bytes, another file
+    summary.input = {**summary.input, "path": str(copy)}
+    assert "has changed" in input_changed(summary, options, key)

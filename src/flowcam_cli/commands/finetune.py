@@ -95,17 +95,17 @@ def link_tree(source: Path, target: Path) -> None:
             shutil.copy2(path, dest)
 
 
-def input_changed(summary: Summary, options: PosesOptions, stages: Stages) -> str | None:
+def input_changed(summary: Summary, options: PosesOptions, keyframes_key: str) -> str | None:
     """Why a result's input video cannot be read again as it was (None: it can): it is gone, or
-    it is not the file its keyframes were decoded from (the keyframe stage's key, which holds
-    the file's size and time, differs)."""
+    it is not the file its keyframes were decoded from (`keyframes_key`, the keyframe stage's
+    key, holds the file's size and time)."""
     from .. import keyframes as keyframes_stage
     from ..workspace import file_identity, stage_key
 
     path = Path((summary.input or {}).get("path") or "")
     if not path.name or not path.exists():
         return f"its input {path} is not there any more"
-    if stage_key("keyframes", keyframes_stage.VERSION, options.keyframes, file_identity(path)) != stages.key("keyframes"):
+    if stage_key("keyframes", keyframes_stage.VERSION, options.keyframes, file_identity(path)) != keyframes_key:
         return f"its input {path} has changed since the keyframes were taken from it"
     return None
 
@@ -220,7 +220,7 @@ def run_finetune(folder: Path, command: FinetuneCommand, reporter: Reporter = Re
         })
         frames, frame_names = None, []
         if previous.frames:  # registered again against the new keyframe cameras, from the input video
-            gone = input_changed(previous, options, stages)
+            gone = input_changed(previous, options, stages.key("keyframes"))
             if gone is None:
                 frames, frame_names = register_all_frames(
                     stages, video.FrameSource(Path(previous.input["path"])),
