@@ -505,16 +505,17 @@ def read_confidence(folder: Path, name: str, shape: tuple[int, int]) -> np.ndarr
 def depth_pngs_at(folder: Path, names: list[str], size: tuple[int, int]) -> None:
     """Write each map's 16-bit depth PNG in `folder` at `size` (the written images'; instant-ngp
     refuses a depth image of another size), nearest pixel from its .npy, and rewrite its
-    confidence PNG at that size where it is not; the .npy stays at the map's size."""
+    confidence PNG (written at the map's size) at that size where the map's differs; the .npy
+    stays at the map's size."""
     for name in names:
         data, png, conf, _ = depth_names(name)
         depth = np.load(folder / data)
         if depth.shape != (size[1], size[0]):
             depth = video.resize_nearest(depth, size)
+            confidence = _read_confidence_png(folder, name)
+            if confidence is not None:
+                video.write_image(folder / conf, video.resize_nearest(confidence, size))
         video.write_image(folder / png, _png_millis(depth)[0])
-        confidence = _read_confidence_png(folder, name)
-        if confidence is not None and confidence.shape != (size[1], size[0]):
-            video.write_image(folder / conf, video.resize_nearest(confidence, size))
 
 
 def piece_of_frames(pieces: list[list[int]] | None, frames: int) -> np.ndarray | None:
