@@ -1,7 +1,7 @@
 """What each start of the reconstruction is worth, and whether the held-out signal can tell.
 
     python benchmarks/candidates.py [--sequences NAME ...] [--no-intrinsics] [--runs 3] [--held-out-share 0.2]
-        [--configs all default before] [--colmap-runs 3] [--work DIR] [--json F]
+        [--configs all default before no-sequential] [--colmap-runs 3] [--work DIR] [--json F]
 
 For every sequence (default: the real ones in ../shared/data but the static EuRoC clip, and the
 synthetic kinds forward, orbit, pan and shake of compare_colmap.py) it runs `flowcam poses
@@ -53,6 +53,7 @@ CONFIGS = {  # the reconstruction's options of each way of choosing a start
     "default": lambda share: {"held_out_share": share},  # init auto: COLMAP's own answer first, by the held-out score
     "before": lambda share: {"anchor": False, "held_out_share": 0.0, "choose": "observations"},  # auto before
     # issue 29: the global mapper over flow and features first, the start that keeps the most observations
+    "no-sequential": lambda share: {"held_out_share": share, "sequential": 0},  # default, neighbours not SIFT-matched
 }
 
 

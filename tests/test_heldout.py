@@ -105,3 +105,42 @@ def test_the_choice_goes_by_the_held_out_score_and_falls_back_to_observations_wi
     assert heldout.choose({"a": (figures["a"], worse), "b": (figures["b"], good)}, "observations")[0] == "a"
     chosen, record = heldout.choose({"a": (figures["a"], None), "b": (figures["b"], None)}, "held_out")
     assert chosen == "a" and record["rule"] == "observations"  # nothing held out: the figures decide
+
+
+def test_paired_z_counts_a_track_as_one_unit_and_is_zero_where_candidates_agree():
+    """The paired difference's standard error treats each held-out track as one unit: a
+    difference on every observation of a few tracks is weaker evidence than the same number of
+    observations spread over many tracks."""
+    point = np.repeat(np.arange(100), 10)  # 100 tracks of 10 observations
+    held = Tracks(point, np.tile(np.arange(10), 100), np.zeros((1000, 2)), 100)
+    good = np.full(1000, 0.5)
+    assert heldout.paired_z(good, good, held) == 0.0
+    few_tracks = good.copy()
+    few_tracks[:50] = 5.0  # five whole tracks beyond INLIER_PX
+    spread = good.copy()
+    spread[::20] = 5.0  # the same 50 observations, one in every second track
+    z_few, z_spread = heldout.paired_z(few_tracks, good, held), heldout.paired_z(spread, good, held)
+    assert z_few < 0 and z_spread < 0 and abs(z_spread) > 2 * abs(z_few)
+    assert heldout.paired_z(good, spread, held) == -z_spread
+    assert heldout.paired_z(np.full(1000, np.inf), good, held) == -np.inf  # every track lost
+
+
+def test_the_choice_takes_the_preferred_candidate_unless_another_is_better_beyond_the_noise():
+    """Candidates in the order of preference: the first is kept where the best score beats it by
+    less than SIGNIFICANT_Z standard errors (chance), and given up where it loses clearly."""
+    point = np.repeat(np.arange(200), 5)
+    held = Tracks(point, np.tile(np.arange(5), 200), np.zeros((1000, 2)), 200)
+    figures = {"observations_kept": 900, "reprojection_error_px_after": 0.5}
+    best = np.full(1000, 0.5)
+    by_chance, clearly = best.copy(), best.copy()
+    by_chance[[0, 7, 400]] = 5.0  # three observations in three tracks
+    clearly[::5] = 5.0  # one observation in every track
+    for preferred, expected in ((by_chance, "preferred"), (clearly, "best")):
+        errors = {"preferred": preferred, "best": best}
+        candidates = {name: (figures, heldout.score(None, None, held, e)) for name, e in errors.items()}
+        assert heldout.better(candidates["best"][1], candidates["preferred"][1])
+        chosen, record = heldout.choose(candidates, "held_out", errors, held)
+        assert chosen == expected == record["by_held_out"] and record["best_score"] == "best"
+        assert record["z_against_best"]["best"] == 0.0
+        assert (record["z_against_best"]["preferred"] > -heldout.SIGNIFICANT_Z) == (expected == "preferred")
+    assert heldout.choose(candidates, "held_out")[0] == "best"  # without the errors: the best score

@@ -44,8 +44,9 @@ def test_sift_matches_and_pnp_recover_a_wide_baseline_pose():
 
 
 def test_retrieval_pairs_revisits_and_does_not_depend_on_how_many_rows_are_scored_at_once(monkeypatch):
-    """Candidate pairs: the quadratic overlap (i, i + 2^k) and each keyframe's most similar ones
-    beyond LOCAL; a revisit (keyframe 29 looks like 1) is found, scored in blocks or at once."""
+    """Candidate pairs: every pair up to SEQUENTIAL apart, the quadratic overlap (i, i + 2^k) and
+    each keyframe's most similar ones beyond LOCAL; a revisit (keyframe 29 looks like 1) is found,
+    scored in blocks or at once."""
     from flowcam_cli import matching
 
     rng = np.random.default_rng(3)
@@ -54,7 +55,10 @@ def test_retrieval_pairs_revisits_and_does_not_depend_on_how_many_rows_are_score
     bow /= np.linalg.norm(bow, axis=1, keepdims=True)
     at_once = matching.candidate_pairs(30, bow, retrieved=2)
     assert matching.candidate_pairs(30, bow, retrieved=2, rows=7) == at_once
-    assert (1, 29) in at_once and (0, 2) in at_once and (0, 16) in at_once and (0, 1) not in at_once
+    assert (1, 29) in at_once and (0, 2) in at_once and (0, 16) in at_once and (0, 3) not in at_once
+    # neighbours: the feature-only global mapper (COLMAP's own answer) needs its strongest pairs
+    assert all((i, i + 1) in at_once and (i, i + 2) in at_once for i in range(28))
+    assert (0, 1) not in matching.candidate_pairs(30, None, sequential=0)
     assert all(b - a >= matching.LOCAL for a, b in set(at_once) - set(matching.candidate_pairs(30, None)))
 
 

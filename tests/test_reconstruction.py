@@ -200,7 +200,8 @@ def test_every_start_is_scored_on_held_out_tracks_and_the_rule_can_choose_by_the
     """`init="all"` runs every start — the global mapper over flow and features, COLMAP's own
     answer over the feature matches alone (as it is, and adjusted with the flow tracks), the
     network's — and, with held-out feature tracks, scores each on them; `choose="held_out"`
-    takes the best score. Each start's cameras are kept for measuring."""
+    takes the first start (all tracks adjusted first) within the score's noise of the best. Each
+    start's cameras are kept for measuring."""
     summary = poses(small_clip, tmp_path / "out", **{**QUICK, "resolution": 128}, init="all", held_out_share=0.2,
                     choose="held_out")  # (at 64 px too few SIFT features for COLMAP to place every keyframe)
     ref = summary["refinement"]
@@ -209,8 +210,12 @@ def test_every_start_is_scored_on_held_out_tracks_and_the_rule_can_choose_by_the
     scores = {name: start["held_out"] for name, start in ref["starts"].items()}
     assert all(s["observations"] > 0 and 0 < s["within_px_share"] <= 1 for s in scores.values())
     best = max(scores, key=lambda n: (round(scores[n]["within_px_share"], 3), -scores[n]["median_px"]))
-    assert ref["choice"] == {"rule": "held_out", "by_held_out": ref["start"], "by_observations": ref["choice"]["by_observations"]}
-    assert scores[ref["start"]]["within_px_share"] >= scores[best]["within_px_share"] - 1e-3
+    choice = ref["choice"]
+    assert choice["rule"] == "held_out" and choice["by_held_out"] == ref["start"] and choice["best_score"] == best
+    z = choice["z_against_best"]
+    assert z[best] == 0 and z[ref["start"]] > -heldout.SIGNIFICANT_Z
+    order = ["features+tracks", "global", "network", "features"]  # PREFERENCE, then the start kept as it is
+    assert all(z[name] <= -heldout.SIGNIFICANT_Z for name in order[:order.index(ref["start"])])
     with np.load(tmp_path / "out" / "work" / "reconstruction" / "candidates.npz") as cameras:
         assert sorted(cameras.files) == sorted(n.replace("+", "_plus_") for n in scores)
         assert all(cameras[f].shape == (summary["frames_total"], 4, 4) for f in cameras.files)
@@ -222,13 +227,14 @@ def test_auto_starts_from_colmaps_own_answer_and_keeps_it_unless_the_flow_tracks
     """With the intrinsics given and COLMAP's global mapper over the feature matches placing every
     keyframe in one model, `auto` runs that one start — as it is and adjusted with all tracks —
     and neither the mapper over flow and features nor the network's start; the chosen one is
-    never worse on the held-out tracks than COLMAP's own answer."""
+    never worse on the held-out tracks than COLMAP's own answer beyond the score's noise."""
     summary = poses(small_clip, tmp_path / "out", **{**QUICK, "resolution": 128})
     ref = summary["refinement"]
     assert set(ref["starts"]) == {"features", "features+tracks"} and "global_mapper" not in ref
     held = {name: start["held_out"] for name, start in ref["starts"].items()}
     assert ref["choice"]["rule"] == "held_out" and ref["start"] == ref["choice"]["by_held_out"]
-    assert not heldout.better(held["features"], held[ref["start"]])
+    assert ref["choice"]["z_against_best"][ref["start"]] > -heldout.SIGNIFICANT_Z
+    assert ref["start"] == "features+tracks" or heldout.better(held["features"], held["features+tracks"])
     assert all(s.startswith("COLMAP's global mapper over the feature matches") for s in summary["pose_source"].values())
     before = poses(small_clip, tmp_path / "before", **{**QUICK, "resolution": 128}, anchor=False, held_out_share=0.0,
                    choose="observations")["refinement"]  # as before: the mapper over flow and features first

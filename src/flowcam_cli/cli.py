@@ -206,8 +206,8 @@ def poses(
         help="'ba': bundle adjustment over flow tracks (removes drift); 'none': feed-forward poses.")] = "ba",
     init: Annotated[
         str, typer.Option(help="Where bundle adjustment starts: 'auto' (COLMAP's global mapper over the verified "
-                               "feature matches alone, kept as it is or adjusted with the flow tracks, whichever "
-                               "reprojects the held-out feature tracks better; where it leaves a keyframe out or "
+                               "feature matches alone, adjusted with the flow tracks, or kept as it is where so it "
+                               "reprojects the held-out feature tracks clearly better; where it leaves a keyframe out or "
                                "doubts, or the intrinsics are unknown, also its mapper over flow and feature "
                                "matches and FlowCam's chained poses), 'features' (that first start only), 'global' "
                                "(the mapper over flow and features), 'network'; for measuring what each start is "
@@ -216,8 +216,9 @@ def poses(
     ] = "auto",
     feature_matches: Annotated[
         bool, typer.Option("--feature-matches/--no-feature-matches",
-                           help="Match SIFT features between keyframes that flow does not join (jumps, revisits, the "
-                                "end of an orbit meeting its start) and adjust them with the flow tracks.")
+                           help="Match SIFT features between keyframes, neighbours and those flow does not join (jumps, "
+                                "revisits, the end of an orbit meeting its start), and adjust them with the flow "
+                                "tracks.")
     ] = True,
     flow_confidence: Annotated[
         float, typer.Option(min=0.0, max=0.9,

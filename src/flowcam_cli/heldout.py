@@ -10,6 +10,15 @@ reprojecting it into every keyframe that saw it: cameras that are wrong relative
 three or more views saw it, while a solution that merely fits its own observations gains
 nothing. The score is the share of held-out observations within INLIER_PX (over all of them: a
 keyframe a candidate did not place counts against it), with the median error beside it.
+
+The score is noisy where candidates differ little: two of them that both fit the scene differ on
+a fraction of a percent of the observations, and which one wins such a difference is chance
+(issue 29: it picked the worse of two starts by 0.2 % on 7scenes, by 0.1 % on a synthetic shake
+4.6x apart). So `choose` compares two candidates by the paired difference of their shares, with
+a standard error that counts each held-out track as one unit (its observations share one
+triangulated point, so they are not independent), and calls one worse only beyond
+SIGNIFICANT_Z standard errors; among the candidates no better one beats so, it takes the first
+in the caller's order of preference.
 """
 
 from __future__ import annotations
@@ -21,6 +30,7 @@ from .tracks import Tracks
 HELD_OUT_SHARE = 0.2  # of the feature tracks seen by at least MIN_VIEWS keyframes
 MIN_VIEWS = 3  # a track of two views says nothing a pair's epipolar geometry does not
 INLIER_PX = 2.0  # a held-out observation within this reprojection error agrees with the cameras
+SIGNIFICANT_Z = 2.0  # a candidate is worse than another only beyond this many standard errors of their difference
 
 
 def _chosen(count: int, share: float) -> np.ndarray:
@@ -80,21 +90,36 @@ def reprojection_px(world_from_cam: np.ndarray, intrinsics: np.ndarray, held: Tr
     return out
 
 
-def score(world_from_cam: np.ndarray, camera, held: Tracks) -> dict | None:
-    """A candidate's score on the held-out tracks (`camera`: the pycolmap camera its cameras were
-    adjusted with; the observations are undistorted by it): the share within INLIER_PX over all
-    held-out observations, the median error of those it could score, and how many it scored.
-    None without held-out tracks."""
+def errors(world_from_cam: np.ndarray, camera, held: Tracks) -> np.ndarray:
+    """`reprojection_px` of the held-out observations, undistorted by `camera` (the pycolmap
+    camera the cameras were adjusted with)."""
     from . import colmap
 
+    pinhole = Tracks(held.point, held.frame, colmap.pinhole_pixels(camera, held.xy), held.count)
+    return reprojection_px(world_from_cam, np.array(camera.calibration_matrix(), np.float64), pinhole)
+
+
+def score(world_from_cam: np.ndarray, camera, held: Tracks, error: np.ndarray | None = None) -> dict | None:
+    """A candidate's score on the held-out tracks (`camera`: the pycolmap camera its cameras were
+    adjusted with; `error`: its `errors`, where already computed): the share within INLIER_PX
+    over all held-out observations, the median error of those it could score, and how many it
+    scored. None without held-out tracks."""
     if not len(held.point):
         return None
-    pinhole = Tracks(held.point, held.frame, colmap.pinhole_pixels(camera, held.xy), held.count)
-    error = reprojection_px(world_from_cam, np.array(camera.calibration_matrix(), np.float64), pinhole)
+    error = errors(world_from_cam, camera, held) if error is None else error
     scored = np.isfinite(error)
     return {"tracks": int(held.count), "observations": int(len(held.point)), "scored": int(scored.sum()),
             "within_px_share": float((error <= INLIER_PX).mean()),
             "median_px": float(np.median(error[scored])) if scored.any() else float("inf"), "within_px": INLIER_PX}
+
+
+def scores(candidates: dict[str, tuple[np.ndarray, object]], held: Tracks) -> tuple[dict, dict | None]:
+    """Every candidate's (name: (cameras, pycolmap camera)) `score` and `errors` on the `held`
+    tracks (None, None without any)."""
+    if not len(held.point):
+        return {name: None for name in candidates}, None
+    error = {name: errors(world, camera, held) for name, (world, camera) in candidates.items()}
+    return {name: score(candidates[name][0], None, held, error[name]) for name in candidates}, error
 
 
 def better(a: dict | None, b: dict | None) -> bool:
@@ -107,17 +132,38 @@ def better(a: dict | None, b: dict | None) -> bool:
     return a["median_px"] < b["median_px"]
 
 
-def choose(candidates: dict[str, tuple[dict, dict | None]], rule: str) -> tuple[str, dict]:
+def paired_z(error: np.ndarray, than: np.ndarray, held: Tracks) -> float:
+    """How many standard errors the share within INLIER_PX of one candidate's `errors` lies above
+    another's (`than`), observation by observation, each held-out track one unit of the
+    standard error (negative: below); 0 where they agree on every observation."""
+    diff = (error <= INLIER_PX).astype(np.float64) - (than <= INLIER_PX)
+    if not len(diff) or not diff.any():
+        return 0.0
+    mean = diff.mean()
+    per_track = np.bincount(held.point, weights=diff, minlength=held.count)
+    count = np.bincount(held.point, minlength=held.count)
+    se = np.sqrt(((per_track - count * mean) ** 2).sum()) / len(diff)
+    return float(np.sign(mean) * np.inf) if se == 0 else float(mean / se)
+
+
+def choose(candidates: dict[str, tuple[dict, dict | None]], rule: str, errors: dict[str, np.ndarray] | None = None,
+           held: Tracks | None = None) -> tuple[str, dict]:
     """The chosen start among usable `candidates` (name: (its adjustment's figures, its held-out
-    score)) by `rule` ("held_out": the better score, see `better`; "observations": the most
-    observations kept within the outlier bound, then the lower mean error) and the record of the
-    choice. Without held-out scores the rule falls back to observations."""
-    by_held_out = None
-    for name, (_, held) in candidates.items():
-        if by_held_out is None or better(held, candidates[by_held_out][1]):
-            by_held_out = name
+    score), in the order of preference) by `rule` and the record of the choice. "held_out": the
+    best score (see `better`), or with the candidates' `errors` on the `held` tracks, the first
+    candidate whose share is not below the best one's by SIGNIFICANT_Z standard errors
+    (`paired_z`); "observations": the most observations kept within the outlier bound, then the
+    lower mean error. Without held-out scores the rule falls back to observations."""
+    best = None
+    for name, (_, score_) in candidates.items():
+        if best is None or better(score_, candidates[best][1]):
+            best = name
     by_observations = max(candidates, key=lambda n: (candidates[n][0]["observations_kept"],
                                                       -candidates[n][0]["reprojection_error_px_after"]))
-    rule = rule if candidates[by_held_out][1] is not None else "observations"
-    chosen = by_held_out if rule == "held_out" else by_observations
-    return chosen, {"rule": rule, "by_held_out": by_held_out, "by_observations": by_observations}
+    rule = rule if candidates[best][1] is not None else "observations"
+    record = {"rule": rule, "by_held_out": best, "by_observations": by_observations}
+    if rule == "held_out" and errors is not None and held is not None:
+        record["best_score"] = best
+        record["z_against_best"] = {name: paired_z(errors[name], errors[best], held) for name in candidates}
+        record["by_held_out"] = next(name for name in candidates if record["z_against_best"][name] > -SIGNIFICANT_Z)
+    return record["by_held_out"] if rule == "held_out" else by_observations, record

@@ -1,12 +1,13 @@
 """Stage 4b, feature matches: a second, appearance-based view of the scene beside the flow tracks.
 
 Optical flow only ever joins consecutive keyframes. Here every keyframe gets SIFT keypoints
-(OpenCV, at the working size), and pairs of keyframes that are *not* neighbours are matched and
+(OpenCV, at the working size), and pairs of keyframes, neighbours and beyond, are matched and
 verified geometrically, so that a jump between two frames, a revisited place or the end of a
 360° orbit meeting its start are seen:
 
-- candidate pairs: COLMAP-style quadratic sequential overlap (i with i + 2, i + 4, i + 8, …),
-  and appearance retrieval — a vocabulary of SIFT words learnt from the video's own descriptors
+- candidate pairs: COLMAP-style sequential matching (every pair up to SEQUENTIAL keyframes
+  apart: the feature-only global mapper, COLMAP's own answer, needs its strongest pairs), quadratic
+  overlap beyond (i with i + 4, i + 8, …), and appearance retrieval — a vocabulary of SIFT words learnt from the video's own descriptors
   (k-means; nothing is downloaded), tf-idf histograms, the most similar keyframes of each;
 - verification: Lowe's ratio test (0.8), then robust estimation (OpenCV's USAC, MAGSAC++) of
   the essential matrix (known intrinsics) or the fundamental matrix (unknown), MAX_ERROR_PX from
@@ -33,16 +34,17 @@ from .runtime import available_cores
 from .tracks import Tracks
 from .workspace import tuning
 
-VERSION = 2  # 2: one keypoint per position
+VERSION = 3  # 2: one keypoint per position; 3: neighbours matched too (SEQUENTIAL)
 MAX_FEATURES = 1536  # SIFT keypoints per keyframe
 RATIO = 0.8  # Lowe's ratio test
 MAX_ERROR_PX = 2.0  # RANSAC: epipolar error of an inlier at the working size
 MIN_INLIERS = 20
 MIN_INLIER_RATIO = 0.25
 VOCABULARY_WORDS = 256
+SEQUENTIAL = 2  # every pair of keyframes at most this far apart is matched
 RETRIEVED = 4  # most similar keyframes (beyond the sequential ones) matched per keyframe
 SIMILARITY_ROWS = 512  # retrieval scores this many keyframes against all at once
-LOCAL = 3  # keyframes closer than this in the sequence are left to the flow (and quadratic overlap)
+LOCAL = 3  # retrieval looks beyond keyframes this close in the sequence (the sequential pairs hold them)
 
 
 def extract_features(image: np.ndarray, max_features: int = MAX_FEATURES) -> tuple[np.ndarray, np.ndarray]:
@@ -96,11 +98,11 @@ def bag_of_words(descriptors: list[np.ndarray], centres: np.ndarray) -> np.ndarr
 
 
 def candidate_pairs(frames: int, bow: np.ndarray | None, retrieved: int = RETRIEVED,
-                    rows: int = SIMILARITY_ROWS) -> list[tuple[int, int]]:
-    """Quadratic sequential overlap (i, i + 2^k, k >= 1) and, from the bag-of-words similarity,
-    the `retrieved` most similar keyframes of each beyond LOCAL of it, scored `rows` keyframes at
-    a time; each pair once, (a < b)."""
-    pairs = set()
+                    rows: int = SIMILARITY_ROWS, sequential: int = SEQUENTIAL) -> list[tuple[int, int]]:
+    """Every pair at most `sequential` keyframes apart, quadratic sequential overlap (i, i + 2^k,
+    k >= 1) and, from the bag-of-words similarity, the `retrieved` most similar keyframes of each
+    beyond LOCAL of it, scored `rows` keyframes at a time; each pair once, (a < b)."""
+    pairs = {(i, i + k) for i in range(frames) for k in range(1, sequential + 1) if i + k < frames}
     for i in range(frames):
         k = 2
         while i + k < frames:
@@ -233,8 +235,9 @@ class MatchingOptions:
     """Whether keyframes are matched by appearance (`flowcam poses --[no-]feature-matches`), and
     how many features and retrieved pairs per keyframe."""
 
-    feature_matches: bool = True  # SIFT matches between non-adjacent keyframes (jumps, loops); off: flow only
+    feature_matches: bool = True  # SIFT matches between keyframes (neighbours, jumps, loops); off: flow only
     max_features: int = tuning(MAX_FEATURES)
+    sequential: int = tuning(SEQUENTIAL)
     retrieved: int = tuning(RETRIEVED)
 
     def check(self) -> None:
@@ -257,7 +260,7 @@ def run_matching(images: DiskArray, intrinsics: np.ndarray | None, folder: Path,
                 descriptors.append(desc)
                 advance(1)
         bow = bag_of_words(descriptors, vocabulary(descriptors)) if frames > LOCAL + 1 else None
-        candidates = candidate_pairs(frames, bow, retrieved)
+        candidates = candidate_pairs(frames, bow, retrieved, sequential=options.sequential)
 
         def check(pair):
             a, b = pair

@@ -15,9 +15,9 @@ FlowCam composes frame-to-frame poses, so it drifts. This stage runs in three ph
    matches alone (`starts.features_start`) — kept as it is and adjusted with all tracks
    (`adjustment.sparse_model`); only where it fails (a keyframe unplaced, pieces, weak
    keyframes) or the intrinsics are unknown, the global mapper over flow and features (windows past
-   `max_global_keyframes`) and the network's chained poses. The start with the better held-out
-   score is chosen (`heldout.choose`; `choose="observations"`: the most observations within the
-   outlier bound), so the result is never worse by it than COLMAP's own answer. With unknown
+   `max_global_keyframes`) and the network's chained poses. The first start (PREFERENCE: all
+   tracks adjusted first) not worse on the held-out tracks than the best beyond the score's noise
+   is chosen (`heldout.choose`), so never worse by it than COLMAP's own answer. With unknown
    intrinsics (and `focal_from="features"`) the camera comes from an adjustment of the feature
    tracks alone where they determine it (`adjustment.feature_calibration`) and is held while
    all tracks adjust: chained flow pulls the focal length short.
@@ -68,14 +68,15 @@ from .tracks import Tracks, add_links, connected_pieces, split_at_pairs, split_b
 from .verdict import MIN_COVISIBLE, MIN_FRAME_OBSERVATIONS, Verdict, assess, mapper_doubts
 from .workspace import parse_size, read_record, tuning
 
-VERSION = 8  # 2: focal uncertainty; 3: pieces; 4: windows; 5: focal from the feature tracks; 6: k1 where supported;
-# 7: the Cauchy loss's scale 2 -> 0.5 px; 8: COLMAP's own answer first, starts chosen by the held-out score
+VERSION = 9  # 2: focal uncertainty; 3: pieces; 4: windows; 5: focal from the feature tracks; 6: k1 where supported;
+# 7: the Cauchy loss's scale 2 -> 0.5 px; 8: COLMAP's own answer first, by the held-out score; 9: beyond its noise
 DEFAULT_MAX_OBSERVATIONS = 2_000_000  # about 3.5 GB of bundle adjustment; --max-memory scales it
 BYTES_PER_OBSERVATION = 2000  # peak memory per adjusted observation (global mapper, Ceres, covariance), with margin
 MEMORY_BASE = 750 * 2**20  # the resident memory before the adjustment (libraries and the other stages), with margin
 REFINE = ("ba", "none")
 INIT = ("auto", "network", "global", "features", "all") + tuple(NETWORK_FREE_STARTS)
 CHOOSE = ("held_out", "observations")
+PREFERENCE = ("features+tracks", "global", "network")  # among starts the held-out score cannot tell apart: all tracks
 CAMERA_MODELS = ("auto",) + colmap.CAMERA_MODELS
 FOCAL_FROM = ("all", "features")
 
@@ -501,9 +502,11 @@ def run_starts(prepared: PreparedTracks, inputs: ReconstructionInputs, options: 
         adjust = False
     models = {name: result[0] for name, result in {**starts, **usable}.items()}
     cameras = {name: colmap.read_model(rec, frames)[0] for name, rec in models.items()}
-    held = {name: heldout.score(cameras[name], colmap.read_camera(rec), prepared.held_out)
-            for name, rec in models.items()}
-    chosen, stats["choice"] = heldout.choose({name: (r[1], held[name]) for name, r in usable.items()}, options.choose)
+    held, errors = heldout.scores({name: (cameras[name], colmap.read_camera(rec)) for name, rec in models.items()},
+                                  prepared.held_out)
+    preferred = sorted(usable, key=lambda n: PREFERENCE.index(n) if n in PREFERENCE else len(PREFERENCE))
+    chosen, stats["choice"] = heldout.choose({name: (usable[name][1], held[name]) for name in preferred},
+                                             options.choose, errors, prepared.held_out)
     stats["start"] = chosen
     stats["starts"] = {name: {"observations_kept": r[1]["observations_kept"],
                               "reprojection_error_px": r[1]["reprojection_error_px_after"], "held_out": held[name]}
@@ -610,8 +613,7 @@ def describe(prepared: PreparedTracks, starts: Starts, inputs: ReconstructionInp
     return result
 
 
-def reconstruct(inputs: ReconstructionInputs, options: ReconstructionOptions, folder: Path,
-                reporter) -> Reconstruction:
+def reconstruct(inputs: ReconstructionInputs, options: ReconstructionOptions, folder: Path, reporter) -> Reconstruction:
     """The stage: the three phases of the module docstring; the model is written to folder/model."""
     prepared = prepare_tracks(inputs, options)
     starts = run_starts(prepared, inputs, options, folder, reporter)
