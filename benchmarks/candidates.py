@@ -54,6 +54,8 @@ CONFIGS = {  # the reconstruction's options of each way of choosing a start
     "before": lambda share: {"anchor": False, "held_out_share": 0.0, "choose": "observations"},  # auto before
     # issue 29: the global mapper over flow and features first, the start that keeps the most observations
     "no-sequential": lambda share: {"held_out_share": share, "sequential": 0},  # default, neighbours not SIFT-matched
+    "rotation": lambda share: {"held_out_share": share, "rotation_compensated": True},  # keyframes by parallax
+    "rotation2": lambda share: {"held_out_share": share, "rotation_compensated": True, "max_flow_times": 2.0},
 }
 
 

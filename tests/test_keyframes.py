@@ -46,6 +46,53 @@ def test_faster_motion_gives_denser_keyframes_in_the_same_video():
     assert choice.positions[-1] == 31  # the tail is kept
 
 
+def _rays(width: int, height: int, focal: float) -> tuple[np.ndarray, np.ndarray]:
+    y, x = np.mgrid[0:height, 0:width].astype(np.float64)
+    centre = np.array([(width - 1) / 2, (height - 1) / 2])
+    return np.stack([(x - centre[0]) / focal, (y - centre[1]) / focal, np.ones_like(x)], -1), np.stack([x, y], -1)
+
+
+def test_parallax_is_the_flow_a_rotation_of_the_camera_does_not_explain():
+    """A turning camera moves every pixel without parallax (none left once the rotation fitted
+    to the bearings is taken out); a sideways step in front of two depths keeps its parallax."""
+    from flowcam_cli.keyframes import GUESSED_FOCAL, _Displacement, rotation_between
+
+    width, height = 160, 120
+    focal = GUESSED_FOCAL * width
+    rays, pixels = _rays(width, height, focal)
+    a, b = np.radians(6.0), np.radians(2.0)
+    turn = (np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+            @ np.array([[1, 0, 0], [0, np.cos(b), -np.sin(b)], [0, np.sin(b), np.cos(b)]]))
+    centre = [(width - 1) / 2, (height - 1) / 2]
+    turned = rays @ turn.T
+    moved = _Displacement()
+    moved.field = (focal * turned[..., :2] / turned[..., 2:] + centre - pixels).astype(np.float32)
+    assert moved.magnitude() > 10 and moved.parallax() < 0.02 * moved.magnitude()
+    depth = np.where(pixels[..., 0] < width / 2, 2.0, 6.0)[..., None]
+    stepped = focal * (rays[..., :2] * depth - [0.2, 0.0]) / depth + centre
+    moved.field = (stepped - pixels).astype(np.float32)
+    assert moved.parallax() > 0.3 * moved.magnitude()
+    bearings = rays.reshape(-1, 3) / np.linalg.norm(rays.reshape(-1, 3), axis=1, keepdims=True)
+    assert np.allclose(rotation_between(bearings, bearings @ turn.T), turn, atol=1e-9)
+
+
+def test_rotation_compensated_keyframes_wait_for_parallax_up_to_the_flow_cap():
+    """Sliding frames (every pixel moved alike, as a turn moves them, no parallax): the plain
+    skip takes every second frame, the compensated one waits until all the flow reaches
+    MAX_FLOW_TIMES the target."""
+    from flowcam_cli.keyframes import MAX_FLOW_TIMES
+
+    frames = grays(sliding_frames(41, 2.0))  # 96x72: target 3.6 px, cap 14.4 px
+    plain = select_keyframes(frames, target_fraction=0.03)
+    compensated = select_keyframes(frames, target_fraction=0.03, rotation_compensated=True)
+    assert plain.positions == list(range(0, 41, 2))
+    gaps = np.diff(compensated.positions)[:-1]  # (the tail apart)
+    assert set(gaps) <= {6, 7, 8} and 6 <= len(compensated.positions) <= 8
+    assert all(m * 120 <= MAX_FLOW_TIMES * 3.6 + 2.5 for m in compensated.motion_fraction)
+    halved = select_keyframes(frames, target_fraction=0.03, rotation_compensated=True, max_flow_times=2.0)
+    assert set(np.diff(halved.positions)[:-1]) <= {3, 4}
+
+
 def test_stride_and_max_frames():
     frames = grays(sliding_frames(20, 2.0))
     assert select_keyframes(frames, stride=6).positions == [0, 6, 12, 18, 19]

@@ -2,7 +2,13 @@
 FlowCam (supplement §2.4, made deterministic), decode those at the working size.
 
 Frames are chosen so that the mean optical-flow magnitude between consecutive keyframes is close
-to a target, given as a fraction of the image diagonal (resolution independent). The motion
+to a target, given as a fraction of the image diagonal (resolution independent). With
+`rotation_compensated`, the flow a rotation of the camera explains is taken out first (the
+rotation fitted to the flow's bearings in closed form, with a focal length guessed at
+GUESSED_FOCAL of the long side): a turning head moves every pixel without any parallax to
+triangulate from, and counting that flow kept nearly every frame of fast hand-held video as a
+keyframe. All the flow still starts a new keyframe at MAX_FLOW_TIMES the target, so the flow and
+the matching between keyframes have as far to follow as the largest steps of such video today. The motion
 from the last keyframe to each following frame is the displacement field accumulated from
 consecutive-frame flow on small grayscale thumbnails, so slow and fast stretches of the same
 video get different strides, large strides stay measurable, and jitter does not add up.
@@ -31,11 +37,14 @@ from . import video
 from .arrays import DiskArray, array_path
 from .errors import ConfigError, InputError
 from .flow import DISFlow, warp
-from .workspace import read_record
+from .workspace import read_record, tuning
 
-VERSION = 1  # of the stage's result; a change invalidates resumed runs
+VERSION = 2  # of the stage's result; a change invalidates resumed runs (2: rotation_compensated)
 DEFAULT_TARGET_FRACTION = 0.03  # 3 % of the diagonal: ~10 px at 256×192, ~14 px at 384×288
 STATIC_FRACTION = 0.004  # below 0.4 % of the diagonal (~0.8 px at 160 px thumbnails) nothing moved
+GUESSED_FOCAL = 0.8  # the focal length the rotation is fitted with, in long sides (about 64° across)
+MAX_FLOW_TIMES = 4.0  # with rotation compensated, all the flow still makes a keyframe at this many targets
+PARALLAX_STEP = 4  # the rotation is fitted to every this-many-th thumbnail pixel in each direction
 TAIL_FRACTION = 0.25  # keep the last frame when it moved at least this share of the target
 THUMBNAIL_LONG_SIDE = 160
 STATIC_KEYFRAMES = 10  # a static video is still reported with this many evenly spaced frames
@@ -111,20 +120,59 @@ class _Displacement:
         return float(lengths[inside].mean()) if inside.any() else float(lengths.mean())
 
 
+    def parallax(self, focal: float = GUESSED_FOCAL, step: int = PARALLAX_STEP) -> float:
+        """The mean length, over pixels still inside the view, of the displacement a rotation of
+        the camera does not explain: the rotation that best maps the bearings of where pixels were
+        to where they are now (`rotation_between`; a pinhole about the centre whose focal length
+        is `focal` long sides)."""
+        if self.field is None:
+            return 0.0
+        height, width = self.field.shape[:2]
+        focal_px = focal * max(width, height)
+        y, x = np.mgrid[0:height:step, 0:width:step].astype(np.float64)
+        moved = self.field[::step, ::step].astype(np.float64)
+        tx, ty = x + moved[..., 0], y + moved[..., 1]
+        inside = (tx >= 0) & (tx <= width - 1) & (ty >= 0) & (ty <= height - 1)
+        if inside.sum() < 8:
+            return self.magnitude()
+        centre = np.array([(width - 1) / 2, (height - 1) / 2])
+        before = np.stack([x[inside], y[inside]], 1)
+        after = np.stack([tx[inside], ty[inside]], 1)
+        rotation = rotation_between(_bearings(before, centre, focal_px), _bearings(after, centre, focal_px))
+        turned = _bearings(before, centre, focal_px) @ rotation.T
+        explained = focal_px * turned[:, :2] / np.maximum(turned[:, 2:], 1e-6) + centre
+        return float(np.linalg.norm(after - explained, axis=1).mean())
+
+
+def _bearings(xy: np.ndarray, centre: np.ndarray, focal_px: float) -> np.ndarray:
+    rays = np.concatenate([(xy - centre) / focal_px, np.ones((len(xy), 1))], 1)
+    return rays / np.linalg.norm(rays, axis=1, keepdims=True)
+
+
+def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The rotation R minimising sum |R a_i - b_i|^2 over unit vectors (n, 3) (Kabsch)."""
+    u, _, vt = np.linalg.svd(b.T @ a)
+    d = np.sign(np.linalg.det(u @ vt))
+    return u @ np.diag([1.0, 1.0, d]) @ vt
+
+
 class DynamicSkip:
     """The dynamic frame skip, one thumbnail at a time (`push`, then `finish`): a new keyframe
     where the accumulated motion from the last one reaches `target_px`, at whichever of that
-    frame and the one before lies closer to the target."""
+    frame and the one before lies closer to the target. With `max_px` the motion is the
+    parallax (`_Displacement.parallax`), and all the flow reaching `max_px` starts a keyframe too."""
 
-    def __init__(self, target_px: float, flow_fn: Callable[[np.ndarray, np.ndarray], np.ndarray]):
+    def __init__(self, target_px: float, flow_fn: Callable[[np.ndarray, np.ndarray], np.ndarray],
+                 max_px: float | None = None):
         self.target = target_px
         self.flow_fn = flow_fn
+        self.max = max_px
         self.selected: list[int] = [0]
         self.motions: list[float | None] = []
         self.peak = 0.0  # largest motion from frame 0 while it is the keyframe (the static test)
         self.count = 0
         self._key = 0
-        self._last_motion = 0.0
+        self._last_motion = self._last_progress = 0.0
         self._moved = _Displacement()
         self._previous: np.ndarray | None = None
 
@@ -139,10 +187,13 @@ class DynamicSkip:
         motion = self._moved.advance(step)
         if self._key == 0:
             self.peak = max(self.peak, motion)
-        if motion < self.target:
-            self._last_motion = motion
+        # how far along to the next keyframe (1: there), by the parallax and by all the flow
+        progress = motion / self.target if self.max is None else max(
+            self._moved.parallax() / self.target, motion / self.max)
+        if progress < 1:
+            self._last_motion, self._last_progress = motion, progress
             return
-        if j - 1 > self._key and self.target - self._last_motion < motion - self.target:
+        if j - 1 > self._key and 1 - self._last_progress < progress - 1:
             self._select(j - 1, self._last_motion)
             self._consume(j, step)  # frame j again, from the new keyframe
             return
@@ -152,12 +203,12 @@ class DynamicSkip:
         self.selected.append(position)
         self.motions.append(motion)
         self._key = position
-        self._last_motion = 0.0
+        self._last_motion = self._last_progress = 0.0
         self._moved.reset()
 
     def finish(self) -> tuple[list[int], list[float | None], float]:
         last = self.count - 1
-        if last > 0 and self.selected[-1] != last and self._last_motion >= TAIL_FRACTION * self.target:
+        if last > 0 and self.selected[-1] != last and self._last_progress >= TAIL_FRACTION:
             self.selected.append(last)
             self.motions.append(self._last_motion)
         return self.selected, self.motions, self.peak
@@ -208,10 +259,13 @@ def choose_keyframes(
     max_frames: int | None = None,
     min_keyframes: int = 3,
     flow_fn: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+    rotation_compensated: bool = False,
+    max_flow_times: float = MAX_FLOW_TIMES,
 ) -> KeyframeChoice:
     """Choose keyframes among `count` frames whose thumbnails `thumbnails()` yields in order (it
     may be called again: `max_frames` re-runs the choice with a raised target, at most 6 times,
-    then thins it evenly). `diagonal`: of the thumbnails, in pixels."""
+    then thins it evenly). `diagonal`: of the thumbnails, in pixels. `rotation_compensated`: the
+    target is for the parallax, all the flow capped at `max_flow_times` the target."""
     if count < 2:
         raise ConfigError("keyframe selection needs at least two frames")
     if max_frames is not None and max_frames < 2:
@@ -233,12 +287,16 @@ def choose_keyframes(
         method, target = "stride", None
     else:
         target = target_fraction
-        positions, motions, peak = run(DynamicSkip(target * diagonal, flow_fn))
+        def skip(fraction):
+            return DynamicSkip(fraction * diagonal, flow_fn,
+                               max_flow_times * fraction * diagonal if rotation_compensated else None)
+
+        positions, motions, peak = run(skip(target))
         for _ in range(6):
             if max_frames is None or len(positions) <= max_frames:
                 break
             target = min(0.49, target * len(positions) / max_frames)
-            positions, motions, _ = run(DynamicSkip(target * diagonal, flow_fn))
+            positions, motions, _ = run(skip(target))
         method = "dynamic"
 
     static = peak < STATIC_FRACTION * diagonal
@@ -314,6 +372,8 @@ class KeyframeOptions:
     resolution: int | None = None  # working long side in pixels (never upscaled); None = about DEFAULT_PIXELS
     stride: int | None = None  # fixed keyframe stride instead of the dynamic choice
     flow_target: float = DEFAULT_TARGET_FRACTION  # mean flow between keyframes, fraction of diagonal
+    rotation_compensated: bool = tuning(False)  # the target for the flow a rotation does not explain
+    max_flow_times: float = tuning(MAX_FLOW_TIMES)  # with it, all the flow capped at this many targets
 
     def check(self) -> None:
         if not math.isfinite(self.flow_target):
@@ -408,6 +468,7 @@ def decode_keyframes(source: video.FrameSource, options: KeyframeOptions, folder
         choice = choose_keyframes(
             lambda: (thumbs[i] for i in range(len(thumbs))), len(usable), math.hypot(*thumb_size),
             target_fraction=options.flow_target, stride=options.stride, max_frames=options.max_frames,
+            rotation_compensated=options.rotation_compensated, max_flow_times=options.max_flow_times,
         )
     chosen = [usable[p] for p in choice.positions]
     size = working_size_for(info.width, info.height, options.resolution)
@@ -429,7 +490,8 @@ def decode_keyframes(source: video.FrameSource, options: KeyframeOptions, folder
                 "height": info.height, "fps": info.fps, "frame_count": info.frame_count},
         choice={"method": choice.method, "target_fraction": choice.target_fraction,
                 "motion_fraction": choice.motion_fraction, "static": choice.static,
-                "peak_motion_fraction": choice.peak_motion_fraction},
+                "peak_motion_fraction": choice.peak_motion_fraction,
+                "rotation_compensated": options.rotation_compensated and choice.method == "dynamic"},
         frames_in_range=decoded, frames_unreadable=stats.skipped_unreadable, blank_frames=blank,
         warnings=stats.warnings + warnings + choice.warnings, folder=folder,
     )
