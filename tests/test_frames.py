@@ -11,6 +11,7 @@ import pytest
 
 from flowcam_cli import frames, video
 from flowcam_cli.commands.poses import PosesOptions
+from flowcam_cli.depth import depth_names
 from flowcam_cli.errors import ConfigError
 from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
 from flowcam_cli.flow import consistency_mask, consistent_at
@@ -49,15 +50,13 @@ def test_bilinear_samples_of_many_points_are_exact():
 def test_frames_options_are_checked():
     with pytest.raises(ConfigError, match="--frames"):
         PosesOptions.from_flags(frames="some").check()
-    with pytest.raises(ConfigError, match="dense-depth"):
-        PosesOptions.from_flags(frames="all", dense_depth=True).check()
     assert PosesOptions.from_flags(every=3).frames.wanted and not PosesOptions().frames.wanted
 
 
 @pytest.fixture(scope="module")
 def all_frames(small_clip, tmp_path_factory):
     out = tmp_path_factory.mktemp("all_frames") / "out"
-    return out, poses(small_clip, out, **QUICK, frames="all")
+    return out, poses(small_clip, out, **QUICK, frames="all", dense_depth=True)
 
 
 def test_every_frame_gets_a_pose_an_image_and_a_depth_map(all_frames, small_clip, small_result):
@@ -78,6 +77,27 @@ def test_every_frame_gets_a_pose_an_image_and_a_depth_map(all_frames, small_clip
     same = {i: read_trajectory(out)[i] for i in summary["keyframes"]["indices"]}
     before = read_trajectory(small_result)
     assert max(np.abs(same[i][:3, 3] - before[i][:3, 3]).max() for i in same) < 1e-6
+
+
+def test_the_dense_workspace_holds_every_frame_with_its_depth(all_frames):
+    """--dense-depth with --frames all: COLMAP's dense workspace has every registered frame beside
+    the keyframes, each with its image and its own depth map (the one in depth/, at the
+    workspace's size), and fuses."""
+    out, summary = all_frames
+    dense = out / "dense"
+    names = sorted(p.name for p in (out / "images").iterdir())
+    assert sorted(image.name for image in pycolmap.Reconstruction(str(dense / "sparse")).images.values()) == names
+    assert sorted(p.name for p in (dense / "images").iterdir()) == names
+    camera = pycolmap.Reconstruction(str(dense / "sparse")).cameras[1]
+    frame = next(n for n in names if int(n[6:12]) not in summary["keyframes"]["indices"])
+    depth = pycolmap.DepthMap()
+    depth.read(str(dense / "stereo" / "depth_maps" / f"{frame}.geometric.bin"))
+    ours = video.resize_nearest(np.load(out / "depth" / depth_names(frame)[0]),
+                                (camera.width, camera.height))
+    theirs = depth.to_array()
+    valid = (ours > 0) & (theirs > 0)
+    assert valid.mean() > 0.5 and np.allclose(theirs[valid], ours[valid], rtol=1e-5)
+    assert summary["dense_workspace"]["fused_points"] > 100
 
 
 def test_a_registered_frames_depth_is_as_good_as_the_keyframes(all_frames, small_clip):

@@ -277,6 +277,14 @@ def _with_frames(names, indices, timestamps, world, pieces, model, frames, frame
             all_world, merged_pieces, colmap.with_images(model, order))
 
 
+def _written_at(path: Path, size: tuple[int, int]) -> np.ndarray:
+    """A written image read back at `size` (a registered frame's, for the dense workspace)."""
+    image = video.read_image(path)
+    if image is None:
+        raise ExportError(f"cannot read back {path.name}, just written", "rerun with --overwrite")
+    return video.resize(image, size)
+
+
 def link_nerfstudio_model(folder: Path) -> str:
     """folder/colmap/sparse/0, where nerfstudio's ColmapDataParser looks by default: a relative
     link to sparse/0 (it moves with the folder), or a copy where the file system makes no links.
@@ -308,12 +316,13 @@ def export_scene(folder: Path, keyframes, names: list[str], reconstruction, maps
     be left), transforms.json, the trajectories, and COLMAP's dense workspace with
     `options.dense_depth`. With `frames` (a `frames.FrameSet`, named `frame_names`), its frames
     join the keyframes in frame order: in the model (images without keypoints), transforms.json,
-    the trajectories and the images. Returns what summary.json records of it."""
+    the trajectories, the images and the dense workspace. Returns what summary.json records of it."""
     world = reconstruction.world_from_cam.copy()
     world[:, :3, 3] *= maps.scene_scale
     model, left_out = colmap.without_low_angle_points(colmap.scaled(reconstruction.model(), maps.scene_scale),
                                                       MIN_POINT_ANGLE_DEG, MIN_POINT_SHARE)
     indices, timestamps, pieces = list(keyframes.indices), list(keyframes.timestamps), reconstruction.pieces
+    keyframe_of = {name: k for k, name in enumerate(names)}
     if frames is not None and len(frames):
         names, indices, timestamps, world, pieces, model = _with_frames(
             names, indices, timestamps, world, pieces, model, frames, frame_names, maps.scene_scale)
@@ -331,9 +340,12 @@ def export_scene(folder: Path, keyframes, names: list[str], reconstruction, maps
         depth_pngs_at(folder / "depth", names, size_out)  # the PNGs a consumer reads beside the images, at their size
         if options.dense_depth:  # of sparse/0
             main = pieces[0]
+            shown = [names[k] for k in main]
+            images_working = (keyframes.images[keyframe_of[n]] if n in keyframe_of else  # a registered frame
+                              _written_at(folder / "images" / n, tuple(keyframes.working_size)) for n in shown)
             record["dense_workspace"] = {"folder": "dense", "fused_points": write_dense_workspace(
                 folder, colmap.piece_model(model, main) if len(main) < len(names) else model,
-                (keyframes.images[k] for k in main), [names[k] for k in main], folder / "depth")}
+                images_working, shown, folder / "depth")}
     record["intrinsics_written"] = written
     record["consumer_layout"] = {
         "nerfstudio_colmap_path": f"{NERFSTUDIO_COLMAP.as_posix()} "

@@ -96,9 +96,6 @@ class PosesOptions:
             getattr(self, stage).check()
         if self.reconstruction.distortion is not None and not self.inference.intrinsics_given:
             raise ConfigError("--distortion needs the intrinsics too", "give --intrinsics fx,fy,cx,cy (or --focal)")
-        if self.frames.wanted and self.export.dense_depth:
-            raise ConfigError("--dense-depth writes the keyframes' dense workspace only",
-                              "leave out --frames all / --every, or --dense-depth")
         if self.threads is not None and self.threads < 1:
             raise ConfigError(f"--threads {self.threads}: at least 1")
 
