@@ -3,12 +3,11 @@ FlowCam (supplement §2.4, made deterministic), decode those at the working size
 
 Frames are chosen so that the mean optical-flow magnitude between consecutive keyframes is close
 to a target, given as a fraction of the image diagonal (resolution independent). With
-`rotation_compensated`, the flow a rotation of the camera explains is taken out first (the
-rotation fitted to the flow's bearings in closed form, with a focal length guessed at
-GUESSED_FOCAL of the long side): a turning head moves every pixel without any parallax to
-triangulate from, and counting that flow kept nearly every frame of fast hand-held video as a
-keyframe. All the flow still starts a new keyframe at MAX_FLOW_TIMES the target, so the flow and
-the matching between keyframes have as far to follow as the largest steps of such video today. The motion
+`rotation_compensated` (off: measured, it costs hand-held indoor video its accuracy; see
+benchmarks/README.md), the target is for the parallax, the flow a rotation of the camera does not
+explain (the rotation fitted to the flow's bearings in closed form, a focal length guessed at
+GUESSED_FOCAL long sides): a turning head moves every pixel without parallax to triangulate from.
+All the flow then still starts a keyframe at MAX_FLOW_TIMES the target. The motion
 from the last keyframe to each following frame is the displacement field accumulated from
 consecutive-frame flow on small grayscale thumbnails, so slow and fast stretches of the same
 video get different strides, large strides stay measurable, and jitter does not add up.
@@ -39,7 +38,7 @@ from .errors import ConfigError, InputError
 from .flow import DISFlow, warp
 from .workspace import read_record, tuning
 
-VERSION = 2  # of the stage's result; a change invalidates resumed runs (2: rotation_compensated)
+VERSION = 1  # of the stage's result; a change invalidates resumed runs
 DEFAULT_TARGET_FRACTION = 0.03  # 3 % of the diagonal: ~10 px at 256×192, ~14 px at 384×288
 STATIC_FRACTION = 0.004  # below 0.4 % of the diagonal (~0.8 px at 160 px thumbnails) nothing moved
 GUESSED_FOCAL = 0.8  # the focal length the rotation is fitted with, in long sides (about 64° across)
@@ -118,7 +117,6 @@ class _Displacement:
         inside = (x >= 0) & (x <= width - 1) & (y >= 0) & (y <= height - 1)
         lengths = np.sqrt((self.field**2).sum(-1))
         return float(lengths[inside].mean()) if inside.any() else float(lengths.mean())
-
 
     def parallax(self, focal: float = GUESSED_FOCAL, step: int = PARALLAX_STEP) -> float:
         """The mean length, over pixels still inside the view, of the displacement a rotation of

@@ -6,9 +6,10 @@ verified geometrically, so that a jump between two frames, a revisited place or 
 360° orbit meeting its start are seen:
 
 - candidate pairs: COLMAP-style sequential matching (every pair up to SEQUENTIAL keyframes
-  apart: the feature-only global mapper, COLMAP's own answer, needs its strongest pairs), quadratic
-  overlap beyond (i with i + 4, i + 8, …), and appearance retrieval — a vocabulary of SIFT words learnt from the video's own descriptors
-  (k-means; nothing is downloaded), tf-idf histograms, the most similar keyframes of each;
+  apart: the feature-only global mapper, COLMAP's own answer, needs its strongest pairs),
+  quadratic overlap beyond (i with i + 4, i + 8, …), and appearance retrieval — a vocabulary of
+  SIFT words learnt from the video's own descriptors (k-means; nothing is downloaded), tf-idf
+  histograms, the most similar keyframes of each;
 - verification: Lowe's ratio test (0.8), then robust estimation (OpenCV's USAC, MAGSAC++) of
   the essential matrix (known intrinsics) or the fundamental matrix (unknown), MAX_ERROR_PX from
   the model, kept with at least MIN_INLIERS inliers making up MIN_INLIER_RATIO of the matches;
