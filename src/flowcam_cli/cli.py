@@ -206,8 +206,8 @@ def poses(
         help="'ba': bundle adjustment over flow tracks (removes drift); 'none': feed-forward poses.")] = "ba",
     init: Annotated[
         str, typer.Option(help="Where bundle adjustment starts: 'auto' (COLMAP's global mapper over the verified "
-                               "feature matches alone, adjusted with the flow tracks, or kept as it is where so it "
-                               "reprojects the held-out feature tracks clearly better; where it leaves a keyframe out or "
+                               "feature matches alone, adjusted with the flow tracks unless, kept as it is, it "
+                               "reprojects the held-out feature tracks better beyond chance; where it leaves a keyframe out or "
                                "doubts, or the intrinsics are unknown, also its mapper over flow and feature "
                                "matches and FlowCam's chained poses), 'features' (that first start only), 'global' "
                                "(the mapper over flow and features), 'network'; for measuring what each start is "

@@ -16,9 +16,9 @@ a fraction of a percent of the observations, and which one wins such a differenc
 (issue 29: it picked the worse of two starts by 0.2 % on 7scenes, by 0.1 % on a synthetic shake
 4.6x apart). So `choose` compares two candidates by the paired difference of their shares, with
 a standard error that counts each held-out track as one unit (its observations share one
-triangulated point, so they are not independent), and calls one worse only beyond
-SIGNIFICANT_Z standard errors; among the candidates no better one beats so, it takes the first
-in the caller's order of preference.
+triangulated point, so they are not independent), calls one worse only beyond SIGNIFICANT_Z
+standard errors, and takes the first candidate, in the caller's order of preference, that the
+best one does not beat so.
 """
 
 from __future__ import annotations
