@@ -146,12 +146,12 @@ def paired_z(error: np.ndarray, than: np.ndarray, held: Tracks) -> float:
     return float(np.sign(mean) * np.inf) if se == 0 else float(mean / se)
 
 
-def choose(candidates: dict[str, tuple[dict, dict | None]], rule: str, errors: dict[str, np.ndarray] | None = None,
-           held: Tracks | None = None) -> tuple[str, dict]:
+def choose(candidates: dict[str, tuple[dict, dict | None]], rule: str,
+           error_by_name: dict[str, np.ndarray] | None = None, held: Tracks | None = None) -> tuple[str, dict]:
     """The chosen start among usable `candidates` (name: (its adjustment's figures, its held-out
     score), in the order of preference) by `rule` and the record of the choice. "held_out": the
-    best score (see `better`), or with the candidates' `errors` on the `held` tracks, the first
-    candidate whose share is not below the best one's by SIGNIFICANT_Z standard errors
+    best score (see `better`), or with each candidate's `errors` on the `held` tracks
+    (`error_by_name`), the first candidate whose share is not below the best one's by SIGNIFICANT_Z standard errors
     (`paired_z`); "observations": the most observations kept within the outlier bound, then the
     lower mean error. Without held-out scores the rule falls back to observations."""
     best = None
@@ -162,8 +162,8 @@ def choose(candidates: dict[str, tuple[dict, dict | None]], rule: str, errors: d
                                                       -candidates[n][0]["reprojection_error_px_after"]))
     rule = rule if candidates[best][1] is not None else "observations"
     record = {"rule": rule, "by_held_out": best, "by_observations": by_observations}
-    if rule == "held_out" and errors is not None and held is not None:
+    if rule == "held_out" and error_by_name is not None and held is not None:
         record["best_score"] = best
-        record["z_against_best"] = {name: paired_z(errors[name], errors[best], held) for name in candidates}
+        record["z_against_best"] = {name: paired_z(error_by_name[name], error_by_name[best], held) for name in candidates}
         record["by_held_out"] = next(name for name in candidates if record["z_against_best"][name] > -SIGNIFICANT_Z)
     return record["by_held_out"] if rule == "held_out" else by_observations, record

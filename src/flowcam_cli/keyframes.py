@@ -136,8 +136,8 @@ class _Displacement:
         centre = np.array([(width - 1) / 2, (height - 1) / 2])
         before = np.stack([x[inside], y[inside]], 1)
         after = np.stack([tx[inside], ty[inside]], 1)
-        rotation = rotation_between(_bearings(before, centre, focal_px), _bearings(after, centre, focal_px))
-        turned = _bearings(before, centre, focal_px) @ rotation.T
+        rays = _bearings(before, centre, focal_px)
+        turned = rays @ rotation_between(rays, _bearings(after, centre, focal_px)).T
         explained = focal_px * turned[:, :2] / np.maximum(turned[:, 2:], 1e-6) + centre
         return float(np.linalg.norm(after - explained, axis=1).mean())
 
