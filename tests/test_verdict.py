@@ -1,6 +1,6 @@
 """The verdicts on the poses and on the depth: never good for an impossible focal length or
 unadjusted poses, weak where the motion does not determine the focal length; the network's
-disagreement is a note that lowers neither, and the depth is weak where an unreliable network
+disagreement (its poses, its depth, its focal sweep) is a note that lowers neither, and the depth is weak where an unreliable network
 fills most of it."""
 
 from __future__ import annotations
@@ -33,6 +33,22 @@ def test_a_focal_length_the_motion_does_not_determine_is_called_weak():
     undetermined = "determines the focal length only"
     assert any(undetermined in r for r in reasons["ahead", False]), reasons
     assert not any(undetermined in r for r in reasons["sideways", False] + reasons["ahead", True]), reasons
+
+
+def test_a_focal_sweep_far_from_the_adjusted_focal_length_is_a_note_on_the_network():
+    """The network's focal sweep 50 % off a focal length the motion determines well: a note
+    that names the sweep, and the poses stay good (the sweep is the network's, not evidence
+    about the adjusted cameras); within MAX_FOCAL_CHANGE there is no note."""
+    rec = noisy_scene(np.random.default_rng(5), 0.2)
+    colmap.bundle_adjust(rec, refine_focal=True, loss_scale_px=10.0, max_iterations=50)
+    world, k, _, _ = colmap.read_model(rec, 8)
+    stats = {"mode": "ba", "rms_px": 0.2, "focal_uncertainty": colmap.focal_uncertainty(rec, refine_extra=False)}
+    common = dict(indices=list(range(8)), weak=[], static=False)
+    far = verdict.assess(stats, rec, world, k, world, (320, 240), focal_prior=k[0, 0] / 1.5, **common)
+    near = verdict.assess(stats, rec, world, k, world, (320, 240), focal_prior=k[0, 0] * 1.1, **common)
+    assert far.overall == "good" and near.overall == "good", (far.checks, near.checks)
+    assert any("+50 %" in note and "focal sweep" in note for note in far.notes), far.notes
+    assert not any("focal sweep" in note for note in near.notes), near.notes
 
 
 def test_an_untrained_networks_disagreement_is_a_note_that_lowers_neither_verdict(tmp_path):

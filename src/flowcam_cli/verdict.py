@@ -5,8 +5,8 @@ The poses' checks compare one figure of the reconstruction with a stated bound (
 below): the last adjustment's convergence, the reprojection error, the share of outliers, the
 focal length's plausibility and determinacy, how well every keyframe is seen and joined to the
 next, whether the video came apart, whether the poses were adjusted at all. `failed` stops the
-run with its reasons; `weak` warns with them. Whether the network's own poses and depth agree with the result is a note about the
-network: it lowers neither verdict (a network unsuited to a video says nothing about poses the
+run with its reasons; `weak` warns with them. Whether the network's own poses, depth and focal
+sweep agree with the result is a note about the network: it lowers neither verdict (a network unsuited to a video says nothing about poses the
 global mapper found without it). The depth's verdict follows the poses' (its maps are made from
 those cameras), how much of it multi-view geometry measured and, for the rest, whether the
 network's depth describes the scene (`assess_depth`).
@@ -29,7 +29,7 @@ MAX_RMS_PX = (1.5, 2.0)  # reprojection RMS after outlier removal: above the fir
 MAX_OUTLIER_SHARE = (0.15, 0.35)
 MIN_COVISIBLE = (20, 5)  # 3D points seen across a cut between keyframes: below the first weak, the second failed
 FOV_RANGE_DEG = (8.0, 150.0)  # a horizontal field of view outside it is not a camera's
-MAX_FOCAL_CHANGE = 0.3  # bundle adjustment moving an estimated focal length further is doubtful
+MAX_FOCAL_CHANGE = 0.3  # bundle adjustment moving the network's focal estimate further: a note on the sweep
 MAX_FOCAL_STD_PCT = 2.0  # an estimated focal length more uncertain than this (1 sigma, %) is weakly determined
 MAX_NETWORK_DISAGREEMENT_DEG = 3.0  # median relative-rotation gap between the network and the result
 
@@ -105,7 +105,7 @@ def assess(stats: dict, rec, world_from_cam: np.ndarray, intrinsics: np.ndarray,
     run stops with the reason), from the adjustment's convergence, the reprojection error and
     the share of observations removed as outliers, the focal length's plausibility, how well
     each keyframe is seen and joined to the next within its piece, whether the video came apart
-    into pieces; whether the network's own poses and depth agree is a note. `stats`: the adjustment's figures
+    into pieces; whether the network's own poses, depth and focal sweep agree is a note. `stats`: the adjustment's figures
     (`adjustment.sparse_model`'s, with "mode" and "focal_uncertainty"); what the checks measure
     on the way is in the verdict's `measured`."""
     checks: list[tuple[str, str]] = []
@@ -134,8 +134,9 @@ def assess(stats: dict, rec, world_from_cam: np.ndarray, intrinsics: np.ndarray,
     if not FOV_RANGE_DEG[0] <= fov <= FOV_RANGE_DEG[1]:
         checks.append(("failed", f"the focal length gives a {fov:.0f}° field of view: not a plausible camera"))
     elif focal_prior is not None and abs(intrinsics[0, 0] / focal_prior - 1) > MAX_FOCAL_CHANGE:
-        checks.append(("weak", f"bundle adjustment moved the focal length {100 * (intrinsics[0, 0] / focal_prior - 1):+.0f} % "
-                               "from the sweep's estimate: give --fov or --focal if you know it"))
+        notes.append(f"bundle adjustment moved the focal length {100 * (intrinsics[0, 0] / focal_prior - 1):+.0f} % from "
+                     "the network's focal sweep: that sweep is unreliable on this video (the verdict checks the "
+                     "adjusted focal length itself)")
     spread = (stats.get("focal_uncertainty") or {}).get("focal_std_pct") if focal_prior is not None else None
     if spread is not None and spread > MAX_FOCAL_STD_PCT:
         checks.append(("weak", f"the video's motion determines the focal length only to ±{spread:.1f} % (1 sigma, a "
