@@ -32,3 +32,20 @@ def test_threads_bound_numpys_blas(threads, environment, expected):
     result = subprocess.run([sys.executable, "-c", _BLAS_THREADS, threads], env={**env, **environment},
                             capture_output=True, text=True, check=True)
     assert json.loads(result.stdout) == expected
+
+
+_FROZEN = """
+import gc, json
+from flowcam_cli.runtime import load_model
+before = gc.get_freeze_count()
+load_model(None, "cpu")
+print(json.dumps([before, gc.get_freeze_count()]))
+"""
+
+
+def test_loading_the_model_exempts_the_libraries_from_later_collections():
+    """After the first model load the libraries' objects (torch's among them) are frozen, so
+    the collections between stages scan only what the run made (`runtime.settle_long_lived`)."""
+    result = subprocess.run([sys.executable, "-c", _FROZEN], capture_output=True, text=True, check=True)
+    before, after = json.loads(result.stdout)
+    assert before == 0 and after > 100_000, (before, after)

@@ -306,3 +306,18 @@ def test_all_black_frames_are_not_a_static_camera(tmp_path):
     result = runner.invoke(app, ["poses", str(path), "--out", str(tmp_path / "out"), "--quiet"])
     assert result.exit_code == 1 and "blank" in result.output and "static" not in result.output
     assert not (tmp_path / "out").exists()
+
+
+def test_the_depth_preview_maps_near_to_the_hot_end_and_leaves_holes_black():
+    """colorize_depth: inverse depth between its 2nd and 98th percentiles on turbo (near: the
+    red end, far: the dark blue end), invalid pixels black; near/far given fix the range."""
+    depth = np.tile(np.linspace(1.0, 10.0, 64, dtype=np.float32), (8, 1))
+    depth[:, 10] = 0.0
+    preview = video.colorize_depth(depth)
+    turbo = cv2.cvtColor(cv2.applyColorMap(np.array([[0, 255]], np.uint8), cv2.COLORMAP_TURBO), cv2.COLOR_BGR2RGB)[0]
+    assert preview.shape == (8, 64, 3) and preview.dtype == np.uint8
+    assert not preview[:, 10].any()  # a hole
+    assert np.array_equal(preview[0, 0], turbo[1]) and np.array_equal(preview[0, -1], turbo[0])
+    fixed = video.colorize_depth(depth, near=0.5, far=20.0)  # the whole ramp inside the range: no saturation
+    assert not np.array_equal(fixed[0, 0], turbo[1]) and not np.array_equal(fixed[0, -1], turbo[0])
+    assert not video.colorize_depth(np.zeros((4, 4), np.float32)).any()

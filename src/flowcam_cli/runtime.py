@@ -53,6 +53,18 @@ def configure_threads(count: int | None) -> int:
     return chosen
 
 
+def settle_long_lived() -> None:
+    """Exempt what lives as long as the process — the libraries imported by now (torch's
+    hundreds of thousands of objects among them) and the cached model — from later garbage
+    collections (`gc.freeze` after one last collection), so that each collection between stages
+    (`workspace.release_memory`) scans only what the run made since. Those objects are still
+    freed by reference counting; only a reference cycle among them would outlive its use."""
+    import gc
+
+    gc.collect()
+    gc.freeze()
+
+
 def model_identity(path) -> dict | None:
     """What identifies a checkpoint file (None: the shipped one) for stage keys and the cache."""
     from . import DEFAULT_CHECKPOINT
@@ -76,6 +88,7 @@ def load_model(path, device_name: str):
     if key not in _MODELS:
         _MODELS.clear()  # one at a time: a batch uses one model
         _MODELS[key] = load_checkpoint(path, device=device)
+        settle_long_lived()
     return copy.deepcopy(_MODELS[key]), device
 
 

@@ -427,17 +427,16 @@ def colorize_depth(depth: np.ndarray, near: float | None = None, far: float | No
     """A colour preview of a z-depth map (for people, not data): inverse depth, turbo colormap,
     invalid (0) pixels black. Returns (height, width, 3) uint8 RGB."""
     valid = depth > 0
-    out = np.zeros(depth.shape + (3,), np.uint8)
     if not valid.any():
-        return out
-    inv = np.zeros_like(depth, dtype=np.float32)
-    inv[valid] = 1.0 / depth[valid]
-    lo = 1.0 / far if far else float(np.percentile(inv[valid], 2))
-    hi = 1.0 / near if near else float(np.percentile(inv[valid], 98))
+        return np.zeros(depth.shape + (3,), np.uint8)
+    inv = np.divide(1.0, depth, out=np.zeros(depth.shape, np.float32), where=valid)
+    values = inv[valid]
+    lo = 1.0 / far if far else float(np.percentile(values, 2))
+    hi = 1.0 / near if near else float(np.percentile(values, 98))
     norm = np.clip((inv - lo) / max(hi - lo, 1e-12), 0, 1)
-    colored = cv2.applyColorMap((norm * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
-    out[valid] = cv2.cvtColor(colored, cv2.COLOR_BGR2RGB)[valid]
-    return out
+    colored = cv2.cvtColor(cv2.applyColorMap((norm * 255).astype(np.uint8), cv2.COLORMAP_TURBO), cv2.COLOR_BGR2RGB)
+    colored[~valid] = 0
+    return colored
 
 
 def _describe_size(width: int, height: int) -> str:
