@@ -5,13 +5,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from flowcam_cli import flow
+from flowcam_cli import flow, matching
 
 
 def _verified_matches(image_a, image_b, intrinsics):
     """matching.py's verified SIFT matches between two images, as matched pixels xy_a, xy_b."""
-    from flowcam_cli import matching
-
     (xy_a, desc_a), (xy_b, desc_b) = matching.extract_features(image_a), matching.extract_features(image_b)
     m = matching.verify(xy_a, xy_b, matching.ratio_matches(desc_a, desc_b), intrinsics,
                         (image_a.shape[1], image_a.shape[0]))
@@ -47,8 +45,6 @@ def test_retrieval_pairs_revisits_and_does_not_depend_on_how_many_rows_are_score
     """Candidate pairs: every pair up to SEQUENTIAL apart, the quadratic overlap (i, i + 2^k) and
     each keyframe's most similar ones beyond LOCAL; a revisit (keyframe 29 looks like 1) is found,
     scored in blocks or at once."""
-    from flowcam_cli import matching
-
     rng = np.random.default_rng(3)
     bow = rng.random((30, 16)).astype(np.float32)
     bow[29] = bow[1] + 1e-3
@@ -67,7 +63,6 @@ def test_keypoints_are_one_per_position_so_no_3d_point_is_written_twice():
     such a pair became two 3D points with the same position and separate observations."""
     import cv2
 
-    from flowcam_cli import matching
     from flowcam_cli.training import synthetic
 
     image = synthetic.render_sequence("orbit", "room", n_frames=2, width=320, height=240, seed=1).images[0]
@@ -77,3 +72,33 @@ def test_keypoints_are_one_per_position_so_no_3d_point_is_written_twice():
     assert len(np.unique(raw_xy, axis=0)) < len(raw_xy)  # the image does hold repeated keypoints
     xy, desc = matching.extract_features(image)
     assert len(np.unique(xy, axis=0)) == len(xy) == len(desc) == len(np.unique(raw_xy, axis=0))
+
+
+def _union_find_roots(count, first, second):
+    """The reference: a union-find that hangs the larger root under the smaller."""
+    parent = list(range(count))
+
+    def find(x):
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for a, b in zip(first.tolist(), second.tolist()):
+        ra, rb = find(a), find(b)
+        if ra != rb:
+            parent[max(ra, rb)] = min(ra, rb)
+    return np.array([find(x) for x in range(count)])
+
+
+def test_component_roots_are_each_components_smallest_node():
+    """The whole-array union-find gives the reference's roots on random graphs, on a long chain
+    whose edges run against the labels' flow (the most propagation steps), and without edges."""
+    rng = np.random.default_rng(3)
+    for count, edges in [(50, 30), (400, 380), (2000, 1500)]:
+        first, second = rng.integers(0, count, edges), rng.integers(0, count, edges)
+        assert np.array_equal(matching.component_roots(count, first, second), _union_find_roots(count, first, second))
+    chain = np.arange(999, 0, -1)
+    roots = matching.component_roots(1000, chain, chain - 1)
+    assert np.array_equal(roots, np.zeros(1000, np.int64))
+    assert np.array_equal(matching.component_roots(5, np.zeros(0, np.int64), np.zeros(0, np.int64)), np.arange(5))

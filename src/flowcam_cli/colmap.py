@@ -353,8 +353,8 @@ def observations_by_image(rec: pycolmap.Reconstruction):
         if not len(observed):
             continue
         index = np.array(image.get_observation_point2D_idxs(), np.int64)
-        point = np.array([p.point3D_id for p in observed], np.int64)
-        xy = np.array([p.xy for p in observed], np.float64).reshape(-1, 2)
+        point = np.fromiter((p.point3D_id for p in observed), np.int64, len(observed))
+        xy = np.array([(p.x(), p.y()) for p in observed], np.float64).reshape(-1, 2)  # x(), y(): no array per point
         matrix = np.array(image.cam_from_world().matrix(), np.float64)
         local = xyz[np.searchsorted(ids, point)] @ matrix[:, :3].T + matrix[:, 3]
         yield image, index, point, xy, local

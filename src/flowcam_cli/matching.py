@@ -160,34 +160,40 @@ def feature_tracks(keypoints: list[np.ndarray], pairs: list[tuple[int, int]], ma
     return track_nodes(keypoints, pairs, matches)[0]
 
 
+def component_roots(count: int, first: np.ndarray, second: np.ndarray) -> np.ndarray:
+    """Per node of a graph on `count` nodes with edges (first[k], second[k]): the smallest node of
+    its connected component (what a union-find that hangs the larger root under the smaller
+    gives), by minimum-label propagation along the edges with pointer jumping, in whole arrays."""
+    label = np.arange(count, dtype=np.int64)
+    while True:
+        low = np.minimum(label[first], label[second])
+        new = label.copy()
+        for ends in (first, second, label[first], label[second]):  # the nodes and their labels' nodes
+            np.minimum.at(new, ends, low)
+        while True:
+            jumped = new[new]
+            if np.array_equal(jumped, new):
+                break
+            new = jumped
+        if np.array_equal(new, label):
+            return label
+        label = new
+
+
 def track_nodes(keypoints: list[np.ndarray], pairs: list[tuple[int, int]],
                 matches: list[np.ndarray]) -> tuple[Tracks, np.ndarray]:
     """`feature_tracks`, and per observation its keypoint as an index into all keyframes'
     keypoints in order (keyframe 0's first)."""
-    offsets = np.concatenate([[0], np.cumsum([len(k) for k in keypoints])])
-    parent = np.arange(offsets[-1])
-
-    def find(x):
-        root = x
-        while parent[root] != root:
-            root = parent[root]
-        while parent[x] != root:
-            parent[x], x = root, parent[x]
-        return root
-
-    for (a, b), m in zip(pairs, matches):
-        for i, j in m:
-            ra, rb = find(offsets[a] + i), find(offsets[b] + j)
-            if ra != rb:
-                parent[max(ra, rb)] = min(ra, rb)
+    offsets = np.concatenate([[0], np.cumsum([len(k) for k in keypoints])]).astype(np.int64)
+    ends = [(offsets[a] + m[:, 0], offsets[b] + m[:, 1]) for (a, b), m in zip(pairs, matches)]
+    first = np.concatenate([e[0] for e in ends]) if ends else np.zeros(0, np.int64)
+    second = np.concatenate([e[1] for e in ends]) if ends else np.zeros(0, np.int64)
     used = np.zeros(offsets[-1], bool)
-    for (a, b), m in zip(pairs, matches):
-        used[offsets[a] + m[:, 0]] = True
-        used[offsets[b] + m[:, 1]] = True
+    used[first] = used[second] = True
     nodes = np.flatnonzero(used)
     if not len(nodes):
         return Tracks(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2)), 0), np.zeros(0, np.int64)
-    roots = np.array([find(n) for n in nodes])
+    roots = component_roots(int(offsets[-1]), first, second)[nodes]
     frame = np.searchsorted(offsets, nodes, side="right") - 1
     order = np.lexsort((frame, roots))
     roots, frame, nodes = roots[order], frame[order], nodes[order]
