@@ -239,3 +239,29 @@ def test_auto_starts_from_colmaps_own_answer_and_keeps_it_unless_the_flow_tracks
     before = poses(small_clip, tmp_path / "before", **{**QUICK, "resolution": 128}, anchor=False, held_out_share=0.0,
                    choose="observations")["refinement"]  # as before: the mapper over flow and features first
     assert "global" in before["starts"] and "features" not in before["starts"] and before["choice"]["rule"] == "observations"
+
+
+def test_the_network_start_is_re_localised_across_broken_flow_only_when_a_start_needs_it(small_result):
+    """A broken keyframe pair: the tracks the adjustments see are the flow tracks cut there and
+    the feature tracks, nothing added (the PnP matches that re-localise the network's start are
+    verified feature matches, already in the feature tracks); the re-localisation runs the first
+    time a start asks for the network's cameras, places the keyframes after the break and says so."""
+    from dataclasses import replace
+
+    inputs = reconstruction.ReconstructionInputs.load(small_result / "work", intrinsics_known=True)
+    broken = replace(inputs, broken=[5])
+    prepared = reconstruction.prepare_tracks(broken, ReconstructionOptions())
+    assert prepared.stats["broken_pairs"] == 1 and "bridges" not in prepared.stats
+    from flowcam_cli.adjustment import MAX_TRACK_OBSERVATIONS, merge_tracks, thin_tracks
+
+    expected = merge_tracks([thin_tracks(t, MAX_TRACK_OBSERVATIONS) for t in (prepared.flow_tracks,
+                                                                              prepared.features.tracks)])
+    assert np.array_equal(prepared.all_tracks.xy, expected.xy) and prepared.all_tracks.count == expected.count
+    assert np.array_equal(prepared.world_from_cam, inputs.world_from_cam)
+    world = reconstruction.bridged(prepared, broken)
+    (entry,) = prepared.stats["bridges"]
+    assert entry["pair"] == [5, 6] and entry["bridged"] and entry["candidates"] > 0
+    assert np.allclose(world[:6], inputs.world_from_cam[:6]) and not np.allclose(world[6:], inputs.world_from_cam[6:])
+    assert prepared.pose_source[6].startswith("re-localised by PnP") and prepared.unbridged == []
+    assert any("re-localised" in w for w in prepared.warnings)
+    assert reconstruction.bridged(prepared, broken) is world  # once

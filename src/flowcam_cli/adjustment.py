@@ -1,6 +1,6 @@
 """The sparse model from point tracks: the reconstruction's adjustments (pycolmap's bundle
-adjustment through `colmap`), the triangulation they rest on, and the bounds that keep them
-within memory.
+adjustment through `colmap`), the camera they start from and what they refine (`choose_camera`),
+the triangulation they rest on, and the bounds that keep them within memory.
 
 One adjustment (`sparse_model`) starts each track's 3D point from the network's depth (or
 triangulates it from the given cameras), adjusts cameras and points, re-triangulates every track
@@ -26,6 +26,26 @@ LOSS_SCALE_PX = 0.5  # the Cauchy loss: a residual of this many px counts half a
 MAX_TRACK_OBSERVATIONS = 16  # longer tracks are thinned evenly for the adjustment (see thin_tracks)
 BA_PASSES = (100, 50, 50)  # the most iterations of each adjustment pass
 BA_ITERATIONS = sum(BA_PASSES)
+
+
+def choose_camera(camera_model: str, size: tuple[int, int], intrinsics: np.ndarray, *, intrinsics_known: bool,
+                  distortion: tuple[float, ...] | None) -> tuple[object, bool, bool]:
+    """The starting camera and what the adjustment refines (focal, distortion). Known intrinsics
+    are held (PINHOLE, or OPENCV with the given distortion); unknown ones are refined: `auto` and
+    `simple_radial` a single focal length (square pixels) and k1, `pinhole` a single focal
+    length, `opencv` fx, fy and k1, k2, p1, p2."""
+    if camera_model != "auto" and camera_model not in colmap.CAMERA_MODELS:
+        raise ValueError(camera_model)
+    if intrinsics_known:
+        if distortion:
+            model = "simple_radial" if camera_model == "simple_radial" and len(distortion) == 1 else "opencv"
+        else:
+            model = "pinhole" if camera_model in ("auto", "pinhole") else camera_model
+        refine_extra = not distortion and model != "pinhole"
+    else:
+        model = {"auto": "simple_radial", "pinhole": "simple_pinhole"}.get(camera_model, camera_model)
+        refine_extra = model in ("simple_radial", "opencv") and not distortion
+    return colmap.make_camera(model, size, intrinsics, distortion), not intrinsics_known, refine_extra
 
 
 @dataclass(frozen=True)

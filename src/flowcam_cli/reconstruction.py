@@ -2,12 +2,11 @@
 
 FlowCam composes frame-to-frame poses, so it drifts. This stage runs in three phases:
 
-1. `prepare_tracks`: the camera to start from and what the adjustment refines (`choose_camera`);
-   flow tracks cut where flow broke between keyframes (and, with `flow_confidence`, where the
-   network trusts it least; with `track_span`, into pieces of at most that many keyframes);
-   across broken pairs, verified feature matches lifted with the network's depth place the next
-   keyframe by PnP (`starts.bridge`); flow and feature tracks thinned and merged, and bounded to
-   the memory budget (whole tracks, chosen evenly by a fixed hash of their id, so every keyframe
+1. `prepare_tracks`: the camera to start from and what the adjustment refines
+   (`adjustment.choose_camera`); flow tracks cut where flow broke between keyframes (and, with
+   `flow_confidence`, where the network trusts it least; with `track_span`, into pieces of at
+   most that many keyframes); flow and feature tracks thinned and merged, and bounded to the
+   memory budget (whole tracks, chosen evenly by a fixed hash of their id, so every keyframe
    keeps its share).
 2. `run_starts`: the starts `init` asks for, each scored on the held-out feature tracks
    (`heldout`: `held_out_share` of them kept out of every adjustment and mapper). `auto` starts
@@ -15,12 +14,13 @@ FlowCam composes frame-to-frame poses, so it drifts. This stage runs in three ph
    matches alone (`starts.features_start`) — kept as it is and adjusted with all tracks
    (`adjustment.sparse_model`); only where it fails (a keyframe unplaced, pieces, weak
    keyframes) or the intrinsics are unknown, the global mapper over flow and features (windows past
-   `max_global_keyframes`) and the network's chained poses. The first start (PREFERENCE: all
-   tracks adjusted first) not worse on the held-out tracks than the best beyond the score's noise
-   is chosen (`heldout.choose`), so never worse by it than COLMAP's own answer. With unknown
-   intrinsics (and `focal_from="features"`) the camera comes from an adjustment of the feature
-   tracks alone where they determine it (`adjustment.feature_calibration`) and is held while
-   all tracks adjust: chained flow pulls the focal length short.
+   `max_global_keyframes`) and the network's chained poses (across broken pairs re-localised by
+   PnP on verified feature matches lifted with the network's depth: `bridged`). The first start
+   (PREFERENCE: all tracks adjusted first) not worse on the held-out tracks than the best beyond
+   the score's noise is chosen (`heldout.choose`), so never worse by it than COLMAP's own answer.
+   With unknown intrinsics (and `focal_from="features"`) the camera comes from an adjustment of
+   the feature tracks alone where they determine it (`adjustment.feature_calibration`) and is
+   held while all tracks adjust: chained flow pulls the focal length short.
 3. `describe`: the pieces the model holds together, the weakly seen keyframes, the warnings, the
    verdict (`verdict.assess`) and where each keyframe's pose came from.
 
@@ -47,6 +47,7 @@ from .adjustment import (
     Views,
     as_it_is,
     bounded,
+    choose_camera,
     feature_calibration,
     merge_tracks,
     sparse_model,
@@ -64,12 +65,13 @@ from .starts import (
     global_start,
     windowed_global_start,
 )
-from .tracks import Tracks, add_links, connected_pieces, split_at_pairs, split_by_span, split_unconfident
+from .tracks import Tracks, connected_pieces, split_at_pairs, split_by_span, split_unconfident
 from .verdict import MIN_COVISIBLE, MIN_FRAME_OBSERVATIONS, Verdict, assess, mapper_doubts
 from .workspace import parse_size, read_record, tuning
 
-VERSION = 9  # 2: focal uncertainty; 3: pieces; 4: windows; 5: focal from the feature tracks; 6: k1 where supported;
+VERSION = 10  # 2: focal uncertainty; 3: pieces; 4: windows; 5: focal from the feature tracks; 6: k1 where supported;
 # 7: the Cauchy loss's scale 2 -> 0.5 px; 8: COLMAP's own answer first, by the held-out score; 9: beyond its noise
+# 10: no PnP links in the adjustments (re-localised across broken flow only for the network's start)
 DEFAULT_MAX_OBSERVATIONS = 2_000_000  # about 3.5 GB of bundle adjustment; --max-memory scales it
 BYTES_PER_OBSERVATION = 2000  # peak memory per adjusted observation (global mapper, Ceres, covariance), with margin
 MEMORY_BASE = 750 * 2**20  # the resident memory before the adjustment (libraries and the other stages), with margin
@@ -275,26 +277,6 @@ class Reconstruction:
                               record["warnings"], record["weak_keyframes"], record["pieces"])
 
 
-def choose_camera(camera_model: str, size: tuple[int, int], intrinsics: np.ndarray, *, intrinsics_known: bool,
-                  distortion: tuple[float, ...] | None) -> tuple[object, bool, bool]:
-    """The starting camera and what the adjustment refines (focal, distortion). Known intrinsics
-    are held (PINHOLE, or OPENCV with the given distortion); unknown ones are refined: `auto` and
-    `simple_radial` a single focal length (square pixels) and k1, `pinhole` a single focal
-    length, `opencv` fx, fy and k1, k2, p1, p2."""
-    if camera_model not in CAMERA_MODELS:
-        raise ValueError(camera_model)
-    if intrinsics_known:
-        if distortion:
-            model = "simple_radial" if camera_model == "simple_radial" and len(distortion) == 1 else "opencv"
-        else:
-            model = "pinhole" if camera_model in ("auto", "pinhole") else camera_model
-        refine_extra = not distortion and model != "pinhole"
-    else:
-        model = {"auto": "simple_radial", "pinhole": "simple_pinhole"}.get(camera_model, camera_model)
-        refine_extra = model in ("simple_radial", "opencv") and not distortion
-    return colmap.make_camera(model, size, intrinsics, distortion), not intrinsics_known, refine_extra
-
-
 # -- 1. the tracks ----------------------------------------------------------------------------
 
 
@@ -306,12 +288,12 @@ class PreparedTracks:
     refine_focal: bool
     refine_extra: bool  # distortion refined
     select_distortion: bool  # camera model auto: k1 kept only where the feature tracks determine it
-    world_from_cam: np.ndarray  # the network's start, re-localised across broken pairs
+    world_from_cam: np.ndarray  # the network's start (re-localised across broken pairs once `bridged`)
     pose_source: list[str]
     flow_tracks: Tracks  # cut, not thinned (the global mapper's and the network-free starts' input)
-    all_tracks: Tracks  # flow and feature tracks with the bridges' links, thinned and bounded
+    all_tracks: Tracks  # flow and feature tracks, thinned and bounded
     calibration_tracks: Tracks | None  # the feature tracks that set an unknown focal length
-    unbridged: list[tuple[int, int]]  # broken pairs no feature match re-localised
+    unbridged: list[tuple[int, int]]  # broken pairs no feature match re-localised (once `bridged`)
     features: object | None  # the feature matches the adjustments and mappers see (held-out ones removed)
     held_out: Tracks  # the feature tracks no adjustment or mapper sees, to score the starts by
     max_observations: int
@@ -350,23 +332,16 @@ def prepare_tracks(inputs: ReconstructionInputs, options: ReconstructionOptions)
         tracks = split_by_span(tracks, options.track_span)
     features, held_out = (heldout.split(inputs.features, options.held_out_share) if inputs.features is not None
                           else (None, heldout.empty()))
-    world_from_cam, links, bridges, placed = bridge(inputs.world_from_cam, inputs.intrinsics, inputs.depth, size,
-                                                    inputs.broken, features)
-    for b in placed:
-        pose_source[b] = "re-localised by PnP on feature matches (flow failed before it)"
-    if links:
-        warnings.append(f"optical flow failed between {len(bridges)} keyframe pair(s); {len(links)} re-localised "
-                        "with verified feature matches")
     parts = [thin_tracks(tracks, MAX_TRACK_OBSERVATIONS)]
     if features is not None and features.tracks.count:
         parts.append(thin_tracks(features.tracks, MAX_TRACK_OBSERVATIONS))
-    all_tracks = add_links(merge_tracks(parts), links)
+    all_tracks = merge_tracks(parts)
     uncapped = len(all_tracks.point)
     all_tracks, share = bounded(all_tracks, cap)
     calibration_tracks = None  # the feature tracks that set the focal length: at most CALIBRATION_OBSERVATIONS
     if refine_focal and options.focal_from == "features" and len(parts) > 1:
         calibration_tracks = bounded(parts[1], min(cap or CALIBRATION_OBSERVATIONS, CALIBRATION_OBSERVATIONS))[0]
-    stats = {"bridges": bridges, "observations_before_cap": uncapped, "observation_cap": cap,
+    stats = {"broken_pairs": len(inputs.broken), "observations_before_cap": uncapped, "observation_cap": cap,
              "feature_tracks": features.tracks.count if features is not None else 0,
              "flow_confidence_share": options.flow_confidence, "flow_steps_cut_by_confidence": steps_cut,
              "flow_observations_dropped_by_confidence": dropped, "track_span": options.track_span,
@@ -375,10 +350,27 @@ def prepare_tracks(inputs: ReconstructionInputs, options: ReconstructionOptions)
         stats["observations_share"] = share
         warnings.append(f"the bundle adjustment used {100 * share:.0f} % of the {uncapped} track observations, to "
                         f"stay within the memory bound (--max-memory)")
-    return PreparedTracks(camera, refine_focal, refine_extra, options.camera_model == "auto", world_from_cam,
-                          pose_source, tracks, all_tracks, calibration_tracks,
-                          [tuple(e["pair"]) for e in bridges if not e["bridged"]], features, held_out, cap, stats,
+    return PreparedTracks(camera, refine_focal, refine_extra, options.camera_model == "auto", inputs.world_from_cam,
+                          pose_source, tracks, all_tracks, calibration_tracks, [], features, held_out, cap, stats,
                           warnings)
+
+
+def bridged(prepared: PreparedTracks, inputs: ReconstructionInputs) -> np.ndarray:
+    """The network's cameras re-localised across broken pairs (`starts.bridge`), worked out the
+    first time a start needs them (its report, warnings and pose sources into `prepared`). Its
+    PnP matches are verified feature matches, already in the feature tracks: no adjustment
+    counts them twice."""
+    if "bridges" not in prepared.stats:
+        prepared.world_from_cam, links, bridges, placed = bridge(
+            inputs.world_from_cam, inputs.intrinsics, inputs.depth, inputs.size, inputs.broken, prepared.features)
+        for b in placed:
+            prepared.pose_source[b] = "re-localised by PnP on feature matches (flow failed before it)"
+        if links:
+            prepared.warnings.append(f"optical flow failed between {len(bridges)} keyframe pair(s); {len(links)} "
+                                     "re-localised with verified feature matches")
+        prepared.unbridged = [tuple(e["pair"]) for e in bridges if not e["bridged"]]
+        prepared.stats["bridges"] = bridges
+    return prepared.world_from_cam
 
 
 # -- 2. the starts ----------------------------------------------------------------------------
@@ -411,9 +403,10 @@ def adjust_start(prepared: PreparedTracks, views: Views, options: Reconstruction
     return result
 
 
-def _unadjusted(prepared: PreparedTracks, views: Views, options: ReconstructionOptions, advance=lambda n=1: None):
+def _unadjusted(prepared: PreparedTracks, inputs, views: Views, options: ReconstructionOptions,
+                advance=lambda n=1: None):
     """The network's cameras with points from its depth, kept where they agree (no adjustment)."""
-    return sparse_model(prepared.world_from_cam, prepared.camera, views, prepared.all_tracks, options, adjust=False,
+    return sparse_model(bridged(prepared, inputs), prepared.camera, views, prepared.all_tracks, options, adjust=False,
                         refine_focal=False, refine_extra=False, advance=advance)
 
 
@@ -461,7 +454,7 @@ def run_starts(prepared: PreparedTracks, inputs: ReconstructionInputs, options: 
         known = not prepared.refine_focal
         if frames > options.max_global_keyframes:
             world, mapped, report = windowed_global_start(
-                inputs.names, prepared.camera, prepared.flow_tracks, prepared.features, prepared.world_from_cam,
+                inputs.names, prepared.camera, prepared.flow_tracks, prepared.features, bridged(prepared, inputs),
                 intrinsics_known=known, folder=folder, max_observations=prepared.max_observations, reporter=reporter,
                 size=options.global_window, overlap=options.global_window_overlap)
         else:
@@ -487,8 +480,8 @@ def run_starts(prepared: PreparedTracks, inputs: ReconstructionInputs, options: 
     if start in ("network", "all") or not adjust or (start == "auto" and not anchored and (reasons or not starts)):
         with reporter.stage("bundle adjustment (network start)" if adjust else "sparse points",
                             total=total if adjust else None) as advance:
-            starts["network"] = adjust_start(prepared, views, options, prepared.world_from_cam, prepared.camera,
-                                             advance) if adjust else _unadjusted(prepared, views, options, advance)
+            starts["network"] = adjust_start(prepared, views, options, bridged(prepared, inputs), prepared.camera,
+                                             advance) if adjust else _unadjusted(prepared, inputs, views, options, advance)
     stats["network_start_because"] = reasons
     if adjust and start in NETWORK_FREE_STARTS:  # for measuring what the network's start is worth
         world = NETWORK_FREE_STARTS[start](prepared.flow_tracks, prepared.camera, frames)
@@ -498,7 +491,7 @@ def run_starts(prepared: PreparedTracks, inputs: ReconstructionInputs, options: 
     if not usable:
         warnings.append("bundle adjustment did not give a usable solution (or had too few tracks to run); "
                         "kept the feed-forward poses")
-        usable = {"network": _unadjusted(prepared, views, options)}
+        usable = {"network": _unadjusted(prepared, inputs, views, options)}
         adjust = False
     models = {name: result[0] for name, result in {**starts, **usable}.items()}
     cameras = {name: colmap.read_model(rec, frames)[0] for name, rec in models.items()}

@@ -25,7 +25,7 @@ def bridge(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.ndarray
     verified feature matches between a keyframe a <= i (any earlier one, not only the neighbour)
     and b > i, lifted with keyframe a's depth, the PnP pose of b with the most inliers places the
     whole piece after the break (which moves rigidly with it). Returns the cameras, the PnP
-    inlier matches as links for the adjustment, a report per break and the keyframes placed."""
+    inlier matches of each bridge (a, b, xy_a, xy_b), a report per break and the keyframes placed."""
     world = world_from_cam.copy()
     links, report, placed = [], [], []
     for i in broken:

@@ -221,18 +221,6 @@ def _pieces(starts: np.ndarray, frame: np.ndarray, xy: np.ndarray) -> Tracks:
     return Tracks(new_id, frame, xy, len(lengths)).keep(lengths >= MIN_TRACK_LENGTH)
 
 
-def add_links(tracks: Tracks, links: list[tuple[int, int, np.ndarray, np.ndarray]]) -> Tracks:
-    """Tracks plus two-view tracks from matches (a, b, xy_a, xy_b) between keyframes."""
-    point, frame, xy, count = [tracks.point], [tracks.frame], [tracks.xy], tracks.count
-    for a, b, xy_a, xy_b in links:
-        ids = np.arange(count, count + len(xy_a))
-        point += [ids, ids]
-        frame += [np.full(len(ids), a), np.full(len(ids), b)]
-        xy += [xy_a, xy_b]
-        count += len(ids)
-    return Tracks(np.concatenate(point), np.concatenate(frame), np.concatenate(xy), count)
-
-
 def track_colors(tracks: Tracks, images: DiskArray) -> np.ndarray:
     """Colour (point, 3) uint8 of each track at its first observation (one image read at a time)."""
     order = np.argsort(tracks.point, kind="stable")
