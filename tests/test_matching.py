@@ -102,3 +102,35 @@ def test_component_roots_are_each_components_smallest_node():
     roots = matching.component_roots(1000, chain, chain - 1)
     assert np.array_equal(roots, np.zeros(1000, np.int64))
     assert np.array_equal(matching.component_roots(5, np.zeros(0, np.int64), np.zeros(0, np.int64)), np.arange(5))
+
+
+def _opencv_ratio_matches(desc_a, desc_b, ratio=matching.RATIO):
+    """The reference: OpenCV's brute-force two nearest neighbours and Lowe's ratio test."""
+    import cv2
+
+    pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(desc_a.astype(np.float32), desc_b.astype(np.float32), k=2)
+    return np.array([(m.queryIdx, m.trainIdx) for m, *rest in pairs if rest and m.distance < ratio * rest[0].distance],
+                    np.int64).reshape(-1, 2)
+
+
+def test_the_ratio_test_by_one_matrix_product_gives_opencvs_matches():
+    """Integer descriptors make every squared distance exact in float32: the matches equal
+    OpenCV's brute-force matcher's, on SIFT descriptors of two views and on random descriptors
+    with exact duplicates (a tie for the nearest fails the ratio test in both)."""
+    from flowcam_cli.training import synthetic
+
+    seq = synthetic.render_sequence("orbit", "room", n_frames=2, width=320, height=240, seed=1)
+    (_, desc_a), (_, desc_b) = (matching.extract_features(image) for image in seq.images)
+    assert len(desc_a) > 100 and len(desc_b) > 100
+    found = matching.ratio_matches(desc_a, desc_b)
+    assert len(found) > 50 and np.array_equal(found, _opencv_ratio_matches(desc_a, desc_b))
+    rng = np.random.default_rng(4)
+    a = rng.integers(0, 256, (300, 128)).astype(np.uint8)
+    near = a[20:40].copy()
+    near[:, 0] = np.where(near[:, 0] < 255, near[:, 0] + 1, near[:, 0] - 1)
+    b = np.concatenate([a[:40], a[:20], near, rng.integers(0, 256, (200, 128)).astype(np.uint8)])
+    found = matching.ratio_matches(a, b)
+    assert np.array_equal(found, _opencv_ratio_matches(a, b))
+    assert not np.isin(np.arange(20), found[:, 0]).any()  # two exact twins in b: no clear nearest
+    assert np.array_equal(found[:20], np.stack([np.arange(20, 40)] * 2, 1))  # a twin and a near one: the twin
+    assert matching.ratio_matches(a[:1], b).shape == (0, 2)

@@ -122,12 +122,23 @@ def candidate_pairs(frames: int, bow: np.ndarray | None, retrieved: int = RETRIE
 
 
 def ratio_matches(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float = RATIO) -> np.ndarray:
-    """Matches (m, 2) whose nearest neighbour is clearly nearer than the second (Lowe)."""
+    """Matches (m, 2) whose nearest neighbour is clearly nearer than the second (Lowe), in
+    desc_a's order. Brute force by one matrix product: the descriptors are integers (uint8), so
+    every squared distance |a|² + |b|² − 2 a·b is an integer below 2^24, exact in float32 in any
+    order of summation — the same distances, nearest neighbours and matches as OpenCV's brute-force
+    matcher (a tie for the nearest fails the ratio test either way), about four times faster."""
     if len(desc_a) < 2 or len(desc_b) < 2:
         return np.zeros((0, 2), np.int64)
-    pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(desc_a.astype(np.float32), desc_b.astype(np.float32), k=2)
-    good = [(m.queryIdx, m.trainIdx) for m, *rest in pairs if rest and m.distance < ratio * rest[0].distance]
-    return np.array(good, np.int64).reshape(-1, 2)
+    a, b = desc_a.astype(np.float32), desc_b.astype(np.float32)
+    squared = (b * b).sum(1)[None, :] - 2 * (a @ b.T)  # + |a|², which orders no row, added below
+    rows = np.arange(len(a))
+    nearest = squared.argmin(1)
+    first = squared[rows, nearest].copy()
+    squared[rows, nearest] = np.inf
+    norms = (a * a).sum(1)
+    d1, d2 = (np.sqrt(np.maximum(v + norms, 0)).astype(np.float64) for v in (first, squared.min(1)))
+    good = d1 < ratio * d2  # in double, as OpenCV's float distances compare in Python
+    return np.stack([rows[good], nearest[good]], 1).astype(np.int64)
 
 
 def verify(xy_a: np.ndarray, xy_b: np.ndarray, matches: np.ndarray, intrinsics: np.ndarray | None,
@@ -255,12 +266,14 @@ def run_matching(images: DiskArray, intrinsics: np.ndarray | None, folder: Path,
                  options: MatchingOptions = MatchingOptions(), workers: int | None = None) -> FeatureMatches:
     """The stage: features of every keyframe, candidate pairs, verified matches, feature tracks
     (`intrinsics`: known ones at the working size, for the essential matrix; None: unknown)."""
+    from threadpoolctl import threadpool_limits
+
     max_features, retrieved = options.max_features, options.retrieved
     frames = len(images)
     size = (images.frame_shape[1], images.frame_shape[0])
     keypoints, descriptors = [], []
     pool = ThreadPoolExecutor(max(1, workers or available_cores()), thread_name_prefix="match")
-    try:  # OpenCV releases the GIL: one keyframe, then one pair, per thread
+    try:  # OpenCV and numpy release the GIL: one keyframe, then one pair, per thread (BLAS on one)
         with reporter.stage("features", total=frames) as advance:
             for xy, desc in pool.map(lambda f: extract_features(images[f], max_features), range(frames)):
                 keypoints.append(xy)
@@ -275,7 +288,7 @@ def run_matching(images: DiskArray, intrinsics: np.ndarray | None, folder: Path,
             return verify(keypoints[a], keypoints[b], ratio_matches(descriptors[a], descriptors[b]), intrinsics, size)
 
         pairs, verified = [], []
-        with reporter.stage("matching", total=len(candidates)) as advance:
+        with reporter.stage("matching", total=len(candidates)) as advance, threadpool_limits(1, user_api="blas"):
             for pair, inliers in zip(candidates, pool.map(check, candidates)):
                 if len(inliers):
                     pairs.append(pair)
