@@ -170,11 +170,14 @@ def test_the_focal_length_comes_from_the_feature_tracks_and_is_held(orbit_result
     """Unknown intrinsics, by default: chained flow pulls the focal length short, so the feature
     tracks alone set it and the adjustment of all tracks holds it; a lens without distortion
     keeps k1 at 0 (the data do not support it); where the feature tracks cannot set it, all
-    tracks refine it, and summary.json says which."""
+    tracks refine it, and summary.json says which. A camera the feature tracks settle needs no
+    other start to check it (COLMAP's own answer, as it is and adjusted, is all `auto` runs); one
+    they do not set brings the mapper over flow and features back."""
     out, summary = orbit_result
     seq, _ = orbit_sequence
     ref = summary["refinement"]
     assert ref["focal_source"].startswith("feature tracks")
+    assert set(ref["starts"]) == {"features", "features+tracks"} and ref["focal_uncertainty"]["focal_std_pct"] < 2
     assert ref["camera"]["fx"] == pytest.approx(ref["calibration"]["camera"]["fx"], rel=1e-12)  # held
     assert ref["focal_uncertainty"] == ref["calibration"]["focal_uncertainty"]
     test = ref["calibration"]["distortion_test"]
@@ -192,6 +195,7 @@ def test_the_focal_length_comes_from_the_feature_tracks_and_is_held(orbit_result
     again = reconstruction.reconstruct(inputs, reconstruction.ReconstructionOptions(min_calibration_points=10**9),
                                        tmp_path / "again", Reporter()).stats
     assert again.focal_source.startswith("all tracks (the feature tracks alone gave no usable adjustment")
+    assert "global" in again.details["starts"]
     assert again.camera["fx"] != pytest.approx(again.details["calibration"]["camera"]["fx"], rel=1e-6)
     assert again.focal_std_pct > 0
 

@@ -105,3 +105,17 @@ def test_a_broken_focal_is_never_called_good(tmp_path):
         assert "failed" in str(exc)
         return
     assert summary["verdict"]["overall"] in ("weak", "failed"), summary["verdict"]
+
+
+def test_a_camera_is_settled_only_by_the_feature_tracks_and_within_the_focal_bound():
+    """`camera_settled`: the feature tracks alone set the focal length to within
+    MAX_FOCAL_STD_PCT, in a usable adjustment; all tracks, a wider spread, an unusable
+    adjustment or no uncertainty at all do not settle it."""
+    settled = {"focal_source": "feature tracks (held while all tracks adjust)",
+               "focal_uncertainty": {"focal_std_pct": verdict.MAX_FOCAL_STD_PCT / 2}}
+    assert verdict.camera_settled(settled, True)
+    assert not verdict.camera_settled(settled, False)
+    assert not verdict.camera_settled({**settled, "focal_source": "all tracks"}, True)
+    assert not verdict.camera_settled({**settled, "focal_uncertainty": {"focal_std_pct": 4.4}}, True)
+    assert not verdict.camera_settled({"focal_source": settled["focal_source"]}, True)
+

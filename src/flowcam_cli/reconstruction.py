@@ -13,7 +13,8 @@ FlowCam composes frame-to-frame poses, so it drifts. This stage runs in three ph
    from COLMAP's own answer on our keyframes — its global mapper over the verified feature
    matches alone (`starts.features_start`) — kept as it is and adjusted with all tracks
    (`adjustment.sparse_model`); only where it fails (a keyframe unplaced, pieces, weak
-   keyframes) or the intrinsics are unknown, the global mapper over flow and features (windows past
+   keyframes) or the intrinsics are unknown and the feature tracks do not settle the camera
+   (`verdict.camera_settled`), the global mapper over flow and features (windows past
    `max_global_keyframes`) and the network's chained poses (across broken pairs re-localised by
    PnP on verified feature matches lifted with the network's depth: `bridged`). The first start
    (PREFERENCE: all tracks adjusted first) not worse on the held-out tracks than the best beyond
@@ -66,12 +67,13 @@ from .starts import (
     windowed_global_start,
 )
 from .tracks import Tracks, connected_pieces, split_at_pairs, split_by_span, split_unconfident
-from .verdict import MIN_COVISIBLE, MIN_FRAME_OBSERVATIONS, Verdict, assess, mapper_doubts
+from .verdict import MIN_COVISIBLE, MIN_FRAME_OBSERVATIONS, Verdict, assess, camera_settled, mapper_doubts
 from .workspace import parse_size, read_record, tuning
 
-VERSION = 10  # 2: focal uncertainty; 3: pieces; 4: windows; 5: focal from the feature tracks; 6: k1 where supported;
+VERSION = 11  # 2: focal uncertainty; 3: pieces; 4: windows; 5: focal from the feature tracks; 6: k1 where supported;
 # 7: the Cauchy loss's scale 2 -> 0.5 px; 8: COLMAP's own answer first, by the held-out score; 9: beyond its noise
 # 10: no PnP links in the adjustments (re-localised across broken flow only for the network's start)
+# 11: unknown intrinsics the feature tracks settle: COLMAP's own answer alone, no other start
 DEFAULT_MAX_OBSERVATIONS = 2_000_000  # about 3.5 GB of bundle adjustment; --max-memory scales it
 BYTES_PER_OBSERVATION = 2000  # peak memory per adjusted observation (global mapper, Ceres, covariance), with margin
 MEMORY_BASE = 750 * 2**20  # the resident memory before the adjustment (libraries and the other stages), with margin
@@ -447,8 +449,10 @@ def run_starts(prepared: PreparedTracks, inputs: ReconstructionInputs, options: 
             with reporter.stage("bundle adjustment (features start)", total=total) as advance:
                 starts["features+tracks"] = adjust_start(prepared, views, options, world, mapped, advance,
                                                          init="triangulate")
-            # unknown intrinsics: the camera its mapper estimates can be far off (k1 of the wrong sign)
-            anchored = not prepared.refine_focal and not mapper_doubts(starts["features"][0], True, frames)
+            # unknown intrinsics: its mapper's camera can be far off (k1 of the wrong sign) unless our
+            # feature tracks alone then determine it
+            anchored = not mapper_doubts(starts["features"][0], True, frames) and (
+                not prepared.refine_focal or camera_settled(*starts["features+tracks"][1:]))
     if adjust and (start in ("global", "all") or (start == "auto" and not anchored)) and frames >= 3:
         # the mapper's input bounded like the adjustment's: its memory grows with the correspondences
         known = not prepared.refine_focal

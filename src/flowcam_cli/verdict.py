@@ -207,3 +207,12 @@ def mapper_doubts(rec, usable: bool, frames: int) -> list[str]:
     if (colmap.observation_counts(rec, frames) < MIN_FRAME_OBSERVATIONS).any():
         reasons.append("some keyframes are weakly constrained")
     return reasons
+
+
+def camera_settled(stats: dict, usable: bool) -> bool:
+    """Whether an adjustment (`stats`: its figures) took an unknown camera from the feature tracks
+    alone, usable and determined within MAX_FOCAL_STD_PCT (1 sigma): then `init="auto"` needs no
+    other start to check the camera COLMAP's global mapper estimated."""
+    spread = (stats.get("focal_uncertainty") or {}).get("focal_std_pct", float("inf"))
+    return bool(usable) and str(stats.get("focal_source", "")).startswith("feature tracks") and \
+        spread <= MAX_FOCAL_STD_PCT
