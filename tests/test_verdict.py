@@ -118,4 +118,5 @@ def test_a_camera_is_settled_only_by_the_feature_tracks_and_within_the_focal_bou
     assert not verdict.camera_settled({**settled, "focal_source": "all tracks"}, True)
     assert not verdict.camera_settled({**settled, "focal_uncertainty": {"focal_std_pct": 4.4}}, True)
     assert not verdict.camera_settled({"focal_source": settled["focal_source"]}, True)
+    assert not verdict.camera_settled({**settled, "focal_uncertainty": {"focal_std_pct": None}}, True)
 

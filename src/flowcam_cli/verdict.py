@@ -213,6 +213,6 @@ def camera_settled(stats: dict, usable: bool) -> bool:
     """Whether an adjustment (`stats`: its figures) took an unknown camera from the feature tracks
     alone, usable and determined within MAX_FOCAL_STD_PCT (1 sigma): then `init="auto"` needs no
     other start to check the camera COLMAP's global mapper estimated."""
-    spread = (stats.get("focal_uncertainty") or {}).get("focal_std_pct", float("inf"))
+    spread = (stats.get("focal_uncertainty") or {}).get("focal_std_pct")  # None: not worked out
     return bool(usable) and str(stats.get("focal_source", "")).startswith("feature tracks") and \
-        spread <= MAX_FOCAL_STD_PCT
+        spread is not None and spread <= MAX_FOCAL_STD_PCT
