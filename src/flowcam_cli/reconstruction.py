@@ -363,12 +363,13 @@ def bridged(prepared: PreparedTracks, inputs: ReconstructionInputs) -> np.ndarra
     PnP matches are verified feature matches, already in the feature tracks: no adjustment
     counts them twice."""
     if "bridges" not in prepared.stats:
-        prepared.world_from_cam, links, bridges, placed = bridge(
+        prepared.world_from_cam, bridges, placed = bridge(
             inputs.world_from_cam, inputs.intrinsics, inputs.depth, inputs.size, inputs.broken, prepared.features)
         for b in placed:
             prepared.pose_source[b] = "re-localised by PnP on feature matches (flow failed before it)"
-        if links:
-            prepared.warnings.append(f"optical flow failed between {len(bridges)} keyframe pair(s); {len(links)} "
+        relocalised = sum(e["bridged"] for e in bridges)
+        if relocalised:
+            prepared.warnings.append(f"optical flow failed between {len(bridges)} keyframe pair(s); {relocalised} "
                                      "re-localised with verified feature matches")
         prepared.unbridged = [tuple(e["pair"]) for e in bridges if not e["bridged"]]
         prepared.stats["bridges"] = bridges

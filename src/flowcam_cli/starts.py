@@ -20,14 +20,14 @@ from .tracks import Tracks
 
 
 def bridge(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.ndarray, size: tuple[int, int],
-           broken: list[int], features) -> tuple[np.ndarray, list, list[dict], list[int]]:
+           broken: list[int], features) -> tuple[np.ndarray, list[dict], list[int]]:
     """Re-localise after each broken keyframe pair (i, i + 1), where flow failed: among the
     verified feature matches between a keyframe a <= i (any earlier one, not only the neighbour)
     and b > i, lifted with keyframe a's depth, the PnP pose of b with the most inliers places the
-    whole piece after the break (which moves rigidly with it). Returns the cameras, the PnP
-    inlier matches of each bridge (a, b, xy_a, xy_b), a report per break and the keyframes placed."""
+    whole piece after the break (which moves rigidly with it). Returns the cameras, a report per
+    break and the keyframes placed."""
     world = world_from_cam.copy()
-    links, report, placed = [], [], []
+    report, placed = [], []
     for i in broken:
         entry = {"pair": [i, i + 1], "bridged": False, "candidates": 0}
         report.append(entry)
@@ -46,16 +46,15 @@ def bridge(world_from_cam: np.ndarray, intrinsics: np.ndarray, depth: np.ndarray
             ok = z > 0
             b_from_a, inliers = pose_from_matches(cam[ok], xy_b[ok], intrinsics)
             if b_from_a is not None and (best is None or len(inliers) > len(best[3])):
-                best = (a, b, b_from_a, inliers, xy_a[ok], xy_b[ok])
+                best = (a, b, b_from_a, inliers)
         if best is None:
             continue
-        a, b, b_from_a, inliers, xy_a, xy_b = best
+        a, b, b_from_a, inliers = best
         moved = world[a] @ np.linalg.inv(b_from_a)  # where b belongs
         world[i + 1 :] = (moved @ np.linalg.inv(world[b]))[None] @ world[i + 1 :]
-        links.append((a, b, xy_a[inliers], xy_b[inliers]))
         entry.update(bridged=True, via=[a, b], pnp_inliers=int(len(inliers)))
         placed.extend(range(i + 1, b + 1))
-    return world, links, report, placed
+    return world, report, placed
 
 
 
