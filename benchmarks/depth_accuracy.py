@@ -2,7 +2,7 @@
 
     python benchmarks/depth_accuracy.py [--sequences orbit forward pan shake 7scenes] [--finetune 0 50]
         [--methods dense network] [--camera-model auto] [--unknown-intrinsics] [--angles 1 0.5]
-        [--depth-sizes 0 320] [--points] [--colmap] [--input video|frames] [--seed 7] [--work DIR]
+        [--neighbours 3 4] [--depth-sizes 0 320] [--points] [--colmap] [--input video|frames] [--seed 7] [--work DIR]
         [--json rows.json]
 
 For every sequence — synthetic "room" scenes of the trajectory kinds forward, orbit, pan and shake
@@ -32,7 +32,8 @@ gap is the median over keyframes of the per-frame median scale divided by the gl
 the depth agrees in scale with the trajectory, above 1 where the reconstruction's depth is
 compressed against its own camera path (which no per-frame shape can show). `--angles` computes
 each dense run's depth again in this process with other minimum triangulation angles (how the
-default was chosen), `--depth-sizes` at other map sizes (timed: the dense depth alone), scored
+default was chosen), `--neighbours` with other counts of neighbouring keyframes on each side,
+`--depth-sizes` at other map sizes (timed: the dense depth alone), scored
 the same way.
 """
 
@@ -213,9 +214,11 @@ def scores(out: Path, sequence: Path) -> dict:
             "ate_pct": alignment["ate_pct_path"], "keyframes": summary.frames_total}
 
 
-def variant(out: Path, sequence: Path, *, angle: float | None = None, long_side: int = 0) -> dict:
+def variant(out: Path, sequence: Path, *, angle: float | None = None, neighbours: int | None = None,
+            long_side: int = 0) -> dict:
     """The dense depth computed again in this process on the run's own stages with another
-    minimum triangulation angle (`DepthOptions.min_angle_deg`) or map size (`--depth-size`), timed
+    minimum triangulation angle (`DepthOptions.min_angle_deg`), count of neighbours
+    (`DepthOptions.neighbours`) or map size (`--depth-size`), timed
     (the dense depth alone, no files written, on every core) and scored like `scores`; the run's
     files are left as they are."""
     import time
@@ -240,6 +243,8 @@ def variant(out: Path, sequence: Path, *, angle: float | None = None, long_side:
     options = depth.DepthOptions(depth_size=long_side)
     if angle is not None:
         options = replace(options, min_angle_deg=angle)
+    if neighbours is not None:
+        options = replace(options, neighbours=neighbours)
     tick = time.perf_counter()
     with threadpool_limits(1, user_api="blas"):  # as the depth stage runs it
         maps = list(depth.dense_depth(flows, rec.world_from_cam, colmap.read_camera(model), inference.depth, factors,
@@ -275,6 +280,9 @@ def main() -> None:
     parser.add_argument("--angles", type=float, nargs="*", default=[],
                         help="also compute the dense depth again on each dense run's stages with these minimum "
                              "triangulation angles (degrees), before any fine-tuning")
+    parser.add_argument("--neighbours", type=int, nargs="*", default=[],
+                        help="also compute the dense depth again on each dense run's stages with these counts of "
+                             "neighbouring keyframes on each side, before any fine-tuning")
     parser.add_argument("--depth-sizes", type=int, nargs="*", default=[],
                         help="also compute the dense depth again on each dense run's stages at these --depth-size "
                              "values (long side in pixels; 0: the working size), timed in this process")
@@ -318,6 +326,9 @@ def main() -> None:
                 for angle in args.angles:
                     rows.add({"sequence": name, "depth": f"dense, {angle:g}°", "camera_model": args.camera_model,
                               "finetune_steps": 0, **variant(out, sequence, angle=angle)})
+                for count in args.neighbours:
+                    rows.add({"sequence": name, "depth": f"dense, {count} neighbours", "finetune_steps": 0,
+                              "camera_model": args.camera_model, **variant(out, sequence, neighbours=count)})
                 for long_side in args.depth_sizes:
                     rows.add({"sequence": name, "depth": f"dense, --depth-size {long_side}", "finetune_steps": 0,
                               "camera_model": args.camera_model, **variant(out, sequence, long_side=long_side)})

@@ -164,7 +164,7 @@ def test_the_summary_says_how_much_of_the_depth_is_confident(orbit_result, orbit
     assert 0.2 < summary["depth"]["confident_share"] < 1.0
 
 
-def _two_view_triangulation(z: np.ndarray, baseline: float, noise_px: float, seed: int = 0):
+def _two_view_triangulation(z: np.ndarray, baseline: float, noise_px: float, seed: int = 0, chunk: int | None = None):
     """Pixels at depths z (n,) on the optical axis's plane seen from a camera moved `baseline`
     sideways and one moved -baseline, their matches disturbed by Gaussian noise of noise_px."""
     from flowcam_cli import depth
@@ -182,7 +182,8 @@ def _two_view_triangulation(z: np.ndarray, baseline: float, noise_px: float, see
         matched.append(projected[:, :2] / projected[:, 2:] + rng.normal(0, noise_px, (len(z), 2)))
         poses.append(pose)
     valid = [np.ones(len(z), bool)] * 2
-    return depth.triangulate_pixels(rays, matched, poses, k, valid), k
+    chunked = {} if chunk is None else {"chunk": chunk}
+    return depth.triangulate_pixels(rays, matched, poses, k, valid, **chunked), k
 
 
 def test_the_triangulation_knows_how_its_depth_is_conditioned():
@@ -222,3 +223,101 @@ def test_a_confident_pixel_is_one_whose_predicted_depth_error_is_small():
     doubtful = measured & (confidence < depth.CONFIDENT)
     assert 0.2 < confident.mean() < 0.8
     assert error[confident].mean() < depth.CONFIDENT_ERROR < error[doubtful].mean()
+
+
+def test_the_triangulation_is_the_same_chunk_by_chunk_and_reports_the_widest_angle():
+    """Pixels are triangulated a chunk at a time: any chunk size gives the same result; the
+    angle reported is the widest between the pixel's ray and a neighbour's ray to the point."""
+    z = np.linspace(2.0, 20.0, 4000)
+    whole, k = _two_view_triangulation(z, baseline=0.2, noise_px=0.3)
+    chunked, _ = _two_view_triangulation(z, baseline=0.2, noise_px=0.3, chunk=333)
+    for name, a, b in zip(whole._fields, whole, chunked):
+        assert np.array_equal(a, b), name
+    rng = np.random.default_rng(0)  # the helper's pixels
+    pixels = np.stack([rng.uniform(100, 540, len(z)), rng.uniform(80, 400, len(z))], 1)
+    point = (np.concatenate([pixels, np.ones((len(z), 1))], 1) @ np.linalg.inv(k).T) * whole.z[:, None]
+    widest = np.zeros(len(z))
+    for shift in (0.2, -0.2):
+        other = point - np.array([shift, 0.0, 0.0])  # the point from the neighbour's centre
+        cross = np.linalg.norm(np.cross(point, other), axis=1)
+        widest = np.maximum(widest, np.degrees(np.arctan2(cross, np.einsum("ij,ij->i", point, other))))
+    np.testing.assert_allclose(whole.angle, widest, rtol=1e-6)
+
+
+def test_the_cross_check_counts_the_neighbours_that_measured_a_point_and_agree():
+    """A point moved into a neighbour is checked against the depth that neighbour measured where
+    it lands: at that depth it agrees, 10 % off it does not, and where the neighbour measured
+    nothing (or the point leaves its view) it is not checked; any chunk size counts the same."""
+    from flowcam_cli import colmap, depth
+
+    height, width = 48, 64
+    k = np.array([[60.0, 0, 32], [0, 60.0, 24], [0, 0, 1]])
+    camera = colmap.make_camera("pinhole", (width, height), k)
+    pose = np.eye(4)
+    pose[0, 3] = -0.1  # cam_j_from_cam: the neighbour 0.1 to the right
+    measured_j = np.full(height * width, 3.0)  # it sees a wall at depth 3
+    measured_j[-width * 8:] = 0.0  # and measured nothing in its bottom 8 rows
+    error_j = np.full(height * width, 0.01)
+    rng = np.random.default_rng(2)
+    pixels = np.stack([rng.uniform(0, width, 500), rng.uniform(0, height, 500)], 1)
+    rays = np.concatenate([pixels, np.ones((500, 1))], 1) @ np.linalg.inv(k).T
+    off = rng.random(500) < 0.5
+    points = rays * np.where(off, 3.3, 3.0)[:, None]
+    args = (np.full(500, 0.01), [(pose, measured_j, error_j)], k, camera, (1.0, 1.0), (height, width))
+    consistent, checked = depth.cross_check(points, *args)
+    lands = (pose[:3, :3] @ points.T).T + pose[:3, 3]
+    u, v = lands[:, 0] / lands[:, 2] * k[0, 0] + k[0, 2], lands[:, 1] / lands[:, 2] * k[1, 1] + k[1, 2]
+    seen = (u >= 0) & (u < width) & (v >= 0) & (v < height - 8)
+    assert 100 < seen.sum() < 500
+    np.testing.assert_array_equal(checked, seen)
+    np.testing.assert_array_equal(consistent, seen & ~off)
+    again = depth.cross_check(points, *args, chunk=37)
+    np.testing.assert_array_equal(again[0], consistent)
+    np.testing.assert_array_equal(again[1], checked)
+
+
+def test_neighbour_flows_read_each_pair_once_through_the_cache():
+    """The keyframes of a sliding window chain the same flows: through a `OneWayCache` each
+    pair's flow one way is read once, and the chained flows are those read directly."""
+    from flowcam_cli import depth
+
+    class Flows:
+        reads = 0
+
+        def one_way(self, i, backward=False):
+            Flows.reads += 1
+            seeded = np.random.default_rng(2 * i + backward)
+            return seeded.normal(0, 0.3, (6, 8, 2)).astype(np.float32), seeded.random((6, 8)) > 0.1
+
+    frames = 10
+    cache = depth.OneWayCache(Flows(), 2 * (2 * 3 + 2 + 1))
+    for frame in range(frames):
+        direct = depth.neighbour_flows(Flows(), frame, frames, 3)
+        cached = depth.neighbour_flows(cache, frame, frames, 3)
+        assert [j for j, *_ in cached] == [j for j, *_ in direct]
+        for (_, flow_a, valid_a), (_, flow_b, valid_b) in zip(direct, cached):
+            np.testing.assert_array_equal(flow_a, flow_b)
+            np.testing.assert_array_equal(valid_a, valid_b)
+    Flows.reads = 0
+    cache = depth.OneWayCache(Flows(), 2 * (2 * 3 + 2 + 1))
+    for frame in range(frames):
+        depth.neighbour_flows(cache, frame, frames, 3)
+    assert Flows.reads == 2 * (frames - 1)  # every pair, both ways, once
+
+
+def test_the_network_fill_takes_each_cells_median_ratio():
+    """Each cell of the scale grid takes the median of its measured / network ratios (the lower
+    of the two middle ones for an even count), whatever the order they come in."""
+    from flowcam_cli.depth import network_fill
+
+    rng = np.random.default_rng(4)
+    network = np.full((10, 10), 2.0, np.float32)
+    measured = np.zeros(100)
+    at = rng.permutation(100)
+    ratios = [1.0] * 29 + [2.0, 3.0] + [4.0] * 29  # 60: the lower middle one is 2
+    measured[at[:60]] = 2.0 * np.array(ratios)
+    fill = network_fill(network, measured.reshape(10, 10), 1.0, rows=1, min_pixels=1)
+    np.testing.assert_allclose(fill, 2.0 * 2.0, rtol=1e-6)
+    measured[at[60]] = 2.0 * 5.0  # 61: the middle one is 3
+    fill = network_fill(network, measured.reshape(10, 10), 1.0, rows=1, min_pixels=1)
+    np.testing.assert_allclose(fill, 2.0 * 3.0, rtol=1e-6)

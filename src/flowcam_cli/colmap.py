@@ -137,7 +137,7 @@ def camera_record(camera: pycolmap.Camera) -> dict:
     return record
 
 
-def _is_pinhole(camera: pycolmap.Camera) -> bool:
+def is_pinhole(camera: pycolmap.Camera) -> bool:
     """A pinhole model, or a radial/OpenCV one whose coefficients are all zero (the same mapping)."""
     if camera.model.name in ("PINHOLE", "SIMPLE_PINHOLE"):
         return True
@@ -147,7 +147,7 @@ def _is_pinhole(camera: pycolmap.Camera) -> bool:
 
 def pinhole_pixels(camera: pycolmap.Camera, xy: np.ndarray) -> np.ndarray:
     """Pixels (m, 2) of a distorted camera as its undistorted pinhole (calibration_matrix) sees them."""
-    if _is_pinhole(camera) or not len(xy):
+    if is_pinhole(camera) or not len(xy):
         return np.asarray(xy, np.float64)
     k = np.array(camera.calibration_matrix(), np.float64)
     normalized = camera.cam_from_img(np.asarray(xy, np.float64))
@@ -156,7 +156,7 @@ def pinhole_pixels(camera: pycolmap.Camera, xy: np.ndarray) -> np.ndarray:
 
 def distorted_pixels(camera: pycolmap.Camera, xy: np.ndarray) -> np.ndarray:
     """The inverse of `pinhole_pixels`: pinhole pixels (m, 2) back to the camera's own."""
-    if _is_pinhole(camera) or not len(xy):
+    if is_pinhole(camera) or not len(xy):
         return np.asarray(xy, np.float64)
     k = np.array(camera.calibration_matrix(), np.float64)
     normalized = (np.asarray(xy, np.float64) - k[:2, 2]) / np.array([k[0, 0], k[1, 1]])

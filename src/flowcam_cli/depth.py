@@ -35,6 +35,9 @@ Written per keyframe into the output's depth/ folder: STEM.npy (float32 z-depth,
 STEM.confidence.png (uint8, confidence × 255) and preview/STEM.png (colours, not data); the
 export adds STEM.png (uint16, thousandths of a unit, 0 = invalid) at the written images' size
 and rewrites the confidence PNG at that size where it differs (`depth_pngs_at`).
+
+The module is longer than most: the triangulation, the cross-view check, the fill and the
+confidence share their constants and one sliding window of keyframes, and stay together.
 """
 
 from __future__ import annotations
@@ -49,17 +52,18 @@ from . import video
 from .errors import ConfigError, InputError
 from .workspace import read_record, tuning, write_json_atomic
 
-VERSION = 6  # 3: the network's depth scaled locally where it fills in; 4: measured from 0.5° of triangulation angle;
-# 5: from 0.02°, confidence lowered at depth edges; 6: confidence from the predicted depth error
+VERSION = 7  # 3: the network's depth scaled locally where it fills in; 4: measured from 0.5° of triangulation angle;
+# 5: from 0.02°, confidence lowered at depth edges; 6: confidence from the predicted depth error; 7: 4 neighbours a side
 DEPTH_UNIT_TARGET = 20.0  # the 99th percentile of the depth, in scene units
 PNG_UNIT = 1e-3  # a 16-bit depth PNG counts thousandths of a scene unit
-NEIGHBOURS = 2  # keyframes on each side the flow is chained to
+NEIGHBOURS = 4  # keyframes on each side the flow is chained to
 MIN_ANGLE_DEG = 0.02  # below, a triangulated depth is too ill-conditioned to count as measured (at 640 px, its
 # reprojection moves by about 0.1 px when its depth doubles: no flow resolves that)
 CONFIDENT_ERROR = 0.04  # the relative depth error the flow's noise predicts where the confidence is CONFIDENT
 AGREE_WEIGHT = 0.5  # a measured pixel none of its checking neighbours agrees with keeps 1 - this of its confidence
 MIN_FLOW_NOISE_PX = 0.05  # the least flow error a keyframe's residuals may claim
 MAX_REPROJECTION_PX = 1.5
+TRIANGULATION_CHUNK = 32768  # pixels triangulated at a time
 CONSISTENCY = 0.02  # relative depth difference a neighbour's measured depth may have, or
 CONSISTENCY_SIGMAS = 2.0  # this many times the two depths' predicted errors combined, up to CONFIDENT_ERROR
 FILL_CONFIDENCE = 0.2
@@ -142,7 +146,8 @@ def _compose(flow_ab: np.ndarray, valid_ab: np.ndarray, flow_bc: np.ndarray,
     """Flow a → c through b, and where both steps are consistent."""
     from .flow import warp
 
-    moved = warp(np.concatenate([flow_bc, valid_bc[..., None].astype(np.float32)], -1), flow_ab.astype(np.float32))
+    moved = warp(np.concatenate([flow_bc, valid_bc[..., None].astype(np.float32)], -1),
+                 np.asarray(flow_ab, np.float32))
     return flow_ab + moved[..., :2], valid_ab & (moved[..., 2] > 0.999)
 
 
@@ -162,37 +167,50 @@ def _grid(shape: tuple[int, int]) -> np.ndarray:
 def neighbour_flows(flows, frame: int, frames: int, neighbours: int = NEIGHBOURS,
                     piece: np.ndarray | None = None) -> list[tuple[int, np.ndarray, np.ndarray]]:
     """(neighbour, flow frame → neighbour (h, w, 2), valid (h, w)) for up to `neighbours`
-    keyframes on each side, chaining consecutive flows; with `piece` (frame,), the model each
-    keyframe belongs to, only through keyframes of the frame's own model (the cameras of two
-    models are not in one frame)."""
+    keyframes on each side, chaining consecutive flows (`flows.one_way`: a `FlowSet` or a
+    `OneWayCache` of one); with `piece` (frame,), the model each keyframe belongs to, only
+    through keyframes of the frame's own model (the cameras of two models are not in one frame)."""
     same = (lambda j: True) if piece is None else (lambda j: piece[j] == piece[frame])
     out = []
     flow = valid = None
     for k in range(frame, min(frames - 1, frame + neighbours)):  # forwards
         if not same(k + 1):
             break
-        pair = flows.pair(k)
-        f, v = pair.forward_px[0], pair.forward_valid[0]
+        f, v = flows.one_way(k)
         flow, valid = (f, v) if flow is None else _compose(flow, valid, f, v)
         out.append((k + 1, flow, valid))
     flow = valid = None
     for k in range(frame - 1, max(-1, frame - 1 - neighbours), -1):  # backwards: pair k joins k and k + 1
         if not same(k):
             break
-        pair = flows.pair(k)
-        f, v = pair.backward_px[0], pair.backward_valid[0]
+        f, v = flows.one_way(k, backward=True)
         flow, valid = (f, v) if flow is None else _compose(flow, valid, f, v)
         out.append((k, flow, valid))
     return out
 
 
-def _project(points: np.ndarray, pose: np.ndarray, k: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Points (n, 3) moved by `pose` (4, 4) into another camera: their depth there (n,), whether
-    they lie in front of it, and their pinhole pixels (n, 2) under K (whose last row is 0 0 1)."""
-    projection = points @ (k @ pose[:3, :3]).T + k @ pose[:3, 3]
-    depth = projection[:, 2]
-    front = depth > 1e-9
-    return depth, front, projection[:, :2] / np.where(front, depth, 1.0)[:, None]
+class OneWayCache:
+    """A `FlowSet`'s `one_way` flows, each read from disk once while the last `size` read are
+    kept (the keyframes of a sliding window chain the same pairs); safe across threads."""
+
+    def __init__(self, flows, size: int):
+        import threading
+        from collections import OrderedDict
+
+        self.flows, self.size, self.kept, self.lock = flows, size, OrderedDict(), threading.Lock()
+
+    def one_way(self, i: int, backward: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        key = (i, backward)
+        with self.lock:
+            if key in self.kept:
+                self.kept.move_to_end(key)
+                return self.kept[key]
+        value = self.flows.one_way(i, backward)
+        with self.lock:
+            self.kept[key] = value
+            while len(self.kept) > self.size:
+                self.kept.popitem(last=False)
+        return value
 
 
 class Triangulation(NamedTuple):
@@ -206,51 +224,64 @@ class Triangulation(NamedTuple):
 
 
 def triangulate_pixels(rays: np.ndarray, matched: list[np.ndarray], neighbours_from_cam: list[np.ndarray],
-                       k: np.ndarray, valid: list[np.ndarray]) -> Triangulation:
+                       k: np.ndarray, valid: list[np.ndarray], chunk: int = TRIANGULATION_CHUNK) -> Triangulation:
     """Depth along each ray (n, 3: z = 1 directions in the keyframe's camera) from its matched
     pixels (n, 2) in the neighbours (cam_j_from_cam (4, 4) each; pinhole K), by least squares
     over the neighbours where `valid`, with what conditions it (`Triangulation`): over the
     neighbours it reprojects into within MAX_REPROJECTION_PX, the root of the summed squared
     motion of its reprojection per unit of log depth (a flow error of s px then moves the depth
-    by about s / sensitivity of itself) and the summed squared residuals."""
+    by about s / sensitivity of itself) and the summed squared residuals. Pixels are independent:
+    they are worked through `chunk` at a time, which keeps the temporaries in the cores' caches."""
+    parts = [_triangulate(rays[s:s + chunk], [q[s:s + chunk] for q in matched], neighbours_from_cam, k,
+                          [ok[s:s + chunk] for ok in valid]) for s in range(0, len(rays), chunk)]
+    if len(parts) == 1:
+        return parts[0]
+    return Triangulation(*(np.concatenate(column) for column in zip(*parts)))
+
+
+def _triangulate(rays: np.ndarray, matched: list[np.ndarray], neighbours_from_cam: list[np.ndarray],
+                 k: np.ndarray, valid: list[np.ndarray]) -> Triangulation:
+    """`triangulate_pixels` on one chunk of pixels (coordinates as rows: each a contiguous array)."""
     n = len(rays)
+    rows = np.ascontiguousarray(rays.T)  # (3, n)
     a_sum = np.zeros(n)
     b_sum = np.zeros(n)
-    directions = []
+    directions, pixels = [], []
     for q, pose, ok in zip(matched, neighbours_from_cam, valid):
         rot, t = pose[:3, :3], pose[:3, 3]
-        projected_dir = rays @ (k @ rot).T  # (n, 3): K R r; the point at depth z projects to z K R r + K t
+        projected_dir = (k @ rot) @ rows  # (3, n): K R r; the point at depth z projects to z K R r + K t
+        qx, qy = q.T.copy()
         directions.append(projected_dir)
+        pixels.append((qx, qy))
         kt = k @ t
-        for axis in (0, 1):
-            a = q[:, axis] * projected_dir[:, 2] - projected_dir[:, axis]
-            b = q[:, axis] * kt[2] - kt[axis]
+        for axis, coordinate in ((0, qx), (1, qy)):
+            a = coordinate * projected_dir[2] - projected_dir[axis]
+            b = coordinate * kt[2] - kt[axis]
             a_sum += np.where(ok, a * a, 0.0)
             b_sum += np.where(ok, a * b, 0.0)
     z = np.where(a_sum > 1e-12, -b_sum / np.maximum(a_sum, 1e-12), 0.0)
-    angle = np.zeros(n)
+    cos_best = np.ones(n)  # |cos| of the widest triangulation angle so far (1: none)
     agree = np.zeros(n, np.int64)
     sensitivity, residual = np.zeros(n), np.zeros(n)
-    points = rays * z[:, None]
-    length2 = np.einsum("ij,ij->i", points, points)
-    for q, pose, ok, projected_dir in zip(matched, neighbours_from_cam, valid, directions):
-        moved = projected_dir * z[:, None]  # d(projection) / d(log z)
-        projection = moved + k @ pose[:3, 3]
-        front = projection[:, 2] > 1e-9
-        w = np.where(front, projection[:, 2], 1.0)
-        u, v = projection[:, 0] / w, projection[:, 1] / w
-        squared = (u - q[:, 0]) ** 2 + (v - q[:, 1]) ** 2
+    points = rows * z
+    length2 = points[0] * points[0] + points[1] * points[1] + points[2] * points[2]
+    for (qx, qy), pose, ok, projected_dir in zip(pixels, neighbours_from_cam, valid, directions):
+        moved = projected_dir * z  # d(projection) / d(log z)
+        projection = moved + (k @ pose[:3, 3])[:, None]
+        front = projection[2] > 1e-9
+        w = np.where(front, projection[2], 1.0)
+        u, v = projection[0] / w, projection[1] / w
+        squared = (u - qx) ** 2 + (v - qy) ** 2
         fits = ok & front & (squared <= MAX_REPROJECTION_PX ** 2)
-        du, dv = (moved[:, 0] - u * moved[:, 2]) / w, (moved[:, 1] - v * moved[:, 2]) / w
+        du, dv = (moved[0] - u * moved[2]) / w, (moved[1] - v * moved[2]) / w
         sensitivity += np.where(fits, du * du + dv * dv, 0.0)
         residual += np.where(fits, squared, 0.0)
         centre = -pose[:3, :3].T @ pose[:3, 3]  # the neighbour's centre in this camera
-        along = points @ centre  # cos of the angle between p and c - p, without forming c - p
+        along = centre @ points  # cos of the angle between p and c - p, without forming c - p
         cos = (along - length2) / (np.sqrt(length2 * np.maximum(centre @ centre - 2 * along + length2, 0)) + 1e-12)
-        theta = np.degrees(np.arccos(np.clip(-cos, -1, 1)))  # angle between the two rays at the point
-        theta = np.minimum(theta, 180 - theta)
-        angle = np.where(fits, np.maximum(angle, theta), angle)
+        cos_best = np.where(fits, np.minimum(cos_best, np.abs(cos)), cos_best)  # the acute angle between the rays
         agree += fits
+    angle = np.degrees(np.arccos(np.minimum(cos_best, 1.0)))
     z = np.where(z > 0, z, 0.0)
     return Triangulation(z, angle, agree, np.sqrt(sensitivity), residual)
 
@@ -327,12 +358,14 @@ def network_fill(network: np.ndarray, measured: np.ndarray, fallback_scale: floa
     ys, xs = np.nonzero(ok)
     ratio = np.log(measured[ok] / network[ok])
     cell = np.minimum(ys * rows // height, rows - 1) * cols + np.minimum(xs * cols // width, cols - 1)
-    order = np.lexsort((ratio, cell))
+    by_cell = ratio[np.argsort(cell.astype(np.int16 if rows * cols < 2 ** 15 else np.int64), kind="stable")]
     counts = np.bincount(cell, minlength=rows * cols)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     known = counts >= min_pixels
     grid = np.zeros(rows * cols, np.float32)
-    grid[known] = ratio[order][starts[known] + (counts[known] - 1) // 2]  # each cell's median
+    for c in np.flatnonzero(known):  # each cell's median (the lower one of an even count)
+        middle = (counts[c] - 1) // 2
+        grid[c] = np.partition(by_cell[starts[c]:starts[c] + counts[c]], middle)[middle]
     known, grid = known.reshape(rows, cols), grid.reshape(rows, cols)
     if not known.any():
         return network * float(np.exp(np.median(ratio)))
@@ -354,10 +387,11 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
     camera, or smaller, where a map pixel takes the mean flow of the working pixels it covers
     where all of them are valid) (see the module docstring). Measured maps are kept for a sliding window only, for the
     geometric consistency check. `piece` (frame,): the model of each keyframe, when the video
-    came apart (neighbours only within a model). With `workers` > 1, `workers` - 1 threads
-    triangulate the keyframes after the window while this one checks and fills (numpy releases
-    the GIL; `write_depth` holds numpy's BLAS to one thread meanwhile, whose threads only spin on
-    these tall, thin products); the maps are the same either way."""
+    came apart (neighbours only within a model). With `workers` > 1, `workers` threads
+    triangulate the keyframes after the window while this one checks and fills, a lighter part
+    that leaves its core mostly to them (numpy releases the GIL; `write_depth` holds numpy's BLAS
+    to one thread meanwhile, whose threads only spin on these tall, thin products). Each
+    consecutive pair's flow is read once (`OneWayCache`). The maps are the same either way."""
     from concurrent.futures import ThreadPoolExecutor
 
     from . import colmap
@@ -371,10 +405,11 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
     pinhole = colmap.pinhole_pixels(camera, grid)
     rays = np.concatenate([pinhole, np.ones((len(grid), 1))], 1) @ np.linalg.inv(k).T
     cam_from_world = np.linalg.inv(world_from_cam)
+    cache = OneWayCache(flows, 2 * (2 * neighbours + workers + 1))  # both ways over the keyframes in flight
 
     def triangulated(f: int):
         matched, poses, valid, near = [], [], [], []
-        for j, flow, ok in neighbour_flows(flows, f, frames, neighbours, piece):
+        for j, flow, ok in neighbour_flows(cache, f, frames, neighbours, piece):
             if out_size != tuple(size):
                 flow, ok = video.resize(flow, out_size), video.resize(ok.astype(np.float32), out_size) > 0.999
             matched.append(colmap.pinhole_pixels(camera, grid + flow.reshape(-1, 2).astype(np.float64)))
@@ -387,10 +422,10 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
             empty = np.zeros(len(grid))
             found = Triangulation(empty, empty, np.zeros(len(grid), np.int64), empty, empty)
         measured = (found.z > 0) & (found.agree >= 1) & (found.angle >= min_angle)
-        return found, near, measured, predicted_error(found, measured)
+        return near, measured, predicted_error(found, measured), np.where(measured, found.z, 0.0)
 
-    pool = ThreadPoolExecutor(workers - 1, thread_name_prefix="depth") if workers > 1 else None
-    raw: dict = {}  # keyframe → its triangulation, or the future of it
+    pool = ThreadPoolExecutor(workers, thread_name_prefix="depth") if workers > 1 else None
+    raw: dict = {}  # keyframe → (its neighbours, measured, predicted error, measured depth), or the future of it
 
     def start(f: int):
         if f not in raw:
@@ -407,26 +442,15 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
             if pool is not None:
                 for ahead in range(f, min(frames, f + neighbours + workers)):
                     start(ahead)
-            found, near, measured, error = measure(f)
-            z = found.z
+            near, measured, error, z = measure(f)
             consistent, checked = np.zeros(len(z), np.int64), np.zeros(len(z), np.int64)
-            points = rays * z[:, None]
+            at = np.flatnonzero(measured)  # only a measured pixel's agreement counts
+            others = []
             for j in near:
-                other, _, ok_j, error_j = measure(j)
-                zj = other.z
-                pose = cam_from_world[j] @ world_from_cam[f]
-                seen_at, front, pixel = _project(points, pose, k)
-                distorted = colmap.distorted_pixels(camera, pixel)
-                col = np.floor(distorted[:, 0] * sx).astype(np.int64)
-                row = np.floor(distorted[:, 1] * sy).astype(np.int64)
-                inside = front & (col >= 0) & (col < width) & (row >= 0) & (row < height)
-                flat = np.where(inside, row * width + col, 0)
-                there = np.where(inside & ok_j[flat], zj[flat], 0.0)
-                tolerance = np.clip(CONSISTENCY_SIGMAS * np.sqrt(error ** 2 + error_j[flat] ** 2), CONSISTENCY,
-                                    CONFIDENT_ERROR)
-                agrees = np.abs(there - seen_at) <= tolerance * np.maximum(seen_at, 1e-9)
-                consistent += (there > 0) & agrees
-                checked += there > 0
+                _, _, error_j, measured_j = measure(j)
+                others.append((cam_from_world[j] @ world_from_cam[f], measured_j, error_j))
+            consistent[at], checked[at] = cross_check(rays[at] * z[at, None], error[at], others, k, camera,
+                                                      (sx, sy), (height, width))
             keep = measured & (consistent >= 1)
             depth = np.where(keep, z, 0.0).reshape(height, width)
             network = upsample_depth(network_depth[f], out_size)
@@ -441,6 +465,47 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
     finally:
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)
+
+
+def cross_check(points: np.ndarray, error: np.ndarray, others: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+                k: np.ndarray, camera, scale: tuple[float, float], shape: tuple[int, int],
+                chunk: int = TRIANGULATION_CHUNK) -> tuple[np.ndarray, np.ndarray]:
+    """COLMAP's geometric consistency for points (n, 3) of a keyframe, in its camera, whose depths
+    have the predicted relative errors `error` (n,): for each neighbour in `others` —
+    (cam_j_from_cam (4, 4), its measured depth (h * w,), 0 where none, and that depth's predicted
+    errors (h * w,)) — the point is moved into it and looked up in its map of `shape` (h, w),
+    whose pixels are `scale` (sx, sy) of the camera's. Returns (n,) each: how many neighbours
+    agree with the point's depth there within CONSISTENCY, or CONSISTENCY_SIGMAS x the two
+    predicted errors combined where that is more, up to CONFIDENT_ERROR; and how many had
+    measured a depth there. Worked through `chunk` points at a time (see `triangulate_pixels`)."""
+    from . import colmap
+
+    height, width = shape
+    sx, sy = scale
+    pinhole = colmap.is_pinhole(camera)
+    consistent, checked = np.zeros(len(points), np.int64), np.zeros(len(points), np.int64)
+    for s in range(0, len(points), chunk):
+        rows = np.ascontiguousarray(points[s:s + chunk].T)  # (3, m)
+        own_error2 = error[s:s + chunk] ** 2
+        for pose, measured_j, error_j in others:
+            projection = (k @ pose[:3, :3]) @ rows + (k @ pose[:3, 3])[:, None]
+            seen_at = projection[2]
+            front = seen_at > 1e-9
+            w = np.where(front, seen_at, 1.0)
+            x, y = projection[0] / w, projection[1] / w
+            if not pinhole:
+                x, y = colmap.distorted_pixels(camera, np.stack([x, y], 1)).T
+            col = np.floor(x * sx).astype(np.int64)
+            row = np.floor(y * sy).astype(np.int64)
+            inside = front & (col >= 0) & (col < width) & (row >= 0) & (row < height)
+            flat = np.where(inside, row * width + col, 0)
+            there = np.where(inside, measured_j[flat], 0.0)
+            tolerance = np.clip(CONSISTENCY_SIGMAS * np.sqrt(own_error2 + error_j[flat] ** 2), CONSISTENCY,
+                                CONFIDENT_ERROR)
+            agrees = np.abs(there - seen_at) <= tolerance * np.maximum(seen_at, 1e-9)
+            consistent[s:s + chunk] += (there > 0) & agrees
+            checked[s:s + chunk] += there > 0
+    return consistent, checked
 
 
 def depth_edges(depth: np.ndarray, span: int = EDGE_SPAN, step: float = EDGE_STEP) -> np.ndarray:

@@ -146,10 +146,25 @@ def make_flow_estimator(method: str = "dis", *, preset: str = "medium", weights=
     raise ConfigError(f"unknown flow method {method!r}", f"choose one of {', '.join(FLOW_METHODS)}")
 
 
+_PIXEL_GRIDS: dict = {}
+
+
+def _pixel_grid(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """float32 column and row indices (height, width) each, kept for the last size asked for
+    (read-only: callers only add to them)."""
+    grid = _PIXEL_GRIDS.get((height, width))
+    if grid is None:
+        grid = np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
+        for values in grid:
+            values.flags.writeable = False
+        _PIXEL_GRIDS.clear()
+        _PIXEL_GRIDS[(height, width)] = grid
+    return grid
+
+
 def warp(image: np.ndarray, flow_px: np.ndarray) -> np.ndarray:
     """Sample `image` (height, width[, c]) at p + flow(p), bilinear, border replicated."""
-    height, width = flow_px.shape[:2]
-    grid_x, grid_y = np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
+    grid_x, grid_y = _pixel_grid(*flow_px.shape[:2])
     return cv2.remap(
         image, grid_x + flow_px[..., 0], grid_y + flow_px[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
     )
@@ -370,6 +385,12 @@ class FlowSet:
 
     def pair(self, i: int) -> PairFlow:
         return self.window(i, i + 2)
+
+    def one_way(self, i: int, backward: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Pair i's flow one way — keyframe i to i + 1, or `backward` — float32 (h, w, 2), and
+        where it is consistent (h, w) bool."""
+        side = "backward" if backward else "forward"
+        return self._array(f"{side}_px")[i].astype(np.float32), self._array(f"{side}_valid")[i]
 
     def save(self) -> None:
         import json
