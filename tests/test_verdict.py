@@ -67,7 +67,9 @@ def test_an_untrained_networks_disagreement_is_a_note_that_lowers_neither_verdic
     truth = {n: seq.world_from_cam[i] for n, i in enumerate(summary["keyframes"]["indices"])}
     ate = evaluate_trajectory(read_trajectory(out), truth)["ate_pct_path"]
     assert ate < 5.0, ate  # measured: 2.3 %, the same as with the shipped model (the poses are the mapper's)
-    assert summary["depth_verdict"]["overall"] == ("good" if summary["depth"]["measured_share"] >= 0.6 else "weak")
+    sure = (summary["depth"]["measured_share"] >= verdict.MIN_MEASURED_SHARE
+            and summary["depth"]["confident_share"] >= verdict.MIN_CONFIDENT_SHARE)
+    assert summary["depth_verdict"]["overall"] == ("good" if sure else "weak")
 
 
 def test_unadjusted_poses_are_weak_and_the_depth_no_better():
@@ -94,6 +96,21 @@ def test_the_depth_is_weak_where_an_unreliable_network_fills_most_of_it():
     assert verdict.assess_depth(good, {}, None).overall == "weak"  # the network's depth alone, not compared
     assert verdict.assess_depth(good, {"measured_share": 0.9}, 0.1).overall == "good"
     assert verdict.assess_depth(failed, {"measured_share": 0.9}, 0.9).overall == "failed"
+
+
+def test_dense_depth_confident_about_almost_nothing_is_weak():
+    """Measured but hardly anywhere confident (a pan: too little parallax for a small predicted
+    error) is as good as unmeasured: weak unless the network's depth describes the scene."""
+    good = verdict.Verdict("good")
+    unsure = {"measured_share": 0.9, "confident_share": verdict.MIN_CONFIDENT_SHARE / 2,
+              "confident_predicted_error": 0.04}
+    weak = verdict.assess_depth(good, unsure, 0.1)
+    assert weak.overall == "weak" and "under 4 % for only 5 %" in weak.checks[0]["reason"]
+    assert verdict.assess_depth(good, unsure, 0.9).overall == "good"  # the network's fill agrees with the points
+    sure = {**unsure, "confident_share": 2 * verdict.MIN_CONFIDENT_SHARE}
+    assert verdict.assess_depth(good, sure, 0.1).overall == "good"
+    network_only = {"measured_share": 0.9, "confident_share": 0.0}  # no predicted error: not the dense depth's share
+    assert verdict.assess_depth(good, network_only, 0.1).overall == "good"
 
 
 def test_a_broken_focal_is_never_called_good(tmp_path):

@@ -8,8 +8,8 @@ next, whether the video came apart, whether the poses were adjusted at all. `fai
 run with its reasons; `weak` warns with them. Whether the network's own poses, depth and focal
 sweep agree with the result is a note about the network: it lowers neither verdict (a network unsuited to a video says nothing about poses the
 global mapper found without it). The depth's verdict follows the poses' (its maps are made from
-those cameras), how much of it multi-view geometry measured and, for the rest, whether the
-network's depth describes the scene (`assess_depth`).
+those cameras), how much of it multi-view geometry measured and how much of that it is confident
+about and, for the rest, whether the network's depth describes the scene (`assess_depth`).
 
 The bounds were set on the sequences benchmarks/README.md reports ("The verdicts"), where a
 `good` run is within 2x of the better COLMAP mapper's ATE.
@@ -66,6 +66,7 @@ def network_depth_agreement(rec, depth: np.ndarray, size: tuple[int, int]) -> fl
 
 MIN_DEPTH_AGREEMENT = 0.35  # below it, the network's depth maps do not describe the scene
 MIN_MEASURED_SHARE = 0.6  # of the depth maps' pixels measured by multi-view geometry: below it the network's share counts
+MIN_CONFIDENT_SHARE = 0.1  # of the dense depth's pixels confident (a small predicted error): below it, as if unmeasured
 
 @dataclass
 class Verdict:
@@ -182,18 +183,29 @@ def assess_depth(poses: Verdict, depth_stats: dict, agreement: float | None) -> 
     """The depth maps' verdict: no better than the poses' (the maps are triangulated with those
     cameras), and weak where the network's depth fills much of them and does not describe the
     scene: multi-view geometry measured less than MIN_MEASURED_SHARE of the pixels (or none:
-    --depth-method network, a static camera) while the network's depth agrees with the refined
-    points for less than MIN_DEPTH_AGREEMENT of them (`agreement`; None: not compared)."""
+    --depth-method network, a static camera), or predicts a small error (the dense depth's
+    `confident_share`) for less than MIN_CONFIDENT_SHARE of them (too little parallax: a pan),
+    while the network's depth agrees with the refined points for less than MIN_DEPTH_AGREEMENT
+    of them (`agreement`; None: not compared)."""
     checks = [{"level": "weak", "reason": f"the poses are {poses.overall}"}] if poses.overall != "good" else []
     share = depth_stats.get("measured_share")
+    confident = depth_stats.get("confident_share") if "confident_predicted_error" in depth_stats else None
     agreement = float("nan") if agreement is None else float(agreement)
     trusted = bool(np.isfinite(agreement) and agreement >= MIN_DEPTH_AGREEMENT)
-    if (share is None or share < MIN_MEASURED_SHARE) and not trusted:
-        measured = ("no multi-view depth was measured" if share is None else
-                    f"multi-view geometry measured {100 * share:.0f} % of the pixels")
+    unsure = confident is not None and confident < MIN_CONFIDENT_SHARE
+    if (share is None or share < MIN_MEASURED_SHARE or unsure) and not trusted:
         network = (f"agrees with the refined points for only {100 * agreement:.0f} % of them"
                    if np.isfinite(agreement) else "was not compared with the refined points")
-        checks.append({"level": "weak", "reason": f"{measured}; the rest is the network's depth, which {network}"})
+        if share is None or share < MIN_MEASURED_SHARE:
+            measured = ("no multi-view depth was measured" if share is None else
+                        f"multi-view geometry measured {100 * share:.0f} % of the pixels")
+            reason = f"{measured}; the rest is the network's depth, which {network}"
+        else:
+            error = 100 * depth_stats["confident_predicted_error"]
+            reason = (f"multi-view geometry predicts a depth error under {error:.0f} % for only "
+                      f"{100 * confident:.0f} % of the pixels (too little parallax); the network's depth, "
+                      f"which fills where it measured nothing, {network}")
+        checks.append({"level": "weak", "reason": reason})
     overall = "failed" if poses.overall == "failed" else ("weak" if checks else "good")
     return Verdict(overall, checks, measured={"measured_share": share, "network_depth_agreement": agreement})
 
