@@ -203,11 +203,12 @@ def assess_depth(poses: Verdict, depth_stats: dict, agreement: float | None) -> 
         else:
             error = 100 * depth_stats["confident_predicted_error"]
             reason = (f"multi-view geometry predicts a depth error under {error:.0f} % for only "
-                      f"{100 * confident:.0f} % of the pixels (too little parallax); the network's depth, "
+                      f"{100 * confident:.0f} % of the pixels (too little parallax, or too noisy a flow); the network's depth, "
                       f"which fills where it measured nothing, {network}")
         checks.append({"level": "weak", "reason": reason})
     overall = "failed" if poses.overall == "failed" else ("weak" if checks else "good")
-    return Verdict(overall, checks, measured={"measured_share": share, "network_depth_agreement": agreement})
+    return Verdict(overall, checks, measured={"measured_share": share, "confident_share": confident,
+                                              "network_depth_agreement": agreement})
 
 
 def mapper_doubts(rec, usable: bool, frames: int) -> list[str]:
