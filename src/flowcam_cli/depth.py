@@ -233,7 +233,7 @@ def triangulate_pixels(rays: np.ndarray, matched: list[np.ndarray], neighbours_f
     by about s / sensitivity of itself) and the summed squared residuals. Pixels are independent:
     they are worked through `chunk` at a time, which keeps the temporaries in the cores' caches."""
     parts = [_triangulate(rays[s:s + chunk], [q[s:s + chunk] for q in matched], neighbours_from_cam, k,
-                          [ok[s:s + chunk] for ok in valid]) for s in range(0, len(rays), chunk)]
+                          [ok[s:s + chunk] for ok in valid]) for s in range(0, max(len(rays), 1), chunk)]
     if len(parts) == 1:
         return parts[0]
     return Triangulation(*(np.concatenate(column) for column in zip(*parts)))
