@@ -1,7 +1,7 @@
 """What each start of the reconstruction is worth, and whether the held-out signal can tell.
 
     python benchmarks/candidates.py [--sequences NAME ...] [--no-intrinsics] [--runs 3] [--held-out-share 0.2]
-        [--configs all default before no-sequential rotation rotation2 stride3 ...] [--colmap-runs 3] [--work DIR] [--json F]
+        [--configs all default before no-sequential rotation rotation2 stride3 rootsift ...] [--colmap-runs 3] [--work DIR] [--json F]
 
 For every sequence (default: the real ones in ../shared/data but the static EuRoC clip, and the
 synthetic kinds forward, orbit, pan and shake of compare_colmap.py) it runs `flowcam poses
@@ -59,6 +59,8 @@ CONFIGS = {  # the reconstruction's options of each way of choosing a start
     # every third frame a keyframe (the neighbours of fast rotation, farther apart), with and without their matches
     "stride3": lambda share: {"held_out_share": share, "stride": 3},
     "stride3-no-sequential": lambda share: {"held_out_share": share, "stride": 3, "sequential": 0},
+    # RootSIFT, a descriptor per orientation (`MatchingOptions.every_orientation`, off by default)
+    "rootsift": lambda share: {"held_out_share": share, "every_orientation": True},
 }
 
 

@@ -10,10 +10,9 @@ from flowcam_cli import flow, matching
 
 def _verified_matches(image_a, image_b, intrinsics):
     """matching.py's verified SIFT matches between two images, as matched pixels xy_a, xy_b."""
-    (xy_a, desc_a), (xy_b, desc_b) = matching.extract_features(image_a), matching.extract_features(image_b)
-    m = matching.verify(xy_a, xy_b, matching.ratio_matches(desc_a, desc_b), intrinsics,
-                        (image_a.shape[1], image_a.shape[0]))
-    return xy_a[m[:, 0]].astype(np.float64), xy_b[m[:, 1]].astype(np.float64)
+    a, b = matching.extract_features(image_a), matching.extract_features(image_b)
+    m = matching.verify(a.xy, b.xy, matching.keypoint_matches(a, b), intrinsics, (image_a.shape[1], image_a.shape[0]))
+    return a.xy[m[:, 0]].astype(np.float64), b.xy[m[:, 1]].astype(np.float64)
 
 
 def test_sift_matches_and_pnp_recover_a_wide_baseline_pose():
@@ -60,18 +59,65 @@ def test_retrieval_pairs_revisits_and_does_not_depend_on_how_many_rows_are_score
 
 def test_keypoints_are_one_per_position_so_no_3d_point_is_written_twice():
     """OpenCV's SIFT repeats a keypoint for every dominant orientation; matched on both sides,
-    such a pair became two 3D points with the same position and separate observations."""
+    such a pair became two 3D points with the same position and separate observations. With
+    `every_orientation` each orientation keeps its (RootSIFT) descriptor, owned by its position's
+    keypoint, the strongest there."""
     import cv2
 
     from flowcam_cli.training import synthetic
 
     image = synthetic.render_sequence("orbit", "room", n_frames=2, width=320, height=240, seed=1).images[0]
-    raw = cv2.SIFT_create(nfeatures=matching.MAX_FEATURES, contrastThreshold=0.02).detect(
+    raw, raw_desc = cv2.SIFT_create(nfeatures=matching.MAX_FEATURES, contrastThreshold=0.02).detectAndCompute(
         cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), None)
-    raw_xy = np.array([k.pt for k in raw])
+    raw_xy = np.array([k.pt for k in raw], np.float32) + 0.5
     assert len(np.unique(raw_xy, axis=0)) < len(raw_xy)  # the image does hold repeated keypoints
-    xy, desc = matching.extract_features(image)
-    assert len(np.unique(xy, axis=0)) == len(xy) == len(desc) == len(np.unique(raw_xy, axis=0))
+    plain = matching.extract_features(image)
+    assert len(np.unique(plain.xy, axis=0)) == len(plain.xy) == len(plain.descriptors) == len(np.unique(raw_xy, axis=0))
+    features = matching.extract_features(image, every_orientation=True)
+    xy = features.xy
+    assert np.array_equal(xy, plain.xy)
+    assert len(features.descriptors) == len(features.owner) == len(raw)
+    assert np.array_equal(xy[features.owner], raw_xy)  # every descriptor owned by the keypoint at its place
+    assert np.array_equal(features.descriptors, matching.root_sift(raw_desc))
+    response = np.array([k.response for k in raw])
+    strongest = [np.flatnonzero(features.owner == i)[np.argmax(response[features.owner == i])] for i in range(len(xy))]
+    assert np.all(np.diff(strongest) > 0)  # keypoints in OpenCV's order of each position's strongest
+
+
+def test_root_sift_compares_descriptors_by_the_hellinger_kernel():
+    """RootSIFT's squared distance is 512² (2 − 2 Σ √(p q)) for L1-normalised p, q, up to rounding."""
+    rng = np.random.default_rng(5)
+    a, b = rng.integers(0, 160, (2, 50, 128))
+    ra, rb = matching.root_sift(a).astype(np.float64), matching.root_sift(b).astype(np.float64)
+    p, q = a / a.sum(1, keepdims=True), b / b.sum(1, keepdims=True)
+    hellinger = 512 ** 2 * (2 - 2 * np.sqrt(p * q).sum(1))
+    assert np.allclose(((ra - rb) ** 2).sum(1), hellinger, rtol=0.02)
+    assert np.allclose((ra ** 2).sum(1), 512 ** 2, rtol=0.01)
+
+
+def test_keypoint_matches_are_one_to_one_by_nearest_descriptor():
+    """Two orientations of one keypoint matched to two keypoints of the other view keep only the
+    nearer match; matches come out nearest first, as keypoint indices."""
+    rng = np.random.default_rng(6)
+    base = rng.integers(0, 256, (4, 128)).astype(np.int64)
+
+    def near(d, step):
+        out = d.copy()
+        out[:step] = np.clip(out[:step] + 3, 0, 255)
+        return out
+
+    # a: keypoint 0 with two orientations (descriptors 0 and 1), keypoints 1, 2
+    a = matching.KeyframeFeatures(np.zeros((3, 2), np.float32), np.stack([base[0], base[1], base[2], base[3]]).astype(np.uint8),
+                                  np.array([0, 0, 1, 2]), True)
+    # b: keypoint 0 like a's first orientation (far), keypoint 1 like its second (near), keypoint 2 like a's keypoint 1
+    b = matching.KeyframeFeatures(np.zeros((3, 2), np.float32),
+                                  np.stack([near(base[0], 40), near(base[1], 2), near(base[2], 10)]).astype(np.uint8),
+                                  np.array([0, 1, 2]), True)
+    assert len(matching.ratio_matches(a.descriptors, b.descriptors)) == 3  # both orientations match something
+    found = matching.keypoint_matches(a, b)
+    assert found.tolist() == [[0, 1], [1, 2]]
+    plain = matching.KeyframeFeatures(a.xy, a.descriptors, np.arange(4)), matching.KeyframeFeatures(b.xy, b.descriptors, np.arange(3))
+    assert np.array_equal(matching.keypoint_matches(*plain), matching.ratio_matches(a.descriptors, b.descriptors))
 
 
 def _union_find_roots(count, first, second):
@@ -120,7 +166,7 @@ def test_the_ratio_test_by_one_matrix_product_gives_opencvs_matches():
     from flowcam_cli.training import synthetic
 
     seq = synthetic.render_sequence("orbit", "room", n_frames=2, width=320, height=240, seed=1)
-    (_, desc_a), (_, desc_b) = (matching.extract_features(image) for image in seq.images)
+    desc_a, desc_b = (matching.extract_features(image).descriptors for image in seq.images)
     assert len(desc_a) > 100 and len(desc_b) > 100
     found = matching.ratio_matches(desc_a, desc_b)
     assert len(found) > 50 and np.array_equal(found, _opencv_ratio_matches(desc_a, desc_b))

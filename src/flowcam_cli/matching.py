@@ -1,9 +1,10 @@
 """Stage 4b, feature matches: a second, appearance-based view of the scene beside the flow tracks.
 
 Optical flow only ever joins consecutive keyframes. Here every keyframe gets SIFT keypoints
-(OpenCV, at the working size), and pairs of keyframes, neighbours and beyond, are matched and
-verified geometrically, so that a jump between two frames, a revisited place or the end of a
-360° orbit meeting its start are seen:
+(OpenCV, at the working size; one descriptor per position, or RootSIFT for every orientation),
+and pairs of keyframes, neighbours and beyond, are matched and verified geometrically, so that
+a jump between two frames, a revisited place or the end of a 360° orbit meeting its start are
+seen:
 
 - candidate pairs: COLMAP-style sequential matching (every pair up to SEQUENTIAL keyframes
   apart: the feature-only global mapper, COLMAP's own answer, needs its strongest pairs),
@@ -48,21 +49,52 @@ SIMILARITY_ROWS = 512  # retrieval scores this many keyframes against all at onc
 LOCAL = 3  # retrieval looks beyond keyframes this close in the sequence (the sequential pairs hold them)
 
 
-def extract_features(image: np.ndarray, max_features: int = MAX_FEATURES) -> tuple[np.ndarray, np.ndarray]:
-    """SIFT keypoints (n, 2) in the project's pixel convention (centres at +0.5) and descriptors
-    (n, 128) uint8 of an RGB image, one per position: OpenCV repeats a keypoint for each of its
-    dominant orientations, and two keypoints at one place matched to two at another would become
-    two identical 3D points, their observations counted twice by any later adjustment. The
-    one with the strongest response is kept."""
+@dataclass
+class KeyframeFeatures:
+    """SIFT of one keyframe: keypoints (n, 2), one per position, in the project's pixel convention
+    (centres at +0.5); descriptors (d, 128) uint8 — one per keypoint (d = n), or with
+    `every_orientation` RootSIFT, one per keypoint and dominant orientation (d >= n) — and for
+    each descriptor its keypoint (`owner`, (d,))."""
+
+    xy: np.ndarray
+    descriptors: np.ndarray
+    owner: np.ndarray
+    every_orientation: bool = False
+
+
+def root_sift(descriptors: np.ndarray) -> np.ndarray:
+    """RootSIFT (Arandia & Zisserman 2012), as COLMAP stores it: each descriptor L1-normalised,
+    its square root taken, scaled by 512 and rounded to uint8; Euclidean distance between these
+    compares the descriptors by the Hellinger kernel, which matches better than plain SIFT."""
+    d = np.asarray(descriptors, np.float64)
+    d = np.sqrt(d / np.maximum(d.sum(1, keepdims=True), 1e-12)) * 512
+    return np.clip(np.round(d), 0, 255).astype(np.uint8)
+
+
+def extract_features(image: np.ndarray, max_features: int = MAX_FEATURES,
+                     every_orientation: bool = False) -> KeyframeFeatures:
+    """SIFT of an RGB image. Keypoints are one per position: OpenCV repeats a keypoint for each of
+    its dominant orientations, and two keypoints at one place matched to two at another would
+    become two identical 3D points, their observations counted twice by any later adjustment. The
+    position's strongest keypoint decides its order and, by default, is its one descriptor (plain
+    SIFT). `every_orientation`: every orientation keeps its descriptor, as RootSIFT, so that a
+    point matches whichever of its orientations another view saw (as COLMAP's keypoints do)."""
     sift = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=0.02)  # more features in low texture
     keys, desc = sift.detectAndCompute(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), None)
     if desc is None or not keys:
-        return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.uint8)
+        return KeyframeFeatures(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.uint8), np.zeros(0, np.int64))
     xy = np.array([k.pt for k in keys], np.float32) + 0.5
     order = np.argsort(-np.array([k.response for k in keys]), kind="stable")
-    _, first = np.unique(xy[order], axis=0, return_index=True)
-    keep = np.sort(order[first])
-    return xy[keep], np.clip(np.round(desc[keep]), 0, 255).astype(np.uint8)
+    _, first, position = np.unique(xy[order], axis=0, return_index=True, return_inverse=True)
+    keep = np.sort(order[first])  # each position's strongest keypoint, in OpenCV's order
+    if not every_orientation:
+        return KeyframeFeatures(xy[keep], np.clip(np.round(desc[keep]), 0, 255).astype(np.uint8),
+                                np.arange(len(keep)))
+    rank = np.empty(len(keep), np.int64)
+    rank[np.argsort(order[first], kind="stable")] = np.arange(len(keep))  # unique position -> kept index
+    owner = np.empty(len(keys), np.int64)
+    owner[order] = rank[position.ravel()]
+    return KeyframeFeatures(xy[keep], root_sift(desc), owner, True)
 
 
 def vocabulary(descriptors: list[np.ndarray], words: int = VOCABULARY_WORDS, sample: int = 30_000,
@@ -139,6 +171,22 @@ def ratio_matches(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float = RATIO) 
     d1, d2 = (np.sqrt(np.maximum(v + norms, 0)).astype(np.float64) for v in (first, squared.min(1)))
     good = d1 < ratio * d2  # in double, as OpenCV's float distances compare in Python
     return np.stack([rows[good], nearest[good]], 1).astype(np.int64)
+
+
+def keypoint_matches(a: KeyframeFeatures, b: KeyframeFeatures, ratio: float = RATIO) -> np.ndarray:
+    """Keypoint matches (m, 2) between two keyframes: the ratio test (`ratio_matches`) on their
+    descriptors. With a descriptor per orientation, each match is taken to its keypoints and made
+    one-to-one: of several matches that share a keypoint on either side only the one with the
+    nearest descriptors is kept; nearest first (ties: in a's order)."""
+    m = ratio_matches(a.descriptors, b.descriptors, ratio)
+    if not len(m) or not (a.every_orientation or b.every_orientation):
+        return m
+    distance = ((a.descriptors[m[:, 0]].astype(np.int32) - b.descriptors[m[:, 1]].astype(np.int32)) ** 2).sum(1)
+    m = np.stack([a.owner[m[:, 0]], b.owner[m[:, 1]]], 1)[np.argsort(distance, kind="stable")]
+    for side in (0, 1):
+        _, first = np.unique(m[:, side], return_index=True)
+        m = m[np.sort(first)]
+    return m
 
 
 def verify(xy_a: np.ndarray, xy_b: np.ndarray, matches: np.ndarray, intrinsics: np.ndarray | None,
@@ -255,6 +303,9 @@ class MatchingOptions:
 
     feature_matches: bool = True  # SIFT matches between keyframes (neighbours, jumps, loops); off: flow only
     max_features: int = tuning(MAX_FEATURES)
+    # RootSIFT, a descriptor per orientation (COLMAP's way): measured, and off (it helps COLMAP's
+    # own answer, not the end result everywhere; benchmarks/README.md "RootSIFT over every orientation")
+    every_orientation: bool = tuning(False)
     sequential: int = tuning(SEQUENTIAL)
     retrieved: int = tuning(RETRIEVED)
 
@@ -271,21 +322,23 @@ def run_matching(images: DiskArray, intrinsics: np.ndarray | None, folder: Path,
     max_features, retrieved = options.max_features, options.retrieved
     frames = len(images)
     size = (images.frame_shape[1], images.frame_shape[0])
-    keypoints, descriptors = [], []
+    keypoints, sift = [], []
     pool = ThreadPoolExecutor(max(1, workers or available_cores()), thread_name_prefix="match")
     try:  # OpenCV and numpy release the GIL: one keyframe, then one pair, per thread (BLAS on one)
         with reporter.stage("features", total=frames) as advance:
-            for xy, desc in pool.map(lambda f: extract_features(images[f], max_features), range(frames)):
-                keypoints.append(xy)
-                descriptors.append(desc)
+            for features in pool.map(lambda f: extract_features(images[f], max_features, options.every_orientation),
+                                      range(frames)):
+                keypoints.append(features.xy)
+                sift.append(features)
                 advance(1)
-        bow = bag_of_words(descriptors, vocabulary(descriptors)) if frames > LOCAL + 1 else None
+        words = [f.descriptors for f in sift]
+        bow = bag_of_words(words, vocabulary(words)) if frames > LOCAL + 1 else None
         candidates = candidate_pairs(frames, bow, retrieved, sequential=options.sequential)
 
         def check(pair):
             a, b = pair
             cv2.setRNGSeed(a * 100_003 + b)  # OpenCV's RNG is per thread: seed per pair, whatever thread runs it
-            return verify(keypoints[a], keypoints[b], ratio_matches(descriptors[a], descriptors[b]), intrinsics, size)
+            return verify(keypoints[a], keypoints[b], keypoint_matches(sift[a], sift[b]), intrinsics, size)
 
         pairs, verified = [], []
         with reporter.stage("matching", total=len(candidates)) as advance, threadpool_limits(1, user_api="blas"):
