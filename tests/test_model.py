@@ -75,6 +75,37 @@ def test_gradients_are_finite_through_the_whole_clip_pass(clip):
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.confidence.parameters())
 
 
+def test_the_fields_in_place_layers_are_the_additive_conditioning_and_keep_their_gradients():
+    """conditioned + head (sums and relus in place) equal relu(W (h + A c) + b) layer by layer,
+    the conditioning's bias included, and autograd gives the same gradients as the plain formula."""
+    import torch.nn.functional as F
+
+    field = tiny_model().field.train()
+    generator = torch.Generator().manual_seed(1)
+    points = torch.rand(5, 7, 3, generator=generator) + torch.tensor([0.0, 0.0, 1.0])
+    condition = torch.randn(5, 1, field.cond[0].in_features, generator=generator)
+
+    def reference():
+        h = field.inp(field.coordinates(points))
+        for i in range(field.config.conditioned_layers):
+            layer = field.layers[i]
+            h = torch.relu(F.linear(h + field.cond[i](condition), layer.weight, layer.bias))
+        for layer in field.layers[field.config.conditioned_layers:]:
+            h = torch.relu(layer(h))
+        raw = field.out(h)
+        return F.softplus(raw[..., 0] - 1.0), torch.sigmoid(raw[..., 1:])
+
+    sigma, rgb = field.head(field.conditioned(points, condition))
+    (sigma.sum() + rgb.square().sum()).backward()
+    got = [p.grad.clone() for p in field.parameters()]
+    field.zero_grad()
+    ref_sigma, ref_rgb = reference()
+    (ref_sigma.sum() + ref_rgb.square().sum()).backward()
+    assert torch.allclose(sigma, ref_sigma, atol=1e-5) and torch.allclose(rgb, ref_rgb, atol=1e-5)
+    assert all(torch.allclose(g, p.grad, atol=1e-5) for g, p in zip(got, field.parameters()))
+    assert any(g.abs().sum() > 0 for g in got)
+
+
 class _PlaneField(torch.nn.Module):
     """A stand-in radiance field: empty space, then an opaque plane at z = 2 (camera frame)."""
 

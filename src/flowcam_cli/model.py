@@ -261,17 +261,23 @@ class RadianceField(nn.Module):
         """points (..., sample, 3) in the context camera; condition (..., [sample or 1], feature+3).
 
         relu(W (h + A c) + b) is computed as relu(W h + (W A c + b)): the conditioning term is
-        formed at the condition's shape (once per ray for a single view), not per sample."""
+        formed at the condition's shape (once per ray for a single view), not per sample. The sum
+        and the relu work in place on the product (the same numbers, autograd included: neither
+        the product nor the sum is kept for the backward pass), so each layer writes one
+        (ray, sample, width) tensor, not three: this memory traffic, not the products, was most
+        of a render's time."""
         h = self.inp(self.coordinates(points))
         for i in range(self.config.conditioned_layers):
             layer = self.layers[i]
             shift = F.linear(self.cond[i](condition), layer.weight, layer.bias)
-            h = torch.relu(torch.matmul(h, layer.weight.t()) + shift)
+            h = torch.matmul(h, layer.weight.t())
+            h += shift
+            h.relu_()
         return h
 
     def head(self, h: Tensor) -> tuple[Tensor, Tensor]:
         for layer in self.layers[self.config.conditioned_layers :]:
-            h = torch.relu(layer(h))
+            h = layer(h).relu_()
         raw = self.out(h)
         return F.softplus(raw[..., 0] - 1.0), torch.sigmoid(raw[..., 1:])
 
