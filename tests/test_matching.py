@@ -107,8 +107,7 @@ def test_keypoint_matches_are_one_to_one_by_nearest_descriptor():
         return out
 
     # a: keypoint 0 with two orientations (descriptors 0 and 1), keypoints 1, 2
-    a = matching.KeyframeFeatures(np.zeros((3, 2), np.float32), np.stack([base[0], base[1], base[2], base[3]]).astype(np.uint8),
-                                  np.array([0, 0, 1, 2]), True)
+    a = matching.KeyframeFeatures(np.zeros((3, 2), np.float32), base.astype(np.uint8), np.array([0, 0, 1, 2]), True)
     # b: keypoint 0 like a's first orientation (far), keypoint 1 like its second (near), keypoint 2 like a's keypoint 1
     b = matching.KeyframeFeatures(np.zeros((3, 2), np.float32),
                                   np.stack([near(base[0], 40), near(base[1], 2), near(base[2], 10)]).astype(np.uint8),
@@ -116,8 +115,10 @@ def test_keypoint_matches_are_one_to_one_by_nearest_descriptor():
     assert len(matching.ratio_matches(a.descriptors, b.descriptors)) == 3  # both orientations match something
     found = matching.keypoint_matches(a, b)
     assert found.tolist() == [[0, 1], [1, 2]]
-    plain = matching.KeyframeFeatures(a.xy, a.descriptors, np.arange(4)), matching.KeyframeFeatures(b.xy, b.descriptors, np.arange(3))
-    assert np.array_equal(matching.keypoint_matches(*plain), matching.ratio_matches(a.descriptors, b.descriptors))
+    plain_a = matching.KeyframeFeatures(a.xy, a.descriptors[[0, 2, 3]], np.arange(3))  # one descriptor each
+    plain_b = matching.KeyframeFeatures(b.xy, b.descriptors, np.arange(3))
+    assert np.array_equal(matching.keypoint_matches(plain_a, plain_b),  # plain SIFT: the ratio test's matches as they are
+                          matching.ratio_matches(plain_a.descriptors, plain_b.descriptors))
 
 
 def _union_find_roots(count, first, second):
