@@ -62,17 +62,27 @@ class NetworkClips:
         self._images = self._flows = None
 
     def _load(self) -> None:
+        """Every keyframe and pair resized, on `runtime.threads()` threads (OpenCV and numpy's casts
+        release the GIL)."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        from .runtime import threads
+
         width, height = self.size
         pairs = max(self.frames - 1, 0)
-        self._images = np.stack([video.resize(self.images[k], self.size) for k in range(self.frames)])
         forward = np.empty((pairs, height, width, 2), np.float32)
         backward = np.empty_like(forward)
         fwd_valid = np.empty((pairs, height, width), bool)
         bwd_valid = np.empty_like(fwd_valid)
-        for k in range(pairs):
+
+        def load_pair(k: int) -> None:
             one = self.flows.pair(k).resized(self.size)
             forward[k], backward[k] = one.forward_px[0], one.backward_px[0]
             fwd_valid[k], bwd_valid[k] = one.forward_valid[0], one.backward_valid[0]
+
+        with ThreadPoolExecutor(threads(), thread_name_prefix="clips") as pool:
+            self._images = np.stack(list(pool.map(lambda k: video.resize(self.images[k], self.size), range(self.frames))))
+            list(pool.map(load_pair, range(pairs)))
         self._flows = PairFlow(forward, backward, fwd_valid, bwd_valid, self.flows.method)
 
     def intrinsics_at_model_size(self, intrinsics: np.ndarray | None) -> np.ndarray:
