@@ -63,7 +63,7 @@ class KeyframeFeatures:
 
 
 def root_sift(descriptors: np.ndarray) -> np.ndarray:
-    """RootSIFT (Arandia & Zisserman 2012), as COLMAP stores it: each descriptor L1-normalised,
+    """RootSIFT (Arandjelović & Zisserman, CVPR 2012), as COLMAP stores it: each descriptor L1-normalised,
     its square root taken, scaled by 512 and rounded to uint8; Euclidean distance between these
     compares the descriptors by the Hellinger kernel, which matches better than plain SIFT."""
     d = np.asarray(descriptors, np.float64)
