@@ -63,9 +63,10 @@ class KeyframeFeatures:
 
 
 def root_sift(descriptors: np.ndarray) -> np.ndarray:
-    """RootSIFT (Arandjelović & Zisserman, CVPR 2012), as COLMAP stores it: each descriptor L1-normalised,
-    its square root taken, scaled by 512 and rounded to uint8; Euclidean distance between these
-    compares the descriptors by the Hellinger kernel, which matches better than plain SIFT."""
+    """RootSIFT (Arandjelović & Zisserman, CVPR 2012), as COLMAP stores it: each descriptor
+    L1-normalised, its square root taken, scaled by 512 and rounded to uint8; Euclidean distance
+    between these compares the descriptors by the Hellinger kernel, which matches better than
+    plain SIFT."""
     d = np.asarray(descriptors, np.float64)
     d = np.sqrt(d / np.maximum(d.sum(1, keepdims=True), 1e-12)) * 512
     return np.clip(np.round(d), 0, 255).astype(np.uint8)
