@@ -36,13 +36,13 @@ MAX_STEP = 4  # keyframes apart
 def chained_distances(run: Path, max_step: int = MAX_STEP) -> dict[int, np.ndarray]:
     """{steps: distances in px} between flow-carried keypoints and their verified matches, for a
     finished run's folder."""
+    from flowcam_cli.depth import OneWayCache
     from flowcam_cli.flow import FlowSet
     from flowcam_cli.matching import FeatureMatches
     from flowcam_cli.video import sample_bilinear
 
-    flows = FlowSet.load(run / "work" / "flow")
+    flows = OneWayCache(FlowSet.load(run / "work" / "flow"), 2 * max_step)  # the pairs come in keyframe order
     features = FeatureMatches.load(run / "work" / "matches")
-    one_way: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     out: dict[int, list[np.ndarray]] = {}
     for (a, b), matches in zip(features.pairs, features.matches):
         if b - a > max_step:
@@ -51,17 +51,13 @@ def chained_distances(run: Path, max_step: int = MAX_STEP) -> dict[int, np.ndarr
         target = features.keypoints[b][matches[:, 1]].astype(np.float32)
         consistent = np.ones(len(xy), bool)
         for i in range(a, b):
-            if i not in one_way:
-                one_way[i] = flows.one_way(i)
-            flow, valid = one_way[i]
+            flow, valid = flows.one_way(i)
             height, width = valid.shape
             rows = np.clip(xy[:, 1].astype(int), 0, height - 1)  # the pixel holding the point (centres at +0.5)
             cols = np.clip(xy[:, 0].astype(int), 0, width - 1)
             consistent &= valid[rows, cols] & (xy[:, 0] >= 0) & (xy[:, 0] < width) & (xy[:, 1] >= 0) & (xy[:, 1] < height)
             xy = xy + sample_bilinear(flow, xy)
         out.setdefault(b - a, []).append(np.hypot(*(xy - target).T)[consistent])
-        for stale in [i for i in one_way if i < a]:
-            del one_way[stale]
     return {k: np.concatenate(v) for k, v in sorted(out.items())}
 
 
