@@ -108,6 +108,24 @@ def test_make_transform_layout_and_shape_errors():
         g.invert(torch.eye(3))
 
 
+def test_make_transform_broadcasts_both_ways_without_importing_sympy():
+    """Batch dims broadcast from either side; and not through torch.broadcast_shapes, whose first
+    call imports sympy (most of a second), checked in a fresh interpreter."""
+    import subprocess
+    import sys
+
+    r = random_rotation(4, gen(0))[:, None]  # (4, 1, 3, 3)
+    t = torch.randn(3, 3, generator=gen(1), dtype=F64)  # (3, 3)
+    m = g.make_transform(r, t)
+    assert m.shape == (4, 3, 4, 4)
+    assert torch.equal(m[2, 1, :3, :3], r[2, 0]) and torch.equal(m[2, 1, :3, 3], t[1])
+    with pytest.raises(RuntimeError):
+        g.make_transform(r[:, 0], t)  # (4,) against (3,)
+    code = ("import sys, torch; from flowcam_cli import geometry as g; "
+            "g.make_transform(torch.eye(3).expand(2, 3, 3), torch.zeros(3)); print('sympy' in sys.modules)")
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "False"
+
+
 # ---------------------------------------------------------------------------- rotations
 
 

@@ -106,6 +106,33 @@ def test_the_fields_in_place_layers_are_the_additive_conditioning_and_keep_their
     assert any(g.abs().sum() > 0 for g in got)
 
 
+@pytest.mark.parametrize("jitter", [False, True])
+def test_the_field_along_rays_is_the_field_at_the_rays_points(jitter):
+    """along_rays (the input layer split into a term per ray and one per sample) gives what
+    conditioned gives at the points d * z, with shared samples (z of one row) or jittered ones,
+    gradients included; a wrong column split (x for y) would not."""
+    from flowcam_cli.model import sample_depths
+
+    field = tiny_model().field.train()
+    generator = torch.Generator().manual_seed(2)
+    directions = torch.cat([torch.randn(6, 2, generator=generator) * 0.4, torch.ones(6, 1)], -1)
+    torch.manual_seed(3)
+    z = sample_depths(field.config, 6, jitter=jitter, like=directions)
+    condition = torch.randn(6, 1, field.cond[0].in_features, generator=generator)
+    split = field.along_rays(directions, z if jitter else z[:1], condition)
+    split.square().sum().backward()
+    got = [None if p.grad is None else p.grad.clone() for p in field.parameters()]
+    field.zero_grad()
+    whole = field.conditioned(directions[:, None, :] * z[..., None], condition)
+    whole.square().sum().backward()
+    assert split.shape == whole.shape
+    assert torch.allclose(split, whole, atol=1e-5)
+    used = [(g, p.grad) for g, p in zip(got, field.parameters()) if p.grad is not None]
+    assert len(used) > 4 and all(torch.allclose(g, h, atol=1e-4) for g, h in used)
+    swapped = field.along_rays(directions[:, [1, 0, 2]], z if jitter else z[:1], condition)
+    assert not torch.allclose(swapped, whole, atol=1e-3)
+
+
 class _PlaneField(torch.nn.Module):
     """A stand-in radiance field: empty space, then an opaque plane at z = 2 (camera frame)."""
 
@@ -115,6 +142,9 @@ class _PlaneField(torch.nn.Module):
 
     def conditioned(self, points, condition):
         return points
+
+    def along_rays(self, directions, z, condition):
+        return directions[:, None, :] * z.expand(directions.shape[0], -1)[..., None]
 
     def head(self, h):
         sigma = torch.where(h[..., 2] >= 2.0, torch.full_like(h[..., 2], 1e4), torch.zeros_like(h[..., 2]))

@@ -266,7 +266,28 @@ class RadianceField(nn.Module):
         the product nor the sum is kept for the backward pass), so each layer writes one
         (ray, sample, width) tensor, not three: this memory traffic, not the products, was most
         of a render's time."""
-        h = self.inp(self.coordinates(points))
+        return self._condition(self.inp(self.coordinates(points)), condition)
+
+    def along_rays(self, directions: Tensor, z: Tensor, condition: Tensor) -> Tensor:
+        """`conditioned` for the points directions[:, None] * z[..., None] of rays (ray, 3) whose
+        directions have z = 1 (a view rendered in its own camera): x/z and y/z are then the
+        ray's own, and only the log depth varies along it, so the input layer is a term per ray
+        plus a term per sample, not a product per (ray, sample). z: (ray, sample), or (1, sample)
+        where every ray has the same samples; condition (ray, 1, feature+3). The same numbers up
+        to float rounding (the input layer's sum is split in two)."""
+        octaves = self.config.pe_frequencies
+        weight = self.inp.weight  # columns: (x, y, s), then sin and cos of each coordinate's octaves
+        sin = [range(3 + d * octaves, 3 + (d + 1) * octaves) for d in range(3)]
+        cos = [range(3 + (3 + d) * octaves, 3 + (4 + d) * octaves) for d in range(3)]
+        on_ray = [0, 1, *sin[0], *sin[1], *cos[0], *cos[1]]
+        on_depth = [2, *sin[2], *cos[2]]
+        per_ray = F.linear(positional_encoding(directions[:, :2], octaves), weight[:, on_ray], self.inp.bias)
+        log_range = math.log(self.config.far) - math.log(self.config.near)
+        s = (torch.log(z.clamp_min(1e-4)) - math.log(self.config.near)) / log_range * 2 - 1
+        per_sample = F.linear(positional_encoding(s[..., None], octaves), weight[:, on_depth])
+        return self._condition(per_ray[:, None, :] + per_sample, condition)
+
+    def _condition(self, h: Tensor, condition: Tensor) -> Tensor:
         for i in range(self.config.conditioned_layers):
             layer = self.layers[i]
             shift = F.linear(self.cond[i](condition), layer.weight, layer.bias)
@@ -452,9 +473,10 @@ class FlowCamModel(nn.Module):
 
     # -- rendering --------------------------------------------------------------------------
     def render_single(self, features: Tensor, images: Tensor, pixels: Tensor, intrinsics: Tensor, *,
-                      jitter: bool = False, chunk: int = 1024) -> RenderOutput:
+                      jitter: bool = False, chunk: int = 512) -> RenderOutput:
         """Render pixels (frame, point, 2) of each frame from its own features (single-view
-        pixelNeRF) in its own camera. Chunked over rays, so memory stays bounded."""
+        pixelNeRF) in its own camera. Chunked over rays, so memory stays bounded (512 a chunk: faster
+        here than 1024, the same numbers; benchmarks/README.md "Time within the stages")."""
         frames, points = pixels.shape[:2]
         size = images.shape[-2:]
         condition = torch.cat([lookup(features, pixels, size), lookup(images, pixels, size)], -1)
@@ -466,7 +488,7 @@ class FlowCamModel(nn.Module):
             d = flat_dir[start : start + chunk]
             z = sample_depths(self.config, d.shape[0], jitter=jitter, like=d)
             pts = d[:, None, :] * z[..., None]
-            h = self.field.conditioned(pts, flat_cond[start : start + chunk, None, :])
+            h = self.field.along_rays(d, z if jitter else z[:1], flat_cond[start : start + chunk, None, :])
             sigma, rgb = self.field.head(h)
             outputs.append(composite(sigma, rgb, z, pts, d.norm(dim=-1)))
         return _stack_renders(outputs, (frames, points))
