@@ -85,6 +85,21 @@ def test_consistency_mask_flags_inconsistent_flow():
     assert mask[30:, :-3].all()
 
 
+def test_consistency_mask_decides_the_edge_exactly():
+    """A step lands inside when x + step <= size - 0.5, decided on the exact sum: a step of
+    5.5 + 2^-20 from row 733 of 739 rounds onto the edge (738.5) in float32 but lies past it."""
+    height, width = 739, 4
+    step = np.float32(5.5) + np.float32(2.0**-20)
+    assert np.float32(733) + step == np.float32(738.5)  # a float32 sum would call row 733 inside
+    forward = np.zeros((height, width, 2), np.float32)
+    forward[..., 1] = step
+    backward = -forward
+    mask = flow.consistency_mask(forward, backward)
+    assert mask[:733].all() and not mask[733:].any()
+    at = flow.consistent_at(forward, backward, np.array([[1, 732], [1, 733]]))
+    assert at.tolist() == [True, False]
+
+
 def test_cache_round_trip(tmp_path):
     frames = sliding_frames(3, 2.0)
     pf = flow.pair_flows(frames, flow.DISFlow("fast"))

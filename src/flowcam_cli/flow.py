@@ -173,9 +173,8 @@ def warp(image: np.ndarray, flow_px: np.ndarray) -> np.ndarray:
 def consistency_mask(flow_ab: np.ndarray, flow_ba: np.ndarray) -> np.ndarray:
     """(height, width) bool: pixels of a whose flow lands inside b and comes back to itself."""
     height, width = flow_ab.shape[:2]
-    grid_x, grid_y = np.meshgrid(np.arange(width), np.arange(height))
-    return _comes_back(flow_ab, warp(flow_ba, flow_ab), grid_x + flow_ab[..., 0], grid_y + flow_ab[..., 1],
-                       (width, height))
+    grid_x, grid_y = _pixel_grid(height, width)
+    return _comes_back(flow_ab, warp(flow_ba, flow_ab), grid_x, grid_y, (width, height))
 
 
 def consistent_at(flow_ab: np.ndarray, flow_ba: np.ndarray, pixels: np.ndarray) -> np.ndarray:
@@ -183,15 +182,17 @@ def consistent_at(flow_ab: np.ndarray, flow_ba: np.ndarray, pixels: np.ndarray) 
     height, width = flow_ab.shape[:2]
     forward = flow_ab[pixels[:, 1], pixels[:, 0]]
     back = sample_bilinear(np.ascontiguousarray(flow_ba, np.float32), pixels + 0.5 + forward)  # centres at +0.5
-    return _comes_back(forward, back, pixels[:, 0] + forward[:, 0], pixels[:, 1] + forward[:, 1], (width, height))
+    return _comes_back(forward, back, pixels[:, 0], pixels[:, 1], (width, height))
 
 
-def _comes_back(forward: np.ndarray, back: np.ndarray, target_x, target_y, size: tuple[int, int]) -> np.ndarray:
-    """Whether flow steps `forward` (..., 2) land inside the other image (targets in pixel
-    indices) and the flow `back` from where they land cancels them within the bound."""
+def _comes_back(forward: np.ndarray, back: np.ndarray, x, y, size: tuple[int, int]) -> np.ndarray:
+    """Whether flow steps `forward` (..., 2) from pixels (x, y) (indices) land inside the other
+    image and the flow `back` from where they land cancels them within the bound. Inside is
+    tested as step >= -0.5 - x (not x + step >= -0.5): exact in float32, no sum to round."""
     width, height = size
     bound = FB_ALPHA * ((forward**2).sum(-1) + (back**2).sum(-1)) + FB_BETA
-    inside = (target_x >= -0.5) & (target_x <= width - 0.5) & (target_y >= -0.5) & (target_y <= height - 0.5)
+    step_x, step_y = forward[..., 0], forward[..., 1]
+    inside = (step_x >= -0.5 - x) & (step_x <= width - 0.5 - x) & (step_y >= -0.5 - y) & (step_y <= height - 0.5 - y)
     return (((forward + back) ** 2).sum(-1) < bound) & inside
 
 
