@@ -100,6 +100,20 @@ def test_consistency_mask_decides_the_edge_exactly():
     assert at.tolist() == [True, False]
 
 
+def test_consistent_at_every_pixel_is_the_whole_image_check():
+    """`consistent_at` on every pixel gives `consistency_mask`'s booleans exactly (the frames'
+    depth uses the whole-image check where its map is at the working size)."""
+    rng = np.random.default_rng(5)
+    height, width = 30, 41
+    rows, cols = np.mgrid[0:height, 0:width]
+    forward = np.stack([3 * np.sin(cols / 7.0) + 1.3, 2 * np.cos(rows / 5.0) - 0.7], -1).astype(np.float32)
+    backward = (-forward + rng.normal(size=(height, width, 2)) * 0.5).astype(np.float32)
+    every = np.c_[cols.ravel(), rows.ravel()]
+    whole = flow.consistency_mask(forward, backward)
+    assert 0.2 < whole.mean() < 0.95  # both kinds of pixel occur
+    assert np.array_equal(flow.consistent_at(forward, backward, every), whole.ravel())
+
+
 def test_cache_round_trip(tmp_path):
     frames = sliding_frames(3, 2.0)
     pf = flow.pair_flows(frames, flow.DISFlow("fast"))

@@ -318,7 +318,7 @@ def _carried_depth(pair, cam_from_world, context: _Context) -> tuple[np.ndarray,
     """The frame's depth (at the keyframes' map size) and confidence: the neighbour's depth at the
     pixel the frame's consistent flow leads to, moved into the frame's camera (0: none)."""
     from . import colmap
-    from .flow import consistent_at
+    from .flow import consistency_mask, consistent_at
 
     kf, to_frame, to_keyframe = pair
     _, kf_depth, kf_confidence = context.keyframe(kf)
@@ -326,10 +326,14 @@ def _carried_depth(pair, cam_from_world, context: _Context) -> tuple[np.ndarray,
     h, w = kf_depth.shape
     rows, cols = np.mgrid[0:h, 0:w]
     centres = np.c_[(cols.ravel() + 0.5) * working[0] / w, (rows.ravel() + 0.5) * working[1] / h]
-    pixels = np.c_[np.clip(centres[:, 0].astype(np.int64), 0, working[0] - 1),
-                   np.clip(centres[:, 1].astype(np.int64), 0, working[1] - 1)]
-    ok = consistent_at(to_keyframe, to_frame, pixels)
-    target = centres + to_keyframe[pixels[:, 1], pixels[:, 0]]
+    if (w, h) == tuple(working):  # every working pixel: the whole-image check, the same booleans
+        ok = consistency_mask(to_keyframe, to_frame).ravel()
+        target = centres + to_keyframe.reshape(-1, 2)
+    else:
+        pixels = np.c_[np.clip(centres[:, 0].astype(np.int64), 0, working[0] - 1),
+                       np.clip(centres[:, 1].astype(np.int64), 0, working[1] - 1)]
+        ok = consistent_at(to_keyframe, to_frame, pixels)
+        target = centres + to_keyframe[pixels[:, 1], pixels[:, 0]]
     xyz, has = lift(kf_depth, colmap.pinhole_pixels(context.camera, target), context.world[kf], context.k_inv,
                     working)
     z = xyz @ cam_from_world[2, :3] + cam_from_world[2, 3]
