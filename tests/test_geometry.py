@@ -123,7 +123,8 @@ def test_make_transform_broadcasts_both_ways_without_importing_sympy():
         g.make_transform(r[:, 0], t)  # (4,) against (3,)
     code = ("import sys, torch; from flowcam_cli import geometry as g; "
             "g.make_transform(torch.eye(3).expand(2, 3, 3), torch.zeros(3)); print('sympy' in sys.modules)")
-    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "False"
+    fresh = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert fresh.stdout.strip() == "False"
 
 
 # ---------------------------------------------------------------------------- rotations

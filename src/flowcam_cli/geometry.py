@@ -69,7 +69,8 @@ def make_transform(rotation: Tensor, translation: Tensor) -> Tensor:
     """(..., 3, 3) rotation (or s R) and (..., 3) translation -> (..., 4, 4); dims broadcast."""
     _check_trailing("rotation", rotation, (3, 3))
     _check_trailing("translation", translation, (3,))
-    batch = (rotation[..., 0, 0] + translation[..., 0]).shape  # not torch.broadcast_shapes: its first call imports sympy
+    # the broadcast batch shape (not torch.broadcast_shapes: its first call imports sympy)
+    batch = (rotation[..., 0, 0] + translation[..., 0]).shape
     top = torch.cat([rotation.expand(*batch, 3, 3), translation.expand(*batch, 3)[..., None]], -1)
     bottom = torch.zeros(*batch, 1, 4, dtype=top.dtype, device=top.device)
     bottom[..., 0, 3] = 1
