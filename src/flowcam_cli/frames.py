@@ -326,7 +326,7 @@ def _carried_depth(pair, cam_from_world, context: _Context) -> tuple[np.ndarray,
     h, w = kf_depth.shape
     rows, cols = np.mgrid[0:h, 0:w]
     centres = np.c_[(cols.ravel() + 0.5) * working[0] / w, (rows.ravel() + 0.5) * working[1] / h]
-    if (w, h) == tuple(working):  # every working pixel: the whole-image check, the same booleans
+    if (w, h) == working:  # every working pixel: the whole-image check, the same booleans
         ok = consistency_mask(to_keyframe, to_frame).ravel()
         target = centres + to_keyframe.reshape(-1, 2)
     else:

@@ -323,15 +323,15 @@ def run_matching(images: DiskArray, intrinsics: np.ndarray | None, folder: Path,
     max_features, retrieved = options.max_features, options.retrieved
     frames = len(images)
     size = (images.frame_shape[1], images.frame_shape[0])
-    keypoints, sift = [], []
+    sift = []
     pool = ThreadPoolExecutor(max(1, workers or available_cores()), thread_name_prefix="match")
     try:  # OpenCV and numpy release the GIL: one keyframe, then one pair, per thread (BLAS on one)
         with reporter.stage("features", total=frames) as advance:
             for features in pool.map(lambda f: extract_features(images[f], max_features, options.every_orientation),
                                       range(frames)):
-                keypoints.append(features.xy)
                 sift.append(features)
                 advance(1)
+        keypoints = [f.xy for f in sift]
         words = [f.descriptors for f in sift]
         bow = bag_of_words(words, vocabulary(words)) if frames > LOCAL + 1 else None
         candidates = candidate_pairs(frames, bow, retrieved, sequential=options.sequential)
