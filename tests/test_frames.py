@@ -38,6 +38,46 @@ def test_the_consistency_at_some_pixels_is_the_masks_there():
     assert np.array_equal(consistent_at(ab, ba, pixels), mask[pixels[:, 1], pixels[:, 0]])
 
 
+def test_the_carried_depth_is_the_keyframes_points_seen_from_the_frame():
+    """The frame's depth map: the keyframe's point (its depth lifted where the frame's flow leads)
+    as the frame's camera sees it, and the keyframe's confidence there; none where the flow does
+    not come back, leaves the image or the keyframe has no depth."""
+    import threading
+
+    import cv2
+
+    from flowcam_cli import colmap
+
+    w, h = 16, 12
+    k = np.array([[20.0, 0, 8], [0, 18, 6], [0, 0, 1]])
+    rng = np.random.default_rng(3)
+    depth = rng.uniform(1, 3, (h, w)).astype(np.float32)
+    depth[0, :4] = 0  # no depth there
+    confidence = rng.uniform(0, 1, (h, w)).astype(np.float32)
+    world_kf = np.eye(4)
+    world_kf[:3, :3], world_kf[:3, 3] = cv2.Rodrigues(np.array([0.1, -0.2, 0.05]))[0], [0.3, -0.1, 0.2]
+    cam_from_world = np.eye(4)
+    cam_from_world[:3, :3], cam_from_world[:3, 3] = cv2.Rodrigues(np.array([-0.05, 0.1, 0.2]))[0], [0.1, 0.2, -0.3]
+    to_keyframe = np.broadcast_to(np.array([1.3, -0.6], np.float32), (h, w, 2)).copy()
+    to_frame = -to_keyframe
+    to_frame[5, 7] += 4.0  # this one does not come back
+    context = frames._Context.__new__(frames._Context)
+    context.working, context.camera = (w, h), colmap.make_camera("pinhole", (w, h), k)
+    context.world, context.k_inv = world_kf[None], np.linalg.inv(k)
+    context._centres, context._lock = {}, threading.Lock()
+    context.keyframe = lambda kf: (None, depth, confidence)
+    carried, carried_confidence = frames._carried_depth((0, to_frame, to_keyframe), cam_from_world, context)
+
+    rows, cols = np.mgrid[0:h, 0:w]
+    target = np.c_[cols.ravel() + 0.5, rows.ravel() + 0.5] + to_keyframe.reshape(-1, 2)
+    xyz, has = frames.lift(depth, target, world_kf, np.linalg.inv(k), (w, h))
+    z = xyz @ cam_from_world[2, :3] + cam_from_world[2, 3]
+    good = consistency_mask(to_keyframe, to_frame).ravel() & has & (z > 0)
+    assert 0.5 < good.mean() < 1 and not good.reshape(h, w)[6, 6]  # its flow leads next to (5, 7)
+    assert np.allclose(carried.ravel(), np.where(good, z, 0), rtol=1e-6)
+    assert np.array_equal(carried_confidence.ravel() > 0, good & (frames._sample(confidence, target, (w, h)) > 0))
+
+
 def test_bilinear_samples_of_many_points_are_exact():
     """remap takes under 32 767 rows: 100 000 samples (a whole depth map's pixels) still come back in order."""
     field = np.arange(300 * 400, dtype=np.float32).reshape(300, 400, 1)

@@ -49,3 +49,38 @@ def test_loading_the_model_exempts_the_libraries_from_later_collections():
     result = subprocess.run([sys.executable, "-c", _FROZEN], capture_output=True, text=True, check=True)
     before, after = json.loads(result.stdout)
     assert before == 0 and after > 100_000, (before, after)
+
+
+def test_in_order_keeps_the_order_bounds_the_items_in_flight_and_raises_what_failed():
+    import threading
+    import time
+
+    from flowcam_cli.runtime import in_order
+
+    read, lock = [0], threading.Lock()
+
+    def items():
+        for n in range(40):
+            with lock:
+                read[0] += 1
+            yield n
+
+    most_ahead = []
+
+    def slow_square(n):
+        time.sleep(0.002 * (n % 3))  # later items may finish first
+        return n * n
+
+    for position, result in enumerate(in_order(slow_square, items(), workers=3)):
+        assert result == position * position
+        most_ahead.append(read[0] - position)
+    assert max(most_ahead) <= 2 * 3 + 1  # never more than a few items read ahead of the one yielded
+    assert list(in_order(slow_square, range(5), workers=1)) == [0, 1, 4, 9, 16]
+
+    def fails_on_seven(n):
+        if n == 7:
+            raise OSError(28, "No space left on device")
+        return n
+
+    with pytest.raises(OSError, match="No space"):
+        list(in_order(fails_on_seven, range(20), workers=2))

@@ -572,7 +572,9 @@ def depth_pngs_at(folder: Path, names: list[str], size: tuple[int, int]) -> None
     refuses a depth image of another size), nearest pixel from its .npy, and rewrite its
     confidence PNG (written at the map's size) at that size where the map's differs; the .npy
     stays at the map's size."""
-    for name in names:
+    from .runtime import in_order
+
+    def write(name: str) -> None:
         data, png, conf, _ = depth_names(name)
         depth = np.load(folder / data)
         if depth.shape != (size[1], size[0]):
@@ -581,6 +583,9 @@ def depth_pngs_at(folder: Path, names: list[str], size: tuple[int, int]) -> None
             if confidence is not None:
                 video.write_image(folder / conf, video.resize_nearest(confidence, size))
         video.write_image(folder / png, _png_millis(depth)[0])
+
+    for _ in in_order(write, names):
+        pass
 
 
 def piece_of_frames(pieces: list[list[int]] | None, frames: int) -> np.ndarray | None:

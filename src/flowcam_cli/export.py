@@ -36,6 +36,7 @@ from . import colmap, video
 from .depth import depth_names, depth_pngs_at
 from .errors import ConfigError, ExportError
 from .evaluation import plot_trajectories
+from .runtime import in_order
 from .workspace import write_json_atomic
 
 SUMMARY = "summary.json"
@@ -185,14 +186,18 @@ def write_images(folder: Path, names: list[str], images, source_files: list[Path
     smaller = downscaled_sizes(size_out, downscales)
     for sub in ["images"] + [f"images_{f}" for f in smaller]:
         (folder / sub).mkdir(parents=True, exist_ok=True)
-    written, how = 0, {}
-    for k, (name, image) in enumerate(zip(names, images)):
+    def write(item) -> str:  # in a worker thread
+        k, (name, image) = item
         if (image.shape[1], image.shape[0]) != tuple(size_out):
             image = video.resize(image, size_out)
         source = source_files[k] if source_files else None
         kind = video.write_keyframe_image(folder / "images" / name, image, source)
         for factor, size in smaller.items():
             video.write_image(folder / f"images_{factor}" / name, video.resize(image, size))
+        return kind
+
+    written, how = 0, {}
+    for kind in in_order(write, enumerate(zip(names, images))):
         how[kind] = how.get(kind, 0) + 1
         written += 1
         if on_image is not None:

@@ -190,10 +190,12 @@ def _comes_back(forward: np.ndarray, back: np.ndarray, x, y, size: tuple[int, in
     image and the flow `back` from where they land cancels them within the bound. Inside is
     tested as step >= -0.5 - x (not x + step >= -0.5): exact in float32, no sum to round."""
     width, height = size
-    bound = FB_ALPHA * ((forward**2).sum(-1) + (back**2).sum(-1)) + FB_BETA
-    step_x, step_y = forward[..., 0], forward[..., 1]
+    step_x, step_y, back_x, back_y = forward[..., 0], forward[..., 1], back[..., 0], back[..., 1]
+    # per component, not (forward**2).sum(-1): the same float32 sums, without a reduction over an axis of 2
+    bound = FB_ALPHA * ((step_x * step_x + step_y * step_y) + (back_x * back_x + back_y * back_y)) + FB_BETA
+    left_x, left_y = step_x + back_x, step_y + back_y
     inside = (step_x >= -0.5 - x) & (step_x <= width - 0.5 - x) & (step_y >= -0.5 - y) & (step_y <= height - 0.5 - y)
-    return (((forward + back) ** 2).sum(-1) < bound) & inside
+    return (left_x * left_x + left_y * left_y < bound) & inside
 
 
 @dataclass

@@ -239,7 +239,19 @@ class _Context:
         gy, gx = np.mgrid[step // 2:height:step, step // 2:width:step]
         self.grid = np.c_[gx.ravel(), gy.ravel()]  # integer pixel indices (column, row)
         self._cache: dict[int, tuple] = {}
+        self._centres: dict[tuple[int, int], np.ndarray] = {}
         self._lock = threading.Lock()
+
+    def map_centres(self, shape: tuple[int, int]) -> np.ndarray:
+        """The centres (h * w, 2) of a (h, w) map's pixels in working pixels (read-only, shared)."""
+        with self._lock:
+            if shape not in self._centres:
+                h, w = shape
+                rows, cols = np.mgrid[0:h, 0:w]
+                centres = np.c_[(cols.ravel() + 0.5) * self.working[0] / w, (rows.ravel() + 0.5) * self.working[1] / h]
+                centres.flags.writeable = False
+                self._centres[shape] = centres
+            return self._centres[shape]
 
     def keyframe(self, kf: int) -> tuple:
         from .depth import depth_names, read_confidence
@@ -324,8 +336,7 @@ def _carried_depth(pair, cam_from_world, context: _Context) -> tuple[np.ndarray,
     _, kf_depth, kf_confidence = context.keyframe(kf)
     working = context.working
     h, w = kf_depth.shape
-    rows, cols = np.mgrid[0:h, 0:w]
-    centres = np.c_[(cols.ravel() + 0.5) * working[0] / w, (rows.ravel() + 0.5) * working[1] / h]
+    centres = context.map_centres((h, w))
     if (w, h) == working:  # every working pixel: the whole-image check, the same booleans
         ok = consistency_mask(to_keyframe, to_frame).ravel()
         target = centres + to_keyframe.reshape(-1, 2)
@@ -334,10 +345,13 @@ def _carried_depth(pair, cam_from_world, context: _Context) -> tuple[np.ndarray,
                        np.clip(centres[:, 1].astype(np.int64), 0, working[1] - 1)]
         ok = consistent_at(to_keyframe, to_frame, pixels)
         target = centres + to_keyframe[pixels[:, 1], pixels[:, 0]]
-    xyz, has = lift(kf_depth, colmap.pinhole_pixels(context.camera, target), context.world[kf], context.k_inv,
-                    working)
-    z = xyz @ cam_from_world[2, :3] + cam_from_world[2, 3]
-    good = ok & has & (z > 0)
+    pinhole = colmap.pinhole_pixels(context.camera, target)
+    z_kf = _sample(kf_depth, pinhole, working)
+    # the frame's z of the keyframe's point z_kf * K^-1 (x, y, 1): linear in x and y for each depth
+    to_frame_z = cam_from_world[2, :3] @ context.world[kf, :3, :3] @ context.k_inv
+    offset = float(cam_from_world[2, :3] @ context.world[kf, :3, 3] + cam_from_world[2, 3])
+    z = z_kf * (pinhole[:, 0] * to_frame_z[0] + pinhole[:, 1] * to_frame_z[1] + to_frame_z[2]) + offset
+    good = ok & (z_kf > 0) & (z > 0)
     depth = np.where(good, z, 0.0).reshape(h, w).astype(np.float32)
     confidence = np.where(good, _sample(kf_confidence, target, working), 0.0).reshape(h, w).astype(np.float32)
     return depth, confidence

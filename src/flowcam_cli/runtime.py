@@ -29,6 +29,32 @@ def threads() -> int:
     return _THREADS["count"] or available_cores()
 
 
+def in_order(function, items, workers: int | None = None):
+    """`function` of each of `items` (an iterable, read in this thread) in `workers` threads
+    (default `threads()`), the results yielded in the items' order, a few at a time in flight
+    (the memory stays bounded). For work that releases the interpreter's lock: image codecs,
+    file writes, numpy."""
+    from collections import deque
+    from concurrent.futures import ThreadPoolExecutor
+
+    workers = max(1, workers or threads())
+    if workers == 1:
+        yield from map(function, items)
+        return
+    pending: deque = deque()
+    with ThreadPoolExecutor(workers, thread_name_prefix="write") as pool:
+        try:
+            for item in items:
+                pending.append(pool.submit(function, item))
+                if len(pending) > 2 * workers:
+                    yield pending.popleft().result()
+            while pending:
+                yield pending.popleft().result()
+        finally:
+            for future in pending:
+                future.cancel()
+
+
 def configured_threads() -> int | None:
     """The count `configure_threads` set in this process (None: not called)."""
     return _THREADS["count"]
