@@ -78,6 +78,38 @@ def test_the_carried_depth_is_the_keyframes_points_seen_from_the_frame():
     assert np.array_equal(carried_confidence.ravel() > 0, good & (frames._sample(confidence, target, (w, h)) > 0))
 
 
+def test_a_frames_pose_is_refined_as_colmap_refines_it():
+    """`refine_pose` minimises COLMAP's loss of an absolute pose: from a camera 1° and 2 % of the
+    depth off it ends where pycolmap's own refinement ends (within 1e-5 of the depth) and nearer
+    the truth than the start, with a few gross errors among the pixels."""
+    import cv2
+
+    from flowcam_cli import colmap
+
+    rng = np.random.default_rng(5)
+    k = np.array([[300.0, 0, 160], [0, 310, 120], [0, 0, 1]])
+    truth = np.eye(4)
+    truth[:3, :3], truth[:3, 3] = cv2.Rodrigues(np.array([0.05, -0.3, 0.1]))[0], [0.2, -0.1, 0.4]
+    world = rng.uniform([-2, -1.5, 3], [2, 1.5, 7], (800, 3))
+    local = world @ truth[:3, :3].T + truth[:3, 3]
+    pixels = local[:, :2] / local[:, 2:] * [300, 310] + [160, 120] + rng.normal(0, 0.5, (800, 2))
+    pixels[:40] += rng.uniform(-8, 8, (40, 2))
+    start = truth.copy()
+    start[:3, :3] = cv2.Rodrigues(np.radians([1.0, 0, 0]))[0] @ truth[:3, :3]
+    start[:3, 3] += [0.1, 0, 0]
+    refined = frames.refine_pose(start, pixels, world, k)
+    camera = colmap.make_camera("pinhole", (320, 240), k)
+    theirs = pycolmap.refine_absolute_pose(pycolmap.Rigid3d(pycolmap.Rotation3d(start[:3, :3]), start[:3, 3]), pixels,
+                                           world, np.ones(len(world), bool), camera)["cam_from_world"].matrix()
+
+    def centre(pose):
+        return -pose[:3, :3].T @ pose[:3, 3]
+
+    assert np.linalg.norm(centre(refined) - centre(theirs)) < 1e-5 * 5
+    assert np.abs(refined[:3, :3] - theirs[:3, :3]).max() < 1e-5
+    assert np.linalg.norm(centre(refined) - centre(truth)) < 0.1 * np.linalg.norm(centre(start) - centre(truth))
+
+
 def test_bilinear_samples_of_many_points_are_exact():
     """remap takes under 32 767 rows: 100 000 samples (a whole depth map's pixels) still come back in order."""
     field = np.arange(300 * 400, dtype=np.float32).reshape(300, 400, 1)

@@ -6,12 +6,12 @@ model (two on one side at the ends of the video). DIS flow from each neighbour t
 carries the neighbour's dense depth — its confident pixels, on a grid of about SAMPLES points —
 into the frame (the nearer neighbour's flow checked forward-backward, the other's left to
 RANSAC): 3D points of the model's frame seen at 2D positions in the frame. The frame's camera is
-their absolute pose (COLMAP's LO-RANSAC within MAX_ERROR_PX, then its refinement of the inliers)
-with the keyframes, the intrinsics and the points held as they are: a bounded adjustment of that
-one camera. A frame is left out, with its reason in summary.json, when fewer than MIN_INLIERS
-correspondences or under MIN_INLIER_SHARE of them agree, or when its camera centre lies farther
-from the segment between its neighbours' centres than MAX_OFF_PATH times their distance (a
-solution that jumped).
+their absolute pose (COLMAP's LO-RANSAC within MAX_ERROR_PX, then the inliers' refinement under
+COLMAP's loss, `refine_pose`) with the keyframes, the intrinsics and the points held as they are:
+a bounded adjustment of that one camera. A frame is left out, with its reason in summary.json,
+when fewer than MIN_INLIERS correspondences or under MIN_INLIER_SHARE of them agree, or when its
+camera centre lies farther from the segment between its neighbours' centres than MAX_OFF_PATH
+times their distance (a solution that jumped).
 
 Its depth map is the nearer neighbour's depth carried by the frame's consistent flow to it and
 moved into the frame's camera, with that neighbour's confidence. The maps go into the output's
@@ -133,6 +133,58 @@ def lift(depth: np.ndarray, pixels: np.ndarray, world_from_cam: np.ndarray, k_in
     rays = np.c_[pixels, np.ones(len(pixels))] @ k_inv.T
     local = rays * z[:, None]
     return local @ world_from_cam[:3, :3].T + world_from_cam[:3, 3], z > 0
+
+
+def refine_pose(cam_from_world: np.ndarray, pixels: np.ndarray, points: np.ndarray, intrinsics: np.ndarray, *,
+                loss_scale_px: float = 1.0, max_iterations: int = 20) -> np.ndarray:
+    """The camera (cam_from_world, 4, 4) whose pinhole `intrinsics` (3, 3) see world `points`
+    (n, 3) closest to `pixels` (n, 2) under a Cauchy loss of `loss_scale_px` (COLMAP's refinement
+    of an absolute pose, its default scale): Gauss-Newton on the reweighted squares from the given
+    camera, a rotation on the left and a translation, each step kept only where it lowers the
+    loss; stops once a step moves the camera by under 1e-8 of the scene's depth."""
+    fx, fy, cx, cy = intrinsics[0, 0], intrinsics[1, 1], intrinsics[0, 2], intrinsics[1, 2]
+    rotation, translation = cam_from_world[:3, :3].copy(), cam_from_world[:3, 3].copy()
+
+    def residuals(rotation, translation):
+        local = points @ rotation.T + translation
+        z = np.maximum(local[:, 2], 1e-12)
+        r = np.c_[fx * local[:, 0] / z + cx, fy * local[:, 1] / z + cy] - pixels
+        squares = (r * r).sum(1) / loss_scale_px**2
+        return local, z, r, squares, float(np.log1p(squares).sum())
+
+    local, z, r, squares, loss = residuals(rotation, translation)
+    scale = float(np.median(z))
+    zeros = np.zeros(len(points))
+    for _ in range(max_iterations):
+        x, y = local[:, 0], local[:, 1]
+        a, b, c, d = fx / z, fy / z, -fx * x / z**2, -fy * y / z**2  # d(u, v) / d(local)
+        jacobian = np.stack([  # rows u, v of each point; d / d(rotation on the left, translation)
+            np.c_[c * y, a * z - c * x, -a * y, a, zeros, c],
+            np.c_[d * y - b * z, -d * x, b * x, zeros, b, d]], 1).reshape(-1, 6)
+        weighted = jacobian * np.repeat(1.0 / (1.0 + squares), 2)[:, None]
+        step = -np.linalg.solve(weighted.T @ jacobian, weighted.T @ r.reshape(-1))
+        turn = _rotation(step[:3])
+        new_rotation, new_translation = turn @ rotation, turn @ translation + step[3:]
+        candidate = residuals(new_rotation, new_translation)
+        if candidate[-1] > loss:
+            break
+        rotation, translation = new_rotation, new_translation
+        local, z, r, squares, loss = candidate
+        if max(float(np.abs(step[:3]).max()) * scale, float(np.abs(step[3:]).max())) < 1e-8 * scale:
+            break
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = rotation, translation
+    return out
+
+
+def _rotation(axis_angle: np.ndarray) -> np.ndarray:
+    """Rodrigues' rotation matrix of an axis-angle vector (3,)."""
+    angle = float(np.linalg.norm(axis_angle))
+    if angle < 1e-15:
+        return np.eye(3)
+    k = axis_angle / angle
+    cross = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(angle) * cross + (1 - np.cos(angle)) * cross @ cross
 
 
 # -- the stage --------------------------------------------------------------------------------
@@ -310,13 +362,15 @@ def _solve(points2d, points3d, camera, world, near):
 
     if len(points2d) < MIN_INLIERS:
         return f"{len(points2d)} correspondences (the neighbouring keyframes' depth and flow)", None, None
-    found = colmap.register_image(points2d, points3d, camera, MAX_ERROR_PX)
+    found = colmap.register_image(points2d, points3d, camera, MAX_ERROR_PX, refine=False)
     if found is None:
         return "no pose found", None, None
     pose, inliers = found
     counts = (int(inliers.sum()), float(inliers.mean()))
     if counts[0] < MIN_INLIERS or counts[1] < MIN_INLIER_SHARE:
         return f"{counts[0]} of {len(points2d)} correspondences agree", None, counts
+    pose = refine_pose(pose, colmap.pinhole_pixels(camera, points2d[inliers]), points3d[inliers],
+                       np.array(camera.calibration_matrix(), np.float64))
     centre = -pose[:3, :3].T @ pose[:3, 3]
     a, b = world[near[0], :3, 3], world[near[-1], :3, 3]
     span = float(np.linalg.norm(a - b))
