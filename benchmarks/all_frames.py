@@ -8,7 +8,8 @@ after the other: at its defaults (keyframes only) and with `--frames all` (or `-
 prints, per sequence, the frames registered, the Sim(3)-aligned ATE (% of the ground-truth path,
 `evaluation.evaluate_trajectory`, which agrees with ../shared/tools/trajeval.py) of the keyframe
 run over its keyframes, of the all-frames run over every frame and over its keyframes alone, and
-both wall times with their ratio; with --runs N the median (and range) of N runs each. Beside it,
+both wall times with their ratio (the libraries and the model loaded first, the order of the two
+alternating from run to run); with --runs N the median (and range) of N runs each. Beside it,
 the ATE over every frame had the frames between the keyframes been interpolated instead (the
 all-frames run's keyframe cameras, rotations slerped and centres linear in the frame number): what
 registering them is worth, and the yardstick for the ATE over all frames, which weights the path
@@ -85,6 +86,14 @@ def interpolated(estimate: dict, keyframes: list[int]) -> dict:
     return out
 
 
+def warm_up() -> None:
+    """The libraries imported and the shipped model loaded before the first timed run (which
+    would pay for them alone)."""
+    from flowcam_cli.runtime import load_model
+
+    load_model(None, "cpu")
+
+
 def _median(values: list[float]) -> tuple[float, float, float]:
     ordered = sorted(values)
     return ordered[len(ordered) // 2], ordered[0], ordered[-1]
@@ -107,8 +116,9 @@ def main() -> int:
     for name in args.sequences:
         seq = prepare_sequence(name, work)
         runs = {"keyframes": [], "all": []}
-        for n in range(args.runs):
-            for label, flags in (("keyframes", {}), ("all", wanted)):
+        warm_up()
+        for n in range(args.runs):  # the order alternates, so neither side gains from what the other left warm
+            for label, flags in (("keyframes", {}), ("all", wanted))[::1 if n % 2 == 0 else -1]:
                 runs[label].append(run(seq, work / name / f"{label}{n}", flags))
         key, every = runs["keyframes"], runs["all"]
         ate_k, ate_a = _median([r["ate_pct"] for r in key]), _median([r["ate_pct"] for r in every])
