@@ -21,10 +21,8 @@ reconstruction units.
 
 from __future__ import annotations
 
-import itertools
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -32,6 +30,7 @@ import numpy as np
 
 from . import video
 from .errors import ConfigError
+from .runtime import in_order
 from .workspace import read_record, tuning, write_json_atomic
 
 VERSION = 1
@@ -243,20 +242,14 @@ def register_frames(source, frame_range, keyframes, reconstruction, maps, depth_
     opencv_threads = cv2.getNumThreads()
     if workers > 1:
         cv2.setNumThreads(1)
-    pool = ThreadPoolExecutor(max(workers, 1), thread_name_prefix="frames")
     single_blas = threadpool_limits(1, user_api="blas") if workers > 1 else nullcontext()  # small products, many threads
-    try:
+    try:  # a few frames in flight, each thread on to the next as soon as it is done (no batch to wait for)
         with single_blas, reporter.stage("register frames", total=max(expected - len(keyframes), 0)) as advance:
-            while True:
-                batch = list(itertools.islice(wanted, 2 * max(workers, 1)))
-                if not batch:
-                    break
-                requested += len(batch)
-                for frame, result in pool.map(solve, batch):
-                    keep(frame, result)
-                    advance(1)
+            for frame, result in in_order(solve, wanted, max(workers, 1), thread_name="frames"):
+                requested += 1
+                keep(frame, result)
+                advance(1)
     finally:
-        pool.shutdown(wait=True, cancel_futures=True)
         cv2.setNumThreads(opencv_threads)
     out.world_from_cam = np.stack(cameras) if cameras else np.zeros((0, 4, 4))
     out.stats = {

@@ -29,7 +29,7 @@ def threads() -> int:
     return _THREADS["count"] or available_cores()
 
 
-def in_order(function, items, workers: int | None = None):
+def in_order(function, items, workers: int | None = None, thread_name: str = "worker"):
     """`function` of each of `items` (an iterable, read in this thread) in `workers` threads
     (default `threads()`), the results yielded in the items' order, a few at a time in flight
     (the memory stays bounded). For work that releases the interpreter's lock: image codecs,
@@ -42,7 +42,7 @@ def in_order(function, items, workers: int | None = None):
         yield from map(function, items)
         return
     pending: deque = deque()
-    with ThreadPoolExecutor(workers, thread_name_prefix="write") as pool:
+    with ThreadPoolExecutor(workers, thread_name_prefix=thread_name) as pool:
         try:
             for item in items:
                 pending.append(pool.submit(function, item))
