@@ -108,6 +108,8 @@ def test_a_frames_pose_is_refined_as_colmap_refines_it():
     assert np.linalg.norm(centre(refined) - centre(theirs)) < 1e-5 * 5
     assert np.abs(refined[:3, :3] - theirs[:3, :3]).max() < 1e-5
     assert np.linalg.norm(centre(refined) - centre(truth)) < 0.1 * np.linalg.norm(centre(start) - centre(truth))
+    one_point = frames.refine_pose(start, pixels[:1].repeat(50, 0), world[:1].repeat(50, 0), k)  # no camera from it
+    assert np.isfinite(one_point).all()
 
 
 def test_bilinear_samples_of_many_points_are_exact():

@@ -141,6 +141,8 @@ def refine_pose(cam_from_world: np.ndarray, pixels: np.ndarray, points: np.ndarr
     of an absolute pose, its default scale): Gauss-Newton on the reweighted squares from the given
     camera, a rotation on the left and a translation, each step kept only where it lowers the
     loss; stops once a step moves the camera by under 1e-8 of the scene's depth."""
+    import cv2
+
     fx, fy, cx, cy = intrinsics[0, 0], intrinsics[1, 1], intrinsics[0, 2], intrinsics[1, 2]
     rotation, translation = cam_from_world[:3, :3].copy(), cam_from_world[:3, 3].copy()
 
@@ -161,8 +163,11 @@ def refine_pose(cam_from_world: np.ndarray, pixels: np.ndarray, points: np.ndarr
             np.c_[c * y, a * z - c * x, -a * y, a, zeros, c],
             np.c_[d * y - b * z, -d * x, b * x, zeros, b, d]], 1).reshape(-1, 6)
         weighted = jacobian * np.repeat(1.0 / (1.0 + squares), 2)[:, None]
-        step = -np.linalg.solve(weighted.T @ jacobian, weighted.T @ r.reshape(-1))
-        turn = _rotation(step[:3])
+        try:
+            step = -np.linalg.solve(weighted.T @ jacobian, weighted.T @ r.reshape(-1))
+        except np.linalg.LinAlgError:  # points that do not determine a camera: keep the start
+            break
+        turn = cv2.Rodrigues(step[:3])[0]
         new_rotation, new_translation = turn @ rotation, turn @ translation + step[3:]
         candidate = residuals(new_rotation, new_translation)
         if candidate[-1] > loss:
@@ -174,16 +179,6 @@ def refine_pose(cam_from_world: np.ndarray, pixels: np.ndarray, points: np.ndarr
     out = np.eye(4)
     out[:3, :3], out[:3, 3] = rotation, translation
     return out
-
-
-def _rotation(axis_angle: np.ndarray) -> np.ndarray:
-    """Rodrigues' rotation matrix of an axis-angle vector (3,)."""
-    angle = float(np.linalg.norm(axis_angle))
-    if angle < 1e-15:
-        return np.eye(3)
-    k = axis_angle / angle
-    cross = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(angle) * cross + (1 - np.cos(angle)) * cross @ cross
 
 
 # -- the stage --------------------------------------------------------------------------------
