@@ -432,16 +432,17 @@ def piece_model(rec: pycolmap.Reconstruction, frames: list[int]) -> pycolmap.Rec
 
 
 def register_image(points2d: np.ndarray, points3d: np.ndarray, camera: pycolmap.Camera, max_error_px: float,
-                   seed: int = 0, refine: bool = True) -> tuple[np.ndarray, np.ndarray] | None:
+                   seed: int = 0) -> tuple[np.ndarray, np.ndarray] | None:
     """One camera from 2D-3D correspondences (pixels of `camera`, centres at +0.5; world points)
-    with the intrinsics held: COLMAP's LO-RANSAC absolute pose, then (`refine`) its refinement of
-    the inliers. Returns cam_from_world (4, 4) and the inlier mask, or None where no pose is found."""
+    with the intrinsics held: COLMAP's LO-RANSAC absolute pose (its inliers' refinement is the
+    caller's: `frames.refine_pose`, a third of pycolmap's time). Returns cam_from_world (4, 4) and
+    the inlier mask, or None where no pose is found."""
     options = pycolmap.AbsolutePoseEstimationOptions()
     options.ransac.max_error = max_error_px
     options.ransac.random_seed = seed
-    estimate = pycolmap.estimate_and_refine_absolute_pose if refine else pycolmap.estimate_absolute_pose
     with _quiet():
-        result = estimate(np.asarray(points2d, np.float64), np.asarray(points3d, np.float64), camera, options)
+        result = pycolmap.estimate_absolute_pose(np.asarray(points2d, np.float64), np.asarray(points3d, np.float64),
+                                                 camera, options)
     if result is None:
         return None
     pose = np.eye(4)

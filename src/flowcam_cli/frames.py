@@ -350,7 +350,7 @@ def _solve(points2d, points3d, camera, world, near):
 
     if len(points2d) < MIN_INLIERS:
         return f"{len(points2d)} correspondences (the neighbouring keyframes' depth and flow)", None, None
-    found = colmap.register_image(points2d, points3d, camera, MAX_ERROR_PX, refine=False)
+    found = colmap.register_image(points2d, points3d, camera, MAX_ERROR_PX)
     if found is None:
         return "no pose found", None, None
     pose, inliers = found
