@@ -70,12 +70,51 @@ def test_the_carried_depth_is_the_keyframes_points_seen_from_the_frame():
 
     rows, cols = np.mgrid[0:h, 0:w]
     target = np.c_[cols.ravel() + 0.5, rows.ravel() + 0.5] + to_keyframe.reshape(-1, 2)
-    xyz, has = frames.lift(depth, target, world_kf, np.linalg.inv(k), (w, h))
+    xyz, has = frames.lift(depth, target, target, world_kf, np.linalg.inv(k), (w, h))
     z = xyz @ cam_from_world[2, :3] + cam_from_world[2, 3]
     good = consistency_mask(to_keyframe, to_frame).ravel() & has & (z > 0)
     assert 0.5 < good.mean() < 1 and not good.reshape(h, w)[6, 6]  # its flow leads next to (5, 7)
     assert np.allclose(carried.ravel(), np.where(good, z, 0), rtol=1e-6)
     assert np.array_equal(carried_confidence.ravel() > 0, good & (frames._sample(confidence, target, (w, h)) > 0))
+
+
+def test_a_distorted_keyframes_depth_is_read_at_its_own_pixels():
+    """The depth stage indexes a map by the camera's own (distorted) pixel and lifts it along that
+    pixel's undistorted ray: the points and the carried depth read it there too (pycolmap's own
+    unprojection is the reference). With the pinhole pixel read instead, corners move a few pixels
+    to another depth and this fails."""
+    import threading
+
+    from flowcam_cli import colmap
+
+    w, h = 64, 48
+    k = np.array([[40.0, 0, 32], [0, 40, 24], [0, 0, 1]])
+    camera = colmap.make_camera("simple_radial", (w, h), k, (0.15,))
+    rng = np.random.default_rng(4)
+    depth = rng.uniform(1, 3, (h, w)).astype(np.float32)
+    confidence = np.ones((h, w), np.float32)
+    world_kf = np.eye(4)
+    cam_from_world = np.eye(4)
+    cam_from_world[:3, 3] = [0.05, -0.02, 0.1]
+    to_keyframe = np.broadcast_to(np.array([1.0, -1.0], np.float32), (h, w, 2)).copy()  # onto pixel centres
+    context = frames._Context.__new__(frames._Context)
+    context.working, context.camera = (w, h), camera
+    context.world, context.k_inv = world_kf[None], np.linalg.inv(k)
+    context._centres, context._lock = {}, threading.Lock()
+    context.keyframe = lambda kf: (None, depth, confidence)
+    carried, _ = frames._carried_depth((0, -to_keyframe, to_keyframe), cam_from_world, context)
+
+    rows, cols = np.mgrid[0:h, 0:w]
+    target = np.c_[cols.ravel() + 0.5, rows.ravel() + 0.5] + to_keyframe.reshape(-1, 2)
+    inside = (target[:, 0] < w) & (target[:, 1] > 0)
+    z_there = depth[(target[inside, 1] - 0.5).astype(int), (target[inside, 0] - 0.5).astype(int)]
+    points = np.c_[camera.cam_from_img(target[inside]), np.ones(inside.sum())] * z_there[:, None]
+    xyz, has = frames.lift(depth, target[inside], colmap.pinhole_pixels(camera, target[inside]), world_kf,
+                           np.linalg.inv(k), (w, h))
+    assert has.all() and np.allclose(xyz, points, rtol=1e-6, atol=1e-9)
+    expected = points @ cam_from_world[2, :3] + cam_from_world[2, 3]
+    assert np.allclose(carried.ravel()[inside], expected, rtol=1e-5)
+    assert (carried.ravel()[~inside] == 0).all()
 
 
 def test_a_frames_pose_is_refined_as_colmap_refines_it():

@@ -123,13 +123,14 @@ def _sample(values: np.ndarray, pixels: np.ndarray, working: tuple[int, int]) ->
     return values[row, col]
 
 
-def lift(depth: np.ndarray, pixels: np.ndarray, world_from_cam: np.ndarray, k_inv: np.ndarray,
+def lift(depth: np.ndarray, pixels: np.ndarray, pinhole: np.ndarray, world_from_cam: np.ndarray, k_inv: np.ndarray,
          working: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """World points (n, 3) at pinhole `pixels` (n, 2; working pixels, centres at +0.5) of a camera
-    whose depth map `depth` may be smaller than the working size (nearest sample), and whether
-    each has depth."""
+    """World points (n, 3) at the camera's own `pixels` (n, 2; working pixels, centres at +0.5),
+    whose undistorted pinhole pixels are `pinhole` (the same where the camera has no distortion),
+    and whether each has depth. The depth map `depth` is indexed by the camera's own pixels, as
+    the depth stage writes it, and may be smaller than the working size (nearest sample)."""
     z = _sample(depth, pixels, working)
-    rays = np.c_[pixels, np.ones(len(pixels))] @ k_inv.T
+    rays = np.c_[pinhole, np.ones(len(pinhole))] @ k_inv.T
     local = rays * z[:, None]
     return local @ world_from_cam[:3, :3].T + world_from_cam[:3, 3], z > 0
 
@@ -278,6 +279,7 @@ class _Context:
         step = max(2, int(round(np.sqrt(width * height / SAMPLES))))
         gy, gx = np.mgrid[step // 2:height:step, step // 2:width:step]
         self.grid = np.c_[gx.ravel(), gy.ravel()]  # integer pixel indices (column, row)
+        self.grid_pinhole = colmap.pinhole_pixels(self.camera, self.grid + 0.5)  # their centres, undistorted
         self._cache: dict[int, tuple] = {}
         self._centres: dict[tuple[int, int], np.ndarray] = {}
         self._lock = threading.Lock()
@@ -309,7 +311,6 @@ class _Context:
 
     def register(self, frame, estimator) -> tuple:
         """(reason left out or None, piece, cam_from_world, depth, confidence, (inliers, share) or None)."""
-        from . import colmap
         from .flow import consistent_at
 
         indices = self.keyframes.indices
@@ -317,7 +318,7 @@ class _Context:
         nearest = min(range(len(indices)), key=lambda kf: abs(indices[kf] - frame.index))
         piece = self.piece_of.get(nearest, 0)
         near = neighbours(frame.index, indices, self.reconstruction.pieces[piece])
-        grid, centres = self.grid, self.grid + 0.5
+        grid, centres, pinhole = self.grid, self.grid + 0.5, self.grid_pinhole
         pairs, points2d, points3d = [], [], []
         width, height = self.working
         for n, kf in enumerate(sorted(near, key=lambda j: abs(indices[j] - frame.index))):
@@ -330,8 +331,7 @@ class _Context:
             else:  # the other: one way only, RANSAC keeps what agrees
                 moved = centres + to_frame[grid[:, 1], grid[:, 0]]
                 ok = (moved[:, 0] >= 0) & (moved[:, 0] <= width) & (moved[:, 1] >= 0) & (moved[:, 1] <= height)
-            xyz, has = lift(depth, colmap.pinhole_pixels(self.camera, centres), self.world[kf], self.k_inv,
-                            self.working)
+            xyz, has = lift(depth, centres, pinhole, self.world[kf], self.k_inv, self.working)
             measured = has & (_sample(confidence, centres, self.working) > MEASURED)
             use = ok & (measured if measured.sum() >= 4 * MIN_INLIERS else has)
             points2d.append(centres[use] + to_frame[grid[use, 1], grid[use, 0]])
@@ -388,7 +388,7 @@ def _carried_depth(pair, cam_from_world, context: _Context) -> tuple[np.ndarray,
         ok = consistent_at(to_keyframe, to_frame, pixels)
         target = centres + to_keyframe[pixels[:, 1], pixels[:, 0]]
     pinhole = colmap.pinhole_pixels(context.camera, target)
-    z_kf = _sample(kf_depth, pinhole, working)
+    z_kf = _sample(kf_depth, target, working)  # the map is indexed by the camera's own pixels
     # the frame's z of the keyframe's point z_kf * K^-1 (x, y, 1): linear in x and y for each depth
     to_frame_z = cam_from_world[2, :3] @ context.world[kf, :3, :3] @ context.k_inv
     offset = float(cam_from_world[2, :3] @ context.world[kf, :3, 3] + cam_from_world[2, 3])
