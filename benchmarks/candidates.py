@@ -61,6 +61,8 @@ CONFIGS = {  # the reconstruction's options of each way of choosing a start
     "stride3-no-sequential": lambda share: {"held_out_share": share, "stride": 3, "sequential": 0},
     # RootSIFT, a descriptor per orientation (`MatchingOptions.every_orientation`, off by default)
     "rootsift": lambda share: {"held_out_share": share, "every_orientation": True},
+    # the given intrinsics held, k1 refined beside them (`--camera-model simple_radial`)
+    "radial": lambda share: {"held_out_share": share, "camera_model": "simple_radial"},
 }
 
 

@@ -2,7 +2,7 @@
 the bundle adjustment, and which camera model to fit beside known intrinsics.
 
     python benchmarks/reconstruction_variants.py [--sequences NAME ...] [--shares 0.1 0.25] [--seeds 3]
-        [--spans 8 4 3] [--camera-models simple_radial opencv] [--work DIR] [--json rows.json]
+        [--spans 8 4 3] [--camera-models pinhole simple_radial opencv] [--repeat N] [--work DIR] [--json rows.json]
     python benchmarks/reconstruction_variants.py --unknown-intrinsics [--sequences NAME ...] [--loss-scales 2 1]
     python benchmarks/reconstruction_variants.py --sequences shake --input frames --stride 1 --truth-start --shares --spans
 
@@ -22,12 +22,15 @@ Variants, each against "no cut" (the default stage):
   beyond a pixel count?);
 - `--camera-model M` with the intrinsics held: radial distortion refined beside them
   (`simple_radial`: k1; `opencv`: k1, k2, p1, p2), for intrinsics that are nominal rather than
-  calibrated for the lens; and, for a sequence with a distortion.txt (ingp_fox), its known
+  calibrated for the lens, or none (`pinhole`: the default before k1 was tested beside known
+  intrinsics, see "Lens distortion" in benchmarks/README.md); and, for a sequence with a distortion.txt (ingp_fox), its known
   distortion held beside the intrinsics (`--distortion`), which the other variants leave out;
 - `--truth-start`: the adjustment started from the ground-truth poses (scaled to the network's
   path length, so that its depth still fits) instead of the global mapper's: where it ends at
   the default's error, the error is in the observations, not in the start.
 `--input` picks a synthetic sequence's video or frames, `--stride` is passed to `flowcam poses`.
+`--repeat N` runs the variants N times in turn, so that the stage's time (the last column) is
+compared alternating on a machine whose speed drifts.
 
 With `--unknown-intrinsics` the run is made without intrinsics and the variants are the focal
 length's sources: set by the feature tracks alone, then held (the default; k1 only where those
@@ -47,6 +50,7 @@ import argparse
 import shutil
 import subprocess
 import sys
+import time
 
 import numpy as np
 from ablation import default_sequences, intrinsics_option, sequence
@@ -154,6 +158,9 @@ def main() -> None:
     parser.add_argument("--truth-start", action="store_true",
                         help="also adjust from the ground-truth poses (is the error the start's or the observations'?)")
     parser.add_argument("--stride", type=int, default=None, help="passed to flowcam poses (default: its keyframes)")
+    parser.add_argument("--repeat", type=int, default=1,
+                        help="run the variants this many times in turn (medians; the stage's time compared "
+                             "alternating, since this machine's speed drifts)")
     add_input_option(parser)
     args, work, rows = parse_with_output(parser, "flowcam-variants-")
     for name in args.sequences:
@@ -174,8 +181,9 @@ def main() -> None:
         truth = read_tum(folder / "gt_poses.txt")
         results: dict[str, list] = {}
         known = folder / "distortion.txt"
-        for label, share, seed, span, camera_model, loss_scale in variants(
-                args.shares, args.seeds, args.spans, args.camera_models, unknown, args.loss_scales, args.truth_start):
+        for label, share, seed, span, camera_model, loss_scale in [
+                v for _ in range(args.repeat) for v in variants(args.shares, args.seeds, args.spans, args.camera_models,
+                                                                unknown, args.loss_scales, args.truth_start)]:
             if label == "distortion.txt" and not known.exists():
                 continue
             distortion = None
@@ -197,16 +205,18 @@ def main() -> None:
             if label == TRUTH_START:
                 variant_inputs = replace(variant_inputs, world_from_cam=truth_start(truth, inputs.indices,
                                                                                      inputs.world_from_cam))
+            tick = time.perf_counter()
             try:
                 rec = reconstruction.reconstruct(variant_inputs, options, scratch, _Quiet())
             except Exception as exc:  # a variant that fails is a result too
                 results.setdefault(label, []).append({"error": str(exc)[:120]})
                 continue
+            seconds = time.perf_counter() - tick
             estimate = {i: rec.world_from_cam[n] for n, i in enumerate(inputs.indices)}
             metrics = evaluate_trajectory(estimate, truth)
             camera, stats = rec.stats.camera, rec.stats
             results.setdefault(label, []).append({
-                "ate_pct": metrics["ate_pct_path"], "rot_deg": metrics["rot_err_deg_mean"],
+                "ate_pct": metrics["ate_pct_path"], "seconds": seconds, "rot_deg": metrics["rot_err_deg_mean"],
                 "structure": structure_scale(rec.model(), names, inputs.indices, truth, metrics["sim3_scale"]),
                 "k1": camera.get("k1", 0.0), "rms_px": stats.rms_px,
                 "focal_pct": 100 * (camera["fx"] * true_width / inputs.size[0] / true_focal - 1),
@@ -217,7 +227,7 @@ def main() -> None:
             good = [r for r in runs if "error" not in r]
             row = {"sequence": name, "variant": label, "runs": len(runs), "failed": len(runs) - len(good)}
             if good:
-                for key in ("ate_pct", "rot_deg", "structure"):
+                for key in ("ate_pct", "rot_deg", "structure", "seconds"):
                     values = [r[key] for r in good]
                     row[key] = float(np.median(values))
                     row[key + "_spread"] = [float(min(values)), float(max(values))]
@@ -225,8 +235,8 @@ def main() -> None:
                     row[key] = good[0][key]
             rows.add(row)
     print("\n| sequence | variant | ATE % (median, spread) | rotation error ° | structure | focal error % | "
-          "focal σ % | k1 | RMS px | steps cut | verdict |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "focal σ % | k1 | RMS px | steps cut | verdict | stage s (median, spread) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         if "ate_pct" not in r:
             print(f"| {r['sequence']} | {r['variant']} | failed |||||||||")
@@ -234,7 +244,7 @@ def main() -> None:
         spread = f" ({r['ate_pct_spread'][0]:.3f}–{r['ate_pct_spread'][1]:.3f})" if r["runs"] > 1 else ""
         print(f"| {r['sequence']} | {r['variant']} | {r['ate_pct']:.3f}{spread} | {r['rot_deg']:.3f} | "
               f"{r['structure']:.3f} | {r['focal_pct']:+.2f} | {r.get('focal_std_pct', float('nan')):.2f} | {r['k1']:+.4f} | {r['rms_px']:.3f} | {r['steps_cut']} | "
-              f"{r['verdict']} |")
+              f"{r['verdict']} | {r['seconds']:.1f} ({r['seconds_spread'][0]:.1f}–{r['seconds_spread'][1]:.1f}) |")
 
 
 if __name__ == "__main__":

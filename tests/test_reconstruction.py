@@ -133,27 +133,55 @@ def _distort(images: np.ndarray, intrinsics: np.ndarray, k1: float) -> list[np.n
     return [cv2.remap(im, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT) for im in images]
 
 
-@pytest.mark.parametrize("known, frames, size", [(False, 40, (256, 192)), (True, 24, (160, 120))],
-                         ids=["intrinsics unknown", "nominal intrinsics"])
-def test_radial_distortion_is_recovered(tmp_path, known, frames, size):
-    """(With the intrinsics known, the distortion alone is refined: a smaller clip does.)"""
+@pytest.mark.parametrize("known, model, frames, size", [(False, "auto", 40, (256, 192)),
+                                                        (True, "simple_radial", 24, (160, 120)),
+                                                        (True, "auto", 24, (160, 120))],
+                         ids=["intrinsics unknown", "nominal intrinsics, k1 asked for", "nominal intrinsics"])
+def test_radial_distortion_is_recovered(tmp_path, known, model, frames, size):
+    """(With the intrinsics known, the distortion alone is refined: a smaller clip does. By
+    default, camera model auto, the feature tracks alone estimate k1 and k2 and they are kept
+    because they lie far from 0: `test_a_lens_without_distortion_keeps_the_given_pinhole` is the
+    other side.)"""
     seq = synthetic.render_sequence("orbit", "room", n_frames=frames, width=size[0], height=size[1], seed=14,
                                     motion_scale=1.5)
     k1 = -0.12
     path = write_video(tmp_path / "lens.mp4", _distort(seq.images, seq.intrinsics, k1), fps=15.0)
     k = seq.intrinsics
-    flags = {"intrinsics": (k[0, 0], k[1, 1], k[0, 2], k[1, 2]), "camera_model": "simple_radial"} if known else {}
+    flags = {"intrinsics": (k[0, 0], k[1, 1], k[0, 2], k[1, 2]), "camera_model": model} if known else {}
     summary = poses(path, tmp_path / "out", resolution=size[0], **flags, **GEOMETRY_ONLY)
     camera = pycolmap.Reconstruction(str(tmp_path / "out" / "sparse" / "0")).cameras[1]
-    assert camera.model.name == "SIMPLE_RADIAL"
+    assert camera.model.name == ("RADIAL" if known and model == "auto" else "SIMPLE_RADIAL")
     assert camera.params[3] == pytest.approx(k1, abs=0.03)  # measured: within 0.01
     if known:  # the given intrinsics are held, only the distortion is refined beside them
         assert camera.params[:3] == pytest.approx([k[0, 0], k[0, 2], k[1, 2]], rel=1e-9)
+        if model == "auto":  # from the feature tracks alone, held while all tracks adjust
+            test = summary["refinement"]["distortion"]["distortion_test"]
+            assert test["kept"] and test["mahalanobis2"] >= 11.8
+            assert list(camera.params[3:]) == pytest.approx([test["k1"], test["k2"]], rel=1e-12)
     else:  # the feature tracks' adjustment found the distortion significant and kept it
         assert camera.params[0] == pytest.approx(seq.intrinsics[0, 0], rel=0.05)
         assert summary["refinement"]["calibration"]["distortion_test"]["kept"]
     transforms = json.loads((tmp_path / "out" / "transforms.json").read_text())
     assert transforms["k1"] == pytest.approx(camera.params[3])
+
+
+def test_a_lens_without_distortion_keeps_the_given_pinhole(tmp_path):
+    """Known intrinsics, camera model auto: the feature tracks' k1 and k2 beside them lie within
+    the test's bound of 0 on a distortion-free lens, so the intrinsics stand as given, a PINHOLE
+    camera; fx and fy apart by more than SQUARE_PIXELS are not tested (one focal length would
+    move them)."""
+    from flowcam_cli.adjustment import SQUARE_PIXELS, square_pixels
+
+    seq = synthetic.render_sequence("orbit", "room", n_frames=24, width=160, height=120, seed=14, motion_scale=1.5)
+    path = write_video(tmp_path / "lens.mp4", list(seq.images), fps=15.0)
+    k = seq.intrinsics
+    summary = poses(path, tmp_path / "out", resolution=160, intrinsics=(k[0, 0], k[1, 1], k[0, 2], k[1, 2]),
+                    **GEOMETRY_ONLY)
+    camera = pycolmap.Reconstruction(str(tmp_path / "out" / "sparse" / "0")).cameras[1]
+    test = summary["refinement"]["distortion"]["distortion_test"]
+    assert not test["kept"] and test["mahalanobis2"] < 11.9
+    assert camera.model.name == "PINHOLE" and list(camera.params) == pytest.approx([k[0, 0], k[1, 1], k[0, 2], k[1, 2]])
+    assert square_pixels(k) and not square_pixels(k * np.diag([1 + 2 * SQUARE_PIXELS, 1, 1]))
 
 
 def test_square_pixels_keep_fx_equal_fy(tmp_path):

@@ -13,6 +13,7 @@ scale, the outlier bound and the calibration's minimum of points.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,6 +47,16 @@ def choose_camera(camera_model: str, size: tuple[int, int], intrinsics: np.ndarr
         model = {"auto": "simple_radial", "pinhole": "simple_pinhole"}.get(camera_model, camera_model)
         refine_extra = model in ("simple_radial", "opencv") and not distortion
     return colmap.make_camera(model, size, intrinsics, distortion), not intrinsics_known, refine_extra
+
+
+SQUARE_PIXELS = 0.005  # fx and fy within this share of each other: one focal length (SIMPLE_RADIAL) stands for both
+
+
+def square_pixels(intrinsics: np.ndarray) -> bool:
+    """Whether the intrinsics' (3, 3) two focal lengths agree within SQUARE_PIXELS, so that a camera
+    with one focal length moves neither by more than half that."""
+    fx, fy = float(intrinsics[0, 0]), float(intrinsics[1, 1])
+    return abs(fx - fy) <= SQUARE_PIXELS * max(fx, fy)
 
 
 @dataclass(frozen=True)
@@ -237,6 +248,42 @@ def feature_calibration(world, camera, views: Views, feature_tracks: Tracks, opt
     if uncertainty is not None and uncertainty["focal_std_pct"] > MAX_CALIBRATION_STD_PCT:
         report["rejected"] = (f"the feature tracks alone leave the focal length uncertain by "
                               f"{uncertainty['focal_std_pct']:.1f} %")
+        return None, report
+    return (colmap.read_model(rec, len(views.names))[0], colmap.read_camera(rec)), report
+
+
+def distortion_beside(world, camera, views: Views, feature_tracks: Tracks, options, *, advance, init: str):
+    """Known intrinsics without a distortion: the cameras (frame, 4, 4) and the camera (RADIAL:
+    the given intrinsics held, k1 and k2) of an adjustment of the feature tracks alone from the
+    same start where they support a distortion, and a report; None where they do not (the report
+    says why: `rejected`), and the given pinhole stands. Supported: (k1, k2) lie farther from 0
+    than DISTORTION_SIGMAS standard deviations would put one coefficient, by their covariance
+    (chi-square with 2 degrees of freedom at the same probability). k2 beside k1 because real
+    lenses need it (the fox's calibration: k1 0.058, k2 -0.081, which k1 alone cannot follow);
+    the feature tracks, because chained flow drifts and its drift would read as distortion."""
+    radial = colmap.make_camera("radial", views.size, np.array(camera.calibration_matrix(), np.float64))
+    rec, stats, usable = sparse_model(world, radial, views, feature_tracks, options, adjust=True, refine_focal=False,
+                                      refine_extra=True, advance=advance, init=init)
+    report: dict = {"points3D": stats["points3D"], "rms_px": stats["rms_px"], "camera": stats["camera"]}
+    uncertainty = (colmap.focal_uncertainty(rec, refine_extra=True, refine_focal=False)
+                   if usable and stats["points3D"] >= options.min_calibration_points else None)
+    if uncertainty is None or None in uncertainty["distortion_std"]:
+        report["rejected"] = "the feature tracks alone gave no distortion to test (no usable adjustment or covariance)"
+        return None, report
+    coefficients = np.array([stats["camera"]["k1"], stats["camera"]["k2"]])
+    try:
+        distance2 = float(coefficients @ np.linalg.solve(np.array(uncertainty["distortion_cov"]), coefficients))
+    except np.linalg.LinAlgError:
+        distance2 = 0.0
+    bound = -2 * math.log(math.erfc(DISTORTION_SIGMAS / math.sqrt(2)))  # chi-square, 2 dof, at 3 sigma's probability
+    kept = distance2 >= bound
+    report["distortion_test"] = {"k1": float(coefficients[0]), "k2": float(coefficients[1]),
+                                 "k1_std": uncertainty["distortion_std"][0], "k2_std": uncertainty["distortion_std"][1],
+                                 "mahalanobis2": distance2, "kept": bool(kept),
+                                 "rule": f"k1, k2 kept where their squared Mahalanobis distance from 0 >= {bound:.2f} "
+                                         f"(chi-square, 2 dof, at {DISTORTION_SIGMAS:g} sigma's probability)"}
+    if not kept:
+        report["rejected"] = "the feature tracks do not support a distortion beside the given intrinsics"
         return None, report
     return (colmap.read_model(rec, len(views.names))[0], colmap.read_camera(rec)), report
 

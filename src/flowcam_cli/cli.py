@@ -192,9 +192,10 @@ def poses(
     ] = None,
     camera_model: Annotated[
         str, typer.Option(help="'auto' (unknown intrinsics: one focal length and radial distortion k1 are "
-                               "estimated; known: held), 'pinhole', 'simple_radial' or 'opencv' (fx, fy, k1, k2, "
-                               "p1, p2). With known intrinsics, 'simple_radial' and 'opencv' hold them and refine "
-                               "the distortion only: for nominal, uncalibrated intrinsics.")
+                               "estimated; known: held, with radial distortion k1, k2 beside them only where the "
+                               "feature tracks put it clearly off 0), 'pinhole', 'simple_radial' or 'opencv' (fx, "
+                               "fy, k1, k2, p1, p2). With known intrinsics, 'pinhole' holds them exactly as given, "
+                               "'simple_radial' and 'opencv' hold them and always refine the distortion.")
     ] = "auto",
     undistort: Annotated[bool, typer.Option("--undistort", help="Also write undistorted images and a PINHOLE model "
                                                                 "to DIR/undistorted (for 3D Gaussian Splatting).")] = False,

@@ -99,8 +99,9 @@ CAMERA_MODELS = ("pinhole", "simple_radial", "opencv")
 def make_camera(model: str, size: tuple[int, int], intrinsics: np.ndarray,
                 distortion: tuple[float, ...] | None = None) -> pycolmap.Camera:
     """A COLMAP camera for images of `size` (width, height): "pinhole" (PINHOLE, fx and fy),
-    "simple_pinhole" (one focal: square pixels), "simple_radial" (one focal, k1), "opencv" (fx, fy,
-    k1, k2, p1, p2). `intrinsics` (3, 3) in pixels of that size; `distortion` the coefficients."""
+    "simple_pinhole" (one focal: square pixels), "simple_radial" (one focal, k1), "radial" (one
+    focal, k1, k2), "opencv" (fx, fy, k1, k2, p1, p2). `intrinsics` (3, 3) in pixels of that
+    size; `distortion` the coefficients."""
     width, height = size
     fx, fy, cx, cy = intrinsics[0, 0], intrinsics[1, 1], intrinsics[0, 2], intrinsics[1, 2]
     coefficients = list(distortion or ())
@@ -111,6 +112,8 @@ def make_camera(model: str, size: tuple[int, int], intrinsics: np.ndarray,
         params, name = [(fx + fy) / 2, cx, cy], "SIMPLE_PINHOLE"
     elif model == "simple_radial":
         params, name = [(fx + fy) / 2, cx, cy, (coefficients + [0.0])[0]], "SIMPLE_RADIAL"
+    elif model == "radial":
+        params, name = [(fx + fy) / 2, cx, cy, *(coefficients + [0.0] * 2)[:2]], "RADIAL"
     elif model == "opencv":
         params, name = [fx, fy, cx, cy, *(coefficients + [0.0] * 4)[:4]], "OPENCV"
     else:
@@ -275,14 +278,16 @@ def bundle_adjust(rec: pycolmap.Reconstruction, *, refine_focal: bool, loss_scal
 MAX_COVARIANCE_IMAGES = 1500  # the covariance's Schur complement over the poses is dense
 
 
-def focal_uncertainty(rec: pycolmap.Reconstruction, *, refine_extra: bool) -> dict | None:
+def focal_uncertainty(rec: pycolmap.Reconstruction, *, refine_extra: bool, refine_focal: bool = True) -> dict | None:
     """The 1-sigma uncertainty of the refined focal length(s) from the bundle adjustment's
     covariance at the current solution (Ceres, via pycolmap.estimate_ba_covariance), scaled by
-    the reprojection RMS. Flow tracks are not independent observations, so it is a lower bound
-    on the real error, not a confidence interval. None where it cannot be estimated."""
-    if rec.num_reg_images() > MAX_COVARIANCE_IMAGES:
+    the reprojection RMS, and with `refine_extra` the distortion coefficients' (with the focal
+    length held where not `refine_focal`: then only theirs). Flow tracks are not independent
+    observations, so it is a lower bound on the real error, not a confidence interval. None
+    where it cannot be estimated."""
+    if rec.num_reg_images() > MAX_COVARIANCE_IMAGES or not (refine_focal or refine_extra):
         return None
-    options, config = _adjustment(rec, refine_focal=True, refine_extra=refine_extra)
+    options, config = _adjustment(rec, refine_focal=refine_focal, refine_extra=refine_extra)
     camera = rec.cameras[next(iter(rec.cameras))]
     try:
         with _quiet():
@@ -295,21 +300,25 @@ def focal_uncertainty(rec: pycolmap.Reconstruction, *, refine_extra: bool) -> di
         block = None
     if block is None:
         return None
-    fixed = set(camera.principal_point_idxs()) | (set() if refine_extra else set(camera.extra_params_idxs()))
+    fixed = (set(camera.principal_point_idxs()) | (set() if refine_extra else set(camera.extra_params_idxs()))
+             | (set() if refine_focal else set(camera.focal_length_idxs())))
     variable = [i for i in range(len(camera.params)) if i not in fixed]
     if len(variable) != block.shape[0]:
         return None
     rms = reprojection_rms(rec)
     std = np.sqrt(np.clip(np.diag(block), 0, None)) * rms
-    focal = [float(std[variable.index(i)]) for i in camera.focal_length_idxs()]
-    if not np.all(np.isfinite(focal)):
-        return None
-    result = {"focal_std_px": max(focal), "focal_std_pct": 100 * float(max(f / camera.params[i] for f, i in
-                                                                             zip(focal, camera.focal_length_idxs()))),
-              "method": "bundle-adjustment covariance, scaled by the reprojection RMS (a lower bound)"}
+    result: dict = {}
+    if refine_focal:
+        focal = [float(std[variable.index(i)]) for i in camera.focal_length_idxs()]
+        if not np.all(np.isfinite(focal)):
+            return None
+        result.update(focal_std_px=max(focal), focal_std_pct=100 * float(
+            max(f / camera.params[i] for f, i in zip(focal, camera.focal_length_idxs()))))
+    result["method"] = "bundle-adjustment covariance, scaled by the reprojection RMS (a lower bound)"
     if refine_extra:  # the distortion coefficients' own (k1, k2, p1, p2 as the model has them)
-        result["distortion_std"] = [float(std[variable.index(i)]) if np.isfinite(std[variable.index(i)]) else None
-                                    for i in camera.extra_params_idxs()]  # None: undetermined
+        extra = [variable.index(i) for i in camera.extra_params_idxs()]
+        result["distortion_std"] = [float(std[j]) if np.isfinite(std[j]) else None for j in extra]  # None: undetermined
+        result["distortion_cov"] = (np.asarray(block)[np.ix_(extra, extra)] * rms**2).tolist()
     return result
 
 

@@ -21,12 +21,17 @@ FlowCam composes frame-to-frame poses, so it drifts. This stage runs in three ph
    the score's noise is chosen (`heldout.choose`), so never worse by it than COLMAP's own answer.
    With unknown intrinsics (and `focal_from="features"`) the camera comes from an adjustment of
    the feature tracks alone where they determine it (`adjustment.feature_calibration`) and is
-   held while all tracks adjust: chained flow pulls the focal length short.
+   held while all tracks adjust: chained flow pulls the focal length short. With known
+   intrinsics (camera model auto, no distortion given, square pixels) the same kind of
+   adjustment estimates k1 and k2 beside them, held, and keeps them only where their covariance
+   puts them clearly off 0 (`adjustment.distortion_beside`): nominal intrinsics of a lens that
+   distorts get its distortion, rectified or distortion-free video keeps the given pinhole.
 3. `describe`: the pieces the model holds together, the weakly seen keyframes, the warnings, the
    verdict (`verdict.assess`) and where each keyframe's pose came from.
 
 The result (`Reconstruction`, in work/reconstruction/) holds the cameras, the intrinsics, the
-COLMAP model at the working size and the statistics (`ReconstructionStats`).
+COLMAP model at the working size and the statistics (`ReconstructionStats`). The module is
+longer than most: its three phases share the starts' options and figures, read together.
 """
 
 from __future__ import annotations
@@ -49,9 +54,11 @@ from .adjustment import (
     as_it_is,
     bounded,
     choose_camera,
+    distortion_beside,
     feature_calibration,
     merge_tracks,
     sparse_model,
+    square_pixels,
     thin_tracks,
 )
 from .arrays import DiskArray
@@ -70,10 +77,11 @@ from .tracks import Tracks, connected_pieces, split_at_pairs, split_by_span, spl
 from .verdict import MIN_COVISIBLE, MIN_FRAME_OBSERVATIONS, Verdict, assess, camera_settled, mapper_doubts
 from .workspace import parse_size, read_record, tuning
 
-VERSION = 11  # 2: focal uncertainty; 3: pieces; 4: windows; 5: focal from the feature tracks; 6: k1 where supported;
+VERSION = 12  # 2: focal uncertainty; 3: pieces; 4: windows; 5: focal from the feature tracks; 6: k1 where supported;
 # 7: the Cauchy loss's scale 2 -> 0.5 px; 8: COLMAP's own answer first, by the held-out score; 9: beyond its noise
 # 10: no PnP links in the adjustments (re-localised across broken flow only for the network's start)
 # 11: unknown intrinsics the feature tracks settle: COLMAP's own answer alone, no other start
+# 12: known intrinsics: k1, k2 beside them where the feature tracks support them
 DEFAULT_MAX_OBSERVATIONS = 2_000_000  # about 3.5 GB of bundle adjustment; --max-memory scales it
 BYTES_PER_OBSERVATION = 2000  # peak memory per adjusted observation (global mapper, Ceres, covariance), with margin
 MEMORY_BASE = 750 * 2**20  # the resident memory before the adjustment (libraries and the other stages), with margin
@@ -94,7 +102,8 @@ class ReconstructionOptions:
     refine: str = "ba"  # "ba": bundle adjustment over flow tracks; "none": feed-forward only
     init: str = "auto"  # where the adjustment starts: "auto" (COLMAP's own answer first, see run_starts), "network",
     # "global" (mapper over flow and features), "features" (over the feature matches alone), "all" (for measuring)
-    camera_model: str = "auto"  # auto (radial distortion estimated when the intrinsics are unknown), pinhole, ...
+    camera_model: str = "auto"  # auto (distortion where the feature tracks support it; unknown intrinsics
+    # estimated), pinhole, simple_radial, opencv
     distortion: tuple[float, ...] | None = None  # k1, k2[, p1, p2] with the given intrinsics
     flow_confidence: float = 0.0  # the share of each pair's flow-track steps the network trusts least, cut (0: off)
     track_span: int = 0  # flow tracks cut into pieces of at most this many keyframes (0: whole tracks)
@@ -294,7 +303,7 @@ class PreparedTracks:
     pose_source: list[str]
     flow_tracks: Tracks  # cut, not thinned (the global mapper's and the network-free starts' input)
     all_tracks: Tracks  # flow and feature tracks, thinned and bounded
-    calibration_tracks: Tracks | None  # the feature tracks that set an unknown focal length
+    calibration_tracks: Tracks | None  # the feature tracks that set an unknown focal length (or test a distortion)
     unbridged: list[tuple[int, int]]  # broken pairs no feature match re-localised (once `bridged`)
     features: object | None  # the feature matches the adjustments and mappers see (held-out ones removed)
     held_out: Tracks  # the feature tracks no adjustment or mapper sees, to score the starts by
@@ -340,8 +349,11 @@ def prepare_tracks(inputs: ReconstructionInputs, options: ReconstructionOptions)
     all_tracks = merge_tracks(parts)
     uncapped = len(all_tracks.point)
     all_tracks, share = bounded(all_tracks, cap)
-    calibration_tracks = None  # the feature tracks that set the focal length: at most CALIBRATION_OBSERVATIONS
-    if refine_focal and options.focal_from == "features" and len(parts) > 1:
+    # known intrinsics without distortion, camera model auto: whether the feature tracks support one beside them
+    test_k1 = (options.camera_model == "auto" and inputs.intrinsics_known and not options.distortion
+               and not inputs.static and square_pixels(inputs.intrinsics))
+    calibration_tracks = None  # the feature tracks that set the camera's unknowns: at most CALIBRATION_OBSERVATIONS
+    if ((refine_focal and options.focal_from == "features") or test_k1) and len(parts) > 1:
         calibration_tracks = bounded(parts[1], min(cap or CALIBRATION_OBSERVATIONS, CALIBRATION_OBSERVATIONS))[0]
     stats = {"broken_pairs": len(inputs.broken), "observations_before_cap": uncapped, "observation_cap": cap,
              "feature_tracks": features.tracks.count if features is not None else 0,
@@ -382,25 +394,33 @@ def bridged(prepared: PreparedTracks, inputs: ReconstructionInputs) -> np.ndarra
 def adjust_start(prepared: PreparedTracks, views: Views, options: ReconstructionOptions, world: np.ndarray,
                  camera, advance, init: str = "depth"):
     """One start's adjustment (`adjustment.sparse_model`: the model, its figures, whether it is
-    usable); with unknown intrinsics, the camera from the feature tracks alone where they
-    determine it, held while all tracks adjust."""
-    calibration = None
+    usable); the camera's unknowns from the feature tracks alone where they determine them, held
+    while all tracks adjust: an unknown focal length (and k1), or a distortion beside known
+    intrinsics (`adjustment.distortion_beside`)."""
+    calibration, known = None, not prepared.refine_focal
     if prepared.calibration_tracks is not None:
-        held, calibration = feature_calibration(world, camera, views, prepared.calibration_tracks, options,
-                                                refine_extra=prepared.refine_extra,
-                                                select_distortion=prepared.select_distortion, advance=advance,
-                                                init=init)
+        if known:
+            held, calibration = distortion_beside(world, camera, views, prepared.calibration_tracks, options,
+                                                  advance=advance, init=init)
+        else:
+            held, calibration = feature_calibration(world, camera, views, prepared.calibration_tracks, options,
+                                                    refine_extra=prepared.refine_extra,
+                                                    select_distortion=prepared.select_distortion, advance=advance,
+                                                    init=init)
         if held is not None:  # from the features' cameras, which agree with it
             result = sparse_model(held[0], held[1], views, prepared.all_tracks, options, adjust=True,
                                   refine_focal=False, refine_extra=False, advance=advance, init="triangulate")
-            result[1].update(calibration=calibration, focal_source="feature tracks (held while all tracks adjust)",
-                             focal_uncertainty=calibration["focal_uncertainty"])
+            result[1].update({"distortion": calibration, "distortion_source": "feature tracks (k1, k2 beside the "
+                              "given intrinsics, held while all tracks adjust)"} if known else
+                             {"calibration": calibration, "focal_source": "feature tracks (held while all tracks "
+                              "adjust)", "focal_uncertainty": calibration["focal_uncertainty"]})
             return result
     result = sparse_model(world, camera, views, prepared.all_tracks, options, adjust=True,
                           refine_focal=prepared.refine_focal, refine_extra=prepared.refine_extra, advance=advance,
                           init=init)
     if calibration is not None:
-        result[1].update(calibration=calibration, focal_source=f"all tracks ({calibration['rejected']})")
+        result[1].update({"distortion": calibration} if known else
+                         {"calibration": calibration, "focal_source": f"all tracks ({calibration['rejected']})"})
     elif prepared.refine_focal:
         result[1]["focal_source"] = "all tracks"
     return result
