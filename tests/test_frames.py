@@ -100,7 +100,7 @@ def test_a_distorted_keyframes_depth_is_read_at_its_own_pixels():
     context = frames._Context.__new__(frames._Context)
     context.working, context.camera = (w, h), camera
     context.world, context.k_inv = world_kf[None], np.linalg.inv(k)
-    context._centres, context._lock = {}, threading.Lock()
+    context._centres, context._offsets, context._lock = {}, None, threading.Lock()
     context.keyframe = lambda kf: (None, depth, confidence)
     carried, _ = frames._carried_depth((0, -to_keyframe, to_keyframe), cam_from_world, context)
 
@@ -115,6 +115,9 @@ def test_a_distorted_keyframes_depth_is_read_at_its_own_pixels():
     expected = points @ cam_from_world[2, :3] + cam_from_world[2, 3]
     assert np.allclose(carried.ravel()[inside], expected, rtol=1e-5)
     assert (carried.ravel()[~inside] == 0).all()
+    anywhere = rng.uniform([0, 0], [w, h], (5000, 2))  # the undistortion from its map, between the centres too
+    off = np.abs(context.pinhole_at(anywhere) - colmap.pinhole_pixels(camera, anywhere)).max(1)
+    assert off.max() < 0.2 and np.median(off) < 0.01  # a strong lens on a small image: about 0.1 and 0.002 px
 
 
 def test_a_frames_pose_is_refined_as_colmap_refines_it():
