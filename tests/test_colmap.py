@@ -118,3 +118,20 @@ def test_images_added_to_a_model_keep_every_observation():
     assert merged.num_points3D() == 50
     assert np.allclose(merged.images[2].cam_from_world().matrix(), between[:3])
     assert merged.compute_mean_reprojection_error() < 1e-6
+
+
+def test_the_undistortion_by_its_map_is_pycolmaps_at_the_centres_and_close_between():
+    """`pinhole_pixels_by_map`: exact (to float32) at the pixel centres the map holds, within a
+    hundredth of a pixel between them away from the image's edge; no map for a pinhole camera."""
+    k = np.array([[300.0, 0, 160], [0, 300, 120], [0, 0, 1]])
+    camera = colmap.make_camera("radial", (320, 240), k, (0.08, -0.05))
+    assert colmap.undistortion_map(colmap.make_camera("pinhole", (320, 240), k)) is None
+    offsets = colmap.undistortion_map(camera)
+    assert offsets.shape == (240, 320, 2)
+    rng = np.random.default_rng(2)
+    centres = rng.integers(0, [320, 240], (500, 2)) + 0.5
+    assert np.abs(colmap.pinhole_pixels_by_map(offsets, centres) - colmap.pinhole_pixels(camera, centres)).max() < 1e-4
+    between = rng.uniform([1, 1], [319, 239], (5000, 2))
+    exact = colmap.pinhole_pixels(camera, between)
+    assert np.abs(exact - between).max() > 2  # a lens that moves pixels
+    assert np.abs(colmap.pinhole_pixels_by_map(offsets, between) - exact).max() < 0.01

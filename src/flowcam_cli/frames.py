@@ -297,23 +297,18 @@ class _Context:
             return self._centres[shape]
 
     def pinhole_at(self, xy: np.ndarray) -> np.ndarray:
-        """The pinhole pixels of working pixels `xy` (n, 2) of a distorted camera: the offset the
-        undistortion gives each working pixel centre, kept once, sampled bilinearly: the offsets
-        are smooth, so it is within 1e-3 px of `colmap.pinhole_pixels` for 99 % of the pixels and
-        0.03 px at the image's edge on the lenses measured, at a fraction of its cost for a whole
-        map's pixels. `xy` itself for a pinhole camera."""
+        """The pinhole pixels of working pixels `xy` (n, 2): `colmap.pinhole_pixels_by_map`, the
+        camera's undistortion map made once and shared."""
         from . import colmap
 
         if colmap.is_pinhole(self.camera):
             return xy
+        if (self.camera.width, self.camera.height) != tuple(self.working):
+            return colmap.pinhole_pixels(self.camera, xy)
         with self._lock:
             if self._offsets is None:
-                width, height = self.working
-                rows, cols = np.mgrid[0:height, 0:width]
-                centres = np.c_[cols.ravel() + 0.5, rows.ravel() + 0.5]
-                offsets = colmap.pinhole_pixels(self.camera, centres) - centres
-                self._offsets = offsets.reshape(height, width, 2).astype(np.float32)
-        return xy + video.sample_bilinear(self._offsets, xy)
+                self._offsets = colmap.undistortion_map(self.camera)
+        return colmap.pinhole_pixels_by_map(self._offsets, xy)
 
     def keyframe(self, kf: int) -> tuple:
         from .depth import depth_names, read_confidence
