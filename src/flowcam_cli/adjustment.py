@@ -49,7 +49,7 @@ def choose_camera(camera_model: str, size: tuple[int, int], intrinsics: np.ndarr
     return colmap.make_camera(model, size, intrinsics, distortion), not intrinsics_known, refine_extra
 
 
-SQUARE_PIXELS = 0.005  # fx and fy within this share of each other: one focal length (SIMPLE_RADIAL) stands for both
+SQUARE_PIXELS = 0.005  # fx and fy within this share of each other: one focal length (RADIAL) stands for both
 
 
 def square_pixels(intrinsics: np.ndarray) -> bool:
@@ -259,8 +259,8 @@ def distortion_beside(world, camera, views: Views, feature_tracks: Tracks, optio
     says why: `rejected`), and the given pinhole stands. Supported: (k1, k2) lie farther from 0
     than DISTORTION_SIGMAS standard deviations would put one coefficient, by their covariance
     (chi-square with 2 degrees of freedom at the same probability). k2 beside k1 because real
-    lenses need it (the fox's calibration: k1 0.058, k2 -0.081, which k1 alone cannot follow);
-    the feature tracks, because chained flow drifts and its drift would read as distortion."""
+    lenses need it (k1 alone cannot follow one whose two terms nearly cancel at the corners); the
+    feature tracks, because chained flow drifts and its drift would read as distortion."""
     radial = colmap.make_camera("radial", views.size, np.array(camera.calibration_matrix(), np.float64))
     rec, stats, usable = sparse_model(world, radial, views, feature_tracks, options, adjust=True, refine_focal=False,
                                       refine_extra=True, advance=advance, init=init)
