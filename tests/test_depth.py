@@ -276,6 +276,24 @@ def test_the_cross_check_counts_the_neighbours_that_measured_a_point_and_agree()
     np.testing.assert_array_equal(again[1], checked)
 
 
+def test_a_point_far_beyond_a_distorted_view_is_not_looked_up_in_it():
+    """A lens's polynomial folds a direction far outside the image back into it (1 + k2 r^4 = 0
+    at r = 2.11 for k2 = -0.05: the image's centre): the consistency check must not look such a
+    point up, while one inside the view is."""
+    from flowcam_cli import colmap, depth
+
+    width = height = 200
+    k = np.array([[200.0, 0, 100], [0, 200, 100], [0, 0, 1]])
+    camera = colmap.make_camera("radial", (width, height), k, (0.0, -0.05))
+    assert np.abs(colmap.distorted_pixels(camera, np.array([[100 + 200 * 20 ** 0.25, 100.0]])) - 100).max() < 1
+    inside, beyond = np.array([0.1, 0.05, 1.0]) * 3, np.array([20 ** 0.25, 0, 1.0]) * 3
+    measured = np.full(height * width, 3.0)
+    args = (np.full(2, 0.01), [(np.eye(4), measured, np.full(height * width, 0.01))], k, camera, (1.0, 1.0),
+            (height, width))
+    consistent, checked = depth.cross_check(np.stack([inside, beyond]), *args)
+    assert list(checked) == [1, 0] and list(consistent) == [1, 0]
+
+
 def test_neighbour_flows_read_each_pair_once_through_the_cache():
     """The keyframes of a sliding window chain the same flows: through a `OneWayCache` each
     pair's flow one way is read once, and the chained flows are those read directly."""

@@ -486,6 +486,10 @@ def cross_check(points: np.ndarray, error: np.ndarray, others: list[tuple[np.nda
     height, width = shape
     sx, sy = scale
     pinhole = colmap.is_pinhole(camera)
+    if not pinhole:  # a lens's polynomial folds points far beyond the image back into it: only those within reach
+        corners = np.array([[0, 0], [camera.width, 0], [0, camera.height], [camera.width, camera.height]], np.float64)
+        normalized = (colmap.pinhole_pixels(camera, corners) - k[:2, 2]) / [k[0, 0], k[1, 1]]
+        reach2 = 1.1 * float((normalized ** 2).sum(1).max())
     consistent, checked = np.zeros(len(points), np.int64), np.zeros(len(points), np.int64)
     for s in range(0, len(points), chunk):
         rows = np.ascontiguousarray(points[s:s + chunk].T)  # (3, m)
@@ -497,7 +501,9 @@ def cross_check(points: np.ndarray, error: np.ndarray, others: list[tuple[np.nda
             w = np.where(front, seen_at, 1.0)
             x, y = projection[0] / w, projection[1] / w
             if not pinhole:
-                x, y = colmap.distorted_pixels(camera, np.stack([x, y], 1)).T
+                front &= ((x - k[0, 2]) / k[0, 0]) ** 2 + ((y - k[1, 2]) / k[1, 1]) ** 2 <= reach2
+                x, y = colmap.distorted_pixels(camera, np.stack([np.where(front, x, k[0, 2]),
+                                                                 np.where(front, y, k[1, 2])], 1)).T
             col = np.floor(x * sx).astype(np.int64)
             row = np.floor(y * sy).astype(np.int64)
             inside = front & (col >= 0) & (col < width) & (row >= 0) & (row < height)
