@@ -258,12 +258,14 @@ def distortion_beside(world, camera, views: Views, feature_tracks: Tracks, optio
     same start where they support a distortion, and a report; None where they do not (the report
     says why: `rejected`), and the given pinhole stands. Supported: (k1, k2) lie farther from 0
     than DISTORTION_SIGMAS standard deviations would put one coefficient, by their covariance
-    (chi-square with 2 degrees of freedom at the same probability). k2 beside k1 because real
+    (chi-square with 2 degrees of freedom at the same probability). One adjustment pass: from
+    the start's cameras it moves k1 and k2 by a small share of their uncertainty from where the
+    full three passes end, at less cost where it finds nothing. k2 beside k1 because real
     lenses need it (k1 alone cannot follow one whose two terms nearly cancel at the corners); the
     feature tracks, because chained flow drifts and its drift would read as distortion."""
     radial = colmap.make_camera("radial", views.size, np.array(camera.calibration_matrix(), np.float64))
     rec, stats, usable = sparse_model(world, radial, views, feature_tracks, options, adjust=True, refine_focal=False,
-                                      refine_extra=True, advance=advance, init=init)
+                                      refine_extra=True, advance=advance, init=init, single_pass=True)
     report: dict = {"points3D": stats["points3D"], "rms_px": stats["rms_px"], "camera": stats["camera"]}
     uncertainty = (colmap.focal_uncertainty(rec, refine_extra=True, refine_focal=False)
                    if usable and stats["points3D"] >= options.min_calibration_points else None)
@@ -289,10 +291,11 @@ def distortion_beside(world, camera, views: Views, feature_tracks: Tracks, optio
 
 
 def sparse_model(world_from_cam: np.ndarray, camera, views: Views, all_tracks: Tracks, options, *, adjust: bool,
-                 refine_focal: bool, refine_extra: bool, advance, init: str = "depth"):
+                 refine_focal: bool, refine_extra: bool, advance, init: str = "depth", single_pass: bool = False):
     """The sparse model from the tracks: with `adjust`, points from the network's depth (or, with
     init="triangulate", triangulated from the given cameras) → bundle adjustment → every track
-    re-triangulated → adjustment → outliers removed → adjustment. Without: the points from the
+    re-triangulated → adjustment → outliers removed → adjustment (with `single_pass`, the first
+    adjustment, then the outliers removed: for a test from a good start). Without: the points from the
     depth, kept where they agree with the cameras. `camera` is a pycolmap camera at the working
     size (distortion handled: our own geometry works on undistorted pixels). Returns the
     pycolmap model, statistics and whether the adjustment was usable. `options` (the
@@ -318,6 +321,10 @@ def sparse_model(world_from_cam: np.ndarray, camera, views: Views, all_tracks: T
     flags = {"refine_focal": refine_focal, "refine_extra": refine_extra, "loss_scale_px": options.loss_scale_px}
     if adjust and tracks.count >= 10:
         runs = [colmap.bundle_adjust(rec, **flags, max_iterations=BA_PASSES[0], on_iterations=advance)]
+        if single_pass:
+            stats["outliers_removed"] = colmap.remove_outliers(rec, outlier_px)
+            stats["bundle_adjustment"], usable = runs, runs[0]["usable"]
+            return _finish(rec, stats, frames), stats, usable
         cameras, _, _, _ = colmap.read_model(rec, frames)
         adjusted_camera = colmap.read_camera(rec)
         pinhole, k = pinhole_tracks(all_tracks, adjusted_camera)
@@ -338,12 +345,17 @@ def sparse_model(world_from_cam: np.ndarray, camera, views: Views, all_tracks: T
         usable = all(r["usable"] for r in runs)
     else:
         stats["outliers_removed"] = colmap.remove_outliers(rec, 4 * outlier_px)
+    return _finish(rec, stats, frames), stats, usable
+
+
+def _finish(rec, stats: dict, frames: int):
+    """`rec`, with `sparse_model`'s closing figures added to `stats`."""
     stats["reprojection_error_px_after"] = colmap.mean_reprojection_error(rec)
     stats["rms_px"] = colmap.reprojection_rms(rec)
     stats["points3D"] = int(rec.num_points3D())
     stats["observations_kept"] = int(colmap.observation_counts(rec, frames).sum())
     stats["camera"] = colmap.camera_record(rec.cameras[1])
-    return rec, stats, usable
+    return rec
 
 
 def as_it_is(world_from_cam: np.ndarray, camera, views: Views, all_tracks: Tracks, options):
