@@ -156,7 +156,7 @@ def test_radial_distortion_is_recovered(tmp_path, known, model, frames, size):
         assert camera.params[:3] == pytest.approx([k[0, 0], k[0, 2], k[1, 2]], rel=1e-9)
         if model == "auto":  # from the feature tracks alone, held while all tracks adjust
             test = summary["refinement"]["distortion"]["distortion_test"]
-            assert test["kept"] and test["mahalanobis2"] >= 11.8
+            assert test["kept"] and test["mahalanobis2"] >= 11.8 and test["moves_px"] > 2  # pixels, not a tenth
             assert list(camera.params[3:]) == pytest.approx([test["k1"], test["k2"]], rel=1e-12)
     else:  # the feature tracks' adjustment found the distortion significant and kept it
         assert camera.params[0] == pytest.approx(seq.intrinsics[0, 0], rel=0.05)

@@ -258,7 +258,9 @@ def distortion_beside(world, camera, views: Views, feature_tracks: Tracks, optio
     same start where they support a distortion, and a report; None where they do not (the report
     says why: `rejected`), and the given pinhole stands. Supported: (k1, k2) lie farther from 0
     than DISTORTION_SIGMAS standard deviations would put one coefficient, by their covariance
-    (chi-square with 2 degrees of freedom at the same probability). One adjustment pass: from
+    (chi-square with 2 degrees of freedom at the same probability), and they move some pixel of
+    the image by at least the adjustments' loss scale: the covariance is a lower bound, and over
+    hundreds of keyframes it calls a distortion of a tenth of a pixel certain. One adjustment pass: from
     the start's cameras it moves k1 and k2 by a small share of their uncertainty from where the
     full three passes end, at less cost where it finds nothing. k2 beside k1 because real
     lenses need it (k1 alone cannot follow one whose two terms nearly cancel at the corners); the
@@ -278,12 +280,17 @@ def distortion_beside(world, camera, views: Views, feature_tracks: Tracks, optio
     except np.linalg.LinAlgError:
         distance2 = 0.0
     bound = -2 * math.log(math.erfc(DISTORTION_SIGMAS / math.sqrt(2)))  # chi-square, 2 dof, at 3 sigma's probability
-    kept = distance2 >= bound
+    k = np.array(radial.calibration_matrix(), np.float64)
+    corner = np.hypot(max(k[0, 2], views.size[0] - k[0, 2]) / k[0, 0], max(k[1, 2], views.size[1] - k[1, 2]) / k[1, 1])
+    r = np.linspace(0.0, corner, 200)  # how far the distortion moves a pixel at each radius out to the corner
+    moved_px = float(np.abs(coefficients[0] * r**3 + coefficients[1] * r**5).max() * k[0, 0])
+    kept = distance2 >= bound and moved_px >= options.loss_scale_px
     report["distortion_test"] = {"k1": float(coefficients[0]), "k2": float(coefficients[1]),
                                  "k1_std": uncertainty["distortion_std"][0], "k2_std": uncertainty["distortion_std"][1],
-                                 "mahalanobis2": distance2, "kept": bool(kept),
+                                 "mahalanobis2": distance2, "moves_px": moved_px, "kept": bool(kept),
                                  "rule": f"k1, k2 kept where their squared Mahalanobis distance from 0 >= {bound:.2f} "
-                                         f"(chi-square, 2 dof, at {DISTORTION_SIGMAS:g} sigma's probability)"}
+                                         f"(chi-square, 2 dof, at {DISTORTION_SIGMAS:g} sigma's probability) and they "
+                                         f"move some pixel by at least the loss scale, {options.loss_scale_px:g} px"}
     if not kept:
         report["rejected"] = "the feature tracks do not support a distortion beside the given intrinsics"
         return None, report
