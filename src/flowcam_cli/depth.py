@@ -404,7 +404,7 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
     grid = _grid((height, width)).astype(np.float64) / [sx, sy]  # the map's pixel centres, in working pixels
     pinhole = colmap.pinhole_pixels(camera, grid)
     rays = np.concatenate([pinhole, np.ones((len(grid), 1))], 1) @ np.linalg.inv(k).T
-    offsets = colmap.undistortion_map(camera) if (camera.width, camera.height) == tuple(size) else None
+    offsets = colmap.undistortion_map(camera)  # None for a pinhole camera (the model is at the working size)
     cam_from_world = np.linalg.inv(world_from_cam)
     cache = OneWayCache(flows, 2 * (2 * neighbours + workers + 1))  # both ways over the keyframes in flight
 
@@ -413,9 +413,7 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
         for j, flow, ok in neighbour_flows(cache, f, frames, neighbours, piece):
             if out_size != tuple(size):
                 flow, ok = video.resize(flow, out_size), video.resize(ok.astype(np.float32), out_size) > 0.999
-            moved = grid + flow.reshape(-1, 2).astype(np.float64)  # a distorted camera's: undistorted by its map
-            matched.append(colmap.pinhole_pixels(camera, moved) if offsets is None
-                           else colmap.pinhole_pixels_by_map(offsets, moved))
+            matched.append(colmap.pinhole_pixels_by_map(offsets, grid + flow.reshape(-1, 2).astype(np.float64)))
             poses.append(cam_from_world[j] @ world_from_cam[f])
             valid.append(ok.ravel())
             near.append(j)

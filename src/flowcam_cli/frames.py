@@ -298,13 +298,11 @@ class _Context:
 
     def pinhole_at(self, xy: np.ndarray) -> np.ndarray:
         """The pinhole pixels of working pixels `xy` (n, 2): `colmap.pinhole_pixels_by_map`, the
-        camera's undistortion map made once and shared."""
+        camera's (at the working size, as the model is) undistortion map made once and shared."""
         from . import colmap
 
         if colmap.is_pinhole(self.camera):
             return xy
-        if (self.camera.width, self.camera.height) != tuple(self.working):
-            return colmap.pinhole_pixels(self.camera, xy)
         with self._lock:
             if self._offsets is None:
                 self._offsets = colmap.undistortion_map(self.camera)
