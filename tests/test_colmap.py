@@ -135,3 +135,21 @@ def test_the_undistortion_by_its_map_is_pycolmaps_at_the_centres_and_close_betwe
     exact = colmap.pinhole_pixels(camera, between)
     assert np.abs(exact - between).max() > 2  # a lens that moves pixels
     assert np.abs(colmap.pinhole_pixels_by_map(offsets, between) - exact).max() < 0.01
+
+
+@pytest.mark.parametrize("model, distortion", [("pinhole", None), ("simple_pinhole", None), ("simple_radial", (0.1,)),
+                                               ("radial", (0.08, -0.05)), ("opencv", (0.08, -0.05, 0.004, -0.003))])
+def test_the_projection_through_a_lens_is_pycolmaps(model, distortion):
+    """`image_from_normalized` (numpy over COLMAP's polynomials) gives pycolmap's `img_from_cam`
+    for every model we write — the tangential terms' order too, which a swapped p1, p2 breaks —
+    and `distorted_pixels` inverts `pinhole_pixels`."""
+    k = np.array([[300.0, 0, 160], [0, 310, 120], [0, 0, 1]])
+    camera = colmap.make_camera(model, (320, 240), k, distortion)
+    uv = np.random.default_rng(3).uniform(-0.6, 0.6, (400, 2))
+    expected = camera.img_from_cam(np.c_[uv, np.ones(len(uv))])
+    x, y = colmap.image_from_normalized(camera)(uv[:, 0].reshape(20, 20), uv[:, 1].reshape(20, 20))
+    assert x.shape == (20, 20)
+    np.testing.assert_allclose(np.c_[x.ravel(), y.ravel()], expected, atol=1e-9)
+    pixels = np.random.default_rng(4).uniform([10, 10], [310, 230], (200, 2))
+    back = colmap.distorted_pixels(camera, colmap.pinhole_pixels(camera, pixels))
+    np.testing.assert_allclose(back, pixels, atol=1e-6)

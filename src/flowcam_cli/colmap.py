@@ -184,7 +184,42 @@ def distorted_pixels(camera: pycolmap.Camera, xy: np.ndarray) -> np.ndarray:
         return np.asarray(xy, np.float64)
     k = np.array(camera.calibration_matrix(), np.float64)
     normalized = (np.asarray(xy, np.float64) - k[:2, 2]) / np.array([k[0, 0], k[1, 1]])
-    return camera.img_from_cam(np.concatenate([normalized, np.ones((len(normalized), 1))], 1))
+    return np.stack(image_from_normalized(camera)(normalized[:, 0], normalized[:, 1]), 1)
+
+
+_LENS_PARAMS = {  # COLMAP's parameter order: focal lengths, principal point, distortion (k1, k2, p1, p2)
+    "SIMPLE_PINHOLE": ((0, 0), (1, 2), ()), "PINHOLE": ((0, 1), (2, 3), ()),
+    "SIMPLE_RADIAL": ((0, 0), (1, 2), (3,)), "RADIAL": ((0, 0), (1, 2), (3, 4)),
+    "OPENCV": ((0, 1), (2, 3), (4, 5, 6, 7)),
+}
+
+
+def image_from_normalized(camera: pycolmap.Camera):
+    """COLMAP's `img_from_cam` as a function of arrays (u, v) = (x / z, y / z) of any shape,
+    returning the camera's pixels (x, y): numpy over the pinhole, radial and OpenCV models'
+    polynomials (COLMAP's own), with the parameters read once — for loops over many points, where
+    pycolmap's per-call conversions cost more than the polynomial; pycolmap for other models."""
+    if camera.model.name not in _LENS_PARAMS:
+        def by_pycolmap(u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            xy = camera.img_from_cam(np.stack([u.ravel(), v.ravel(), np.ones(u.size)], 1))
+            return xy[:, 0].reshape(u.shape), xy[:, 1].reshape(u.shape)
+        return by_pycolmap
+    (fi, fj), (ci, cj), extra = _LENS_PARAMS[camera.model.name]
+    params = [float(value) for value in camera.params]
+    fx, fy, cx, cy = params[fi], params[fj], params[ci], params[cj]
+    k1, k2, p1, p2 = ([params[i] for i in extra] + [0.0] * 4)[:4]
+
+    def project(u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if not (k1 or k2 or p1 or p2):
+            return fx * u + cx, fy * v + cy
+        r2 = u * u + v * v
+        scale = 1.0 + r2 * (k1 + k2 * r2)
+        du, dv = u * scale, v * scale
+        if p1 or p2:
+            uv2 = 2.0 * u * v
+            du, dv = du + p1 * uv2 + p2 * (r2 + 2.0 * u * u), dv + p2 * uv2 + p1 * (r2 + 2.0 * v * v)
+        return fx * du + cx, fy * dv + cy
+    return project
 
 
 def build_reconstruction(

@@ -488,20 +488,23 @@ def cross_check(points: np.ndarray, error: np.ndarray, others: list[tuple[np.nda
         corners = np.array([[0, 0], [camera.width, 0], [0, camera.height], [camera.width, camera.height]], np.float64)
         normalized = (colmap.pinhole_pixels(camera, corners) - k[:2, 2]) / [k[0, 0], k[1, 1]]
         reach2 = 1.1 * float((normalized ** 2).sum(1).max())
+        lens = colmap.image_from_normalized(camera)
     consistent, checked = np.zeros(len(points), np.int64), np.zeros(len(points), np.int64)
     for s in range(0, len(points), chunk):
         rows = np.ascontiguousarray(points[s:s + chunk].T)  # (3, m)
         own_error2 = error[s:s + chunk] ** 2
         for pose, measured_j, error_j in others:
-            projection = (k @ pose[:3, :3]) @ rows + (k @ pose[:3, 3])[:, None]
+            if pinhole:
+                projection = (k @ pose[:3, :3]) @ rows + (k @ pose[:3, 3])[:, None]
+            else:  # in the neighbour's camera, then through its lens
+                projection = pose[:3, :3] @ rows + pose[:3, 3:4]
             seen_at = projection[2]
             front = seen_at > 1e-9
             w = np.where(front, seen_at, 1.0)
             x, y = projection[0] / w, projection[1] / w
             if not pinhole:
-                front &= ((x - k[0, 2]) / k[0, 0]) ** 2 + ((y - k[1, 2]) / k[1, 1]) ** 2 <= reach2
-                x, y = colmap.distorted_pixels(camera, np.stack([np.where(front, x, k[0, 2]),
-                                                                 np.where(front, y, k[1, 2])], 1)).T
+                front &= x * x + y * y <= reach2
+                x, y = lens(np.where(front, x, 0.0), np.where(front, y, 0.0))
             col = np.floor(x * sx).astype(np.int64)
             row = np.floor(y * sy).astype(np.int64)
             inside = front & (col >= 0) & (col < width) & (row >= 0) & (row < height)
