@@ -411,18 +411,60 @@ def observations_by_image(rec: pycolmap.Reconstruction):
     xyz = np.array([point.xyz for _, point in items], np.float64).reshape(-1, 3)
     order = np.argsort(ids)
     ids, xyz = ids[order], xyz[order]
+    packed = _packed_points2d(rec)
     for image in rec.images.values():
         if not image.has_pose:
             continue
-        observed = image.get_observation_points2D()
-        if not len(observed):
-            continue
-        index = np.array(image.get_observation_point2D_idxs(), np.int64)
-        point = np.fromiter((p.point3D_id for p in observed), np.int64, len(observed))
-        xy = np.array([(p.x(), p.y()) for p in observed], np.float64).reshape(-1, 2)  # x(), y(): no array per point
+        if packed is not None:
+            rows = packed.get(image.image_id)
+            index = np.flatnonzero(rows["point"] != -1) if rows is not None else np.zeros(0, np.int64)
+            if not len(index):
+                continue
+            point = rows["point"][index]
+            xy = np.stack([rows["x"][index], rows["y"][index]], 1)
+        else:
+            observed = image.get_observation_points2D()
+            if not len(observed):
+                continue
+            index = np.array(image.get_observation_point2D_idxs(), np.int64)
+            point = np.fromiter((p.point3D_id for p in observed), np.int64, len(observed))
+            xy = np.array([(p.x(), p.y()) for p in observed], np.float64).reshape(-1, 2)  # x(), y(): no array per point
         matrix = np.array(image.cam_from_world().matrix(), np.float64)
         local = xyz[np.searchsorted(ids, point)] @ matrix[:, :3].T + matrix[:, 3]
         yield image, index, point, xy, local
+
+
+_POINT2D = np.dtype([("x", "<f8"), ("y", "<f8"), ("point", "<i8")])  # images.bin's row: -1 for no 3D point
+
+
+def _packed_points2d(rec: pycolmap.Reconstruction) -> dict[int, np.ndarray] | None:
+    """Every image's 2D points as one array each (image id → rows of `_POINT2D`), read from the
+    model written in COLMAP's binary format to a temporary folder: pycolmap hands out 2D points
+    as Python objects one at a time (a second per pass over 250 000 observations), its binary
+    writer packs them in C++ (0.06 s with the reading). None where that fails or reads back
+    inconsistently (the caller then asks pycolmap point by point)."""
+    import struct
+    import tempfile
+
+    try:
+        with tempfile.TemporaryDirectory(prefix="flowcam-model-") as folder:
+            rec.write_binary(folder)
+            data = (Path(folder) / "images.bin").read_bytes()
+        count, = struct.unpack_from("<Q", data, 0)
+        at, packed = 8, {}
+        for _ in range(count):
+            image_id, = struct.unpack_from("<I", data, at)
+            at = data.index(b"\0", at + 64) + 1  # id, quaternion and translation (7 doubles), camera id, then the name
+            rows, = struct.unpack_from("<Q", data, at)
+            packed[image_id] = np.frombuffer(data, _POINT2D, rows, at + 8)
+            at += 8 + rows * _POINT2D.itemsize
+    except (OSError, RuntimeError, ValueError, struct.error):
+        return None
+    if at != len(data) or any(i not in rec.images or rec.images[i].num_points2D() != len(rows)
+                              or rec.images[i].num_points3D != int((rows["point"] != -1).sum())
+                              for i, rows in packed.items()):
+        return None
+    return packed
 
 
 def _residuals(camera: pycolmap.Camera, xy: np.ndarray, local: np.ndarray,
