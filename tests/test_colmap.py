@@ -158,18 +158,19 @@ def test_the_projection_through_a_lens_is_pycolmaps(model, distortion):
 def test_the_observations_read_packed_are_pycolmaps_point_by_point(monkeypatch):
     """`observations_by_image` reads the 2D points from COLMAP's binary model in one go: the same
     indices, point ids, pixels and camera-frame points as pycolmap's objects one at a time, with
-    observations deleted (2D points left without a 3D point) and a point gone."""
+    observations deleted (2D points left without a 3D point), a point gone and an image unposed."""
     rec = noisy_scene(np.random.default_rng(5), 0.5)
     image = rec.images[3]
     observed = image.get_observation_point2D_idxs()
     rec.delete_observation(3, observed[0])
     rec.delete_observation(3, observed[5])
     rec.delete_point3D(next(iter(rec.point3D_ids())))
+    rec.deregister_frame(rec.images[6].frame_id)  # an image without a pose: not written, not read
     assert colmap._packed_points2d(rec) is not None
     packed = list(colmap.observations_by_image(rec))
     monkeypatch.setattr(colmap, "_packed_points2d", lambda rec: None)
     one_by_one = list(colmap.observations_by_image(rec))
-    assert [a[0].image_id for a in packed] == [b[0].image_id for b in one_by_one] and len(packed) == 8
+    assert [a[0].image_id for a in packed] == [b[0].image_id for b in one_by_one] and len(packed) == 7
     counts = {a[0].image_id: len(a[1]) for a in packed}
     assert counts[3] == rec.images[3].num_points3D < counts[2]
     for a, b in zip(packed, one_by_one):
