@@ -238,8 +238,8 @@ def variant(out: Path, sequence: Path, *, angle: float | None = None, neighbours
     inference, rec = Inference.load(work / "inference"), Reconstruction.load(work / "reconstruction")
     model = rec.model()
     size = keyframes.working_size
-    factors = [depth.point_scale(d, xy, z, size)
-               for d, (xy, z) in zip(inference.depth, colmap.point_observations(model, len(keyframes.indices)))]
+    observations = colmap.point_observations(model, len(keyframes.indices))
+    factors = [depth.point_scale(d, xy, z, size) for d, (xy, z) in zip(inference.depth, observations)]
     options = depth.DepthOptions(depth_size=long_side)
     if angle is not None:
         options = replace(options, min_angle_deg=angle)
@@ -249,7 +249,7 @@ def variant(out: Path, sequence: Path, *, angle: float | None = None, neighbours
     with threadpool_limits(1, user_api="blas"):  # as the depth stage runs it
         maps = list(depth.dense_depth(flows, rec.world_from_cam, colmap.read_camera(model), inference.depth, factors,
                                   options, size=size, piece=depth.piece_of_frames(rec.pieces, len(keyframes.indices)),
-                                  workers=available_cores()))
+                                  workers=available_cores(), point_depths=[z for _, z in observations]))
     seconds = (time.perf_counter() - tick) / max(len(maps), 1)
     estimate = {index: rec.world_from_cam[n] for n, index in enumerate(keyframes.indices)}
     alignment = evaluate_trajectory(estimate, read_trajectory(sequence))

@@ -134,6 +134,40 @@ def test_a_smaller_depth_size_keeps_the_dense_depths_accuracy(orbit_result, orbi
     assert np.median(measured) < 0.03 and np.mean(overall) < 0.08, (measured, overall)
 
 
+def test_dense_depth_measures_only_within_the_range_of_the_keyframes_own_points(orbit_result):
+    """A measured depth beyond twice the farthest or under half the nearest of the keyframe's own
+    sparse points is not measured: the run's own points leave (almost) every measured pixel of the
+    clean orbit; points far beyond the scene leave none, and the fill is then the network's depth
+    at the points' scale, not at the scale of a few stray pixels."""
+    from flowcam_cli import colmap, depth
+    from flowcam_cli.inference import Inference
+    from flowcam_cli.reconstruction import Reconstruction
+
+    np.testing.assert_array_equal(depth.within_point_range(np.array([0.4, 0.6, 5.0, 7.0]),
+                                                           np.array([1.2, 1.5, 2.0, 2.5, 3.0])),
+                                  [False, True, True, False])
+    assert depth.within_point_range(np.array([0.01, 100.0]), np.array([1.0, 2.0])).all()  # too few points: no range
+    out, summary = orbit_result
+    work = out / "work"
+    flows, network = FlowSet.load(work / "flow"), Inference.load(work / "inference")
+    rec = Reconstruction.load(work / "reconstruction")
+    model = rec.model()
+    working = tuple(summary["working_size"])
+    observations = colmap.point_observations(model, len(network.depth))
+    factors = [depth.point_scale(d, xy, z, working) for d, (xy, z) in zip(network.depth, observations)]
+
+    def maps(point_depths):
+        return list(depth.dense_depth(flows, rec.world_from_cam, colmap.read_camera(model), network.depth, factors,
+                                      size=working, workers=1, point_depths=point_depths))
+
+    free, bounded, beyond = maps(None), maps([z for _, z in observations]), maps([np.full(10, 1e3)] * len(factors))
+    measured = sum(int((m > 0).sum()) for m, _, _ in free)
+    assert measured > 0 and sum(int((m > 0).sum()) for m, _, _ in bounded) >= 0.999 * measured
+    for (m, filled, _), low, factor in zip(beyond, network.depth, factors):
+        assert not m.any()
+        np.testing.assert_allclose(filled, depth.upsample_depth(low, filled.shape[::-1]) * factor, rtol=1e-5)
+
+
 def test_the_confidence_map_flags_occlusion_borders(orbit_result, orbit_sequence):
     """Where the exact depth jumps (an object's silhouette against the wall behind it: one side
     is hidden in the neighbouring views), the confidence is lower than on the surfaces."""

@@ -10,10 +10,12 @@ MAX_REPROJECTION_PX into at least one neighbour under a triangulation angle of M
 and where the neighbours' own measured depth agrees with it (COLMAP's geometric consistency:
 the point moved into a neighbour must land at that neighbour's depth within CONSISTENCY, or
 within CONSISTENCY_SIGMAS times the two depths' predicted errors combined where that is more,
-up to CONFIDENT_ERROR). The consistency check, not the angle, is what rejects ill-conditioned
-depth: pixels of small angle that pass it are still far better triangulated than the network
-fills them in, so the angle floor is only a guard against degenerate rays; a poorly
-conditioned depth lowers the confidence instead.
+up to CONFIDENT_ERROR), and within the depth range of the keyframe's own sparse points widened
+POINT_RANGE times either way (`within_point_range`: where the camera hardly moved, a few stray
+pixels measured near the camera once set the scale of a whole map's fill). The consistency
+check, not the angle, is what rejects ill-conditioned depth: pixels of small angle that pass it
+are still far better triangulated than the network fills them in, so the angle floor is only a
+guard against degenerate rays; a poorly conditioned depth lowers the confidence instead.
 Where it is not measured (little parallax, occlusion, no texture, a single view), the network's
 depth fills in, scaled to the measured pixels of that keyframe around it (a scale per cell of a
 coarse grid, `network_fill`) — never the other way round.
@@ -52,8 +54,9 @@ from . import video
 from .errors import ConfigError, InputError
 from .workspace import read_record, tuning, write_json_atomic
 
-VERSION = 7  # 3: the network's depth scaled locally where it fills in; 4: measured from 0.5° of triangulation angle;
+VERSION = 8  # 3: the network's depth scaled locally where it fills in; 4: measured from 0.5° of triangulation angle;
 # 5: from 0.02°, confidence lowered at depth edges; 6: confidence from the predicted depth error; 7: 4 neighbours a side
+# 8: measured only within the depth range of the keyframe's own sparse points
 DEPTH_UNIT_TARGET = 20.0  # the 99th percentile of the depth, in scene units
 PNG_UNIT = 1e-3  # a 16-bit depth PNG counts thousandths of a scene unit
 NEIGHBOURS = 4  # keyframes on each side the flow is chained to
@@ -74,6 +77,9 @@ EDGE_CONFIDENCE = 0.25  # the confidence within EDGE_SPAN of a depth edge is mul
 SCALE_ROWS = 24  # the network's depth is scaled to the measured depth on a grid of this many rows
 MIN_CELL_PIXELS = 20  # measured pixels a grid cell needs for a scale of its own
 MIN_CELL_SIZE = 8  # px: fewer rows on small images
+POINT_RANGE = 2.0  # a measured depth under 1/this of the keyframe's nearest sparse point or over this x its farthest
+# is not measured (a few hundred bogus pixels where the camera hardly moved once scaled a whole map 100x off)
+MIN_RANGE_POINTS = 5  # sparse points a keyframe needs for that range (as `point_scale`)
 
 
 DEPTH_METHODS = ("dense", "network")
@@ -337,6 +343,16 @@ class DepthMaps:
         return DepthMaps(**record)
 
 
+def within_point_range(z: np.ndarray, point_z: np.ndarray | None, widen: float = POINT_RANGE) -> np.ndarray:
+    """(n,) bool: depths `z` within the range the keyframe's own sparse points' depths `point_z`
+    span, widened `widen` times either way: the adjusted model's geometry bounds what dense depth
+    may measure (all True with fewer than MIN_RANGE_POINTS points)."""
+    point_z = None if point_z is None else point_z[point_z > 0]
+    if point_z is None or len(point_z) < MIN_RANGE_POINTS:
+        return np.ones(len(z), bool)
+    return (z >= point_z.min() / widen) & (z <= point_z.max() * widen)
+
+
 def network_fill(network: np.ndarray, measured: np.ndarray, fallback_scale: float, *,
                  rows: int = SCALE_ROWS, min_pixels: int = MIN_CELL_PIXELS) -> np.ndarray:
     """The network's depth (already at the working size, (h, w)) scaled to the measured depth of
@@ -381,13 +397,15 @@ def network_fill(network: np.ndarray, measured: np.ndarray, fallback_scale: floa
 
 def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.ndarray, point_scales: list[float],
                 options: DepthOptions = DepthOptions(), *, size: tuple[int, int], on_frame=None,
-                piece: np.ndarray | None = None, workers: int = 2):
+                piece: np.ndarray | None = None, workers: int = 2, point_depths: list[np.ndarray] | None = None):
     """Yield, per keyframe: (measured depth, the filled depth, confidence) at the maps' size
     (`map_size(size, options.depth_size)`: the working size `size`, that of the flow and the
     camera, or smaller, where a map pixel takes the mean flow of the working pixels it covers
     where all of them are valid) (see the module docstring). Measured maps are kept for a sliding window only, for the
     geometric consistency check. `piece` (frame,): the model of each keyframe, when the video
-    came apart (neighbours only within a model). With `workers` > 1, `workers` threads
+    came apart (neighbours only within a model). `point_depths`: per keyframe, the depths of the
+    sparse points it sees; a measured depth outside their range (`within_point_range`) is not
+    measured. With `workers` > 1, `workers` threads
     triangulate the keyframes after the window while this one checks and fills, a lighter part
     that leaves its core mostly to them (numpy releases the GIL; `write_depth` holds numpy's BLAS
     to one thread meanwhile, whose threads only spin on these tall, thin products). Each
@@ -453,6 +471,8 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
             consistent[at], checked[at] = cross_check(rays[at] * z[at, None], error[at], others, k, camera,
                                                       (sx, sy), (height, width))
             keep = measured & (consistent >= 1)
+            if point_depths is not None and f < len(point_depths):
+                keep &= within_point_range(z, point_depths[f])
             depth = np.where(keep, z, 0.0).reshape(height, width)
             network = upsample_depth(network_depth[f], out_size)
             fill = network_fill(network, depth, point_scales[f] if f < len(point_scales) else 1.0)
@@ -655,7 +675,8 @@ def write_depth(depth_low: np.ndarray, observations: list[tuple[np.ndarray, np.n
         if dense:
             world_from_cam, camera, pieces = cameras
             maps = dense_depth(flows, world_from_cam, camera, depth_low, factors, options, size=size,
-                               piece=piece_of_frames(pieces, frames), workers=workers)
+                               piece=piece_of_frames(pieces, frames), workers=workers,
+                               point_depths=[z for _, z in observations])
         else:
             maps = ((None, upsample_depth(low, out_size) * factor, None) for low, factor in zip(depth_low, factors))
         for name, (measured, filled, confidence) in zip(image_names, maps):
