@@ -97,25 +97,36 @@ def test_dense_depth_matches_the_exact_depth_at_the_trajectorys_scale(orbit_resu
     assert np.mean(confident_better) >= 0.8, confident_better
 
 
-def test_a_smaller_depth_size_keeps_the_dense_depths_accuracy(orbit_result, orbit_sequence):
-    """`--depth-size` at half the working size: the dense depth from the run's own stages comes
-    at that size (the aspect ratio kept), as accurate against the exact depth as the full-size
-    maps (the bounds of the full-size test), and the same threads-or-not."""
+def _run_stages(orbit_result):
+    """A finished run's stages for the dense depth again: (flows, the network's result, the
+    reconstruction, the working size, each keyframe's sparse points (pixels, depths), the
+    network's depth scale per keyframe)."""
     from flowcam_cli import colmap, depth
     from flowcam_cli.inference import Inference
     from flowcam_cli.reconstruction import Reconstruction
 
     out, summary = orbit_result
-    seq, _ = orbit_sequence
     work = out / "work"
     flows, network = FlowSet.load(work / "flow"), Inference.load(work / "inference")
     rec = Reconstruction.load(work / "reconstruction")
-    model = rec.model()
     working = tuple(summary["working_size"])
+    observations = colmap.point_observations(rec.model(), len(network.depth))
+    factors = [depth.point_scale(d, xy, z, working) for d, (xy, z) in zip(network.depth, observations)]
+    return flows, network, rec, working, observations, factors
+
+
+def test_a_smaller_depth_size_keeps_the_dense_depths_accuracy(orbit_result, orbit_sequence):
+    """`--depth-size` at half the working size: the dense depth from the run's own stages comes
+    at that size (the aspect ratio kept), as accurate against the exact depth as the full-size
+    maps (the bounds of the full-size test), and the same threads-or-not."""
+    from flowcam_cli import colmap, depth
+
+    out, summary = orbit_result
+    seq, _ = orbit_sequence
+    flows, network, rec, working, _, factors = _run_stages(orbit_result)
+    model = rec.model()
     half = depth.map_size(working, max(working) // 2)
     assert half == (working[0] // 2, working[1] // 2) and depth.map_size(working, 10_000) == working
-    factors = [depth.point_scale(d, xy, z, working)
-               for d, (xy, z) in zip(network.depth, colmap.point_observations(model, len(network.depth)))]
     options = depth.DepthOptions(depth_size=max(working) // 2)
     maps = {workers: list(depth.dense_depth(flows, rec.world_from_cam, colmap.read_camera(model), network.depth,
                                             factors, options, size=working, workers=workers)) for workers in (1, 2)}
@@ -140,24 +151,17 @@ def test_dense_depth_measures_only_within_the_range_of_the_keyframes_own_points(
     clean orbit; points far beyond the scene leave none, and the fill is then the network's depth
     at the points' scale, not at the scale of a few stray pixels."""
     from flowcam_cli import colmap, depth
-    from flowcam_cli.inference import Inference
-    from flowcam_cli.reconstruction import Reconstruction
 
     np.testing.assert_array_equal(depth.within_point_range(np.array([0.4, 0.6, 5.0, 7.0]),
                                                            np.array([1.2, 1.5, 2.0, 2.5, 3.0])),
                                   [False, True, True, False])
     assert depth.within_point_range(np.array([0.01, 100.0]), np.array([1.0, 2.0])).all()  # too few points: no range
-    out, summary = orbit_result
-    work = out / "work"
-    flows, network = FlowSet.load(work / "flow"), Inference.load(work / "inference")
-    rec = Reconstruction.load(work / "reconstruction")
-    model = rec.model()
-    working = tuple(summary["working_size"])
-    observations = colmap.point_observations(model, len(network.depth))
-    factors = [depth.point_scale(d, xy, z, working) for d, (xy, z) in zip(network.depth, observations)]
+    flows, network, rec, working, observations, factors = _run_stages(orbit_result)
+
+    camera = colmap.read_camera(rec.model())
 
     def maps(point_depths):
-        return list(depth.dense_depth(flows, rec.world_from_cam, colmap.read_camera(model), network.depth, factors,
+        return list(depth.dense_depth(flows, rec.world_from_cam, camera, network.depth, factors,
                                       size=working, workers=1, point_depths=point_depths))
 
     free, bounded, beyond = maps(None), maps([z for _, z in observations]), maps([np.full(10, 1e3)] * len(factors))
