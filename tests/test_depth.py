@@ -146,15 +146,18 @@ def test_a_smaller_depth_size_keeps_the_dense_depths_accuracy(orbit_result, orbi
 
 
 def test_dense_depth_measures_only_within_the_range_of_the_keyframes_own_points(orbit_result):
-    """A measured depth beyond twice the farthest or under half the nearest of the keyframe's own
-    sparse points is not measured: the run's own points leave (almost) every measured pixel of the
-    clean orbit; points far beyond the scene leave none, and the fill is then the network's depth
-    at the points' scale, not at the scale of a few stray pixels."""
+    """A measured depth beyond twice the far or under half the near end of the keyframe's own
+    sparse points' depths (their 1st and 99th percentiles) is not measured: the run's own points
+    leave (almost) every measured pixel of the clean orbit; points far beyond the scene leave
+    none, and the fill is then the network's depth at the points' scale, not at the scale of a
+    few stray pixels."""
     from flowcam_cli import colmap, depth
 
-    np.testing.assert_array_equal(depth.within_point_range(np.array([0.4, 0.6, 5.0, 7.0]),
+    np.testing.assert_array_equal(depth.within_point_range(np.array([0.4, 0.65, 5.5, 7.0]),
                                                            np.array([1.2, 1.5, 2.0, 2.5, 3.0])),
                                   [False, True, True, False])
+    with_stray = np.r_[0.01, np.linspace(2.0, 3.0, 199)]  # one stray point near the camera does not stretch it
+    np.testing.assert_array_equal(depth.within_point_range(np.array([0.02, 1.05]), with_stray), [False, True])
     assert depth.within_point_range(np.array([0.01, 100.0]), np.array([1.0, 2.0])).all()  # too few points: no range
     flows, network, rec, working, observations, factors = _run_stages(orbit_result)
 

@@ -10,9 +10,10 @@ MAX_REPROJECTION_PX into at least one neighbour under a triangulation angle of M
 and where the neighbours' own measured depth agrees with it (COLMAP's geometric consistency:
 the point moved into a neighbour must land at that neighbour's depth within CONSISTENCY, or
 within CONSISTENCY_SIGMAS times the two depths' predicted errors combined where that is more,
-up to CONFIDENT_ERROR), and within the depth range of the keyframe's own sparse points widened
-POINT_RANGE times either way (`within_point_range`: where the camera hardly moved, a few stray
-pixels measured near the camera once set the scale of a whole map's fill). The consistency
+up to CONFIDENT_ERROR), and within the depth range of the keyframe's own sparse points (their
+POINT_QUANTILES) widened POINT_RANGE times either way (`within_point_range`: where the camera
+hardly moved, a few stray pixels measured near the camera once set the scale of a whole map's
+fill). The consistency
 check, not the angle, is what rejects ill-conditioned depth: pixels of small angle that pass it
 are still far better triangulated than the network fills them in, so the angle floor is only a
 guard against degenerate rays; a poorly conditioned depth lowers the confidence instead.
@@ -56,7 +57,7 @@ from .workspace import read_record, tuning, write_json_atomic
 
 VERSION = 8  # 3: the network's depth scaled locally where it fills in; 4: measured from 0.5° of triangulation angle;
 # 5: from 0.02°, confidence lowered at depth edges; 6: confidence from the predicted depth error; 7: 4 neighbours a side
-# 8: measured only within the depth range of the keyframe's own sparse points
+# 8: measured only within the depth range of the keyframe's own sparse points (their 1st-99th percentiles)
 DEPTH_UNIT_TARGET = 20.0  # the 99th percentile of the depth, in scene units
 PNG_UNIT = 1e-3  # a 16-bit depth PNG counts thousandths of a scene unit
 NEIGHBOURS = 4  # keyframes on each side the flow is chained to
@@ -77,8 +78,9 @@ EDGE_CONFIDENCE = 0.25  # the confidence within EDGE_SPAN of a depth edge is mul
 SCALE_ROWS = 24  # the network's depth is scaled to the measured depth on a grid of this many rows
 MIN_CELL_PIXELS = 20  # measured pixels a grid cell needs for a scale of its own
 MIN_CELL_SIZE = 8  # px: fewer rows on small images
-POINT_RANGE = 2.0  # a measured depth under 1/this of the keyframe's nearest sparse point or over this x its farthest
+POINT_RANGE = 2.0  # a measured depth under 1/this of the keyframe's near sparse points or over this x its far ones
 # is not measured (a few hundred bogus pixels where the camera hardly moved once scaled a whole map 100x off)
+POINT_QUANTILES = (0.01, 0.99)  # near and far: these quantiles of the points' depths (COLMAP's stereo depth range)
 MIN_RANGE_POINTS = 5  # sparse points a keyframe needs for that range (as `point_scale`)
 
 
@@ -345,12 +347,14 @@ class DepthMaps:
 
 def within_point_range(z: np.ndarray, point_z: np.ndarray | None, widen: float = POINT_RANGE) -> np.ndarray:
     """(n,) bool: depths `z` within the range the keyframe's own sparse points' depths `point_z`
-    span, widened `widen` times either way: the adjusted model's geometry bounds what dense depth
-    may measure (all True with fewer than MIN_RANGE_POINTS points)."""
+    span — from their POINT_QUANTILES, as COLMAP bounds its stereo's depth range, so that a stray
+    point does not stretch it — widened `widen` times either way: the adjusted model's geometry
+    bounds what dense depth may measure (all True with fewer than MIN_RANGE_POINTS points)."""
     point_z = None if point_z is None else point_z[point_z > 0]
     if point_z is None or len(point_z) < MIN_RANGE_POINTS:
         return np.ones(len(z), bool)
-    return (z >= point_z.min() / widen) & (z <= point_z.max() * widen)
+    near, far = np.quantile(point_z, POINT_QUANTILES)
+    return (z >= near / widen) & (z <= far * widen)
 
 
 def network_fill(network: np.ndarray, measured: np.ndarray, fallback_scale: float, *,
