@@ -13,10 +13,10 @@ within CONSISTENCY_SIGMAS times the two depths' predicted errors combined where 
 up to CONFIDENT_ERROR), and within the depth range of the keyframe's own sparse points (their
 POINT_QUANTILES) widened POINT_RANGE times either way (`within_point_range`: where the camera
 hardly moved, a few stray pixels measured near the camera once set the scale of a whole map's
-fill). The consistency
-check, not the angle, is what rejects ill-conditioned depth: pixels of small angle that pass it
-are still far better triangulated than the network fills them in, so the angle floor is only a
-guard against degenerate rays; a poorly conditioned depth lowers the confidence instead.
+fill). The consistency check, not the angle, is what rejects ill-conditioned depth: pixels of
+small angle that pass it are still far better triangulated than the network fills them in, so
+the angle floor is only a guard against degenerate rays; a poorly conditioned depth lowers the
+confidence instead.
 Where it is not measured (little parallax, occlusion, no texture, a single view), the network's
 depth fills in, scaled to the measured pixels of that keyframe around it (a scale per cell of a
 coarse grid, `network_fill`) — never the other way round.
