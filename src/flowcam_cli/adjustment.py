@@ -282,8 +282,9 @@ def distortion_beside(world, camera, views: Views, feature_tracks: Tracks, optio
     bound = -2 * math.log(math.erfc(DISTORTION_SIGMAS / math.sqrt(2)))  # chi-square, 2 dof, at 3 sigma's probability
     k = np.array(radial.calibration_matrix(), np.float64)
     corner = np.hypot(max(k[0, 2], views.size[0] - k[0, 2]) / k[0, 0], max(k[1, 2], views.size[1] - k[1, 2]) / k[1, 1])
-    r = np.linspace(0.0, corner, 200)  # how far the distortion moves a pixel at each radius out to the corner
-    moved_px = float(np.abs(coefficients[0] * r**3 + coefficients[1] * r**5).max() * k[0, 0])
+    r = np.linspace(0.0, corner, 200)  # how far the lens moves a pixel at each radius out to the corner
+    through_lens = colmap.image_from_normalized(colmap.read_camera(rec))(r, np.zeros_like(r))[0]
+    moved_px = float(np.abs(through_lens - (k[0, 0] * r + k[0, 2])).max())
     kept = distance2 >= bound and moved_px >= options.loss_scale_px
     report["distortion_test"] = {"k1": float(coefficients[0]), "k2": float(coefficients[1]),
                                  "k1_std": uncertainty["distortion_std"][0], "k2_std": uncertainty["distortion_std"][1],

@@ -350,10 +350,10 @@ def prepare_tracks(inputs: ReconstructionInputs, options: ReconstructionOptions)
     uncapped = len(all_tracks.point)
     all_tracks, share = bounded(all_tracks, cap)
     # known intrinsics without distortion, camera model auto: whether the feature tracks support one beside them
-    test_k1 = (options.camera_model == "auto" and inputs.intrinsics_known and not options.distortion
+    test_distortion = (options.camera_model == "auto" and inputs.intrinsics_known and not options.distortion
                and not inputs.static and square_pixels(inputs.intrinsics))
     calibration_tracks = None  # the feature tracks that set the camera's unknowns: at most CALIBRATION_OBSERVATIONS
-    if ((refine_focal and options.focal_from == "features") or test_k1) and len(parts) > 1:
+    if ((refine_focal and options.focal_from == "features") or test_distortion) and len(parts) > 1:
         calibration_tracks = bounded(parts[1], min(cap or CALIBRATION_OBSERVATIONS, CALIBRATION_OBSERVATIONS))[0]
     stats = {"broken_pairs": len(inputs.broken), "observations_before_cap": uncapped, "observation_cap": cap,
              "feature_tracks": features.tracks.count if features is not None else 0,
