@@ -235,6 +235,44 @@ def test_a_registered_frames_depth_is_as_good_as_the_keyframes(all_frames, small
     assert np.median(between[:, 1]) >= 0.9 * np.median(keyframes[:, 1])
 
 
+def test_the_flow_back_to_the_keyframe_is_its_own_estimators(all_frames, small_clip):
+    """A frame is registered with the flow from each neighbour to it (`estimator`) and the flow
+    from it back to the nearer neighbour only (`back_estimator`, the check and the carried
+    depth); one thread's copies keep one object where one estimator serves both."""
+    from flowcam_cli.depth import DepthMaps
+    from flowcam_cli.flow import DISFlow
+    from flowcam_cli.keyframes import KeyframeSet
+    from flowcam_cli.reconstruction import Reconstruction
+
+    out, summary = all_frames
+    keyframes = KeyframeSet.load(out / "work" / "keyframes")
+    context = frames._Context(keyframes, Reconstruction.load(out / "work" / "reconstruction"),
+                              DepthMaps.load(out / "work" / "depth", out / "depth"), out / "depth")
+    frame = next(f for f in video.FrameSource(small_clip).frames(video.FrameRange())
+                 if f.index == summary["frames"]["indices"][0])
+    calls = {"to": [], "back": []}
+
+    def recording(kind, preset):
+        flow = DISFlow(preset)
+        return lambda a, b: calls[kind].append((a, b)) or flow(a, b)
+
+    result = context.register(frame, recording("to", "medium"), recording("back", "fast"))
+    assert result[0] is None and result[3].shape == result[4].shape
+    image = video.resize(frame.image, context.working)
+    nearer = min(range(len(keyframes)), key=lambda k: abs(keyframes.indices[k] - frame.index))
+    assert len(calls["back"]) == 1 and np.array_equal(calls["back"][0][0], image)
+    assert np.array_equal(calls["back"][0][1], keyframes.images[nearer])
+    assert len(calls["to"]) == 2 and all(np.array_equal(b, image) for _, b in calls["to"])
+    assert np.array_equal(calls["to"][0][0], keyframes.images[nearer])
+    assert not np.array_equal(calls["to"][1][0], keyframes.images[nearer])
+    one, other = DISFlow("medium"), DISFlow("fast")
+    copies = frames.thread_estimators((one, other), workers=2)
+    assert copies[0].preset == "medium" and copies[1].preset == "fast" and copies[0] is not one
+    shared = frames.thread_estimators((one, one), workers=2)
+    assert shared[0] is shared[1] and shared[0] is not one
+    assert frames.thread_estimators((one, other), workers=1) == (one, other)
+
+
 def test_every_nth_frame(small_clip, tmp_path):
     summary = poses(small_clip, tmp_path / "out", **QUICK, every=3)
     extra = summary["frames"]["indices"]

@@ -4,8 +4,10 @@ between the keyframes, each registered against the keyframe model, never interpo
 A frame's neighbours are the nearest keyframe before it and the nearest after it in the same
 model (two on one side at the ends of the video). DIS flow from each neighbour to the frame
 carries the neighbour's dense depth — its confident pixels, on a grid of about SAMPLES points —
-into the frame (the nearer neighbour's flow checked forward-backward, the other's left to
-RANSAC): 3D points of the model's frame seen at 2D positions in the frame. The frame's camera is
+into the frame (the nearer neighbour's flow checked forward-backward against the flow back to
+it, the other's left to RANSAC): 3D points of the model's frame seen at 2D positions in the
+frame. The flow back serves only that check and the frame's depth map, and a coarser preset
+does it (`check_flow_preset`). The frame's camera is
 their absolute pose (COLMAP's LO-RANSAC within MAX_ERROR_PX, then the inliers' refinement under
 COLMAP's loss, `refine_pose`) with the keyframes, the intrinsics and the points held as they are:
 a bounded adjustment of that one camera. A frame is left out, with its reason in summary.json,
@@ -50,7 +52,8 @@ class FramesOptions:
 
     frames: str = "keyframes"  # keyframes | all: which frames get a pose, an image and a depth map
     every: int = 1  # with frames "all" (implied by every > 1): every N-th decoded frame, and every keyframe
-    frames_flow_preset: str = tuning("medium")  # the DIS preset of the frames' flow (keyframes: --flow-preset)
+    frames_flow_preset: str = tuning("medium")  # the DIS preset of the flow to each frame (keyframes: --flow-preset)
+    check_flow_preset: str = tuning("fast")  # that of the flow back to the nearer keyframe (its check, the depth)
 
     def check(self) -> None:
         if self.frames not in FRAME_CHOICES:
@@ -59,8 +62,9 @@ class FramesOptions:
             raise ConfigError(f"--every {self.every}: at least 1")
         from .flow import DIS_PRESETS
 
-        if self.frames_flow_preset not in DIS_PRESETS:
-            raise ConfigError(f"frames_flow_preset {self.frames_flow_preset!r}: choose one of {', '.join(DIS_PRESETS)}")
+        for name in ("frames_flow_preset", "check_flow_preset"):
+            if getattr(self, name) not in DIS_PRESETS:
+                raise ConfigError(f"{name} {getattr(self, name)!r}: choose one of {', '.join(DIS_PRESETS)}")
 
     @property
     def wanted(self) -> bool:
@@ -182,15 +186,25 @@ def refine_pose(cam_from_world: np.ndarray, pixels: np.ndarray, points: np.ndarr
     return out
 
 
+def thread_estimators(estimators: tuple, workers: int) -> tuple:
+    """One thread's flow estimators: with several workers a copy of each that can copy itself (DIS
+    keeps state), one copy where the same estimator comes twice; the estimators themselves for one."""
+    if workers <= 1:
+        return tuple(estimators)
+    copies = {id(e): e.copy() if hasattr(e, "copy") else e for e in estimators}
+    return tuple(copies[id(e)] for e in estimators)
+
+
 # -- the stage --------------------------------------------------------------------------------
 
 
 def register_frames(source, frame_range, keyframes, reconstruction, maps, depth_folder: Path, name_of,
-                    estimator, options: FramesOptions, reporter, workers: int = 1) -> FrameSet:
+                    estimators: tuple, options: FramesOptions, reporter, workers: int = 1) -> FrameSet:
     """The stage (see the module docstring): every `options.every`-th frame of `frame_range` that
     is no keyframe and not blank, decoded at the working size from `source` and registered, in
     `workers` threads (a few frames at a time: the memory stays bounded); its depth map goes into
-    `depth_folder` under `name_of(frame number, source name)`."""
+    `depth_folder` under `name_of(frame number, source name)`. `estimators`: the flow to the frame
+    and the flow back to its nearer keyframe (the same estimator twice where one serves both)."""
     from contextlib import nullcontext
 
     import cv2
@@ -209,9 +223,9 @@ def register_frames(source, frame_range, keyframes, reconstruction, maps, depth_
     local = threading.local()
 
     def solve(frame):
-        if not hasattr(local, "estimator"):
-            local.estimator = estimator.copy() if workers > 1 and hasattr(estimator, "copy") else estimator
-        result = context.register(frame, local.estimator)
+        if not hasattr(local, "estimators"):
+            local.estimators = thread_estimators(estimators, workers)
+        result = context.register(frame, *local.estimators)
         if result[0] is None:  # its depth map, written in the thread
             save_map(depth_folder, name_of(frame.index, frame.name), result[3], result[4])
         return frame, result
@@ -322,8 +336,9 @@ class _Context:
                                    np.ones(depth.shape, np.float32) if confidence is None else confidence)
             return self._cache[kf]
 
-    def register(self, frame, estimator) -> tuple:
-        """(reason left out or None, piece, cam_from_world, depth, confidence, (inliers, share) or None)."""
+    def register(self, frame, estimator, back_estimator) -> tuple:
+        """(reason left out or None, piece, cam_from_world, depth, confidence, (inliers, share) or None):
+        `estimator` the flow from each neighbour to the frame, `back_estimator` the flow back to the nearer."""
         from .flow import consistent_at
 
         indices = self.keyframes.indices
@@ -338,7 +353,7 @@ class _Context:
             kf_image, depth, confidence = self.keyframe(kf)
             to_frame = estimator(kf_image, image)
             if n == 0:  # the nearer neighbour: both ways, its depth is carried into the frame
-                to_keyframe = estimator(image, kf_image)
+                to_keyframe = back_estimator(image, kf_image)
                 pairs.append((kf, to_frame, to_keyframe))
                 ok = consistent_at(to_frame, to_keyframe, grid)
             else:  # the other: one way only, RANSAC keeps what agrees

@@ -224,17 +224,19 @@ def register_all_frames(stages: Stages, source, frame_range, keyframes: Keyframe
                         options: PosesOptions, reporter, keyframe_flow=None) -> tuple[FrameSet, list[str]]:
     """`--frames all`: every frame of `source` in `frame_range` registered against the scene's
     keyframe model (`register`), and the names they are written under. The frames' flow is DIS at
-    `frames_flow_preset`, or the keyframes' learned flow (`keyframe_flow`, if loaded already)."""
+    `frames_flow_preset` (back to the keyframe at `check_flow_preset`), or the keyframes' learned
+    flow both ways (`keyframe_flow`, if loaded already)."""
     name_of = frame_namer(keyframes, names)
     if options.flow.flow == "dis":
-        estimator = replace(options.flow, flow_preset=options.frames.frames_flow_preset).estimator(options.device)
+        estimators = tuple(replace(options.flow, flow_preset=preset).estimator(options.device)
+                           for preset in (options.frames.frames_flow_preset, options.frames.check_flow_preset))
     else:
-        estimator = keyframe_flow or options.flow.estimator(options.device)
-    frames = register(stages, source, frame_range, keyframes, scene, name_of, estimator, options, reporter)
+        estimators = (keyframe_flow or options.flow.estimator(options.device),) * 2
+    frames = register(stages, source, frame_range, keyframes, scene, name_of, estimators, options, reporter)
     return frames, [name_of(i, n) for i, n in zip(frames.indices, frames.names)]
 
 
-def register(stages: Stages, source, frame_range, keyframes: KeyframeSet, scene, name_of, estimator,
+def register(stages: Stages, source, frame_range, keyframes: KeyframeSet, scene, name_of, estimators: tuple,
              options: PosesOptions, reporter) -> FrameSet:
     """The frames stage (`frames.register_frames`), its depth maps beside the keyframes'."""
     from .. import frames as frames_stage
@@ -244,7 +246,7 @@ def register(stages: Stages, source, frame_range, keyframes: KeyframeSet, scene,
     def compute(path: Path) -> FrameSet:
         result = frames_stage.register_frames(
             source, frame_range, keyframes, scene.reconstruction, scene.depth, maps_folder,
-            name_of, estimator, options.frames, reporter, workers=threads())
+            name_of, estimators, options.frames, reporter, workers=threads())
         result.save(path)
         return result
 
