@@ -1,7 +1,7 @@
 """What each start of the reconstruction is worth, and whether the held-out signal can tell.
 
     python benchmarks/candidates.py [--sequences NAME ...] [--no-intrinsics] [--runs 3] [--held-out-share 0.2]
-        [--configs all default before no-sequential rotation rotation2 stride3 rootsift ...] [--colmap-runs 3] [--work DIR] [--json F]
+        [--configs all default before no-sequential rotation rotation2 stride3 rootsift medium-flow ...] [--colmap-runs 3] [--work DIR] [--json F]
 
 For every sequence (default: the real ones in ../shared/data but the static EuRoC clip, and the
 synthetic kinds forward, orbit, pan and shake of compare_colmap.py) it runs `flowcam poses
@@ -61,6 +61,8 @@ CONFIGS = {  # the reconstruction's options of each way of choosing a start
     "stride3-no-sequential": lambda share: {"held_out_share": share, "stride": 3, "sequential": 0},
     # RootSIFT, a descriptor per orientation (`MatchingOptions.every_orientation`, off by default)
     "rootsift": lambda share: {"held_out_share": share, "every_orientation": True},
+    # the keyframes' flow at DIS medium instead of fine (`--flow-preset medium`: a quarter of the flow stage)
+    "medium-flow": lambda share: {"held_out_share": share, "flow_preset": "medium"},
     # the given intrinsics held, k1 refined beside them (`--camera-model simple_radial`)
     "radial": lambda share: {"held_out_share": share, "camera_model": "simple_radial"},
 }
