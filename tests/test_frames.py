@@ -120,6 +120,30 @@ def test_a_distorted_keyframes_depth_is_read_at_its_own_pixels():
     assert off.max() < 0.2 and np.median(off) < 0.01  # a strong lens on a small image: about 0.1 and 0.002 px
 
 
+def test_lucas_kanade_refines_a_flows_estimate_to_the_true_match():
+    """`refine_matches` takes correspondences a flow got within a pixel to where the texture truly
+    moved (a known sub-pixel shift), in the project's pixel convention, and drops those it cannot
+    follow or that would move beyond the bound from their estimate."""
+    import cv2
+
+    rng = np.random.default_rng(2)
+    texture = cv2.GaussianBlur(rng.uniform(0, 255, (120, 160)).astype(np.float32), (0, 0), 1.5)
+    image_a = np.repeat(np.clip(texture, 0, 255).astype(np.uint8)[..., None], 3, 2)
+    shift = np.array([2.3, -1.6])
+    image_b = cv2.warpAffine(image_a, np.array([[1, 0, shift[0]], [0, 1, shift[1]]]), (160, 120),
+                             flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    start = rng.uniform([20, 20], [140, 100], (200, 2))
+    guess = start + shift + rng.uniform(-0.7, 0.7, (200, 2))
+    refined, kept = frames.refine_matches(image_a, image_b, start, guess)
+    assert kept.mean() > 0.95
+    assert np.median(np.abs(refined[kept] - (start[kept] + shift))) < 0.05  # the estimates were 0.35 px off
+    assert np.abs(guess - start - shift).mean() > 0.3
+    far = frames.refine_matches(image_a, image_b, start, start + shift + 3.0, max_move_px=2.0)[1]
+    near = frames.refine_matches(image_a, image_b, start, start + shift + 3.0, max_move_px=10.0)
+    assert not far.any() and near[1].mean() > 0.5  # it finds the match, 4.2 px from the estimate: dropped
+    assert np.median(np.abs(near[0][near[1]] - (start[near[1]] + shift))) < 0.05
+
+
 def test_a_frames_pose_is_refined_as_colmap_refines_it():
     """`refine_pose` minimises COLMAP's loss of an absolute pose: from a camera 1° and 2 % of the
     depth off it ends where pycolmap's own refinement ends (within 1e-5 of the depth) and nearer
@@ -167,6 +191,9 @@ def test_frames_options_are_checked():
     with pytest.raises(ConfigError, match="--frames"):
         PosesOptions.from_flags(frames="some").check()
     assert PosesOptions.from_flags(every=3).frames.wanted and not PosesOptions().frames.wanted
+    with pytest.raises(ConfigError, match="refine_window"):
+        frames.FramesOptions(refine_window=1).check()
+    frames.FramesOptions(refine_window=0).check()  # off
 
 
 @pytest.fixture(scope="module")

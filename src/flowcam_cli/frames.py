@@ -7,7 +7,10 @@ carries the neighbour's dense depth — its confident pixels, on a grid of about
 into the frame (the nearer neighbour's flow checked forward-backward against the flow back to
 it, the other's left to RANSAC): 3D points of the model's frame seen at 2D positions in the
 frame. The flow back serves only that check and the frame's depth map, and a coarser preset
-does it (`check_flow_preset`). The frame's camera is
+does it (`check_flow_preset`). Each correspondence is then refined at the working size by
+Lucas-Kanade from the flow's estimate (`refine_matches`, a REFINE_WINDOW window; dropped where it
+fails or moves farther than MAX_ERROR_PX): DIS `medium` ends at half resolution, and a frame a
+few frames of jitter from its keyframes otherwise inherits that flow's error. The frame's camera is
 their absolute pose (COLMAP's LO-RANSAC within MAX_ERROR_PX, then the inliers' refinement under
 COLMAP's loss, `refine_pose`) with the keyframes, the intrinsics and the points held as they are:
 a bounded adjustment of that one camera. A frame is left out, with its reason in summary.json,
@@ -35,13 +38,15 @@ from .errors import ConfigError
 from .runtime import in_order
 from .workspace import read_record, tuning, write_json_atomic
 
-VERSION = 1
+VERSION = 2  # 2: the correspondences refined by Lucas-Kanade
 FRAME_CHOICES = ("keyframes", "all")
 SAMPLES = 3000  # correspondences per neighbour (a grid over its confident depth)
 MAX_ERROR_PX = 2.0  # RANSAC's inlier bound, in working pixels
 MIN_INLIERS = 40
 MIN_INLIER_SHARE = 0.25
 MAX_OFF_PATH = 1.0
+REFINE_WINDOW = 9  # Lucas-Kanade's window (working pixels) refining each correspondence; 0: the flow as it is
+REFINE_LEVELS = 1  # its pyramid levels above the working size
 MEASURED = 0.25  # a depth confidence above the depth stage's fill (0.2): measured by multi-view geometry, its
 # predicted error under about 7 % (depth.pixel_confidence)
 
@@ -54,12 +59,15 @@ class FramesOptions:
     every: int = 1  # with frames "all" (implied by every > 1): every N-th decoded frame, and every keyframe
     frames_flow_preset: str = tuning("medium")  # the DIS preset of the flow to each frame (keyframes: --flow-preset)
     check_flow_preset: str = tuning("fast")  # that of the flow back to the nearer keyframe (its check, the depth)
+    refine_window: int = tuning(REFINE_WINDOW)  # Lucas-Kanade's window refining the correspondences (0: off)
 
     def check(self) -> None:
         if self.frames not in FRAME_CHOICES:
             raise ConfigError(f"--frames {self.frames!r}: choose keyframes or all")
         if self.every < 1:
             raise ConfigError(f"--every {self.every}: at least 1")
+        if self.refine_window < 0 or self.refine_window == 1:
+            raise ConfigError(f"refine_window {self.refine_window}: 0 (off) or at least 2 pixels")
         from .flow import DIS_PRESETS
 
         for name in ("frames_flow_preset", "check_flow_preset"):
@@ -139,6 +147,27 @@ def lift(depth: np.ndarray, pixels: np.ndarray, pinhole: np.ndarray, world_from_
     return local @ world_from_cam[:3, :3].T + world_from_cam[:3, 3], z > 0
 
 
+def refine_matches(image_a: np.ndarray, image_b: np.ndarray, start: np.ndarray, guess: np.ndarray,
+                   window: int = REFINE_WINDOW, max_move_px: float = MAX_ERROR_PX) -> tuple[np.ndarray, np.ndarray]:
+    """Where the pixels `start` (n, 2) of `image_a` lie in `image_b` (RGB uint8, one size), by
+    pyramidal Lucas-Kanade (OpenCV's, `window` square, REFINE_LEVELS levels) from the estimates
+    `guess` (n, 2; both in the project's convention, centres at +0.5); and whether each is kept:
+    tracked, and within `max_move_px` of its estimate."""
+    import cv2
+
+    gray_a, gray_b = (cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) for image in (image_a, image_b))
+    points = np.ascontiguousarray(start - 0.5, np.float32).reshape(-1, 1, 2)  # OpenCV's centres at integers
+    moved = np.ascontiguousarray(guess - 0.5, np.float32).reshape(-1, 1, 2)
+    if not len(points):
+        return np.zeros((0, 2)), np.zeros(0, bool)
+    moved, status, _ = cv2.calcOpticalFlowPyrLK(
+        gray_a, gray_b, points, moved, winSize=(window, window), maxLevel=REFINE_LEVELS,
+        criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01), flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    refined = moved.reshape(-1, 2).astype(np.float64) + 0.5
+    kept = (status.ravel() == 1) & (np.linalg.norm(refined - guess, axis=1) < max_move_px)
+    return refined, kept
+
+
 def refine_pose(cam_from_world: np.ndarray, pixels: np.ndarray, points: np.ndarray, intrinsics: np.ndarray, *,
                 loss_scale_px: float = 1.0, max_iterations: int = 20) -> np.ndarray:
     """The camera (cam_from_world, 4, 4) whose pinhole `intrinsics` (3, 3) see world `points`
@@ -213,7 +242,7 @@ def register_frames(source, frame_range, keyframes, reconstruction, maps, depth_
     from .depth import save_map
 
     tick = time.perf_counter()
-    context = _Context(keyframes, reconstruction, maps, depth_folder)
+    context = _Context(keyframes, reconstruction, maps, depth_folder, options.refine_window)
     skip = set(keyframes.indices) | set(keyframes.blank_frames)
     expected = (keyframes.frames_in_range + options.every - 1) // options.every
     out = FrameSet()
@@ -267,7 +296,8 @@ def register_frames(source, frame_range, keyframes, reconstruction, maps, depth_
         "every": options.every,
         "median_inliers": float(np.median(inlier_counts)) if inlier_counts else None,
         "median_inlier_share": float(np.median(shares)) if shares else None,
-        "rule": f"absolute pose from the two neighbouring keyframes' depth carried by the flow, within "
+        "rule": f"absolute pose from the two neighbouring keyframes' depth carried by the flow"
+                f"{f' (refined by Lucas-Kanade, {options.refine_window} px)' if options.refine_window else ''}, within "
                 f"{MAX_ERROR_PX:g} px; left out under {MIN_INLIERS} inliers or {100 * MIN_INLIER_SHARE:.0f} % of "
                 f"the correspondences, or off the neighbours' path",
         "seconds_per_frame": round((time.perf_counter() - tick) / max(requested, 1), 3)}
@@ -278,10 +308,11 @@ class _Context:
     """What registering one frame reads: the keyframe model's cameras (scene units), the camera,
     the keyframes' images, depth and confidence (a few kept, shared by the threads)."""
 
-    def __init__(self, keyframes, reconstruction, maps, depth_folder: Path):
+    def __init__(self, keyframes, reconstruction, maps, depth_folder: Path, refine_window: int = REFINE_WINDOW):
         from . import colmap
 
         self.keyframes, self.reconstruction, self.maps, self.depth_folder = keyframes, reconstruction, maps, depth_folder
+        self.refine_window = refine_window
         self.camera = colmap.read_camera(reconstruction.model())
         self.k_inv = np.linalg.inv(np.array(self.camera.calibration_matrix(), np.float64))
         self.working = tuple(keyframes.working_size)
@@ -362,8 +393,13 @@ class _Context:
             xyz, has = lift(depth, centres, pinhole, self.world[kf], self.k_inv, self.working)
             measured = has & (_sample(confidence, centres, self.working) > MEASURED)
             use = ok & (measured if measured.sum() >= 4 * MIN_INLIERS else has)
-            points2d.append(centres[use] + to_frame[grid[use, 1], grid[use, 0]])
-            points3d.append(xyz[use])
+            seen = centres[use] + to_frame[grid[use, 1], grid[use, 0]]
+            xyz = xyz[use]
+            if self.refine_window:
+                seen, kept = refine_matches(kf_image, image, centres[use], seen, self.refine_window)
+                seen, xyz = seen[kept], xyz[kept]
+            points2d.append(seen)
+            points3d.append(xyz)
         reason, pose, counts = _solve(np.concatenate(points2d), np.concatenate(points3d), self.camera,
                                       self.world, near)
         if reason is not None:
