@@ -46,7 +46,8 @@ MIN_INLIERS = 40
 MIN_INLIER_SHARE = 0.25
 MAX_OFF_PATH = 1.0
 REFINE_WINDOW = 9  # Lucas-Kanade's window (working pixels) refining each correspondence; 0: the flow as it is
-REFINE_LEVELS = 1  # its pyramid levels above the working size
+REFINE_LEVELS = 0  # its pyramid levels above the working size (the flow's estimate is within about a pixel)
+REFINE_ITERATIONS = 10
 MEASURED = 0.25  # a depth confidence above the depth stage's fill (0.2): measured by multi-view geometry, its
 # predicted error under about 7 % (depth.pixel_confidence)
 
@@ -150,19 +151,20 @@ def lift(depth: np.ndarray, pixels: np.ndarray, pinhole: np.ndarray, world_from_
 def refine_matches(image_a: np.ndarray, image_b: np.ndarray, start: np.ndarray, guess: np.ndarray,
                    window: int = REFINE_WINDOW, max_move_px: float = MAX_ERROR_PX) -> tuple[np.ndarray, np.ndarray]:
     """Where the pixels `start` (n, 2) of `image_a` lie in `image_b` (RGB uint8, one size), by
-    pyramidal Lucas-Kanade (OpenCV's, `window` square, REFINE_LEVELS levels) from the estimates
+    Lucas-Kanade (OpenCV's, `window` square, REFINE_LEVELS pyramid levels) from the estimates
     `guess` (n, 2; both in the project's convention, centres at +0.5); and whether each is kept:
     tracked, and within `max_move_px` of its estimate."""
     import cv2
 
+    if not len(start):
+        return np.zeros((0, 2)), np.zeros(0, bool)
     gray_a, gray_b = (cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) for image in (image_a, image_b))
     points = np.ascontiguousarray(start - 0.5, np.float32).reshape(-1, 1, 2)  # OpenCV's centres at integers
     moved = np.ascontiguousarray(guess - 0.5, np.float32).reshape(-1, 1, 2)
-    if not len(points):
-        return np.zeros((0, 2)), np.zeros(0, bool)
-    moved, status, _ = cv2.calcOpticalFlowPyrLK(
-        gray_a, gray_b, points, moved, winSize=(window, window), maxLevel=REFINE_LEVELS,
-        criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01), flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, REFINE_ITERATIONS, 0.01)
+    moved, status, _ = cv2.calcOpticalFlowPyrLK(gray_a, gray_b, points, moved, winSize=(window, window),
+                                                maxLevel=REFINE_LEVELS, criteria=criteria,
+                                                flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
     refined = moved.reshape(-1, 2).astype(np.float64) + 0.5
     kept = (status.ravel() == 1) & (np.linalg.norm(refined - guess, axis=1) < max_move_px)
     return refined, kept
