@@ -192,7 +192,7 @@ def test_frames_options_are_checked():
         PosesOptions.from_flags(frames="some").check()
     assert PosesOptions.from_flags(every=3).frames.wanted and not PosesOptions().frames.wanted
     with pytest.raises(ConfigError, match="refine_window"):
-        frames.FramesOptions(refine_window=1).check()
+        frames.FramesOptions(refine_window=2).check()
     frames.FramesOptions(refine_window=0).check()  # off
 
 

@@ -67,8 +67,8 @@ class FramesOptions:
             raise ConfigError(f"--frames {self.frames!r}: choose keyframes or all")
         if self.every < 1:
             raise ConfigError(f"--every {self.every}: at least 1")
-        if self.refine_window < 0 or self.refine_window == 1:
-            raise ConfigError(f"refine_window {self.refine_window}: 0 (off) or at least 2 pixels")
+        if self.refine_window < 0 or self.refine_window in (1, 2):
+            raise ConfigError(f"refine_window {self.refine_window}: 0 (off) or at least 3 pixels (OpenCV's least)")
         from .flow import DIS_PRESETS
 
         for name in ("frames_flow_preset", "check_flow_preset"):
