@@ -351,7 +351,7 @@ def prepare_tracks(inputs: ReconstructionInputs, options: ReconstructionOptions)
     all_tracks, share = bounded(all_tracks, cap)
     # known intrinsics without distortion, camera model auto: whether the feature tracks support one beside them
     test_distortion = (options.camera_model == "auto" and inputs.intrinsics_known and not options.distortion
-               and not inputs.static and square_pixels(inputs.intrinsics))
+                       and not inputs.static and square_pixels(inputs.intrinsics))
     calibration_tracks = None  # the feature tracks that set the camera's unknowns: at most CALIBRATION_OBSERVATIONS
     if ((refine_focal and options.focal_from == "features") or test_distortion) and len(parts) > 1:
         calibration_tracks = bounded(parts[1], min(cap or CALIBRATION_OBSERVATIONS, CALIBRATION_OBSERVATIONS))[0]
