@@ -93,7 +93,9 @@ def test_held_out_tracks_leave_the_matches_the_adjustment_and_mapper_see():
     assert untouched is features and none.count == 0
 
 
-def test_the_choice_goes_by_the_held_out_score_and_falls_back_to_observations_without_one():
+def test_the_choice_goes_by_the_held_out_score_and_falls_back_to_preference_without_one():
+    """By the held-out score where there is one; without (nothing held out), the first candidate
+    in the order of preference, not the one that keeps the most observations (issue 29)."""
     figures = {"a": {"observations_kept": 900, "reprojection_error_px_after": 0.5},
                "b": {"observations_kept": 700, "reprojection_error_px_after": 0.4}}
     good = {"within_px_share": 0.95, "median_px": 0.2}
@@ -103,8 +105,9 @@ def test_the_choice_goes_by_the_held_out_score_and_falls_back_to_observations_wi
     assert chosen == "b" and record == {"rule": "held_out", "by_held_out": "b", "by_observations": "a"}
     assert heldout.choose({"a": (figures["a"], good), "b": (figures["b"], tied_sharper)}, "held_out")[0] == "b"
     assert heldout.choose({"a": (figures["a"], worse), "b": (figures["b"], good)}, "observations")[0] == "a"
-    chosen, record = heldout.choose({"a": (figures["a"], None), "b": (figures["b"], None)}, "held_out")
-    assert chosen == "a" and record["rule"] == "observations"  # nothing held out: the figures decide
+    chosen, record = heldout.choose({"b": (figures["b"], None), "a": (figures["a"], None)}, "held_out")
+    assert chosen == "b" and record["rule"] == "preference" and record["by_observations"] == "a"
+    assert heldout.choose({"b": (figures["b"], None), "a": (figures["a"], None)}, "observations")[0] == "a"
 
 
 def test_paired_z_counts_a_track_as_one_unit_and_is_zero_where_candidates_agree():

@@ -153,14 +153,18 @@ def choose(candidates: dict[str, tuple[dict, dict | None]], rule: str,
     best score (see `better`), or with each candidate's `errors` on the `held` tracks
     (`error_by_name`), the first candidate whose share is not below the best one's by SIGNIFICANT_Z standard errors
     (`paired_z`); "observations": the most observations kept within the outlier bound, then the
-    lower mean error. Without held-out scores the rule falls back to observations."""
+    lower mean error. Without held-out scores (nothing held out, or no track of MIN_VIEWS views)
+    "held_out" takes the first candidate, in the order of preference ("preference" in the record):
+    how many observations survive the outlier bound says nothing about accuracy (issue 29)."""
     best = None
     for name, (_, score_) in candidates.items():
         if best is None or better(score_, candidates[best][1]):
             best = name
     by_observations = max(candidates, key=lambda n: (candidates[n][0]["observations_kept"],
                                                       -candidates[n][0]["reprojection_error_px_after"]))
-    rule = rule if candidates[best][1] is not None else "observations"
+    if rule == "held_out" and candidates[best][1] is None:
+        first = next(iter(candidates))
+        return first, {"rule": "preference", "by_held_out": None, "by_observations": by_observations}
     record = {"rule": rule, "by_held_out": best, "by_observations": by_observations}
     if rule == "held_out" and error_by_name is not None and held is not None:
         record["best_score"] = best

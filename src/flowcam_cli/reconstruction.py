@@ -116,7 +116,7 @@ class ReconstructionOptions:
     global_window: int = tuning(GLOBAL_WINDOW)
     global_window_overlap: int = tuning(GLOBAL_WINDOW_OVERLAP)
     held_out_share: float = tuning(heldout.HELD_OUT_SHARE)  # of the feature tracks, kept out of every adjustment
-    # and mapper to score the starts by (0: none, then the starts are chosen by observations kept)
+    # and mapper to score the starts by (0: none, then the first start in the order of preference)
     choose: str = tuning("held_out")  # the rule among the starts: "held_out" (score), or "observations" (kept)
     anchor: bool = tuning(True)  # init "auto" starts from COLMAP's own answer, the flow-based starts only where
     # it fails (False: the global mapper over flow and features first, as before issue 29)
