@@ -3,6 +3,9 @@ uncertainty against the spread of repeated adjustments."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pycolmap
 import pytest
@@ -176,3 +179,25 @@ def test_the_observations_read_packed_are_pycolmaps_point_by_point(monkeypatch):
     for a, b in zip(packed, one_by_one):
         for x, y in zip(a[1:], b[1:]):
             np.testing.assert_array_equal(x, y)
+
+
+PNG_WRITES = ("import numpy as np, cv2\n"
+              "image = np.random.default_rng(0).integers(0, 65535, (305, 1009), dtype=np.uint16)\n"
+              "for _ in range(300):\n"
+              "    assert cv2.imencode('.png', image)[0]\n")
+
+
+def test_pycolmap_is_loaded_after_opencv_so_that_png_writes_survive():
+    """With pycolmap's native library loaded before OpenCV, OpenCV's PNG writer corrupts the heap
+    and glibc aborts the process (measured: within 300 encodes, every time); the module that
+    imports pycolmap loads OpenCV first, and flowcam warns where the user's own code imported
+    pycolmap first."""
+    safe = subprocess.run([sys.executable, "-c", "import flowcam_cli.colmap\n" + PNG_WRITES],
+                          capture_output=True, text=True, timeout=120)
+    assert safe.returncode == 0, safe.stderr[-2000:]
+    warned = subprocess.run([sys.executable, "-W", "error::RuntimeWarning", "-c", "import pycolmap, flowcam_cli"],
+                            capture_output=True, text=True, timeout=120)
+    assert warned.returncode != 0 and "import cv2 or flowcam_cli before pycolmap" in warned.stderr
+    quiet = subprocess.run([sys.executable, "-W", "error::RuntimeWarning", "-c", "import cv2, pycolmap, flowcam_cli"],
+                           capture_output=True, text=True, timeout=120)
+    assert quiet.returncode == 0, quiet.stderr[-2000:]

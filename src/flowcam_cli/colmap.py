@@ -20,7 +20,12 @@ import numpy as np
 
 def _import_pycolmap():
     """pycolmap installs glog's failure handler for SIGTERM (a native stack dump instead of a clean
-    stop): keep the handlers Python had for the signals we handle."""
+    stop): keep the handlers Python had for the signals we handle. OpenCV is loaded first: with
+    pycolmap's native library loaded before it, OpenCV's PNG writer corrupts the heap (glibc
+    aborts within a few hundred encodes; pycolmap 4.2, opencv-python-headless 5.1), and every
+    depth map is written as a PNG."""
+    import cv2  # noqa: F401  (before pycolmap: see above)
+
     saved = {}
     for name in ("SIGTERM", "SIGHUP", "SIGINT"):
         number = getattr(signal, name, None)
