@@ -150,15 +150,16 @@ def lift(depth: np.ndarray, pixels: np.ndarray, pinhole: np.ndarray, world_from_
 
 def refine_matches(image_a: np.ndarray, image_b: np.ndarray, start: np.ndarray, guess: np.ndarray,
                    window: int = REFINE_WINDOW, max_move_px: float = MAX_ERROR_PX) -> tuple[np.ndarray, np.ndarray]:
-    """Where the pixels `start` (n, 2) of `image_a` lie in `image_b` (RGB uint8, one size), by
-    Lucas-Kanade (OpenCV's, `window` square, REFINE_LEVELS pyramid levels) from the estimates
-    `guess` (n, 2; both in the project's convention, centres at +0.5); and whether each is kept:
-    tracked, and within `max_move_px` of its estimate."""
+    """Where the pixels `start` (n, 2) of `image_a` lie in `image_b` (uint8, one size: RGB, or the
+    grey `gray` made once for many calls), by Lucas-Kanade (OpenCV's, `window` square,
+    REFINE_LEVELS pyramid levels) from the estimates `guess` (n, 2; both in the project's
+    convention, centres at +0.5); and whether each is kept: tracked, and within `max_move_px` of
+    its estimate."""
     import cv2
 
     if not len(start):
         return np.zeros((0, 2)), np.zeros(0, bool)
-    gray_a, gray_b = (cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) for image in (image_a, image_b))
+    gray_a, gray_b = (image if image.ndim == 2 else gray(image) for image in (image_a, image_b))
     points = np.ascontiguousarray(start - 0.5, np.float32).reshape(-1, 1, 2)  # OpenCV's centres at integers
     moved = np.ascontiguousarray(guess - 0.5, np.float32).reshape(-1, 1, 2)
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, REFINE_ITERATIONS, 0.01)
@@ -168,6 +169,13 @@ def refine_matches(image_a: np.ndarray, image_b: np.ndarray, start: np.ndarray, 
     refined = moved.reshape(-1, 2).astype(np.float64) + 0.5
     kept = (status.ravel() == 1) & (np.linalg.norm(refined - guess, axis=1) < max_move_px)
     return refined, kept
+
+
+def gray(image: np.ndarray) -> np.ndarray:
+    """An RGB uint8 image in grey, as `refine_matches` reads it."""
+    import cv2
+
+    return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
 
 
 def refine_pose(cam_from_world: np.ndarray, pixels: np.ndarray, points: np.ndarray, intrinsics: np.ndarray, *,
@@ -356,6 +364,7 @@ class _Context:
         return colmap.pinhole_pixels_by_map(self._offsets, xy)
 
     def keyframe(self, kf: int) -> tuple:
+        """Keyframe `kf`'s image, depth, confidence and grey image (for `refine_matches`; None when off)."""
         from .depth import depth_names, read_confidence
 
         with self._lock:
@@ -365,8 +374,9 @@ class _Context:
                 name = self.maps.names[kf]
                 depth = np.load(self.depth_folder / depth_names(name)[0])
                 confidence = read_confidence(self.depth_folder, name, depth.shape)
-                self._cache[kf] = (self.keyframes.images[kf], depth,
-                                   np.ones(depth.shape, np.float32) if confidence is None else confidence)
+                image = self.keyframes.images[kf]
+                self._cache[kf] = (image, depth, np.ones(depth.shape, np.float32) if confidence is None else confidence,
+                                   gray(image) if self.refine_window else None)
             return self._cache[kf]
 
     def register(self, frame, estimator, back_estimator) -> tuple:
@@ -376,6 +386,7 @@ class _Context:
 
         indices = self.keyframes.indices
         image = video.resize(frame.image, self.working)
+        image_gray = gray(image) if self.refine_window else None
         nearest = min(range(len(indices)), key=lambda kf: abs(indices[kf] - frame.index))
         piece = self.piece_of.get(nearest, 0)
         near = neighbours(frame.index, indices, self.reconstruction.pieces[piece])
@@ -383,7 +394,7 @@ class _Context:
         pairs, points2d, points3d = [], [], []
         width, height = self.working
         for n, kf in enumerate(sorted(near, key=lambda j: abs(indices[j] - frame.index))):
-            kf_image, depth, confidence = self.keyframe(kf)
+            kf_image, depth, confidence, kf_gray = self.keyframe(kf)
             to_frame = estimator(kf_image, image)
             if n == 0:  # the nearer neighbour: both ways, its depth is carried into the frame
                 to_keyframe = back_estimator(image, kf_image)
@@ -398,7 +409,7 @@ class _Context:
             seen = centres[use] + to_frame[grid[use, 1], grid[use, 0]]
             xyz = xyz[use]
             if self.refine_window:
-                seen, kept = refine_matches(kf_image, image, centres[use], seen, self.refine_window)
+                seen, kept = refine_matches(kf_gray, image_gray, centres[use], seen, self.refine_window)
                 seen, xyz = seen[kept], xyz[kept]
             points2d.append(seen)
             points3d.append(xyz)
@@ -440,7 +451,7 @@ def _carried_depth(pair, cam_from_world, context: _Context) -> tuple[np.ndarray,
     from .flow import consistency_mask, consistent_at
 
     kf, to_frame, to_keyframe = pair
-    _, kf_depth, kf_confidence = context.keyframe(kf)
+    _, kf_depth, kf_confidence, _ = context.keyframe(kf)
     working = context.working
     h, w = kf_depth.shape
     centres = context.map_centres((h, w))
