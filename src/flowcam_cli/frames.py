@@ -364,7 +364,14 @@ class _Context:
         return colmap.pinhole_pixels_by_map(self._offsets, xy)
 
     def keyframe(self, kf: int) -> tuple:
-        """Keyframe `kf`'s image, depth, confidence and grey image (for `refine_matches`; None when off)."""
+        """Keyframe `kf`'s image, depth and confidence."""
+        return self._cached(kf)[:3]
+
+    def keyframe_gray(self, kf: int) -> np.ndarray | None:
+        """Keyframe `kf`'s image in grey, made once with its depth (for `refine_matches`; None when off)."""
+        return self._cached(kf)[3]
+
+    def _cached(self, kf: int) -> tuple:
         from .depth import depth_names, read_confidence
 
         with self._lock:
@@ -394,7 +401,7 @@ class _Context:
         pairs, points2d, points3d = [], [], []
         width, height = self.working
         for n, kf in enumerate(sorted(near, key=lambda j: abs(indices[j] - frame.index))):
-            kf_image, depth, confidence, kf_gray = self.keyframe(kf)
+            kf_image, depth, confidence = self.keyframe(kf)
             to_frame = estimator(kf_image, image)
             if n == 0:  # the nearer neighbour: both ways, its depth is carried into the frame
                 to_keyframe = back_estimator(image, kf_image)
@@ -409,7 +416,8 @@ class _Context:
             seen = centres[use] + to_frame[grid[use, 1], grid[use, 0]]
             xyz = xyz[use]
             if self.refine_window:
-                seen, kept = refine_matches(kf_gray, image_gray, centres[use], seen, self.refine_window)
+                seen, kept = refine_matches(self.keyframe_gray(kf), image_gray, centres[use], seen,
+                                            self.refine_window)
                 seen, xyz = seen[kept], xyz[kept]
             points2d.append(seen)
             points3d.append(xyz)
@@ -451,7 +459,7 @@ def _carried_depth(pair, cam_from_world, context: _Context) -> tuple[np.ndarray,
     from .flow import consistency_mask, consistent_at
 
     kf, to_frame, to_keyframe = pair
-    _, kf_depth, kf_confidence, _ = context.keyframe(kf)
+    _, kf_depth, kf_confidence = context.keyframe(kf)
     working = context.working
     h, w = kf_depth.shape
     centres = context.map_centres((h, w))
