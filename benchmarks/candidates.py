@@ -65,6 +65,10 @@ CONFIGS = {  # the reconstruction's options of each way of choosing a start
     "medium-flow": lambda share: {"held_out_share": share, "flow_preset": "medium"},
     # the given intrinsics held, k1 refined beside them (`--camera-model simple_radial`)
     "radial": lambda share: {"held_out_share": share, "camera_model": "simple_radial"},
+    # the keyframes at a fixed flow target: 3 % of the diagonal (the default before 2 % where it keeps at most
+    # half the frames), and 2 % everywhere
+    "target3": lambda share: {"held_out_share": share, "flow_target": 0.03},
+    "target2": lambda share: {"held_out_share": share, "flow_target": 0.02},
 }
 
 

@@ -46,6 +46,20 @@ def test_faster_motion_gives_denser_keyframes_in_the_same_video():
     assert choice.positions[-1] == 31  # the tail is kept
 
 
+def test_the_finer_target_is_kept_only_where_it_takes_at_most_half_the_frames():
+    # 96x72: diagonal 120 px; 2 % = 2.4 px, 3 % = 3.6 px
+    slow = grays(sliding_frames(31, 0.8))  # 2.4 px every 3rd frame: a third of the frames
+    fine = select_keyframes(slow, target_fraction=0.03, finer_fraction=0.02)
+    assert fine.target_fraction == 0.02
+    assert fine.positions == select_keyframes(slow, target_fraction=0.02).positions
+    assert len(fine.positions) > len(select_keyframes(slow, target_fraction=0.03).positions)
+    fast = grays(sliding_frames(21, 2.0))  # 2 % would keep nearly every frame: 3 % instead
+    assert len(select_keyframes(fast, target_fraction=0.02).positions) > 21 / 2
+    coarse = select_keyframes(fast, target_fraction=0.03, finer_fraction=0.02)
+    assert coarse.target_fraction == 0.03 and coarse.positions == list(range(0, 21, 2))
+    assert len(select_keyframes(slow, target_fraction=0.03, finer_fraction=0.02, max_frames=6).positions) <= 6
+
+
 def _rays(width: int, height: int, focal: float) -> tuple[np.ndarray, np.ndarray]:
     y, x = np.mgrid[0:height, 0:width].astype(np.float64)
     centre = np.array([(width - 1) / 2, (height - 1) / 2])

@@ -27,8 +27,6 @@ from . import __version__
 from .errors import SIGNALS, ConfigError, FlowcamError, Interrupted, install_signal_handlers, signal_name
 from .progress import TerminalReporter
 
-DEFAULT_TARGET_FRACTION = 0.03  # keyframes.DEFAULT_TARGET_FRACTION (not imported: it pulls in OpenCV)
-
 app = typer.Typer(
     name="flowcam",
     help="Camera poses, intrinsics and depth from ordinary video (FlowCam), written for COLMAP, "
@@ -97,8 +95,9 @@ Stride = Annotated[
     Optional[int], typer.Option(min=1, help="Fixed keyframe stride in frames instead of the dynamic choice.")
 ]
 FlowTarget = Annotated[
-    float,
-    typer.Option(help="Dynamic frame skip: mean optical flow between keyframes, as a fraction of the image diagonal."),
+    Optional[float],
+    typer.Option(help="Dynamic frame skip: mean optical flow between keyframes, as a fraction of the image diagonal. "
+                      "Default: 0.02 where that keeps at most half the frames, else 0.03."),
 ]
 FlowMethod = Annotated[str, typer.Option("--flow", help="Optical flow: 'dis' (OpenCV, CPU) or 'raft' (needs --flow-weights).")]
 FlowPreset = Annotated[
@@ -178,7 +177,7 @@ def poses(
     video_path: Annotated[Path, typer.Argument(metavar="VIDEO", help="A video file or a folder of images.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Output folder (COLMAP model, depth, trajectory).")],
     start: Start = None, end: End = None, max_frames: MaxFrames = None,  # which frames (shared by the commands
-    resolution: Resolution = None, stride: Stride = None, flow_target: FlowTarget = DEFAULT_TARGET_FRACTION,  # that read videos)
+    resolution: Resolution = None, stride: Stride = None, flow_target: FlowTarget = None,  # that read videos)
     flow: FlowMethod = "dis",
     flow_preset: FlowPreset = "fine",
     flow_weights: FlowWeights = None,
@@ -373,7 +372,7 @@ def batch(
     retry_failed: Annotated[bool, typer.Option("--retry-failed", help="Also rerun the inputs that failed in an "
                                                                       "earlier batch into --out.")] = False,
     start: Start = None, end: End = None, max_frames: MaxFrames = None,  # which frames (shared by the commands
-    resolution: Resolution = None, stride: Stride = None, flow_target: FlowTarget = DEFAULT_TARGET_FRACTION,  # that read videos)
+    resolution: Resolution = None, stride: Stride = None, flow_target: FlowTarget = None,  # that read videos)
     focal: Annotated[Optional[float], typer.Option(help="Known focal length in pixels (all inputs).")] = None,
     fov: Annotated[Optional[float], typer.Option(help="Known horizontal field of view in degrees (all inputs).")] = None,
     model: Annotated[Optional[Path], typer.Option(help="Model checkpoint (default: the one shipped with flowcam).")] = None,

@@ -40,6 +40,8 @@ from .workspace import read_record, tuning
 
 VERSION = 1  # of the stage's result; a change invalidates resumed runs
 DEFAULT_TARGET_FRACTION = 0.03  # 3 % of the diagonal: ~10 px at 256×192, ~14 px at 384×288
+FINER_TARGET_FRACTION = 0.02  # without --flow-target, this finer target first ...
+FINER_MAX_SHARE = 0.5  # ... kept where it takes at most this share of the frames (else the default)
 STATIC_FRACTION = 0.004  # below 0.4 % of the diagonal (~0.8 px at 160 px thumbnails) nothing moved
 GUESSED_FOCAL = 0.8  # the focal length the rotation is fitted with, in long sides (about 64° across)
 MAX_FLOW_TIMES = 4.0  # with rotation compensated, all the flow still makes a keyframe at this many targets
@@ -259,11 +261,17 @@ def choose_keyframes(
     flow_fn: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
     rotation_compensated: bool = False,
     max_flow_times: float = MAX_FLOW_TIMES,
+    finer_fraction: float | None = None,
+    finer_max_share: float = FINER_MAX_SHARE,
 ) -> KeyframeChoice:
     """Choose keyframes among `count` frames whose thumbnails `thumbnails()` yields in order (it
     may be called again: `max_frames` re-runs the choice with a raised target, at most 6 times,
     then thins it evenly). `diagonal`: of the thumbnails, in pixels. `rotation_compensated`: the
-    target is for the parallax, all the flow capped at `max_flow_times` the target."""
+    target is for the parallax, all the flow capped at `max_flow_times` the target.
+    `finer_fraction`: a finer target tried first, kept where it takes at most `finer_max_share` of
+    the frames (and no more than `max_frames`), else `target_fraction` as usual: denser keyframes
+    where the video has frames to spare, where our time (per keyframe) stays well under a
+    mapper's that registers every frame."""
     if count < 2:
         raise ConfigError("keyframe selection needs at least two frames")
     if max_frames is not None and max_frames < 2:
@@ -289,7 +297,15 @@ def choose_keyframes(
             return DynamicSkip(fraction * diagonal, flow_fn,
                                max_flow_times * fraction * diagonal if rotation_compensated else None)
 
-        positions, motions, peak = run(skip(target))
+        positions, motions, peak = None, None, None
+        if finer_fraction is not None and finer_fraction < target:
+            positions, motions, peak = run(skip(finer_fraction))
+            if len(positions) <= max(finer_max_share * count, 2) and (max_frames is None or len(positions) <= max_frames):
+                target = finer_fraction
+            else:
+                positions = None
+        if positions is None:
+            positions, motions, peak = run(skip(target))
         for _ in range(6):
             if max_frames is None or len(positions) <= max_frames:
                 break
@@ -369,14 +385,16 @@ class KeyframeOptions:
     max_frames: int | None = None  # at most this many keyframes
     resolution: int | None = None  # working long side in pixels (never upscaled); None = about DEFAULT_PIXELS
     stride: int | None = None  # fixed keyframe stride instead of the dynamic choice
-    flow_target: float = DEFAULT_TARGET_FRACTION  # mean flow between keyframes, fraction of diagonal
+    # mean flow between keyframes, fraction of the diagonal; None: FINER_TARGET_FRACTION where it
+    # takes at most FINER_MAX_SHARE of the frames, else DEFAULT_TARGET_FRACTION
+    flow_target: float | None = None
     rotation_compensated: bool = tuning(False)  # the target for the flow a rotation does not explain
     max_flow_times: float = tuning(MAX_FLOW_TIMES)  # with it, all the flow capped at this many targets
 
     def check(self) -> None:
-        if not math.isfinite(self.flow_target):
+        if self.flow_target is not None and not math.isfinite(self.flow_target):
             raise ConfigError(f"--flow-target {self.flow_target}: not a finite number")
-        if not 0 < self.flow_target < 0.5:
+        if self.flow_target is not None and not 0 < self.flow_target < 0.5:
             raise ConfigError(f"--flow-target {self.flow_target} must be a fraction of the diagonal in (0, 0.5)")
         video.FrameRange.parse(self.start, self.end)
 
@@ -465,7 +483,9 @@ def decode_keyframes(source: video.FrameSource, options: KeyframeOptions, folder
     with reporter.stage("keyframes", total=None):
         choice = choose_keyframes(
             lambda: (thumbs[i] for i in range(len(thumbs))), len(usable), math.hypot(*thumb_size),
-            target_fraction=options.flow_target, stride=options.stride, max_frames=options.max_frames,
+            target_fraction=DEFAULT_TARGET_FRACTION if options.flow_target is None else options.flow_target,
+            finer_fraction=FINER_TARGET_FRACTION if options.flow_target is None else None,
+            stride=options.stride, max_frames=options.max_frames,
             rotation_compensated=options.rotation_compensated, max_flow_times=options.max_flow_times,
         )
     chosen = [usable[p] for p in choice.positions]
