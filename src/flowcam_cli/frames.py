@@ -151,7 +151,7 @@ def lift(depth: np.ndarray, pixels: np.ndarray, pinhole: np.ndarray, world_from_
 def refine_matches(image_a: np.ndarray, image_b: np.ndarray, start: np.ndarray, guess: np.ndarray,
                    window: int = REFINE_WINDOW, max_move_px: float = MAX_ERROR_PX) -> tuple[np.ndarray, np.ndarray]:
     """Where the pixels `start` (n, 2) of `image_a` lie in `image_b` (uint8, one size: RGB, or the
-    grey `gray` made once for many calls), by Lucas-Kanade (OpenCV's, `window` square,
+    grey (`video.to_gray`) made once for many calls), by Lucas-Kanade (OpenCV's, `window` square,
     REFINE_LEVELS pyramid levels) from the estimates `guess` (n, 2; both in the project's
     convention, centres at +0.5); and whether each is kept: tracked, and within `max_move_px` of
     its estimate."""
@@ -159,7 +159,7 @@ def refine_matches(image_a: np.ndarray, image_b: np.ndarray, start: np.ndarray, 
 
     if not len(start):
         return np.zeros((0, 2)), np.zeros(0, bool)
-    gray_a, gray_b = (image if image.ndim == 2 else gray(image) for image in (image_a, image_b))
+    gray_a, gray_b = (image if image.ndim == 2 else video.to_gray(image) for image in (image_a, image_b))
     points = np.ascontiguousarray(start - 0.5, np.float32).reshape(-1, 1, 2)  # OpenCV's centres at integers
     moved = np.ascontiguousarray(guess - 0.5, np.float32).reshape(-1, 1, 2)
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, REFINE_ITERATIONS, 0.01)
@@ -169,13 +169,6 @@ def refine_matches(image_a: np.ndarray, image_b: np.ndarray, start: np.ndarray, 
     refined = moved.reshape(-1, 2).astype(np.float64) + 0.5
     kept = (status.ravel() == 1) & (np.linalg.norm(refined - guess, axis=1) < max_move_px)
     return refined, kept
-
-
-def gray(image: np.ndarray) -> np.ndarray:
-    """An RGB uint8 image in grey, as `refine_matches` reads it."""
-    import cv2
-
-    return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
 
 
 def refine_pose(cam_from_world: np.ndarray, pixels: np.ndarray, points: np.ndarray, intrinsics: np.ndarray, *,
@@ -383,7 +376,7 @@ class _Context:
                 confidence = read_confidence(self.depth_folder, name, depth.shape)
                 image = self.keyframes.images[kf]
                 self._cache[kf] = (image, depth, np.ones(depth.shape, np.float32) if confidence is None else confidence,
-                                   gray(image) if self.refine_window else None)
+                                   video.to_gray(image) if self.refine_window else None)
             return self._cache[kf]
 
     def register(self, frame, estimator, back_estimator) -> tuple:
@@ -393,7 +386,7 @@ class _Context:
 
         indices = self.keyframes.indices
         image = video.resize(frame.image, self.working)
-        image_gray = gray(image) if self.refine_window else None
+        image_gray = video.to_gray(image) if self.refine_window else None
         nearest = min(range(len(indices)), key=lambda kf: abs(indices[kf] - frame.index))
         piece = self.piece_of.get(nearest, 0)
         near = neighbours(frame.index, indices, self.reconstruction.pieces[piece])
