@@ -297,14 +297,11 @@ def choose_keyframes(
             return DynamicSkip(fraction * diagonal, flow_fn,
                                max_flow_times * fraction * diagonal if rotation_compensated else None)
 
-        positions, motions, peak = None, None, None
-        if finer_fraction is not None and finer_fraction < target:
-            positions, motions, peak = run(skip(finer_fraction))
-            if len(positions) <= max(finer_max_share * count, 2) and (max_frames is None or len(positions) <= max_frames):
-                target = finer_fraction
-            else:
-                positions = None
-        if positions is None:
+        finer = run(skip(finer_fraction)) if finer_fraction is not None and finer_fraction < target else None
+        if finer is not None and len(finer[0]) <= min(max(finer_max_share * count, 2), max_frames or count):
+            positions, motions, peak = finer
+            target = finer_fraction
+        else:
             positions, motions, peak = run(skip(target))
         for _ in range(6):
             if max_frames is None or len(positions) <= max_frames:
