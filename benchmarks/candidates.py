@@ -4,7 +4,7 @@
         [--configs all default before no-sequential rotation rotation2 stride3 rootsift medium-flow ...] [--colmap-runs 3] [--work DIR] [--json F]
 
 For every sequence (default: the real ones in ../shared/data but the static EuRoC clip, and the
-synthetic kinds forward, orbit, pan and shake of compare_colmap.py) it runs `flowcam poses
+synthetic kinds of compare_colmap.py) it runs `flowcam poses
 --init all` on the frames (with the true intrinsics unless --no-intrinsics; a share of the
 feature tracks held out, `ReconstructionOptions.held_out_share`) and scores every start the
 reconstruction tried, from the cameras it keeps in work/reconstruction/candidates.npz: the

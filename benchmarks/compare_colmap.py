@@ -5,8 +5,9 @@
         [--json rows.json] [--work DIR] [--flowcam-args "..."] [--input frames|video]
 
 For every sequence (default: each real sequence in ../shared/data, then synthetic "room" scenes
-of the trajectory kinds forward, orbit, pan and shake, 60 frames at 320x240, and handheld, 370
-frames at 540x360 with fast head turns and motion blur, rendered by flowcam_cli.synthetic) it runs
+of the trajectory kinds forward, orbit, pan, shake and curve (a walk into a 130–170° turn), 60
+frames at 320x240, and handheld, 370 frames at 540x360 with fast head turns and motion blur,
+rendered by flowcam_cli.synthetic) it runs
 
 - COLMAP, pycolmap 4.x: SIFT extraction on the CPU (one shared camera), sequential matching,
   then the incremental mapper and the global mapper (`pycolmap.global_mapping`, GLOMAP; without
@@ -79,7 +80,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
 TRAJEVAL = ROOT.parent / "shared" / "tools" / "trajeval.py"
 
-SYNTHETIC_KINDS = ("forward", "orbit", "pan", "shake", "handheld")
+SYNTHETIC_KINDS = ("forward", "orbit", "pan", "shake", "handheld", "curve")
 # how each synthetic kind is rendered (room scene, seed SYNTHETIC_SEED); handheld is the stand-in for
 # real hand-held video with fast head turns (a median of ~4° a frame, up to ~14°) and motion blur
 SYNTHETIC_RENDER = {"handheld": {"n_frames": 370, "width": 540, "height": 360, "fps": 30.0, "shutter": 0.1}}
@@ -649,8 +650,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sequences", nargs="+", metavar="NAME",
-                        help="shared sequence names and/or synthetic kinds (forward, orbit, pan, shake; "
-                             "'synthetic_' prefix optional). Default: all shared + the four synthetic kinds")
+                        help="shared sequence names and/or synthetic kinds (forward, orbit, pan, shake, handheld, "
+                             "curve; 'synthetic_' prefix optional). Default: all shared + every synthetic kind")
     parser.add_argument("--colmap-size", type=int, default=640, help="long side of COLMAP's images (default 640)")
     parser.add_argument("--skip-colmap", action="store_true")
     parser.add_argument("--colmap-mappers", nargs="+", default=["incremental", "global"],

@@ -12,6 +12,7 @@ import pytest
 
 from flowcam_cli.errors import ConfigError, ExportError
 from flowcam_cli.training import synthetic as S
+from flowcam_cli.training.synthetic.trajectories import CURVE_LEAD
 
 W, H = 96, 72  # small renders keep the whole file fast
 
@@ -274,6 +275,24 @@ def test_forward_moves_along_the_optical_axis():
     steps = np.diff(poses[:, :3, 3], axis=0)
     steps /= np.linalg.norm(steps, axis=1, keepdims=True)
     assert np.einsum("fi,fi->f", steps, poses[:-1, :3, 2]).min() > 0.9
+
+
+def test_curve_walks_straight_then_turns_either_way_looking_ahead():
+    """A curving drive's stand-in: about the first CURVE_LEAD of the clip straight, then 120–180°
+    of yaw about the vertical, left or right by the seed, always moving along the optical axis."""
+    senses = set()
+    for seed in range(4):
+        poses = S.make_trajectory(S.make_scene("room", seed), "curve", n_frames=60, seed=seed)
+        forward = poses[:, :3, 2]
+        yaw = np.degrees(np.unwrap(np.arctan2(forward[:, 0], forward[:, 2])))
+        lead = int(CURVE_LEAD * 59)
+        assert abs(yaw[lead - 3] - yaw[0]) < 10, seed  # (the loop's straight sides sway a little)
+        assert 120 < abs(yaw[-1] - yaw[0]) < 180, seed
+        senses.add(np.sign(yaw[-1] - yaw[0]))
+        steps = np.diff(poses[:, :3, 3], axis=0)
+        steps /= np.linalg.norm(steps, axis=1, keepdims=True)
+        assert np.einsum("fi,fi->f", steps, poses[:-1, :3, 2]).min() > 0.85, seed
+    assert senses == {-1.0, 1.0}
 
 
 def test_handheld_turns_like_real_hand_held_video():

@@ -26,6 +26,10 @@ from ..model import ClipInputs, FlowCamModel, ModelConfig, load_checkpoint, save
 from . import synthetic
 from .losses import TrainConfig, TrainingClip, clip_losses, make_clip
 
+# the trajectory kinds training renders and validates on: all but static, as before the curve was added (a
+# benchmark kind for now), so that a seed gives the training stream it gave
+TRAINING_KINDS = ("forward", "orbit", "pan", "shake", "handheld")
+
 
 def _choose_window(images_gray: list[np.ndarray], frames: int, target: float, rng: random.Random) -> list[int] | None:
     positions = select_keyframes(images_gray, target_fraction=target, min_keyframes=2).positions
@@ -58,7 +62,7 @@ def augment_photometric(images: np.ndarray, rng: random.Random) -> np.ndarray:
 
 
 class SyntheticClips:
-    """Endless clips from random synthetic scenes and trajectories (all kinds but static)."""
+    """Endless clips from random synthetic scenes and trajectories (TRAINING_KINDS)."""
 
     def __init__(self, config: TrainConfig, seed: int):
         self.config = config
@@ -68,7 +72,7 @@ class SyntheticClips:
 
     def _render(self) -> None:
         cfg = self.config
-        kinds = [k for k in synthetic.TRAJECTORY_KINDS if k != "static"]
+        kinds = list(TRAINING_KINDS)
         for _ in range(10):
             self.scene_seed += 1
             fov = self.rng.uniform(*cfg.fov_range_deg)
@@ -164,7 +168,7 @@ class VideoClips:
 def validation_sequences(config: TrainConfig, count_per_kind: int = 1, frames: int = 12) -> list[tuple[str, TrainingClip]]:
     """Fixed held-out synthetic clips (seeds never used by training) with ground truth."""
     out = []
-    for k, kind in enumerate(k for k in synthetic.TRAJECTORY_KINDS if k != "static"):
+    for k, kind in enumerate(TRAINING_KINDS):
         for i in range(count_per_kind):
             seq = synthetic.render_sequence(
                 kind=kind, scene=synthetic.SCENE_KINDS[(k + i) % 2], n_frames=4 * frames,

@@ -1,4 +1,4 @@
-"""Camera paths through a scene (forward, orbit, pan, shake, handheld, static), a rendered sequence
+"""Camera paths through a scene (forward, orbit, pan, shake, handheld, curve, static), a rendered sequence
 (optionally with rotational motion blur),
 and its ground truth written in the layout of the shared test sequences
 (`flowcam_cli.training.synthetic`)."""
@@ -16,7 +16,8 @@ from flowcam_cli.errors import ConfigError, ExportError
 from .rendering import render_views
 from .scenes import Scene, _look_at, _rot_x, _rot_y, _rot_z, _rotation_ypr, _se3, intrinsics_from_fov, make_scene
 
-TRAJECTORY_KINDS = ("forward", "orbit", "pan", "shake", "static", "handheld")
+TRAJECTORY_KINDS = ("forward", "orbit", "pan", "shake", "static", "handheld", "curve")
+CURVE_LEAD = 0.3  # the share of a `curve` clip walked on the straight before the turn
 
 
 @dataclass
@@ -94,9 +95,9 @@ def _stadium(scene: Scene) -> tuple[np.ndarray, float]:
     return xz + 0.1 * np.sin(2 * np.pi * u / 10.0)[:, None] * normal, 2 * half
 
 
-def _forward(scene: Scene, n: int, scale: float, rng: np.random.Generator) -> np.ndarray:
-    """Walk forward, looking ahead, round a loop whose long sides are gently curving (so clips of
-    the default length are mostly straight walking); small vertical bob and roll."""
+def _loop(scene: Scene):
+    """The walking loop (`_stadium`) as a function of arc length (wrapping), its total length and
+    the length of one straight side."""
     curve, straight = _stadium(scene)
     closed = np.concatenate([curve, curve[:1]])
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(closed, axis=0), axis=1))])
@@ -106,11 +107,14 @@ def _forward(scene: Scene, n: int, scale: float, rng: np.random.Generator) -> np
         u = np.mod(u, total)
         return np.stack([np.interp(u, arc, closed[:, 0]), np.interp(u, arc, closed[:, 1])], axis=1)
 
-    direction = rng.choice([-1.0, 1.0])
-    start = rng.uniform(0.0, 0.5) if direction > 0 else straight - rng.uniform(0.0, 0.5)
-    start += rng.choice([0.0, total / 2])  # either long side
+    return at, total, straight
+
+
+def _walk(scene: Scene, at, u: np.ndarray, direction: float, rng: np.random.Generator) -> np.ndarray:
+    """Poses walking along the loop at arc lengths `u`, looking 1 m ahead, with a small vertical
+    bob and roll."""
+    n = len(u)
     k = np.arange(n, dtype=np.float64)
-    u = start + direction * 0.1 * scale * k  # 1.5 m/s at 15 fps
     xz = at(u)
     ahead = at(u + direction * 1.0) - xz
     yaw = np.unwrap(np.arctan2(ahead[:, 0], ahead[:, 1]))
@@ -123,6 +127,31 @@ def _forward(scene: Scene, n: int, scale: float, rng: np.random.Generator) -> np
         eye = scene.center * [1, 0, 1] + np.array([xz[i, 0], y[i], xz[i, 1]])
         out.append(_se3(_rotation_ypr(yaw[i], pitch[i], roll[i]), eye))
     return np.stack(out)
+
+
+def _forward(scene: Scene, n: int, scale: float, rng: np.random.Generator) -> np.ndarray:
+    """Walk forward, looking ahead, round a loop whose long sides are gently curving (so clips of
+    the default length are mostly straight walking); small vertical bob and roll."""
+    at, total, straight = _loop(scene)
+    direction = rng.choice([-1.0, 1.0])
+    start = rng.uniform(0.0, 0.5) if direction > 0 else straight - rng.uniform(0.0, 0.5)
+    start += rng.choice([0.0, total / 2])  # either long side
+    u = start + direction * 0.1 * scale * np.arange(n, dtype=np.float64)  # 1.5 m/s at 15 fps
+    return _walk(scene, at, u, direction, rng)
+
+
+def _curve(scene: Scene, n: int, scale: float, rng: np.random.Generator) -> np.ndarray:
+    """Walk forward as `_forward` does, but into one of the loop's half circles: the first
+    CURVE_LEAD of the clip on the straight, then the turn (130–170° over 60 frames at
+    motion_scale 1, up to about 4° a frame), left or right — the curving drive of held-out video,
+    which a straight walk does not test."""
+    at, total, straight = _loop(scene)
+    direction = rng.choice([-1.0, 1.0])
+    entry = straight if direction > 0 else total / 2  # where the walk enters a half circle
+    step = 0.1 * scale
+    start = entry - direction * CURVE_LEAD * step * max(n - 1, 1) + rng.choice([0.0, total / 2])
+    u = start + direction * step * np.arange(n, dtype=np.float64)
+    return _walk(scene, at, u, direction, rng)
 
 
 def _orbit(scene: Scene, n: int, scale: float, rng: np.random.Generator) -> np.ndarray:
@@ -244,7 +273,7 @@ def _static(scene: Scene, n: int, scale: float, rng: np.random.Generator) -> np.
 
 
 _TRAJECTORIES = {"forward": _forward, "orbit": _orbit, "pan": _pan, "shake": _shake, "static": _static,
-                 "handheld": _handheld}
+                 "handheld": _handheld, "curve": _curve}
 
 
 def make_trajectory(scene: Scene, kind: str = "orbit", *, n_frames: int = 60, motion_scale: float = 1.0,
