@@ -389,10 +389,11 @@ class KeyframeOptions:
     max_flow_times: float = tuning(MAX_FLOW_TIMES)  # with it, all the flow capped at this many targets
 
     def check(self) -> None:
-        if self.flow_target is not None and not math.isfinite(self.flow_target):
-            raise ConfigError(f"--flow-target {self.flow_target}: not a finite number")
-        if self.flow_target is not None and not 0 < self.flow_target < 0.5:
-            raise ConfigError(f"--flow-target {self.flow_target} must be a fraction of the diagonal in (0, 0.5)")
+        if self.flow_target is not None:
+            if not math.isfinite(self.flow_target):
+                raise ConfigError(f"--flow-target {self.flow_target}: not a finite number")
+            if not 0 < self.flow_target < 0.5:
+                raise ConfigError(f"--flow-target {self.flow_target} must be a fraction of the diagonal in (0, 0.5)")
         video.FrameRange.parse(self.start, self.end)
 
 
