@@ -69,6 +69,8 @@ CONFIGS = {  # the reconstruction's options of each way of choosing a start
     # half the frames), and 2 % everywhere
     "target3": lambda share: {"held_out_share": share, "flow_target": 0.03},
     "target2": lambda share: {"held_out_share": share, "flow_target": 0.02},
+    # the sharpest frame within 1 +- 0.5 targets a keyframe, where 1.2 times as sharp as the target's own pick
+    "sharp": lambda share: {"held_out_share": share, "sharpness_window": 0.5},
 }
 
 

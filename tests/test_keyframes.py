@@ -107,6 +107,32 @@ def test_rotation_compensated_keyframes_wait_for_parallax_up_to_the_flow_cap():
     assert set(np.diff(halved.positions)[:-1]) <= {3, 4}
 
 
+def test_a_sharper_frame_near_the_target_is_the_keyframe():
+    """1 px a frame and a 10 px target: every 10th frame; with a sharpness window of 0.25 the
+    keyframe is the sharpest of the frames at 7.5-12.5 px from the last where it is sharp enough
+    (frame 8 here, then counting from it), the target's own pick otherwise; all equal, or no
+    window, the plain choice."""
+    from flowcam_cli.keyframes import DynamicSkip
+
+    def choose(sharpness, window=0.25, sharper_by=1.2):
+        skip = DynamicSkip(10.0, lambda a, b: np.tile(np.float32([1.0, 0.0]), (8, 8, 1)), sharpness=sharpness,
+                           window=window, sharper_by=sharper_by)
+        for _ in range(41):
+            skip.push(np.zeros((8, 8), np.uint8))
+        return skip.finish()[0]
+
+    flat = [1.0] * 41
+    assert choose(flat) == choose(None) == choose(flat, window=0) == [0, 10, 20, 30, 40]
+    sharp = flat.copy()
+    sharp[8] = 2.0  # 8 px from frame 0: within the window
+    sharp[13] = 2.0  # 13 px from frame 0, 5 from frame 8: outside both windows
+    sharp[21] = 1.1  # 13 from 8: outside; and not sharper by 1.2 anyway
+    assert choose(sharp) == [0, 8, 18, 28, 38]  # (the tail, 2 px from 38, is below TAIL_FRACTION)
+    assert choose(sharp, window=0) == [0, 10, 20, 30, 40]
+    sharp[19] = 1.3  # 11 px from frame 8: within the window and 1.3 times as sharp as frame 18
+    assert choose(sharp) == [0, 8, 19, 29, 39]
+
+
 def test_stride_and_max_frames():
     frames = grays(sliding_frames(20, 2.0))
     assert select_keyframes(frames, stride=6).positions == [0, 6, 12, 18, 19]
@@ -151,6 +177,26 @@ def test_decode_keyframes_reports_source_frame_numbers(tmp_path):
     assert keyframes.timestamps[0] == pytest.approx(0.4)
     again = KeyframeSet.load(tmp_path)  # the stage's result reads back as it was
     assert again.indices == keyframes.indices and np.array_equal(again.images[:], keyframes.images[:])
+
+
+def test_decode_keyframes_takes_the_sharp_frames_near_the_target_when_asked(tmp_path):
+    """Every frame but each third blurred: the target alone (6 px at 2 px a frame) takes frames
+    0, 3, 6, ... (all blurred); with the sharpness window frame 4, the sharp one beside 3, and from
+    there the target alone lands on sharp frames: one keyframe in the record taken for its sharpness."""
+    import cv2
+
+    from conftest import write_folder
+
+    frames = [f if i % 3 == 1 else cv2.blur(f, (7, 7)) for i, f in enumerate(sliding_frames(31, 2.0))]
+    folder = write_folder(tmp_path / "frames", frames)
+    plain = decode_keyframes(video.FrameSource(folder), KeyframeOptions(flow_target=0.05), tmp_path / "a",
+                             Reporter())
+    sharp = decode_keyframes(video.FrameSource(folder), KeyframeOptions(flow_target=0.05, sharpness_window=0.5),
+                             tmp_path / "b", Reporter())
+    assert plain.indices[:5] == [0, 3, 6, 9, 12] and plain.choice["sharper_keyframes"] == 0
+    inner = sharp.indices[1:-1]
+    assert len(inner) >= 6 and all(i % 3 == 1 for i in inner)
+    assert inner[0] == 4 and sharp.choice["sharper_keyframes"] == 1
 
 
 def test_streaming_choice_matches_the_choice_over_all_thumbnails(tmp_path):

@@ -11,7 +11,9 @@ All the flow then still starts a keyframe at MAX_FLOW_TIMES the target. The moti
 from the last keyframe to each following frame is the displacement field accumulated from
 consecutive-frame flow on small grayscale thumbnails, so slow and fast stretches of the same
 video get different strides, large strides stay measurable, and jitter does not add up.
-The last frame is kept when it moved enough (the tail is never silently dropped).
+The last frame is kept when it moved enough (the tail is never silently dropped). With
+`sharpness_window` (off: measured, see benchmarks/README.md) the keyframe is the sharpest frame
+near the target (the variance of the Laplacian), where it is clearly the sharper: motion blur.
 
 The choice streams: it holds one accumulated field and one thumbnail, whatever the length of
 the video. Thumbnails go to disk (about 19 kB a frame) so that `--max-frames` can re-run the
@@ -48,6 +50,12 @@ MAX_FLOW_TIMES = 4.0  # with rotation compensated, all the flow still makes a ke
 PARALLAX_STEP = 4  # the rotation is fitted to every this-many-th thumbnail pixel in each direction
 TAIL_FRACTION = 0.25  # keep the last frame when it moved at least this share of the target
 THUMBNAIL_LONG_SIDE = 160
+SHARPNESS_LONG_SIDE = 320  # each frame's sharpness is measured on its grey image at this long side
+# with a sharpness window w > 0 (a tuning constant, off: measured, see benchmarks/README.md), a keyframe is the
+# sharpest frame whose motion from the last lies within 1 +- w targets, where it is at least SHARPER_BY times as
+# sharp as the frame the target alone picks (motion blur)
+SHARPNESS_WINDOW = 0.0
+SHARPER_BY = 1.2
 STATIC_KEYFRAMES = 10  # a static video is still reported with this many evenly spaced frames
 BLANK_STD = 2.0  # a thumbnail whose grey levels vary less than this (standard deviation) is blank
 MAX_BLANK_SHARE = 0.5  # more blank frames than this share of the range: the input is refused
@@ -69,6 +77,13 @@ def working_size_for(width: int, height: int, resolution: int | None) -> tuple[i
     return round(width * scale), round(height * scale)
 
 
+def sharpness(gray: np.ndarray) -> float:
+    """The variance of the Laplacian of a grey image: motion blur and defocus lower it."""
+    import cv2
+
+    return float(cv2.Laplacian(gray.astype(np.float32), cv2.CV_32F).var())
+
+
 def is_blank(thumbnail: np.ndarray) -> bool:
     """A frame of one colour (up to noise): nothing to track in it."""
     return float(thumbnail.std()) < BLANK_STD
@@ -87,6 +102,7 @@ class KeyframeChoice:
     target_fraction: float | None
     static: bool = False
     peak_motion_fraction: float = 0.0  # largest motion seen from the first frame (static test)
+    sharper: int = 0  # keyframes taken for their sharpness instead of the frame the target alone picks
     warnings: list[str] = field(default_factory=list)
 
 
@@ -160,13 +176,22 @@ class DynamicSkip:
     """The dynamic frame skip, one thumbnail at a time (`push`, then `finish`): a new keyframe
     where the accumulated motion from the last one reaches `target_px`, at whichever of that
     frame and the one before lies closer to the target. With `max_px` the motion is the
-    parallax (`_Displacement.parallax`), and all the flow reaching `max_px` starts a keyframe too."""
+    parallax (`_Displacement.parallax`), and all the flow reaching `max_px` starts a keyframe too.
+    With `sharpness` (one value a frame) and a `window` w > 0, the keyframe is instead the
+    sharpest frame whose progress lies within 1 +- w targets, where it is at least `sharper_by`
+    times as sharp as that frame (the choice waits until the motion passes 1 + w targets)."""
 
     def __init__(self, target_px: float, flow_fn: Callable[[np.ndarray, np.ndarray], np.ndarray],
-                 max_px: float | None = None):
+                 max_px: float | None = None, sharpness: Sequence[float] | None = None,
+                 window: float = SHARPNESS_WINDOW, sharper_by: float = SHARPER_BY):
         self.target = target_px
         self.flow_fn = flow_fn
         self.max = max_px
+        self.sharpness = sharpness if window > 0 else None
+        self.window, self.sharper_by = window, sharper_by
+        self._history: list[tuple[int, float, float, np.ndarray]] = []  # since the keyframe: position, progress,
+        self._default: int | None = None  # motion, step; the frame the target alone picks, once reached
+        self.sharper: list[int] = []  # keyframes taken for their sharpness
         self.selected: list[int] = [0]
         self.motions: list[float | None] = []
         self.peak = 0.0  # largest motion from frame 0 while it is the keyframe (the static test)
@@ -190,6 +215,16 @@ class DynamicSkip:
         # how far along to the next keyframe (1: there), by the parallax and by all the flow
         progress = motion / self.target if self.max is None else max(
             self._moved.parallax() / self.target, motion / self.max)
+        if self.sharpness is not None:
+            self._history.append((j, progress, motion, step))
+            if progress < 1:
+                self._last_motion, self._last_progress = motion, progress
+                return
+            if self._default is None:
+                self._default = j - 1 if j - 1 > self._key and 1 - self._last_progress < progress - 1 else j
+            if progress >= 1 + self.window:
+                self._decide()
+            return
         if progress < 1:
             self._last_motion, self._last_progress = motion, progress
             return
@@ -199,14 +234,32 @@ class DynamicSkip:
             return
         self._select(j, motion)
 
+    def _decide(self) -> None:
+        """The keyframe among the frames near the target (see the class), then the frames after it
+        again from there."""
+        default = self._default
+        near = [p for p, progress, _, _ in self._history if abs(progress - 1) <= self.window or p == default]
+        sharpest = max(near, key=lambda p: self.sharpness[p])
+        chosen = sharpest if self.sharpness[sharpest] >= self.sharper_by * self.sharpness[default] else default
+        if chosen != default:
+            self.sharper.append(chosen)
+        history = self._history
+        self._select(chosen, next(m for p, _, m, _ in history if p == chosen))
+        for p, _, _, step in history:
+            if p > chosen:
+                self._consume(p, step)
+
     def _select(self, position: int, motion: float) -> None:
         self.selected.append(position)
         self.motions.append(motion)
         self._key = position
         self._last_motion = self._last_progress = 0.0
         self._moved.reset()
+        self._history, self._default = [], None
 
     def finish(self) -> tuple[list[int], list[float | None], float]:
+        while self._default is not None:  # the motion reached the target but not the window's end
+            self._decide()
         last = self.count - 1
         if last > 0 and self.selected[-1] != last and self._last_progress >= TAIL_FRACTION:
             self.selected.append(last)
@@ -263,6 +316,9 @@ def choose_keyframes(
     max_flow_times: float = MAX_FLOW_TIMES,
     finer_fraction: float | None = None,
     finer_max_share: float = FINER_MAX_SHARE,
+    sharpness: Sequence[float] | None = None,
+    sharpness_window: float = SHARPNESS_WINDOW,
+    sharper_by: float = SHARPER_BY,
 ) -> KeyframeChoice:
     """Choose keyframes among `count` frames whose thumbnails `thumbnails()` yields in order (it
     may be called again: `max_frames` re-runs the choice with a raised target, at most 6 times,
@@ -271,7 +327,8 @@ def choose_keyframes(
     `finer_fraction`: a finer target tried first, kept where it takes at most `finer_max_share` of
     the frames (and no more than `max_frames`), else `target_fraction` as usual: denser keyframes
     where the video has frames to spare, where our time (per keyframe) stays well under a
-    mapper's that registers every frame."""
+    mapper's that registers every frame. `sharpness` (a value per frame), `sharpness_window` and
+    `sharper_by`: the sharpest frame near the target (see `DynamicSkip`)."""
     if count < 2:
         raise ConfigError("keyframe selection needs at least two frames")
     if max_frames is not None and max_frames < 2:
@@ -286,28 +343,30 @@ def choose_keyframes(
     def run(skip):
         for thumbnail in thumbnails():
             skip.push(thumbnail)
-        return skip.finish()
+        return (*skip.finish(), getattr(skip, "sharper", []))
 
+    sharper: list[int] = []
     if stride is not None:
-        positions, motions, peak = run(StrideSkip(stride, flow_fn))
+        positions, motions, peak, _ = run(StrideSkip(stride, flow_fn))
         method, target = "stride", None
     else:
         target = target_fraction
         def skip(fraction):
             return DynamicSkip(fraction * diagonal, flow_fn,
-                               max_flow_times * fraction * diagonal if rotation_compensated else None)
+                               max_flow_times * fraction * diagonal if rotation_compensated else None,
+                               sharpness=sharpness, window=sharpness_window, sharper_by=sharper_by)
 
         finer = run(skip(finer_fraction)) if finer_fraction is not None and finer_fraction < target else None
         if finer is not None and len(finer[0]) <= min(max(finer_max_share * count, 2), max_frames or count):
-            positions, motions, peak = finer
+            positions, motions, peak, sharper = finer
             target = finer_fraction
         else:
-            positions, motions, peak = run(skip(target))
+            positions, motions, peak, sharper = run(skip(target))
         for _ in range(6):
             if max_frames is None or len(positions) <= max_frames:
                 break
             target = min(0.49, target * len(positions) / max_frames)
-            positions, motions, _ = run(skip(target))
+            positions, motions, _, sharper = run(skip(target))
         method = "dynamic"
 
     static = peak < STATIC_FRACTION * diagonal
@@ -340,6 +399,7 @@ def choose_keyframes(
         target_fraction=target,
         static=static,
         peak_motion_fraction=peak / diagonal,
+        sharper=len(set(sharper) & set(positions)),
         warnings=warnings,
     )
 
@@ -387,6 +447,8 @@ class KeyframeOptions:
     flow_target: float | None = None
     rotation_compensated: bool = tuning(False)  # the target for the flow a rotation does not explain
     max_flow_times: float = tuning(MAX_FLOW_TIMES)  # with it, all the flow capped at this many targets
+    sharpness_window: float = tuning(SHARPNESS_WINDOW)  # > 0: the sharpest frame within 1 +- this many targets
+    sharper_by: float = tuning(SHARPER_BY)  # where it is at least this many times as sharp
 
     def check(self) -> None:
         if self.flow_target is not None:
@@ -406,7 +468,7 @@ class KeyframeSet:
     names: list[str]  # source names: image file names, or VIDEO#N
     working_size: tuple[int, int]  # (width, height) of `images`
     source: dict  # path, kind, width, height, fps, frame_count
-    choice: dict  # method, target_fraction, motion_fraction, static, peak_motion_fraction
+    choice: dict  # method, target_fraction, motion_fraction, static, peak_motion_fraction, sharper_keyframes
     frames_in_range: int  # frames decoded from the range (blank ones included)
     frames_unreadable: int
     blank_frames: list[int]  # source numbers of the frames left out as blank
@@ -450,6 +512,9 @@ def decode_keyframes(source: video.FrameSource, options: KeyframeOptions, folder
                               growable=True)
     usable: list[int] = []  # source numbers of the usable frames, in order
     blank: list[int] = []
+    sharp: list[float] = []  # of the usable frames, when the choice uses it
+    sharp_size = video.working_size(info.width, info.height, SHARPNESS_LONG_SIDE)
+    measure = options.sharpness_window > 0 and options.stride is None
     decoded = 0
     with reporter.stage("decode", total=info.frame_count) as advance:
         for frame in source.frames(frame_range, stats=stats):
@@ -461,6 +526,8 @@ def decode_keyframes(source: video.FrameSource, options: KeyframeOptions, folder
                 continue
             thumbs.append(thumbnail)
             usable.append(frame.index)
+            if measure:
+                sharp.append(sharpness(video.to_gray(video.resize(frame.image, sharp_size))))
     for message in stats.warnings:
         reporter.warn(message)
     ranged = frame_range != video.FrameRange()
@@ -485,6 +552,8 @@ def decode_keyframes(source: video.FrameSource, options: KeyframeOptions, folder
             finer_fraction=FINER_TARGET_FRACTION if options.flow_target is None else None,
             stride=options.stride, max_frames=options.max_frames,
             rotation_compensated=options.rotation_compensated, max_flow_times=options.max_flow_times,
+            sharpness=sharp if measure else None, sharpness_window=options.sharpness_window,
+            sharper_by=options.sharper_by,
         )
     chosen = [usable[p] for p in choice.positions]
     size = working_size_for(info.width, info.height, options.resolution)
@@ -507,6 +576,7 @@ def decode_keyframes(source: video.FrameSource, options: KeyframeOptions, folder
         choice={"method": choice.method, "target_fraction": choice.target_fraction,
                 "motion_fraction": choice.motion_fraction, "static": choice.static,
                 "peak_motion_fraction": choice.peak_motion_fraction,
+                "sharper_keyframes": choice.sharper,
                 "rotation_compensated": options.rotation_compensated and choice.method == "dynamic"},
         frames_in_range=decoded, frames_unreadable=stats.skipped_unreadable, blank_frames=blank,
         warnings=stats.warnings + warnings + choice.warnings, folder=folder,

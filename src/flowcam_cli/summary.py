@@ -160,6 +160,7 @@ def scene_fields(keyframes, settings: dict, inference, reconstruction, maps, mat
             "method": keyframes.choice["method"],
             "target_fraction": keyframes.choice["target_fraction"],
             "motion_fraction": keyframes.choice["motion_fraction"],
+            "sharper_keyframes": keyframes.choice.get("sharper_keyframes", 0),
             "static": keyframes.static,
             "blank_frames": keyframes.blank_frames,
         },
