@@ -132,6 +132,20 @@ def test_a_sharper_frame_near_the_target_is_the_keyframe():
     sharp[19] = 1.3  # 11 px from frame 8: within the window and 1.3 times as sharp as frame 18
     assert choose(sharp) == [0, 8, 19, 29, 39]
 
+    # 12 px, then the camera stops: the choice still comes, SHARPNESS_FRAMES / 2 frames after the
+    # target was reached, and never holds more than SHARPNESS_FRAMES steps
+    from flowcam_cli.keyframes import SHARPNESS_FRAMES
+
+    skip = DynamicSkip(10.0, lambda a, b: np.tile(np.float32([1.0 if b[0, 0] <= 12 else 0.0, 0.0]), (8, 8, 1)),
+                       sharpness=[1.0] * 300, window=0.5, sharper_by=1.2)
+    held = 0
+    for i in range(300):
+        skip.push(np.full((8, 8), min(i, 255), np.uint8))
+        held = max(held, len(skip._history))
+        if i == 10 + SHARPNESS_FRAMES // 2:
+            assert skip.selected == [0, 10]
+    assert skip.finish()[0] == [0, 10] and held <= SHARPNESS_FRAMES
+
 
 def test_stride_and_max_frames():
     frames = grays(sliding_frames(20, 2.0))

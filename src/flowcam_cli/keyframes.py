@@ -15,9 +15,10 @@ The last frame is kept when it moved enough (the tail is never silently dropped)
 `sharpness_window` (off: measured, see benchmarks/README.md) the keyframe is the sharpest frame
 near the target (the variance of the Laplacian), where it is clearly the sharper: motion blur.
 
-The choice streams: it holds one accumulated field and one thumbnail, whatever the length of
-the video. Thumbnails go to disk (about 19 kB a frame) so that `--max-frames` can re-run the
-choice with a raised target without decoding again. Blank frames (a uniform colour: lens cap,
+The choice streams: it holds one accumulated field and one thumbnail (with the sharpness window
+also the flows of up to SHARPNESS_FRAMES thumbnails), whatever the length of the video.
+Thumbnails go to disk (about 19 kB a frame) so that `--max-frames` can re-run the choice with a
+raised target without decoding again. Blank frames (a uniform colour: lens cap,
 fades, dropped signal) are left out and counted; a mostly blank input is refused.
 
 The result (`KeyframeSet`) lives in the work area, `work/keyframes/`: keyframes.json and the
@@ -56,6 +57,7 @@ SHARPNESS_LONG_SIDE = 320  # each frame's sharpness is measured on its grey imag
 # sharp as the frame the target alone picks (motion blur)
 SHARPNESS_WINDOW = 0.0
 SHARPER_BY = 1.2
+SHARPNESS_FRAMES = 64  # the frames it weighs at most: the choice holds their steps (bounded memory)
 STATIC_KEYFRAMES = 10  # a static video is still reported with this many evenly spaced frames
 BLANK_STD = 2.0  # a thumbnail whose grey levels vary less than this (standard deviation) is blank
 MAX_BLANK_SHARE = 0.5  # more blank frames than this share of the range: the input is refused
@@ -179,7 +181,8 @@ class DynamicSkip:
     parallax (`_Displacement.parallax`), and all the flow reaching `max_px` starts a keyframe too.
     With `sharpness` (one value a frame) and a `window` w > 0, the keyframe is instead the
     sharpest frame whose progress lies within 1 +- w targets, where it is at least `sharper_by`
-    times as sharp as that frame (the choice waits until the motion passes 1 + w targets)."""
+    times as sharp as that frame (the choice waits until the motion passes 1 + w targets, or
+    SHARPNESS_FRAMES / 2 frames)."""
 
     def __init__(self, target_px: float, flow_fn: Callable[[np.ndarray, np.ndarray], np.ndarray],
                  max_px: float | None = None, sharpness: Sequence[float] | None = None,
@@ -189,8 +192,10 @@ class DynamicSkip:
         self.max = max_px
         self.sharpness = sharpness if window > 0 else None
         self.window, self.sharper_by = window, sharper_by
-        self._history: list[tuple[int, float, float, np.ndarray]] = []  # since the keyframe: position, progress,
-        self._default: int | None = None  # motion, step; the frame the target alone picks, once reached
+        # with sharpness: the frames (position, progress, motion, step) from the last one below the window on
+        # (at most SHARPNESS_FRAMES), and the frame the target alone picks once the motion reached it
+        self._history: list[tuple[int, float, float, np.ndarray]] = []
+        self._default: int | None = None
         self.sharper: list[int] = []  # keyframes taken for their sharpness
         self.selected: list[int] = [0]
         self.motions: list[float | None] = []
@@ -216,13 +221,16 @@ class DynamicSkip:
         progress = motion / self.target if self.max is None else max(
             self._moved.parallax() / self.target, motion / self.max)
         if self.sharpness is not None:
-            self._history.append((j, progress, motion, step))
+            if self._default is None and progress < 1 - self.window:
+                self._history = [(j, progress, motion, step)]  # (it may still be the target's own pick)
+            else:
+                self._history = self._history[-(SHARPNESS_FRAMES - 1):] + [(j, progress, motion, step)]
             if progress < 1:
                 self._last_motion, self._last_progress = motion, progress
                 return
             if self._default is None:
                 self._default = j - 1 if j - 1 > self._key and 1 - self._last_progress < progress - 1 else j
-            if progress >= 1 + self.window:
+            if progress >= 1 + self.window or j - self._default >= SHARPNESS_FRAMES // 2:
                 self._decide()
             return
         if progress < 1:
