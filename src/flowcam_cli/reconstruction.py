@@ -570,7 +570,8 @@ def describe(prepared: PreparedTracks, starts: Starts, inputs: ReconstructionInp
                               for n, p in enumerate(pieces[:6])) + ("; …" if len(pieces) > 6 else "")
         warnings.append(f"the video came apart into {len(pieces)} pieces that no verified point joins ({described}); "
                         "each is its own model with its own scale and frame — transforms.json and the trajectories "
-                        "hold sparse/0 only. A cut in the video? Otherwise try --stride 1 or a lower --flow-target")
+                        "hold sparse/0 only. A cut in the video, or frames too blurred or dark to match there? "
+                        "Otherwise try --stride 1 or a lower --flow-target")
     piece_of = {i: n for n, piece in enumerate(pieces) for i in piece}
     guessed = [(a, b) for a, b in prepared.unbridged if a in piece_of and piece_of[a] == piece_of.get(b) and not adjust]
     if guessed:  # without the adjustment, nothing but the network's chained poses joins them
