@@ -21,23 +21,22 @@ from pathlib import Path
 
 import numpy as np
 
-from compare_colmap import SHARED, frame_files
+from compare_colmap import SHARED
 
 
 def measure(folder: Path) -> tuple[list[np.ndarray], np.ndarray]:
-    """The frames' thumbnails and sharpness, as `keyframes.decode_keyframes` makes them."""
-    import cv2
-
+    """The frames' thumbnails and sharpness, read and sized as `keyframes.decode_keyframes` does."""
     from flowcam_cli import video
     from flowcam_cli.keyframes import SHARPNESS_LONG_SIDE, THUMBNAIL_LONG_SIDE, sharpness
 
+    source = video.FrameSource(folder / "frames")
+    width, height = source.info.width, source.info.height
+    thumb_size = video.working_size(width, height, THUMBNAIL_LONG_SIDE)
+    sharp_size = video.working_size(width, height, SHARPNESS_LONG_SIDE)
     thumbs, sharp = [], []
-    for path in frame_files(folder / "frames"):
-        image = cv2.imread(str(path))
-        height, width = image.shape[:2]
-        thumbs.append(video.to_gray(video.resize(image, video.working_size(width, height, THUMBNAIL_LONG_SIDE))))
-        sharp.append(sharpness(video.to_gray(video.resize(image, video.working_size(width, height,
-                                                                                    SHARPNESS_LONG_SIDE)))))
+    for frame in source.frames():
+        thumbs.append(video.to_gray(video.resize(frame.image, thumb_size)))
+        sharp.append(sharpness(video.to_gray(video.resize(frame.image, sharp_size))))
     return thumbs, np.array(sharp)
 
 
