@@ -225,18 +225,17 @@ class DynamicSkip:
                 self._history = [(j, progress, motion, step)]  # (it may still be the target's own pick)
             else:
                 self._history = self._history[-(SHARPNESS_FRAMES - 1):] + [(j, progress, motion, step)]
-            if progress < 1:
-                self._last_motion, self._last_progress = motion, progress
-                return
-            if self._default is None:
-                self._default = j - 1 if j - 1 > self._key and 1 - self._last_progress < progress - 1 else j
-            if progress >= 1 + self.window or j - self._default >= SHARPNESS_FRAMES // 2:
-                self._decide()
-            return
         if progress < 1:
             self._last_motion, self._last_progress = motion, progress
             return
-        if j - 1 > self._key and 1 - self._last_progress < progress - 1:
+        before = j - 1 > self._key and 1 - self._last_progress < progress - 1  # the frame before lies closer
+        if self.sharpness is not None:
+            if self._default is None:
+                self._default = j - 1 if before else j
+            if progress >= 1 + self.window or j - self._default >= SHARPNESS_FRAMES // 2:
+                self._decide()
+            return
+        if before:
             self._select(j - 1, self._last_motion)
             self._consume(j, step)  # frame j again, from the new keyframe
             return
@@ -284,6 +283,7 @@ class StrideSkip:
         self.selected: list[int] = [0]
         self.motions: list[float | None] = []
         self.peak = 0.0
+        self.sharper: list[int] = []  # (none: a fixed stride weighs no sharpness)
         self.count = 0
         self._since_key = _Displacement()
         self._since_first = _Displacement()
@@ -351,7 +351,7 @@ def choose_keyframes(
     def run(skip):
         for thumbnail in thumbnails():
             skip.push(thumbnail)
-        return (*skip.finish(), getattr(skip, "sharper", []))
+        return (*skip.finish(), skip.sharper)
 
     sharper: list[int] = []
     if stride is not None:
