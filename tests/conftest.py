@@ -4,6 +4,7 @@ that several test files read (session-scoped: each is computed once per test run
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -18,6 +19,38 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
 SHARED_DATA = SHARED / "data"
+
+# -- the suite in parallel (pytest-xdist, `-n auto` in pyproject.toml) ---------------------------
+# Each worker process gets a share of the cores of its own (its children inherit it): the
+# pipeline sizes its threads by the cores it may use (`runtime.available_cores`), so workers
+# side by side do not oversubscribe the machine — two workers with two threads each ran the suite
+# slower than one process (their thread pools spinning against each other). On 2 cores that is
+# one core, and so one thread, a worker; the multi-threaded paths keep tests that ask for threads
+# (`test_poses.py::test_two_threads_give_the_results_of_one`, and the stages' own workers=2 tests).
+MAX_WORKERS = 4  # more workers than this hold more memory than they save time
+
+
+def _worker_number() -> int | None:
+    name = os.environ.get("PYTEST_XDIST_WORKER", "")
+    return int(name[2:]) if name.startswith("gw") and name[2:].isdigit() else None
+
+
+def pytest_xdist_auto_num_workers(config) -> int:
+    """`-n auto`: one worker per core this process may use, at most MAX_WORKERS."""
+    return max(1, min(MAX_WORKERS, len(os.sched_getaffinity(0))))
+
+
+def _pin_worker() -> None:
+    worker, workers = _worker_number(), int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0") or 0)
+    if worker is None or workers < 2:
+        return
+    cores = sorted(os.sched_getaffinity(0))
+    share = max(1, len(cores) // workers)
+    mine = cores[(worker * share) % len(cores):][:share]
+    os.sched_setaffinity(0, set(mine))
+
+
+_pin_worker()
 
 
 def texture(height: int, width: int, seed: int = 0) -> np.ndarray:
@@ -152,10 +185,33 @@ def small_clip(tmp_path_factory) -> Path:
     gt_poses.txt, intrinsics.txt)."""
     from flowcam_cli.training import synthetic
 
-    seq = synthetic.render_sequence("orbit", "room", n_frames=24, width=128, height=96, seed=3, motion_scale=1.5)
-    folder = tmp_path_factory.mktemp("small_clip")
-    synthetic.write_sequence(seq, folder, video_name="clip.mp4")
-    return folder / "clip.mp4"
+    def make(folder):
+        seq = synthetic.render_sequence("orbit", "room", n_frames=24, width=128, height=96, seed=3, motion_scale=1.5)
+        synthetic.write_sequence(seq, folder, video_name="clip.mp4")
+
+    return computed_once(tmp_path_factory, "small_clip", make) / "clip.mp4"
+
+
+def computed_once(tmp_path_factory, name: str, make) -> Path:
+    """A folder of results that every test reads and none changes, made once per test run:
+    `make(folder)` fills it in the first worker that asks, while the others wait for it (a lock
+    in the folder all workers' temporary folders share). Without workers, in the run's own."""
+    import fcntl
+
+    base = tmp_path_factory.getbasetemp()
+    root = base.parent if _worker_number() is not None else base
+    folder, done = root / name, root / f"{name}.done"
+    with open(root / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not done.exists():
+            if folder.exists():  # a worker that failed while making it
+                import shutil
+
+                shutil.rmtree(folder)
+            folder.mkdir()
+            make(folder)
+            done.touch()
+    return folder
 
 
 @pytest.fixture(scope="session")
@@ -163,9 +219,8 @@ def small_result(small_clip, tmp_path_factory) -> Path:
     """`flowcam poses` on the small clip, quick (`QUICK`: 64 px, the focal length given), every
     other stage at its default: a result to render, fine-tune, evaluate and overwrite (tests that
     change it work on a copy)."""
-    out = tmp_path_factory.mktemp("small_result") / "result"
-    poses(small_clip, out, **QUICK)
-    return out
+    return computed_once(tmp_path_factory, "small_result", lambda folder: poses(small_clip, folder / "result",
+                                                                                 **QUICK)) / "result"
 
 
 @pytest.fixture(scope="session")
@@ -174,9 +229,7 @@ def orbit_sequence(tmp_path_factory):
     from flowcam_cli.training import synthetic
 
     seq = synthetic.render_sequence("orbit", "room", n_frames=36, width=192, height=144, seed=11, motion_scale=1.5)
-    folder = tmp_path_factory.mktemp("orbit_sequence")
-    synthetic.write_sequence(seq, folder)
-    return seq, folder
+    return seq, computed_once(tmp_path_factory, "orbit_sequence", lambda folder: synthetic.write_sequence(seq, folder))
 
 
 @pytest.fixture(scope="session")
@@ -184,9 +237,9 @@ def orbit_result(orbit_sequence, tmp_path_factory):
     """`flowcam poses` on the orbit sequence at its defaults (intrinsics unknown), with the text
     model and COLMAP's dense workspace: (folder, summary as a dict)."""
     _, folder = orbit_sequence
-    out = tmp_path_factory.mktemp("orbit_result") / "out"
-    summary = poses(folder / "video.mp4", out, text=True, dense_depth=True)
-    return out, summary
+    out = computed_once(tmp_path_factory, "orbit_result",
+                        lambda made: poses(folder / "video.mp4", made / "out", text=True, dense_depth=True)) / "out"
+    return out, json.loads((out / "summary.json").read_text())
 
 
 def load_model(out):

@@ -300,6 +300,33 @@ def test_the_flow_back_to_the_keyframe_is_its_own_estimators(all_frames, small_c
     assert frames.thread_estimators((one, other), workers=1) == (one, other)
 
 
+def test_two_threads_give_the_results_of_one(small_clip, tmp_path):
+    """The whole run, `--frames all`, on one thread and on two (what a user's default is on a
+    multi-core machine; the suite's parallel workers run on one core each): the keyframes, flow
+    and matches the same bit for bit, the cameras and depth maps the same up to the order of
+    multi-threaded sums."""
+    one = poses(small_clip, tmp_path / "one", **QUICK, frames="all", threads=1)
+    two = poses(small_clip, tmp_path / "two", **QUICK, frames="all", threads=2)
+    assert one["settings"]["threads"] == 1 and two["settings"]["threads"] == 2
+    assert one["keyframes"]["indices"] == two["keyframes"]["indices"]
+    for stage, name in (("keyframes", "images.npy"), ("flow", "forward_px.npy"), ("flow", "backward_valid.npy")):
+        a, b = (np.load(tmp_path / run / "work" / stage / name) for run in ("one", "two"))
+        assert np.array_equal(a, b), (stage, name)
+    a, b = (np.load(tmp_path / run / "work" / "matches" / "verified.npz") for run in ("one", "two"))
+    assert a.files == b.files and all(np.array_equal(a[k], b[k]) for k in a.files)
+    assert one["frames"]["registered"] == two["frames"]["registered"] == 24 - len(one["keyframes"]["indices"])
+    cameras = [read_trajectory(tmp_path / run) for run in ("one", "two")]
+    assert sorted(cameras[0]) == sorted(cameras[1]) == list(range(24))
+    centres = [np.stack([c[k][:3, 3] for k in range(24)]) for c in cameras]
+    extent = np.ptp(centres[0], axis=0).max()
+    assert np.abs(centres[0] - centres[1]).max() < 1e-4 * extent
+    for name in sorted(p.name for p in (tmp_path / "one" / "depth").glob("*.npy")):
+        a, b = (np.load(tmp_path / run / "depth" / name) for run in ("one", "two"))
+        both = (a > 0) & (b > 0)
+        assert both.sum() >= 0.99 * max((a > 0).sum(), (b > 0).sum()) > 0, name
+        assert np.median(np.abs(a - b)[both] / b[both]) < 1e-3, name
+
+
 def test_every_nth_frame(small_clip, tmp_path):
     summary = poses(small_clip, tmp_path / "out", **QUICK, every=3)
     extra = summary["frames"]["indices"]
