@@ -124,6 +124,34 @@ def test_cache_round_trip(tmp_path):
     assert back.method == "dis"
 
 
+def test_the_flow_of_a_picture_inside_bars_is_the_flow_of_the_picture_alone(tmp_path):
+    """Black bars around the picture: the flow stage solves the picture as if the keyframes were
+    cropped to it (bars pull DIS's flow near the picture's edges towards their zero), and outside
+    it the flow is invalid (in the bars it is consistent, zero both ways, and means nothing)."""
+    from flowcam_cli.arrays import DiskArray
+
+    frames = sliding_frames(4, 2.0)
+    barred = [np.pad(f, ((20, 20), (0, 0), (0, 0))) for f in frames]
+    stacks = {}
+    for name, images in (("plain", frames), ("barred", barred)):
+        stacks[name] = DiskArray.create(tmp_path / f"{name}.npy", (len(images), *images[0].shape), np.uint8)
+        for k, image in enumerate(images):
+            stacks[name].write(k, image)
+    for name in "abc":
+        (tmp_path / name).mkdir()
+    plain = flow.compute_flow_set(stacks["plain"], flow.DISFlow("medium"), tmp_path / "a")
+    picture = (0, 20, 96, 92)
+    inside = flow.compute_flow_set(stacks["barred"], flow.DISFlow("medium"), tmp_path / "b", picture=picture)
+    whole = flow.compute_flow_set(stacks["barred"], flow.DISFlow("medium"), tmp_path / "c")
+    for k in range(3):
+        field, valid = inside.one_way(k)
+        ref_field, ref_valid = plain.one_way(k)
+        assert np.array_equal(field[20:92], ref_field) and np.array_equal(valid[20:92], ref_valid)
+        assert not valid[:20].any() and not valid[92:].any()
+        assert whole.one_way(k)[1][:20].mean() > 0.9  # without the picture the bars pass the check
+    assert inside.consistent_fraction == plain.consistent_fraction  # of the picture's pixels
+
+
 def test_raft_needs_weights_and_unknown_methods_fail(tmp_path):
     with pytest.raises(ConfigError, match="flow-weights"):
         flow.make_flow_estimator("raft")

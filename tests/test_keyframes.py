@@ -13,6 +13,7 @@ from flowcam_cli.keyframes import (
     KeyframeSet,
     choose_keyframes,
     decode_keyframes,
+    picture_box,
     select_keyframes,
     window_starts,
     working_size_for,
@@ -211,6 +212,37 @@ def test_decode_keyframes_takes_the_sharp_frames_near_the_target_when_asked(tmp_
     inner = sharp.indices[1:-1]
     assert len(inner) >= 6 and all(i % 3 == 1 for i in inner)
     assert inner[0] == 4 and sharp.choice["sharper_keyframes"] == 1
+
+
+def test_the_picture_is_what_lies_inside_edge_rows_and_columns_that_never_change():
+    spans = np.array([0, 2, 8, 40, 3, 60, 9, 1])  # per row: the grey range over its pixels in every frame
+    assert picture_box(spans, np.full(10, 50)) == (0, 3, 10, 7)  # a uniform row inside the picture stays
+    assert picture_box(np.full(6, 50), spans) == (3, 0, 7, 6)
+    assert picture_box(np.full(6, 50), np.full(4, 50)) == (0, 0, 4, 6)  # no bars
+    assert picture_box(np.r_[np.zeros(9), 50, np.zeros(10)], np.full(4, 50)) == (0, 0, 4, 20)  # hardly varies: all
+
+
+@pytest.mark.parametrize("bars", ["letterbox", "pillarbox"])
+def test_bars_around_the_picture_do_not_thin_the_keyframes(tmp_path, bars):
+    """Black bars neither move nor have flow: the keyframes are chosen by the motion inside the
+    picture, as without the bars (with the bars in the mean flow and the diagonal they were not),
+    and the run says where the picture is."""
+    from conftest import write_folder
+
+    frames = sliding_frames(40, 1.0)
+    pad = ((30, 30), (0, 0), (0, 0)) if bars == "letterbox" else ((0, 0), (40, 40), (0, 0))
+    plain = decode_keyframes(video.FrameSource(write_folder(tmp_path / "plain", frames)), KeyframeOptions(),
+                             tmp_path / "a", Reporter())
+    barred = decode_keyframes(video.FrameSource(write_folder(tmp_path / "bars", [np.pad(f, pad) for f in frames])),
+                              KeyframeOptions(), tmp_path / "b", Reporter())
+    assert plain.choice["picture"] is None and len(plain.indices) >= 6
+    assert barred.indices == plain.indices
+    x0, y0, x1, y1 = barred.choice["picture"]
+    if bars == "letterbox":
+        assert (x0, x1) == (0, 96) and 28 <= y0 <= 32 and 100 <= y1 <= 104
+    else:
+        assert (y0, y1) == (0, 72) and 38 <= x0 <= 42 and 134 <= x1 <= 138
+    assert any("crop=" in w for w in barred.warnings)
 
 
 def test_streaming_choice_matches_the_choice_over_all_thumbnails(tmp_path):

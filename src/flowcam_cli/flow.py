@@ -410,11 +410,17 @@ class FlowSet:
 
 
 def compute_flow_set(images: DiskArray, estimator, folder: Path, *, workers: int | None = None,
-                     on_pair: Callable[[], None] | None = None) -> FlowSet:
+                     on_pair: Callable[[], None] | None = None,
+                     picture: tuple[int, int, int, int] | None = None) -> FlowSet:
     """Flow both ways between consecutive keyframes of `images` (frame, height, width, 3) uint8
     on disk, written into `folder` pair by pair. Estimators with a `copy()` (DIS) solve pairs in
     `workers` threads (default: the cores this process may use), each with its own estimator
-    and OpenCV single-threaded meanwhile (the same flow, a quarter less time on 2 cores)."""
+    and OpenCV single-threaded meanwhile (the same flow, a quarter less time on 2 cores).
+    `picture` (x0, y0, x1, y1; None: all of it): the flow of the picture alone, as if the images
+    were cropped to it (zero and invalid outside), and the consistent share of its pixels — bars
+    around a picture have flow that is consistent (zero both ways) and means nothing (tracks would
+    start there and stand still, a cut would not look broken), and they pull the flow near the
+    picture's edges towards their zero."""
     frames = len(images)
     if frames < 2:
         raise InputError("flow needs at least two frames")
@@ -428,15 +434,24 @@ def compute_flow_set(images: DiskArray, estimator, folder: Path, *, workers: int
     }
     consistent = [0.0] * pairs
     motion = [0.0] * pairs
+    x0, y0, x1, y1 = picture or (0, 0, width, height)
+    cropped = (x0, y0, x1, y1) != (0, 0, width, height)
+
+    def full(field: np.ndarray) -> np.ndarray:  # the picture's field in an image-sized one
+        if not cropped:
+            return field
+        out = np.zeros((height, width, *field.shape[2:]), field.dtype)
+        out[y0:y1, x0:x1] = field
+        return out
 
     def solve(k: int, solver) -> None:
-        a, b = images[k : k + 2]
+        a, b = (np.ascontiguousarray(image[y0:y1, x0:x1]) if cropped else image for image in images[k : k + 2])
         forward, backward = solver(a, b), solver(b, a)
         forward_valid = consistency_mask(forward, backward)
-        arrays["forward_px"].write(k, forward.astype(np.float16))
-        arrays["backward_px"].write(k, backward.astype(np.float16))
-        arrays["forward_valid"].write(k, forward_valid)
-        arrays["backward_valid"].write(k, consistency_mask(backward, forward))
+        arrays["forward_px"].write(k, full(forward.astype(np.float16)))
+        arrays["backward_px"].write(k, full(backward.astype(np.float16)))
+        arrays["forward_valid"].write(k, full(forward_valid))
+        arrays["backward_valid"].write(k, full(consistency_mask(backward, forward)))
         consistent[k] = float(forward_valid.mean())
         lengths = np.sqrt((forward**2).sum(-1))
         motion[k] = float(lengths[forward_valid].mean()) if forward_valid.any() else float(lengths.mean())
@@ -447,7 +462,9 @@ def compute_flow_set(images: DiskArray, estimator, folder: Path, *, workers: int
     return result
 
 
-def run_flow(images: DiskArray, estimator, folder: Path, reporter, workers: int | None = None) -> FlowSet:
+def run_flow(images: DiskArray, estimator, folder: Path, reporter, workers: int | None = None,
+             picture: tuple[int, int, int, int] | None = None) -> FlowSet:
     """The stage: `compute_flow_set` into `folder`, with progress."""
     with reporter.stage(f"flow ({estimator.name})", total=len(images) - 1) as advance:
-        return compute_flow_set(images, estimator, folder, workers=workers, on_pair=lambda: advance(1))
+        return compute_flow_set(images, estimator, folder, workers=workers, on_pair=lambda: advance(1),
+                                picture=picture)

@@ -19,7 +19,13 @@ The choice streams: it holds one accumulated field and one thumbnail (with the s
 also the flows of up to SHARPNESS_FRAMES thumbnails), whatever the length of the video.
 Thumbnails go to disk (about 19 kB a frame) so that `--max-frames` can re-run the choice with a
 raised target without decoding again. Blank frames (a uniform colour: lens cap,
-fades, dropped signal) are left out and counted; a mostly blank input is refused.
+fades, dropped signal) are left out and counted; a mostly blank input is refused. Bars around
+the picture (letterbox, pillarbox: edge rows and columns of the thumbnails that never change,
+`picture_box`) are found in the same pass; the motion is measured inside the picture, and the
+flow stage solves the picture alone (`KeyframeSet.working_picture`).
+
+The module is longer than most: the one pass over the input gathers all the choice reads
+(thumbnails, blank frames, bars, sharpness), and the choice's rules are read together.
 
 The result (`KeyframeSet`) lives in the work area, `work/keyframes/`: keyframes.json and the
 keyframes at working size in images.npy (read in slices, never all at once).
@@ -41,7 +47,7 @@ from .errors import ConfigError, InputError
 from .flow import DISFlow, warp
 from .workspace import read_record, tuning
 
-VERSION = 1  # of the stage's result; a change invalidates resumed runs
+VERSION = 2  # of the stage's result; a change invalidates resumed runs
 DEFAULT_TARGET_FRACTION = 0.03  # 3 % of the diagonal: ~10 px at 256×192, ~14 px at 384×288
 FINER_TARGET_FRACTION = 0.02  # without --flow-target, this finer target first ...
 FINER_MAX_SHARE = 0.5  # ... kept where it takes at most this share of the frames (else the default)
@@ -60,6 +66,9 @@ SHARPER_BY = 1.2
 SHARPNESS_FRAMES = 64  # the frames it weighs at most: the choice holds their steps (bounded memory)
 STATIC_KEYFRAMES = 10  # a static video is still reported with this many evenly spaced frames
 BLANK_STD = 2.0  # a thumbnail whose grey levels vary less than this (standard deviation) is blank
+BAR_RANGE = 8  # an edge row or column of the thumbnails within this many grey levels in every frame: a bar
+MIN_PICTURE_SHARE = 0.25  # bars are stripped only where at least this share of each side remains
+PICTURE_WARNING_SHARE = 0.9  # a picture under this share of the frame's area: a warning suggests a crop
 MAX_BLANK_SHARE = 0.5  # more blank frames than this share of the range: the input is refused
 DEFAULT_PIXELS = 640 * 480  # default working size: about this many pixels, whatever the aspect ratio
 MAX_UPSCALE = 2.0  # the default working size enlarges small inputs at most this much
@@ -89,6 +98,48 @@ def sharpness(gray: np.ndarray) -> float:
 def is_blank(thumbnail: np.ndarray) -> bool:
     """A frame of one colour (up to noise): nothing to track in it."""
     return float(thumbnail.std()) < BLANK_STD
+
+
+class Borders:
+    """The grey range of each thumbnail row and column over the frames seen so far (`add`), for
+    `picture_box`: letterbox and pillarbox bars are the edge rows and columns that never change."""
+
+    def __init__(self):
+        self.rows: list[np.ndarray] | None = None  # low, high per row
+        self.columns: list[np.ndarray] | None = None
+
+    def add(self, thumbnail: np.ndarray) -> None:
+        rows, columns = (thumbnail.min(1), thumbnail.max(1)), (thumbnail.min(0), thumbnail.max(0))
+        if self.rows is None:
+            self.rows, self.columns = list(rows), list(columns)
+            return
+        for kept, new in ((self.rows, rows), (self.columns, columns)):
+            np.minimum(kept[0], new[0], out=kept[0])
+            np.maximum(kept[1], new[1], out=kept[1])
+
+    def box(self) -> tuple[int, int, int, int] | None:
+        """`picture_box` of what was seen (None before any frame)."""
+        if self.rows is None:
+            return None
+        return picture_box(self.rows[1].astype(int) - self.rows[0], self.columns[1].astype(int) - self.columns[0])
+
+
+def picture_box(row_range: np.ndarray, column_range: np.ndarray, bar_range: int = BAR_RANGE,
+                min_share: float = MIN_PICTURE_SHARE) -> tuple[int, int, int, int]:
+    """(x0, y0, x1, y1), the end exclusive: the picture inside letterbox or pillarbox bars — the
+    edge rows and columns whose grey levels, over all their pixels in every frame, span at most
+    `bar_range` (`row_range`, `column_range`: that span per row and per column). The whole image
+    where stripping them would leave less than `min_share` of a side (a video that hardly
+    varies: the blank and static tests speak for it)."""
+
+    def inside(spans: np.ndarray) -> tuple[int, int]:
+        changing = np.flatnonzero(spans > bar_range)
+        if changing.size == 0 or changing[-1] + 1 - changing[0] < min_share * spans.size:
+            return 0, spans.size
+        return int(changing[0]), int(changing[-1]) + 1
+
+    (y0, y1), (x0, x1) = inside(np.asarray(row_range)), inside(np.asarray(column_range))
+    return x0, y0, x1, y1
 
 
 # -- the choice -------------------------------------------------------------------------------
@@ -492,6 +543,15 @@ class KeyframeSet:
     def static(self) -> bool:
         return bool(self.choice["static"])
 
+    def working_picture(self) -> tuple[int, int, int, int] | None:
+        """The picture inside bars (`choice["picture"]`) at the working size, x0, y0, x1, y1
+        rounded inwards; None: no bars."""
+        box = self.choice.get("picture")
+        if box is None:
+            return None
+        sx, sy = self.working_size[0] / self.source["width"], self.working_size[1] / self.source["height"]
+        return (math.ceil(box[0] * sx), math.ceil(box[1] * sy), math.floor(box[2] * sx), math.floor(box[3] * sy))
+
     def __len__(self) -> int:
         return len(self.indices)
 
@@ -523,6 +583,7 @@ def decode_keyframes(source: video.FrameSource, options: KeyframeOptions, folder
     sharp: list[float] = []  # of the usable frames, when the choice uses it
     sharp_size = video.working_size(info.width, info.height, SHARPNESS_LONG_SIDE)
     measure = options.sharpness_window > 0 and options.stride is None
+    borders = Borders()
     decoded = 0
     with reporter.stage("decode", total=info.frame_count) as advance:
         for frame in source.frames(frame_range, stats=stats):
@@ -533,6 +594,7 @@ def decode_keyframes(source: video.FrameSource, options: KeyframeOptions, folder
                 blank.append(frame.index)
                 continue
             thumbs.append(thumbnail)
+            borders.add(thumbnail)
             usable.append(frame.index)
             if measure:
                 sharp.append(sharpness(video.to_gray(video.resize(frame.image, sharp_size))))
@@ -553,9 +615,14 @@ def decode_keyframes(source: video.FrameSource, options: KeyframeOptions, folder
     if blank:
         warnings.append(f"left out {len(blank)} blank frame(s) (a uniform colour): {_ranges(blank)}")
 
+    # the motion is measured inside the picture: letterbox or pillarbox bars neither move nor
+    # count towards the diagonal (benchmarks/README.md "A video's own changes")
+    x0, y0, x1, y1 = borders.box()
+    picture = None if (x0, y0, x1, y1) == (0, 0, *thumb_size) else (x0, y0, x1, y1)
     with reporter.stage("keyframes", total=None):
         choice = choose_keyframes(
-            lambda: (thumbs[i] for i in range(len(thumbs))), len(usable), math.hypot(*thumb_size),
+            lambda: (np.ascontiguousarray(thumbs[i][y0:y1, x0:x1]) for i in range(len(thumbs))), len(usable),
+            math.hypot(x1 - x0, y1 - y0),
             target_fraction=DEFAULT_TARGET_FRACTION if options.flow_target is None else options.flow_target,
             finer_fraction=FINER_TARGET_FRACTION if options.flow_target is None else None,
             stride=options.stride, max_frames=options.max_frames,
@@ -563,6 +630,14 @@ def decode_keyframes(source: video.FrameSource, options: KeyframeOptions, folder
             sharpness=sharp if measure else None, sharpness_window=options.sharpness_window,
             sharper_by=options.sharper_by,
         )
+    source_picture = None if picture is None else _source_box(picture, thumb_size, (info.width, info.height))
+    if source_picture is not None:
+        px0, py0, px1, py1 = source_picture
+        if (px1 - px0) * (py1 - py0) < PICTURE_WARNING_SHARE * info.width * info.height:
+            warnings.append(
+                f"bars of one colour around the picture (x {px0}-{px1}, y {py0}-{py1} of {info.width}x{info.height}): "
+                "the keyframes follow the motion inside it, but the working resolution spends pixels on the bars: "
+                f"crop the input for more accuracy (a video: ffmpeg -vf crop={px1 - px0}:{py1 - py0}:{px0}:{py0})")
     chosen = [usable[p] for p in choice.positions]
     size = working_size_for(info.width, info.height, options.resolution)
     images = DiskArray.create(array_path(folder, "images"), (len(chosen), size[1], size[0], 3), np.uint8)
@@ -585,6 +660,7 @@ def decode_keyframes(source: video.FrameSource, options: KeyframeOptions, folder
                 "motion_fraction": choice.motion_fraction, "static": choice.static,
                 "peak_motion_fraction": choice.peak_motion_fraction,
                 "sharper_keyframes": choice.sharper,
+                "picture": source_picture,
                 "rotation_compensated": options.rotation_compensated and choice.method == "dynamic"},
         frames_in_range=decoded, frames_unreadable=stats.skipped_unreadable, blank_frames=blank,
         warnings=stats.warnings + warnings + choice.warnings, folder=folder,
@@ -594,6 +670,12 @@ def decode_keyframes(source: video.FrameSource, options: KeyframeOptions, folder
     result.save()
     (folder / "thumbnails.npy").unlink(missing_ok=True)  # only the choice needed them
     return result
+
+
+def _source_box(box: tuple[int, int, int, int], thumb_size: tuple[int, int], size: tuple[int, int]) -> list[int]:
+    """A thumbnail box (x0, y0, x1, y1) in the source's pixels."""
+    sx, sy = size[0] / thumb_size[0], size[1] / thumb_size[1]
+    return [round(box[0] * sx), round(box[1] * sy), round(box[2] * sx), round(box[3] * sy)]
 
 
 def _ranges(numbers: list[int], shown: int = 4) -> str:

@@ -161,6 +161,9 @@ def scene_fields(keyframes, settings: dict, inference, reconstruction, maps, mat
             "target_fraction": keyframes.choice["target_fraction"],
             "motion_fraction": keyframes.choice["motion_fraction"],
             "sharper_keyframes": keyframes.choice.get("sharper_keyframes", 0),
+            # the picture inside letterbox or pillarbox bars, where the motion was measured: x0, y0, x1, y1
+            # in source pixels (None: no bars)
+            "picture": keyframes.choice.get("picture"),
             "static": keyframes.static,
             "blank_frames": keyframes.blank_frames,
         },

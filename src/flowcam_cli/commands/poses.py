@@ -159,7 +159,8 @@ def run_poses(video_path: Path, out: Path, options: PosesOptions, reporter: Repo
         flows = stages.run(
             "flow", stage_key("flow", flow_stage.VERSION, options.flow, stages.key("keyframes"),
                               file_identity(options.flow.flow_weights)),
-            lambda path: run_flow(keyframes.images, estimator, path, reporter, workers=threads()), FlowSet.load)
+            lambda path: run_flow(keyframes.images, estimator, path, reporter, workers=threads(),
+                                  picture=keyframes.working_picture()), FlowSet.load)
         working_given = None if given is None else video.scale_intrinsics(given, original, keyframes.working_size)
         inference = stages.run(
             "inference", stage_key("inference", inference_stage.VERSION, options.inference, stages.key("flow"),

@@ -1,0 +1,124 @@
+"""What a video's own changes do to the poses: exposure that drifts or jumps, bars around the picture.
+
+    python benchmarks/input_changes.py [--sequences NAME ...] [--changes clean exposure-drift ...] [--work W]
+
+For every sequence (default: kitti06 and ingp_fox from ../shared/data; any folder with frames/,
+gt_poses.txt and intrinsics.txt also works) it writes its frames changed in each way into the
+scratch folder, runs `flowcam poses` on them with the true intrinsics (shifted by the bars), and
+prints per change the keyframes, where the keyframe choice found the picture, the ATE in % of the
+ground-truth path (Sim(3)-aligned, as ../shared/tools/trajeval.py does), the verdict and the time:
+
+- clean: the frames as they are;
+- exposure-drift: a gain of 1 + 0.35 sin(2 pi t / T) in linear light (auto-exposure that follows the scene);
+- exposure-step: a gain of 0.6 in linear light from the middle frame on (an exposure jump);
+- letterbox: black bars of 16 % of the height above and below;
+- pillarbox: black bars left and right to a 16:9 frame (a portrait or 4:3 picture; a wider picture
+  gets bars of 1/8 of its width each side).
+
+One run each: bundle adjustment varies from run to run by a few per cent of the ATE on these
+sequences, so compare a change with the clean run beside it (benchmarks/README.md "A video's own changes").
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from common import SHARED, Rows, run_child, work_folder
+
+CHANGES = ("clean", "exposure-drift", "exposure-step", "letterbox", "pillarbox")
+LETTERBOX_SHARE = 0.16  # of the height, each bar
+DRIFT_GAIN, STEP_GAIN = 0.35, 0.6
+
+
+def gain(change: str, index: int, count: int) -> float:
+    if change == "exposure-drift":
+        return 1 + DRIFT_GAIN * float(np.sin(2 * np.pi * index / count))
+    if change == "exposure-step":
+        return 1.0 if index < count // 2 else STEP_GAIN
+    return 1.0
+
+
+def bars(change: str, width: int, height: int) -> tuple[int, int]:
+    """(left and right, top and bottom) bar widths in pixels."""
+    if change == "letterbox":
+        return 0, round(LETTERBOX_SHARE * height)
+    if change == "pillarbox":
+        wide = round(16 * height / 9)
+        return ((wide - width) // 2 if wide > width else round(width / 8)), 0
+    return 0, 0
+
+
+def changed_sequence(seq_dir: Path, change: str, folder: Path) -> tuple[Path, tuple[float, float, float, float]]:
+    """The frames of `seq_dir` changed, in folder/frames (written once), and the intrinsics for them."""
+    import cv2
+
+    fx, fy, cx, cy, width, height = (float(v) for v in (seq_dir / "intrinsics.txt").read_text().split()[:6])
+    side, top = bars(change, int(width), int(height))
+    frames = folder / "frames"
+    files = sorted(p for p in (seq_dir / "frames").iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg"))
+    if not (folder / "done").exists():
+        frames.mkdir(parents=True, exist_ok=True)
+        for i, path in enumerate(files):
+            image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+            g = gain(change, i, len(files))
+            if g != 1.0:  # in linear light (sRGB about gamma 2.2)
+                image = np.clip(255 * ((image / 255.0) ** 2.2 * g) ** (1 / 2.2) + 0.5, 0, 255).astype(np.uint8)
+            pad = ((top, top), (side, side)) + ((0, 0),) * (image.ndim - 2)
+            cv2.imwrite(str(frames / f"{path.stem}.png"), np.pad(image, pad))
+        (folder / "done").touch()
+    return frames, (fx, fy, cx + side, cy + top)
+
+
+def measure(seq_dir: Path, change: str, work: Path) -> dict:
+    from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
+
+    frames, k = changed_sequence(seq_dir, change, work / "inputs" / seq_dir.name / change)
+    out = work / "runs" / seq_dir.name / change
+    cmd = [sys.executable, "-m", "flowcam_cli", "poses", str(frames), "--out", str(out), "--overwrite", "--quiet",
+           "--intrinsics", ",".join(f"{v:.6f}" for v in k)]
+    child = run_child(cmd, stderr=subprocess.PIPE, text=True)
+    if child["rc"] != 0:
+        return {"sequence": seq_dir.name, "change": change, "error": child["stderr"][-500:]}
+    summary = json.loads((out / "summary.json").read_text())
+    metrics = evaluate_trajectory(read_trajectory(out), read_trajectory(seq_dir))
+    return {"sequence": seq_dir.name, "change": change, "keyframes": len(summary["keyframes"]["indices"]),
+            "picture": summary["keyframes"].get("picture"), "ate_pct": metrics["ate_pct_path"],
+            "verdict": summary["verdict"]["overall"], "seconds": round(child["wall_s"], 1)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sequences", nargs="+", default=["kitti06_f0000-0050", "ingp_fox"],
+                        help="names in ../shared/data, or folders with frames/, gt_poses.txt and intrinsics.txt")
+    parser.add_argument("--changes", nargs="+", default=list(CHANGES), choices=CHANGES)
+    parser.add_argument("--work", type=Path, default=None, help="scratch folder (kept); default a temporary one")
+    parser.add_argument("--json", type=Path, default=None, help="also write the rows here")
+    args = parser.parse_args(argv)
+    work, rows = work_folder(args.work, "flowcam-input-changes-"), Rows(args.json)
+    folders = [Path(n) if Path(n).is_dir() else SHARED / n for n in args.sequences]
+    missing = [str(f) for f in folders if not (f / "frames").is_dir()]
+    if missing:
+        print(f"no frames/ in {', '.join(missing)}", file=sys.stderr)
+        return 1
+    for folder in folders:
+        for change in args.changes:
+            rows.add(measure(folder, change, work))
+    print("\n| sequence | change | keyframes | picture (x0, y0, x1, y1) | ATE % of path | verdict | s |")
+    print("|---|---|---|---|---|---|---|")
+    for r in rows:
+        if "error" in r:
+            print(f"| {r['sequence']} | {r['change']} | error: {r['error'].splitlines()[-1] if r['error'] else ''} |")
+            continue
+        print(f"| {r['sequence']} | {r['change']} | {r['keyframes']} | {r['picture'] or '–'} | {r['ate_pct']:.4f} "
+              f"| {r['verdict']} | {r['seconds']} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
