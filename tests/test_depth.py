@@ -380,3 +380,30 @@ def test_the_network_fill_takes_each_cells_median_ratio():
     measured[at[60]] = 2.0 * 5.0  # 61: the middle one is 3
     fill = network_fill(network, measured.reshape(10, 10), 1.0, rows=1, min_pixels=1)
     np.testing.assert_allclose(fill, 2.0 * 3.0, rtol=1e-6)
+
+
+def test_bars_around_the_picture_have_no_depth_and_the_shares_count_the_picture(small_result, tmp_path):
+    """The small clip letterboxed: the keyframe stage finds the picture, the depth maps hold 0
+    (unknown, confidence 0) in the bars and depth inside, and the measured and confident shares
+    are of the picture's pixels (about the clip's own without bars, not three quarters of it)."""
+    import json
+
+    from flowcam_cli.training import synthetic
+
+    from conftest import QUICK, poses, write_video
+
+    seq = synthetic.render_sequence("orbit", "room", n_frames=24, width=128, height=96, seed=3, motion_scale=1.5)
+    clip = write_video(tmp_path / "barred.mp4", [np.pad(im, ((16, 16), (0, 0), (0, 0))) for im in seq.images], 12.0)
+    summary = poses(clip, tmp_path / "out", **QUICK)
+    x0, y0, x1, y1 = summary["keyframes"]["picture"]
+    assert (x0, x1) == (0, 128) and 12 <= y0 <= 18 and 110 <= y1 <= 116
+    for name in summary["images"]:
+        stem = name.rsplit(".", 1)[0]
+        depth = np.load(tmp_path / "out" / "depth" / f"{stem}.npy")
+        confidence = cv2.imread(str(tmp_path / "out" / "depth" / f"{stem}.confidence.png"), cv2.IMREAD_UNCHANGED)
+        rows = depth.shape[0]
+        assert not depth[: rows * 12 // 128].any() and not depth[rows * 116 // 128:].any()
+        assert (depth[rows * 20 // 128: rows * 108 // 128] > 0).mean() > 0.95
+        assert not confidence[: confidence.shape[0] * 12 // 128].any()
+    plain = json.loads((small_result / "summary.json").read_text())["depth"]
+    assert summary["depth"]["measured_share"] == pytest.approx(plain["measured_share"], abs=0.1)

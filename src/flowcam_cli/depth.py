@@ -45,6 +45,7 @@ confidence share their constants and one sliding window of keyframes, and stay t
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import NamedTuple
@@ -633,12 +634,14 @@ def piece_of_frames(pieces: list[list[int]] | None, frames: int) -> np.ndarray |
 
 
 def run_depth(network_depth: np.ndarray, reconstruction, flows, names: list[str], out: Path,
-              options: DepthOptions, reporter, workers: int = 2) -> DepthMaps:
+              options: DepthOptions, reporter, workers: int = 2,
+              picture: tuple[int, int, int, int] | None = None) -> DepthMaps:
     """The stage: every keyframe's depth map and confidence (see the module docstring) into `out`,
     from the network's depth maps and the `reconstruction.Reconstruction`: dense where the
     cameras were adjusted and `depth_method` is "dense", else the network's depth scaled per
     keyframe to the sparse points (unscaled without an adjustment). `workers`: threads for the
-    dense depth."""
+    dense depth. `picture` (x0, y0, x1, y1 at the working size; None: all of it): bars around
+    it have no depth (0, confidence 0), and the shares count its pixels only."""
     from . import colmap
 
     model = reconstruction.model()
@@ -647,17 +650,18 @@ def run_depth(network_depth: np.ndarray, reconstruction, flows, names: list[str]
     dense = adjusted and options.depth_method == "dense" and len(names) >= 2
     cameras = (reconstruction.world_from_cam, colmap.read_camera(model), reconstruction.pieces) if dense else None
     return write_depth(network_depth, colmap.point_observations(model, len(names)), size, names, out, options,
-                       rescale_to_points=adjusted, reporter=reporter, flows=flows, cameras=cameras, workers=workers)
+                       rescale_to_points=adjusted, reporter=reporter, flows=flows, cameras=cameras, workers=workers,
+                       picture=picture)
 
 
 def write_depth(depth_low: np.ndarray, observations: list[tuple[np.ndarray, np.ndarray]], size: tuple[int, int],
                 image_names: list[str], out: Path, options: DepthOptions = DepthOptions(), *,
                 rescale_to_points: bool, reporter, flows=None, cameras: tuple | None = None,
-                workers: int = 2) -> DepthMaps:
+                workers: int = 2, picture: tuple[int, int, int, int] | None = None) -> DepthMaps:
     """The maps into `out`, at the working size `size` or smaller (`options.depth_size`, see
     `map_size`): dense from `flows` and `cameras` (world_from_cam, the pycolmap camera, the
     pieces), else the network's depth `depth_low` scaled per keyframe to the sparse points seen at
-    `observations` (with `rescale_to_points`)."""
+    `observations` (with `rescale_to_points`); 0 outside `picture` (see `run_depth`)."""
     import time
     from contextlib import nullcontext
 
@@ -671,6 +675,12 @@ def write_depth(depth_low: np.ndarray, observations: list[tuple[np.ndarray, np.n
     frames = len(image_names)
     dense = flows is not None and cameras is not None and frames >= 2
     measured_share, confident_share = [], []
+    inside = None
+    if picture is not None:  # the picture at the maps' size, rounded inwards
+        sx, sy = out_size[0] / size[0], out_size[1] / size[1]
+        inside = np.zeros(out_size[::-1], bool)
+        inside[math.ceil(picture[1] * sy):math.floor(picture[3] * sy), math.ceil(picture[0] * sx):
+               math.floor(picture[2] * sx)] = True
     # the unit is chosen from a first, cheap look (the network's depth at the points' scale)
     scene_scale = choose_scene_scale([d * f for d, f in zip(depth_low, factors)])
     clipped = 0
@@ -687,9 +697,12 @@ def write_depth(depth_low: np.ndarray, observations: list[tuple[np.ndarray, np.n
             depth = filled * scene_scale
             if confidence is None:
                 confidence = np.where(depth > 0, FILL_CONFIDENCE, 0.0).astype(np.float32)
+            if inside is not None:
+                depth, confidence = np.where(inside, depth, 0.0), np.where(inside, confidence, 0.0)
+            within = (lambda values: values) if inside is None else (lambda values: values[inside])
             if measured is not None:
-                measured_share.append(float((measured > 0).mean()))
-            confident_share.append(float((confidence >= CONFIDENT).mean()))
+                measured_share.append(float((within(measured) > 0).mean()))
+            confident_share.append(float((within(confidence) >= CONFIDENT).mean()))
             clipped += save_map(out, name, depth, confidence)
             advance(1)
     stats = {"method": ("dense: flow to neighbouring keyframes triangulated with the refined cameras, checked "

@@ -348,7 +348,7 @@ def estimate_scene(stages: Stages, keyframes: KeyframeSet, flows: FlowSet, infer
 
     def compute_depth(path: Path) -> DepthMaps:
         maps = depth_stage.run_depth(inference.depth, reconstruction, flows, names, maps_folder, options.depth,
-                                     reporter, workers=threads())
+                                     reporter, workers=threads(), picture=keyframes.working_picture())
         maps.save(path)
         return maps
 
