@@ -52,16 +52,20 @@ class _FailingFlow:
 
     name = "failing"
 
-    def __init__(self, calls):
-        self.calls = calls
+    def __init__(self, calls, lock=None):
+        import threading
+
+        self.calls, self.lock = calls, lock or threading.Lock()
 
     def copy(self):
-        return _FailingFlow(self.calls)
+        return _FailingFlow(self.calls, self.lock)
 
     def __call__(self, image_a, image_b):
-        self.calls.append(1)
+        with self.lock:  # this solve's number, counted once (two threads appending before either
+            self.calls.append(1)  # read the count skipped the third)
+            number = len(self.calls)
         time.sleep(0.01)
-        if len(self.calls) == 3:
+        if number == 3:
             raise KeyboardInterrupt  # as Ctrl-C would arrive
         return np.zeros((*image_a.shape[:2], 2), np.float32)
 
