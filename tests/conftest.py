@@ -26,7 +26,7 @@ SHARED_DATA = SHARED / "data"
 # side by side do not oversubscribe the machine — two workers with two threads each ran the suite
 # slower than one process (their thread pools spinning against each other). On 2 cores that is
 # one core, and so one thread, a worker; the multi-threaded paths keep tests that ask for threads
-# (`test_poses.py::test_two_threads_give_the_results_of_one`, and the stages' own workers=2 tests).
+# (`test_frames.py::test_two_threads_give_the_results_of_one`, and the stages' own workers=2 tests).
 MAX_WORKERS = 4  # more workers than this hold more memory than they save time
 
 

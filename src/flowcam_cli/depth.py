@@ -681,6 +681,10 @@ def write_depth(depth_low: np.ndarray, observations: list[tuple[np.ndarray, np.n
         inside = np.zeros(out_size[::-1], bool)
         inside[math.ceil(picture[1] * sy):math.floor(picture[3] * sy), math.ceil(picture[0] * sx):
                math.floor(picture[2] * sx)] = True
+
+    def within(values: np.ndarray) -> np.ndarray:  # the pixels the shares count
+        return values if inside is None else values[inside]
+
     # the unit is chosen from a first, cheap look (the network's depth at the points' scale)
     scene_scale = choose_scene_scale([d * f for d, f in zip(depth_low, factors)])
     clipped = 0
@@ -699,7 +703,6 @@ def write_depth(depth_low: np.ndarray, observations: list[tuple[np.ndarray, np.n
                 confidence = np.where(depth > 0, FILL_CONFIDENCE, 0.0).astype(np.float32)
             if inside is not None:
                 depth, confidence = np.where(inside, depth, 0.0), np.where(inside, confidence, 0.0)
-            within = (lambda values: values) if inside is None else (lambda values: values[inside])
             if measured is not None:
                 measured_share.append(float((within(measured) > 0).mean()))
             confident_share.append(float((within(confidence) >= CONFIDENT).mean()))
