@@ -47,7 +47,7 @@ from .errors import ConfigError, InputError
 from .flow import DISFlow, warp
 from .workspace import read_record, tuning
 
-VERSION = 2  # of the stage's result; a change invalidates resumed runs
+VERSION = 1  # of the stage's result; a change invalidates resumed runs
 DEFAULT_TARGET_FRACTION = 0.03  # 3 % of the diagonal: ~10 px at 256×192, ~14 px at 384×288
 FINER_TARGET_FRACTION = 0.02  # without --flow-target, this finer target first ...
 FINER_MAX_SHARE = 0.5  # ... kept where it takes at most this share of the frames (else the default)
