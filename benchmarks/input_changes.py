@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from common import SHARED, Rows, run_child, work_folder
+from compare_colmap import read_intrinsics
 
 CHANGES = ("clean", "exposure-drift", "exposure-step", "letterbox", "pillarbox")
 LETTERBOX_SHARE = 0.16  # of the height, each bar
@@ -58,8 +59,8 @@ def changed_sequence(seq_dir: Path, change: str, folder: Path) -> tuple[Path, tu
     """The frames of `seq_dir` changed, in folder/frames (written once), and the intrinsics for them."""
     import cv2
 
-    fx, fy, cx, cy, width, height = (float(v) for v in (seq_dir / "intrinsics.txt").read_text().split()[:6])
-    side, top = bars(change, int(width), int(height))
+    fx, fy, cx, cy, width, height = read_intrinsics(seq_dir)
+    side, top = bars(change, width, height)
     frames = folder / "frames"
     files = sorted(p for p in (seq_dir / "frames").iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg"))
     if not (folder / "done").exists():

@@ -45,7 +45,6 @@ confidence share their constants and one sliding window of keyframes, and stay t
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import NamedTuple
@@ -676,11 +675,10 @@ def write_depth(depth_low: np.ndarray, observations: list[tuple[np.ndarray, np.n
     dense = flows is not None and cameras is not None and frames >= 2
     measured_share, confident_share = [], []
     inside = None
-    if picture is not None:  # the picture at the maps' size, rounded inwards
-        sx, sy = out_size[0] / size[0], out_size[1] / size[1]
+    if picture is not None:  # the picture at the maps' size
+        x0, y0, x1, y1 = video.box_inside(picture, size, out_size)
         inside = np.zeros(out_size[::-1], bool)
-        inside[math.ceil(picture[1] * sy):math.floor(picture[3] * sy), math.ceil(picture[0] * sx):
-               math.floor(picture[2] * sx)] = True
+        inside[y0:y1, x0:x1] = True
 
     def within(values: np.ndarray) -> np.ndarray:  # the pixels the shares count
         return values if inside is None else values[inside]

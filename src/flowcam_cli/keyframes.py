@@ -104,24 +104,19 @@ class Borders:
     """The grey range of each thumbnail row and column over the frames seen so far (`add`), for
     `picture_box`: letterbox and pillarbox bars are the edge rows and columns that never change."""
 
-    def __init__(self):
-        self.rows: list[np.ndarray] | None = None  # low, high per row
-        self.columns: list[np.ndarray] | None = None
+    def __init__(self, size: tuple[int, int]):
+        width, height = size
+        self.low = [np.full(height, 255, np.uint8), np.full(width, 255, np.uint8)]  # per row, per column
+        self.high = [np.zeros(height, np.uint8), np.zeros(width, np.uint8)]
 
     def add(self, thumbnail: np.ndarray) -> None:
-        rows, columns = (thumbnail.min(1), thumbnail.max(1)), (thumbnail.min(0), thumbnail.max(0))
-        if self.rows is None:
-            self.rows, self.columns = list(rows), list(columns)
-            return
-        for kept, new in ((self.rows, rows), (self.columns, columns)):
-            np.minimum(kept[0], new[0], out=kept[0])
-            np.maximum(kept[1], new[1], out=kept[1])
+        for axis in (0, 1):  # rows (over their pixels: axis 1), then columns (axis 0)
+            np.minimum(self.low[axis], thumbnail.min(1 - axis), out=self.low[axis])
+            np.maximum(self.high[axis], thumbnail.max(1 - axis), out=self.high[axis])
 
-    def box(self) -> tuple[int, int, int, int] | None:
-        """`picture_box` of what was seen (None before any frame)."""
-        if self.rows is None:
-            return None
-        return picture_box(self.rows[1].astype(int) - self.rows[0], self.columns[1].astype(int) - self.columns[0])
+    def box(self) -> tuple[int, int, int, int]:
+        """`picture_box` of what was seen."""
+        return picture_box(*(high.astype(int) - low for high, low in zip(self.high, self.low)))
 
 
 def picture_box(row_range: np.ndarray, column_range: np.ndarray, bar_range: int = BAR_RANGE,
@@ -547,10 +542,8 @@ class KeyframeSet:
         """The picture inside bars (`choice["picture"]`) at the working size, x0, y0, x1, y1
         rounded inwards; None: no bars."""
         box = self.choice.get("picture")
-        if box is None:
-            return None
-        sx, sy = self.working_size[0] / self.source["width"], self.working_size[1] / self.source["height"]
-        return (math.ceil(box[0] * sx), math.ceil(box[1] * sy), math.floor(box[2] * sx), math.floor(box[3] * sy))
+        source_size = (self.source["width"], self.source["height"])
+        return None if box is None else video.box_inside(box, source_size, self.working_size)
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -583,7 +576,7 @@ def decode_keyframes(source: video.FrameSource, options: KeyframeOptions, folder
     sharp: list[float] = []  # of the usable frames, when the choice uses it
     sharp_size = video.working_size(info.width, info.height, SHARPNESS_LONG_SIDE)
     measure = options.sharpness_window > 0 and options.stride is None
-    borders = Borders()
+    borders = Borders(thumb_size)
     decoded = 0
     with reporter.stage("decode", total=info.frame_count) as advance:
         for frame in source.frames(frame_range, stats=stats):

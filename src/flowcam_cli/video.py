@@ -165,6 +165,13 @@ def scale_intrinsics(intrinsics: np.ndarray, from_size: tuple[int, int], to_size
     return k
 
 
+def box_inside(box, from_size: tuple[int, int], to_size: tuple[int, int]) -> tuple[int, int, int, int]:
+    """A box (x0, y0, x1, y1, the end exclusive) of an image of `from_size` in an image of
+    `to_size` (width, height), rounded inwards: every pixel it holds lies inside the box."""
+    sx, sy = to_size[0] / from_size[0], to_size[1] / from_size[1]
+    return (math.ceil(box[0] * sx), math.ceil(box[1] * sy), math.floor(box[2] * sx), math.floor(box[3] * sy))
+
+
 def working_size(width: int, height: int, long_side: int | None) -> tuple[int, int]:
     """(width, height) after scaling so the long side is at most `long_side` (never upscaled)."""
     if long_side is None or max(width, height) <= long_side:
