@@ -382,10 +382,11 @@ def test_the_network_fill_takes_each_cells_median_ratio():
     np.testing.assert_allclose(fill, 2.0 * 3.0, rtol=1e-6)
 
 
-def test_bars_around_the_picture_have_no_depth_and_the_shares_count_the_picture(small_result, tmp_path):
-    """The small clip letterboxed: the keyframe stage finds the picture, the depth maps hold 0
-    (unknown, confidence 0) in the bars and depth inside, and the measured and confident shares
-    are of the picture's pixels (about the clip's own without bars, not three quarters of it)."""
+def test_bars_kept_around_the_picture_have_no_depth_and_the_shares_count_the_picture(small_result, tmp_path):
+    """The small clip letterboxed, its bars kept (`--keep-bars`): the keyframe stage finds the
+    picture, the depth maps hold 0 (unknown, confidence 0) in the bars and depth inside, and the
+    measured and confident shares are of the picture's pixels (about the clip's own without bars,
+    not three quarters of it)."""
     import json
 
     from flowcam_cli.training import synthetic
@@ -394,7 +395,7 @@ def test_bars_around_the_picture_have_no_depth_and_the_shares_count_the_picture(
 
     seq = synthetic.render_sequence("orbit", "room", n_frames=24, width=128, height=96, seed=3, motion_scale=1.5)
     clip = write_video(tmp_path / "barred.mp4", [np.pad(im, ((16, 16), (0, 0), (0, 0))) for im in seq.images], 12.0)
-    summary = poses(clip, tmp_path / "out", **QUICK)
+    summary = poses(clip, tmp_path / "out", keep_bars=True, **QUICK)
     x0, y0, x1, y1 = summary["keyframes"]["picture"]
     assert (x0, x1) == (0, 128) and 12 <= y0 <= 18 and 110 <= y1 <= 116
     for name in summary["images"]:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from flowcam_cli import inference, verdict
 from flowcam_cli.depth import DepthMaps
@@ -65,3 +66,22 @@ def test_a_doubtful_focal_sweep_warns_unless_the_adjustment_settles_the_focal_le
     fields = scene_fields(keyframes, written["settings"], network, recon, maps, written["matches"], written["images"],
                           written["written_image_size"], False, [])
     assert fields["intrinsics"]["warnings"] == [doubt] and "warnings_settled" in fields["intrinsics"]
+
+
+def test_a_focal_length_or_field_of_view_alone_is_centred_on_the_picture_inside_bars():
+    """A portrait picture of 720 px in a 1920x1080 frame (x 600-1320): `--fov 90` spans the
+    picture's width (f = 360 px, not 960) and `--focal` centres on the picture; `--intrinsics`
+    are taken as given."""
+    from pathlib import Path
+
+    from flowcam_cli.video import SourceInfo
+
+    info = SourceInfo(Path("clip.mp4"), "video", 1920, 1080, 30.0, 100)
+    picture = (600, 0, 1320, 1080)
+    fov = inference.InferenceOptions(fov=90.0).given_intrinsics(info, picture)
+    np.testing.assert_allclose(fov, [[360, 0, 960], [0, 360, 540], [0, 0, 1]], atol=1e-9)
+    assert inference.InferenceOptions(fov=90.0).given_intrinsics(info)[0, 0] == pytest.approx(960)
+    offset = inference.InferenceOptions(focal=500.0).given_intrinsics(info, (700, 0, 1320, 1080))
+    assert (offset[0, 2], offset[1, 2]) == (1010, 540)
+    given = inference.InferenceOptions(intrinsics=(500.0, 500.0, 900.0, 500.0)).given_intrinsics(info, picture)
+    assert (given[0, 2], given[1, 2]) == (900, 500)

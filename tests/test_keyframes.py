@@ -12,6 +12,7 @@ from flowcam_cli.keyframes import (
     KeyframeOptions,
     KeyframeSet,
     choose_keyframes,
+    crop_inside,
     decode_keyframes,
     picture_box,
     select_keyframes,
@@ -230,7 +231,7 @@ def test_bars_around_the_picture_do_not_thin_the_keyframes(tmp_path, bars):
     from conftest import write_folder
 
     frames = sliding_frames(40, 1.0)
-    pad = ((30, 30), (0, 0), (0, 0)) if bars == "letterbox" else ((0, 0), (40, 40), (0, 0))
+    pad = ((30, 30), (0, 0), (0, 0)) if bars == "letterbox" else ((0, 0), (30, 30), (0, 0))
     plain = decode_keyframes(video.FrameSource(write_folder(tmp_path / "plain", frames)), KeyframeOptions(),
                              tmp_path / "a", Reporter())
     barred = decode_keyframes(video.FrameSource(write_folder(tmp_path / "bars", [np.pad(f, pad) for f in frames])),
@@ -241,8 +242,52 @@ def test_bars_around_the_picture_do_not_thin_the_keyframes(tmp_path, bars):
     if bars == "letterbox":
         assert (x0, x1) == (0, 96) and 28 <= y0 <= 32 and 100 <= y1 <= 104
     else:
-        assert (y0, y1) == (0, 72) and 38 <= x0 <= 42 and 134 <= x1 <= 138
-    assert any("crop=" in w for w in barred.warnings)
+        assert (y0, y1) == (0, 72) and 28 <= x0 <= 32 and 124 <= x1 <= 128
+    # cropped to the picture (found exactly: the thumbnails are the frames' size), the keyframes are
+    # the unbarred clip's, pixel for pixel
+    assert barred.crop == [pad[1][0], pad[0][0], pad[1][0] + 96, pad[0][0] + 72]
+    assert barred.working_size == plain.working_size and barred.working_picture() is None
+    assert all(np.array_equal(barred.images[k], plain.images[k]) for k in range(len(plain)))
+    assert any("cropped to" in w for w in barred.warnings)
+    kept = decode_keyframes(video.FrameSource(tmp_path / "bars"), KeyframeOptions(keep_bars=True), tmp_path / "c",
+                            Reporter())
+    assert kept.indices == plain.indices and kept.crop is None and kept.working_picture() is not None
+    assert kept.images[0].shape[:2] != plain.images[0].shape[:2]
+    assert any("crop=" in w for w in kept.warnings)
+
+
+def test_a_picture_in_wide_bars_gets_the_keyframes_of_a_video_of_its_crop(tmp_path):
+    """Bars that leave the picture a small part of the thumbnails (a portrait video in a wide
+    frame): the choice reads thumbnails of the crop in a second pass, so the keyframes and their
+    images are those of the video cropped as flowcam crops it."""
+    from conftest import write_folder
+
+    frames = sliding_frames(40, 1.0)
+    barred = decode_keyframes(video.FrameSource(write_folder(tmp_path / "bars", [np.pad(f, ((0, 0), (80, 80), (0, 0)))
+                                                                               for f in frames])),
+                              KeyframeOptions(), tmp_path / "b", Reporter())
+    x0, y0, x1, y1 = barred.crop
+    assert y0 == 0 and y1 == 72 and 80 < x0 < 85 and 171 < x1 < 176  # inside the picture, a pixel or two in
+    cropped = decode_keyframes(video.FrameSource(write_folder(tmp_path / "crop", [f[:, x0 - 80:x1 - 80] for f in frames])),
+                               KeyframeOptions(), tmp_path / "c", Reporter())
+    assert barred.indices == cropped.indices and len(barred) >= 6
+    assert barred.choice["motion_fraction"] == cropped.choice["motion_fraction"]  # measured on the same thumbnails
+    assert all(np.array_equal(barred.images[k], cropped.images[k]) for k in range(len(barred)))
+    assert sorted(p.name for p in (tmp_path / "b").iterdir()) == sorted(p.name for p in (tmp_path / "c").iterdir())
+
+
+def test_a_crop_inside_downscaled_thumbnails_holds_only_the_picture():
+    """Thumbnails a quarter of the source's size: the box's edges are known to a thumbnail pixel,
+    so the crop moves in by one (and a source pixel for the resize's blend); no bar pixel is kept."""
+    assert crop_inside((0, 10, 40, 30), (40, 40), (160, 160)) == [0, 45, 160, 115]
+    assert crop_inside((0, 10, 40, 30), (40, 40), (40, 40)) == [0, 10, 40, 30]  # the thumbnails at the source's size
+    for top in range(36, 44):  # the picture's true top edge anywhere between thumbnail rows 9 and 11
+        rows = np.r_[np.zeros(top), np.full(120 - top, 200.0), np.zeros(40)]
+        thumb = rows.reshape(40, 4).mean(1)  # a block mean, as the thumbnails' area resize
+        spans = np.where(thumb > 8, 50, 0)
+        y0, y1 = picture_box(spans, np.full(40, 50))[1::2]
+        crop = crop_inside((0, y0, 40, y1), (40, 40), (160, 160))
+        assert top <= crop[1] and crop[3] <= 120
 
 
 def test_streaming_choice_matches_the_choice_over_all_thumbnails(tmp_path):

@@ -169,6 +169,30 @@ def test_original_size_export_scales_the_camera_and_the_points(small_clip, tmp_p
     assert abs(depth.width - 64) <= 2 and abs(depth.height - 48) <= 2  # the working size (less the undistorted border)
 
 
+def test_bars_are_cropped_and_the_camera_is_the_pictures(small_result, small_clip, tmp_path):
+    """The small clip letterboxed: the written images, camera and depth maps are the picture's
+    (the given focal length's principal point at the picture's centre, in the crop's pixels), and
+    the poses as good as those of the clip without bars."""
+    frames = [np.pad(f.image, ((16, 16), (0, 0), (0, 0))) for f in video.FrameSource(small_clip).frames()]
+    out = tmp_path / "out"
+    summary = poses(write_video(tmp_path / "barred.mp4", frames, 12.0), out, **QUICK)
+    x0, y0, x1, y1 = summary["keyframes"]["crop"]
+    assert (x0, x1) == (0, 128) and 16 <= y0 <= 20 and 108 <= y1 <= 112
+    assert summary["written_image_size"] == [128, y1 - y0] and summary["working_size"][0] == 64
+    camera = load_model(out).cameras[1]
+    assert (camera.width, camera.height) == (128, y1 - y0)
+    assert camera.params[0] == pytest.approx(SMALL_FOCAL, rel=1e-6)
+    assert camera.calibration_matrix()[1, 2] == pytest.approx(64 - y0, rel=1e-6)  # the picture's centre, 16 + 48
+    first = summary["images"][0]
+    image = video.read_image(out / "images" / first)
+    assert image.shape == (y1 - y0, 128, 3) and image[:2].mean() > 20 and image[-2:].mean() > 20  # no bar rows
+    depth = np.load(out / "depth" / f"{first.rsplit('.', 1)[0]}.npy")
+    assert (depth > 0).mean() > 0.95
+    truth = read_trajectory(small_clip.parent)
+    plain = evaluate_trajectory(read_trajectory(small_result), truth)["ate_pct_path"]
+    assert evaluate_trajectory(read_trajectory(out), truth)["ate_pct_path"] < 1.5 * plain + 0.2
+
+
 def test_a_run_killed_between_stages_resumes_to_the_same_result(small_clip, tmp_path):
     clip = small_clip
     whole = tmp_path / "whole"

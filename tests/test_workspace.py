@@ -262,3 +262,25 @@ def test_a_resumed_run_counts_what_it_has_and_keeps_it_when_the_room_is_short(tm
     with pytest.raises(ExportError, match="kept for --resume"), folder:
         folder.check_free_space(20_000)
     assert (partial / "work" / "flow" / "flow.npy").exists()
+
+
+def test_a_flag_added_later_keeps_the_stage_keys_of_earlier_results_at_its_default():
+    """A stage's key from before a flag existed (a result of an earlier release) is its key now
+    while the flag is at its default; set, the key changes. The result's settings list it."""
+    from dataclasses import dataclass
+
+    from flowcam_cli.workspace import added_option, flag_values, stage_key
+
+    @dataclass(frozen=True)
+    class Before:
+        resolution: int | None = None
+
+    @dataclass(frozen=True)
+    class After:
+        resolution: int | None = None
+        keep_bars: bool = added_option(False)
+
+    assert stage_key("keyframes", 1, After(), "video") == stage_key("keyframes", 1, Before(), "video")
+    assert stage_key("keyframes", 1, After(keep_bars=True), "video") != stage_key("keyframes", 1, Before(), "video")
+    assert stage_key("keyframes", 1, After(resolution=96), "video") == stage_key("keyframes", 1, Before(96), "video")
+    assert flag_values(After()) == {"resolution": None, "keep_bars": False}

@@ -99,6 +99,9 @@ FlowTarget = Annotated[
     typer.Option(help="Dynamic frame skip: mean optical flow between keyframes, as a fraction of the image diagonal. "
                       "Default: 0.02 where that keeps at most half the frames, else 0.03."),
 ]
+KeepBars = Annotated[bool, typer.Option("--keep-bars", help="Keep letterbox or pillarbox bars (edges of one colour "
+                                                           "that never change) in the working and written images; "
+                                                           "by default the picture inside them is cropped.")]
 FlowMethod = Annotated[str, typer.Option("--flow", help="Optical flow: 'dis' (OpenCV, CPU) or 'raft' (needs --flow-weights).")]
 FlowPreset = Annotated[
     str,
@@ -178,11 +181,13 @@ def poses(
     out: Annotated[Path, typer.Option("--out", "-o", help="Output folder (COLMAP model, depth, trajectory).")],
     start: Start = None, end: End = None, max_frames: MaxFrames = None,  # which frames (shared by the commands
     resolution: Resolution = None, stride: Stride = None, flow_target: FlowTarget = None,  # that read videos)
+    keep_bars: KeepBars = False,
     flow: FlowMethod = "dis",
     flow_preset: FlowPreset = "fine",
     flow_weights: FlowWeights = None,
     focal: Annotated[Optional[float], typer.Option(help="Known focal length in pixels of the input video.")] = None,
-    fov: Annotated[Optional[float], typer.Option(help="Known horizontal field of view in degrees.")] = None,
+    fov: Annotated[Optional[float], typer.Option(help="Known horizontal field of view in degrees (of the picture, "
+                                                      "inside any bars).")] = None,
     intrinsics: Annotated[
         Optional[str], typer.Option(help="Known intrinsics 'fx,fy,cx,cy' in pixels of the input video.")
     ] = None,
@@ -289,7 +294,7 @@ def poses(
     with _errors(verbose):
         options = poses_options(
             start=start, end=end, max_frames=max_frames, resolution=resolution, stride=stride,
-            flow_target=flow_target, flow=flow, flow_preset=flow_preset, flow_weights=flow_weights, focal=focal, fov=fov,
+            flow_target=flow_target, keep_bars=keep_bars, flow=flow, flow_preset=flow_preset, flow_weights=flow_weights, focal=focal, fov=fov,
             intrinsics=intrinsics, distortion=distortion, camera_model=camera_model, undistort=undistort,
             model=model, device=device, window=window, overlap=overlap,
             refine=refine, init=init, feature_matches=feature_matches,
@@ -373,6 +378,7 @@ def batch(
                                                                       "earlier batch into --out.")] = False,
     start: Start = None, end: End = None, max_frames: MaxFrames = None,  # which frames (shared by the commands
     resolution: Resolution = None, stride: Stride = None, flow_target: FlowTarget = None,  # that read videos)
+    keep_bars: KeepBars = False,
     focal: Annotated[Optional[float], typer.Option(help="Known focal length in pixels (all inputs).")] = None,
     fov: Annotated[Optional[float], typer.Option(help="Known horizontal field of view in degrees (all inputs).")] = None,
     model: Annotated[Optional[Path], typer.Option(help="Model checkpoint (default: the one shipped with flowcam).")] = None,
@@ -401,7 +407,7 @@ def batch(
     reporter = TerminalReporter(quiet)
     with _errors(verbose):
         options = poses_options(start=start, end=end, max_frames=max_frames, resolution=resolution, stride=stride,
-                                flow_target=flow_target, focal=focal, fov=fov, model=model, refine=refine,
+                                flow_target=flow_target, keep_bars=keep_bars, focal=focal, fov=fov, model=model, refine=refine,
                                 image_size=image_size, image_names=image_names, dense_depth=dense_depth,
                                 depth_size=depth_size, downscales=downscales, frames=frames, every=every,
                                 max_memory=max_memory, device=device)

@@ -385,7 +385,7 @@ class _Context:
         from .flow import consistent_at
 
         indices = self.keyframes.indices
-        image = video.resize(frame.image, self.working)
+        image = self.keyframes.to_working(frame.image)
         image_gray = video.to_gray(image) if self.refine_window else None
         nearest = min(range(len(indices)), key=lambda kf: abs(indices[kf] - frame.index))
         piece = self.piece_of.get(nearest, 0)

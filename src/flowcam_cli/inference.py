@@ -67,12 +67,15 @@ class InferenceOptions:
     def intrinsics_given(self) -> bool:
         return any(v is not None for v in (self.focal, self.fov, self.intrinsics))
 
-    def given_intrinsics(self, info: SourceInfo) -> np.ndarray | None:
-        """The user's intrinsics in pixels of the input, or None when they must be estimated."""
+    def given_intrinsics(self, info: SourceInfo, picture=None) -> np.ndarray | None:
+        """The user's intrinsics in pixels of the input, or None when they must be estimated. A
+        focal length or field of view alone is centred on the picture (`picture`: x0, y0, x1, y1
+        inside bars, or None: the whole frame), and the field of view spans its width."""
         given = [name for name in ("focal", "fov", "intrinsics") if getattr(self, name) is not None]
         if len(given) > 1:
             raise ConfigError(f"give only one of --focal, --fov, --intrinsics (got {', '.join('--' + g for g in given)})")
-        cx, cy = info.width / 2, info.height / 2
+        x0, y0, x1, y1 = picture or (0, 0, info.width, info.height)
+        cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
         if self.intrinsics is not None:
             fx, fy, cx, cy = self.intrinsics
         elif self.focal is not None:
@@ -80,7 +83,7 @@ class InferenceOptions:
         elif self.fov is not None:
             if not 1 < self.fov < 179:
                 raise ConfigError(f"--fov {self.fov} is not a horizontal field of view in degrees (1-179)")
-            fx = fy = info.width / 2 / math.tan(math.radians(self.fov) / 2)
+            fx = fy = (x1 - x0) / 2 / math.tan(math.radians(self.fov) / 2)
         else:
             return None
         if fx <= 0 or fy <= 0:

@@ -22,7 +22,9 @@ raised target without decoding again. Blank frames (a uniform colour: lens cap,
 fades, dropped signal) are left out and counted; a mostly blank input is refused. Bars around
 the picture (letterbox, pillarbox: edge rows and columns of the thumbnails that never change,
 `picture_box`) are found in the same pass; the motion is measured inside the picture, and the
-flow stage solves the picture alone (`KeyframeSet.working_picture`).
+keyframes are decoded cropped to it (`crop_inside`, `KeyframeSet.crop`), so every later stage
+and the written images and camera see the picture alone (with `--keep-bars` the images keep the
+bars, and the flow and depth stages work inside the picture: `KeyframeSet.working_picture`).
 
 The module is longer than most: the one pass over the input gathers all the choice reads
 (thumbnails, blank frames, bars, sharpness), and the choice's rules are read together.
@@ -45,7 +47,7 @@ from . import video
 from .arrays import DiskArray, array_path
 from .errors import ConfigError, InputError
 from .flow import DISFlow, warp
-from .workspace import read_record, tuning
+from .workspace import added_option, read_record, tuning
 
 VERSION = 1  # of the stage's result; a change invalidates resumed runs
 DEFAULT_TARGET_FRACTION = 0.03  # 3 % of the diagonal: ~10 px at 256×192, ~14 px at 384×288
@@ -68,7 +70,10 @@ STATIC_KEYFRAMES = 10  # a static video is still reported with this many evenly 
 BLANK_STD = 2.0  # a thumbnail whose grey levels vary less than this (standard deviation) is blank
 BAR_RANGE = 8  # an edge row or column of the thumbnails within this many grey levels in every frame: a bar
 MIN_PICTURE_SHARE = 0.25  # bars are stripped only where at least this share of each side remains
-PICTURE_WARNING_SHARE = 0.9  # a picture under this share of the frame's area: a warning suggests a crop
+PICTURE_WARNING_SHARE = 0.9  # with --keep-bars, a picture under this share of the frame's area: a warning
+# where the picture's long side in the thumbnails is under this share of a thumbnail of the crop, the choice
+# reads thumbnails of the crop (a second pass), as for a video of the picture alone
+REDO_THUMBNAILS = 0.9
 MAX_BLANK_SHARE = 0.5  # more blank frames than this share of the range: the input is refused
 DEFAULT_PIXELS = 640 * 480  # default working size: about this many pixels, whatever the aspect ratio
 MAX_UPSCALE = 2.0  # the default working size enlarges small inputs at most this much
@@ -489,7 +494,7 @@ def window_starts(frames: int, window: int, overlap: int) -> list[int]:
 @dataclass(frozen=True)
 class KeyframeOptions:
     """Which frames to read, how to choose keyframes, and at what size (`flowcam poses --start,
-    --end, --max-frames, --resolution, --stride, --flow-target`)."""
+    --end, --max-frames, --resolution, --stride, --flow-target, --keep-bars`)."""
 
     start: str | None = None  # first frame: a frame number, or seconds with an 's' (videos)
     end: str | None = None  # end (exclusive), same forms
@@ -503,6 +508,7 @@ class KeyframeOptions:
     max_flow_times: float = tuning(MAX_FLOW_TIMES)  # with it, all the flow capped at this many targets
     sharpness_window: float = tuning(SHARPNESS_WINDOW)  # > 0: the sharpest frame within 1 +- this many targets
     sharper_by: float = tuning(SHARPER_BY)  # where it is at least this many times as sharp
+    keep_bars: bool = added_option(False)  # bars around the picture kept in the working and written images
 
     def check(self) -> None:
         if self.flow_target is not None:
@@ -528,6 +534,9 @@ class KeyframeSet:
     blank_frames: list[int]  # source numbers of the frames left out as blank
     warnings: list[str]
     folder: Path | None = None  # where images.npy lies
+    # the source pixels (x0, y0, x1, y1, the end exclusive) the images show: the picture inside
+    # bars, cropped (None: the whole frame; a result of a release before the crop has none)
+    crop: list[int] | None = None
 
     @property
     def images(self) -> DiskArray:
@@ -539,11 +548,38 @@ class KeyframeSet:
         return bool(self.choice["static"])
 
     def working_picture(self) -> tuple[int, int, int, int] | None:
-        """The picture inside bars (`choice["picture"]`) at the working size, x0, y0, x1, y1
-        rounded inwards; None: no bars."""
+        """The picture inside bars the images still hold (`choice["picture"]`, not cropped: --keep-bars
+        or a result of an earlier release) at the working size, x0, y0, x1, y1 rounded inwards;
+        None: no bars in the images."""
         box = self.choice.get("picture")
         source_size = (self.source["width"], self.source["height"])
-        return None if box is None else video.box_inside(box, source_size, self.working_size)
+        return None if box is None or self.crop else video.box_inside(box, source_size, self.working_size)
+
+    @property
+    def shown_size(self) -> tuple[int, int]:
+        """(width, height) in source pixels of what the images show: the crop, or the whole frame."""
+        if self.crop:
+            return self.crop[2] - self.crop[0], self.crop[3] - self.crop[1]
+        return self.source["width"], self.source["height"]
+
+    def shown(self, image: np.ndarray) -> np.ndarray:
+        """A source frame as the images show it (the crop), at its own resolution."""
+        if not self.crop:
+            return image
+        x0, y0, x1, y1 = self.crop
+        return image[y0:y1, x0:x1]
+
+    def to_working(self, image: np.ndarray) -> np.ndarray:
+        """A source frame as a working image: cropped, then resized to the working size."""
+        return video.resize(self.shown(image), self.working_size)
+
+    def shown_intrinsics(self, intrinsics: np.ndarray) -> np.ndarray:
+        """Intrinsics in source pixels moved into the crop's pixels (the principal point shifted)."""
+        k = np.array(intrinsics, np.float64)
+        if self.crop:
+            k[0, 2] -= self.crop[0]
+            k[1, 2] -= self.crop[1]
+        return k
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -612,6 +648,25 @@ def decode_keyframes(source: video.FrameSource, options: KeyframeOptions, folder
     # count towards the diagonal (benchmarks/README.md "A video's own changes")
     x0, y0, x1, y1 = borders.box()
     picture = None if (x0, y0, x1, y1) == (0, 0, *thumb_size) else (x0, y0, x1, y1)
+    source_picture = None if picture is None else _source_box(picture, thumb_size, (info.width, info.height))
+    crop = None
+    if source_picture is not None:
+        px0, py0, px1, py1 = source_picture
+        bars = f"bars of one colour around the picture (x {px0}-{px1}, y {py0}-{py1} of {info.width}x{info.height})"
+        if not options.keep_bars:
+            crop = crop_inside(picture, thumb_size, (info.width, info.height))
+            warnings.append(f"{bars}: the picture alone is used and written, cropped to x {crop[0]}-{crop[2]}, "
+                            f"y {crop[1]}-{crop[3]} (the camera's principal point in the crop's pixels; --keep-bars "
+                            "keeps the whole frame)")
+            own = video.working_size(crop[2] - crop[0], crop[3] - crop[1], THUMBNAIL_LONG_SIDE)
+            if max(x1 - x0, y1 - y0) < REDO_THUMBNAILS * max(own):  # the choice sees the crop as a video of it would
+                thumbs = _thumbnails(source, frame_range, usable, crop, own, folder, reporter)
+                x0, y0, x1, y1 = 0, 0, *own
+        elif (px1 - px0) * (py1 - py0) < PICTURE_WARNING_SHARE * info.width * info.height:
+            warnings.append(
+                f"{bars}: the keyframes follow the motion inside it, but the working resolution spends pixels on the "
+                "bars: leave out --keep-bars to crop them, or crop the input "
+                f"(a video: ffmpeg -vf crop={px1 - px0}:{py1 - py0}:{px0}:{py0})")
     with reporter.stage("keyframes", total=None):
         choice = choose_keyframes(
             lambda: (np.ascontiguousarray(thumbs[i][y0:y1, x0:x1]) for i in range(len(thumbs))), len(usable),
@@ -623,23 +678,17 @@ def decode_keyframes(source: video.FrameSource, options: KeyframeOptions, folder
             sharpness=sharp if measure else None, sharpness_window=options.sharpness_window,
             sharper_by=options.sharper_by,
         )
-    source_picture = None if picture is None else _source_box(picture, thumb_size, (info.width, info.height))
-    if source_picture is not None:
-        px0, py0, px1, py1 = source_picture
-        if (px1 - px0) * (py1 - py0) < PICTURE_WARNING_SHARE * info.width * info.height:
-            warnings.append(
-                f"bars of one colour around the picture (x {px0}-{px1}, y {py0}-{py1} of {info.width}x{info.height}): "
-                "the keyframes follow the motion inside it, but the working resolution spends pixels on the bars: "
-                f"crop the input for more accuracy (a video: ffmpeg -vf crop={px1 - px0}:{py1 - py0}:{px0}:{py0})")
     chosen = [usable[p] for p in choice.positions]
-    size = working_size_for(info.width, info.height, options.resolution)
+    shown = (info.width, info.height) if crop is None else (crop[2] - crop[0], crop[3] - crop[1])
+    size = working_size_for(*shown, options.resolution)
     images = DiskArray.create(array_path(folder, "images"), (len(chosen), size[1], size[0], 3), np.uint8)
     timestamps, names = [], []
     with reporter.stage("load keyframes", total=len(chosen)) as advance:
         for k, frame in enumerate(source.frames(frame_range, only=set(chosen))):
             if frame.index != chosen[k]:
                 break
-            images.write(k, video.resize(frame.image, size))
+            image = frame.image if crop is None else frame.image[crop[1]:crop[3], crop[0]:crop[2]]
+            images.write(k, video.resize(image, size))
             timestamps.append(frame.timestamp_s)
             names.append(frame.name)
             advance(1)
@@ -656,12 +705,13 @@ def decode_keyframes(source: video.FrameSource, options: KeyframeOptions, folder
                 "picture": source_picture,
                 "rotation_compensated": options.rotation_compensated and choice.method == "dynamic"},
         frames_in_range=decoded, frames_unreadable=stats.skipped_unreadable, blank_frames=blank,
-        warnings=stats.warnings + warnings + choice.warnings, folder=folder,
+        warnings=stats.warnings + warnings + choice.warnings, folder=folder, crop=crop,
     )
     for message in warnings + choice.warnings:
         reporter.warn(message)
     result.save()
-    (folder / "thumbnails.npy").unlink(missing_ok=True)  # only the choice needed them
+    for name in ("thumbnails.npy", "picture_thumbnails.npy"):  # only the choice needed them
+        (folder / name).unlink(missing_ok=True)
     return result
 
 
@@ -669,6 +719,43 @@ def _source_box(box: tuple[int, int, int, int], thumb_size: tuple[int, int], siz
     """A thumbnail box (x0, y0, x1, y1) in the source's pixels."""
     sx, sy = size[0] / thumb_size[0], size[1] / thumb_size[1]
     return [round(box[0] * sx), round(box[1] * sy), round(box[2] * sx), round(box[3] * sy)]
+
+
+def _thumbnails(source: video.FrameSource, frame_range, usable: list[int], crop: list[int], size: tuple[int, int],
+                folder: Path, reporter) -> DiskArray:
+    """The usable frames' thumbnails again, of the crop at `size` (a second pass over the input)."""
+    x0, y0, x1, y1 = crop
+    thumbs = DiskArray.create(array_path(folder, "picture_thumbnails"), (len(usable), size[1], size[0]), np.uint8)
+    with reporter.stage("decode the picture", total=len(usable)) as advance:
+        k = 0
+        for frame in source.frames(frame_range, only=set(usable)):
+            if k == len(usable) or frame.index != usable[k]:
+                break
+            thumbs.write(k, video.to_gray(video.resize(frame.image[y0:y1, x0:x1], size)))
+            k += 1
+            advance(1)
+    if k != len(usable):
+        raise InputError(f"{source.path} changed while reading: {len(usable)} frames, then {k}")
+    return thumbs
+
+
+def crop_inside(box: tuple[int, int, int, int], thumb_size: tuple[int, int], size: tuple[int, int]) -> list[int]:
+    """The source pixels that surely lie inside the picture a thumbnail `box` (`picture_box`)
+    holds. Where the thumbnails are smaller than the source, a picture's edge lies within the
+    thumbnail pixel on either side of the box's edge (the first changing one holds some picture,
+    the last unchanging one may hold a little), so each barred side is moved in by one thumbnail
+    pixel and one source pixel more (the resize's blend); at the source's size the box is exact."""
+
+    def inside(start: int, end: int, thumb: int, source: int) -> tuple[int, int]:
+        scale = source / thumb
+        if scale <= 1:
+            return start, end
+        return (0 if start == 0 else math.ceil((start + 1) * scale) + 1,
+                source if end == thumb else math.floor((end - 1) * scale) - 1)
+
+    (x0, x1), (y0, y1) = (inside(box[0], box[2], thumb_size[0], size[0]),
+                          inside(box[1], box[3], thumb_size[1], size[1]))
+    return [x0, y0, x1, y1]
 
 
 def _ranges(numbers: list[int], shown: int = 4) -> str:

@@ -21,8 +21,8 @@ from .arrays import DiskArray
 from .errors import GeometryError
 from .flow import FlowSet, PairFlow
 from .keyframes import window_starts
+from .memory import release_memory
 from .model import ClipInputs, FlowCamModel, induced_flow_residual
-from .workspace import release_memory
 
 
 def model_resolution(checkpoint) -> int:

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import os
 
-from .workspace import file_identity, settings_hash, single_heap
+from .memory import single_heap
+from .workspace import file_identity, settings_hash
 
 _THREADS: dict = {"count": None}  # set by configure_threads
 _MODELS: dict = {}  # the checkpoint this process loaded last: {(identity, device): Checkpoint}
@@ -63,7 +64,7 @@ def configured_threads() -> int | None:
 def configure_threads(count: int | None) -> int:
     """CPU threads for OpenCV, numpy's BLAS and the OpenMP pools loaded so far, torch (when it
     loads) and Ceres; returns the count. Also keeps the threads' allocations in one heap (see
-    `workspace.single_heap`)."""
+    `memory.single_heap`)."""
     import cv2
     from threadpoolctl import threadpool_info, threadpool_limits
 
@@ -83,7 +84,7 @@ def settle_long_lived() -> None:
     """Exempt what lives as long as the process — the libraries imported by now (torch's
     hundreds of thousands of objects among them) and the cached model — from later garbage
     collections (`gc.freeze` after one last collection), so that each collection between stages
-    (`workspace.release_memory`) scans only what the run made since. Those objects are still
+    (`memory.release_memory`) scans only what the run made since. Those objects are still
     freed by reference counting; only a reference cycle among them would outlive its use."""
     import gc
 

@@ -164,6 +164,9 @@ def scene_fields(keyframes, settings: dict, inference, reconstruction, maps, mat
             # the picture inside letterbox or pillarbox bars, where the motion was measured: x0, y0, x1, y1
             # in source pixels (None: no bars)
             "picture": keyframes.choice.get("picture"),
+            # the source pixels the images and camera show, x0, y0, x1, y1: the picture cropped inside
+            # its bars (None: the whole frame, or --keep-bars)
+            "crop": keyframes.crop,
             "static": keyframes.static,
             "blank_frames": keyframes.blank_frames,
         },

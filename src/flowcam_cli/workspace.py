@@ -26,7 +26,6 @@ from __future__ import annotations
 import contextlib
 import errno
 import fcntl
-import functools
 import hashlib
 import json
 import os
@@ -39,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import ConfigError, ExportError, FlowcamError, InputError
+from .memory import release_memory
 
 MARKER = ".flowcam.json"
 LOCK = ".flowcam.lock"
@@ -83,6 +83,13 @@ def tuning(default):
     return field(default=default, metadata={"tuning": True})
 
 
+def added_option(default):
+    """A flag added to a stage after results were made with it: at its default it does not count
+    in the stage's key, so those results keep their stage keys (`finetune` reads their input as
+    unchanged). A result's settings list it like any flag."""
+    return field(default=default, metadata={"added": True})
+
+
 def flag_values(options) -> dict:
     """An options dataclass's values as the settings of a result: every flag, and the tuning
     constants that differ from their defaults (Paths as strings)."""
@@ -98,7 +105,10 @@ def flag_values(options) -> dict:
 def stage_key(name: str, version: int, options, *inputs) -> str:
     """The key of a stage's result: its name, VERSION, options (a dataclass, or None) and the keys
     or identities of what it reads. A resumed run reuses a result only under the same key."""
-    return settings_hash(name, version, None if options is None else asdict(options), *inputs)
+    if options is not None:
+        added = {f.name: f.default for f in fields(options) if f.metadata.get("added")}
+        options = {k: v for k, v in asdict(options).items() if k not in added or v != added[k]}
+    return settings_hash(name, version, options, *inputs)
 
 
 def file_identity(path: str | Path | None) -> dict | None:
@@ -144,38 +154,6 @@ def parse_size(text: str | None) -> int | None:
         raise ConfigError(f"{text!r} is not a memory size", "write e.g. 4G, 1500M or 800MiB")
     value, prefix, _ = match.groups()
     return int(float(value) * 1024 ** " kmgt".index(prefix or " "))
-
-
-@functools.lru_cache(maxsize=1)
-def _glibc():
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL(None)
-        return libc if hasattr(libc, "mallopt") and hasattr(libc, "malloc_trim") else None
-    except OSError:  # not glibc (macOS, musl): nothing to tune
-        return None
-
-
-def single_heap() -> None:
-    """One malloc arena for all threads. With one per thread (glibc's default), the network's
-    worker threads now and then left 200-350 MB of freed blocks in their own heaps, peaks that
-    `--max-memory` cannot plan for (benchmarks/README.md, "Memory")."""
-    libc = _glibc()
-    if libc is not None:
-        libc.mallopt(-8, 1)  # M_ARENA_MAX
-
-
-def release_memory() -> None:
-    """Hand back what a stage (or a network window) freed: a collection, then glibc's trim of
-    the freed blocks it keeps for reuse (measured: 40-250 MB back after a network window).
-    Called between stages, so that each peak starts from what is in use."""
-    import gc
-
-    gc.collect()
-    libc = _glibc()
-    if libc is not None:
-        libc.malloc_trim(0)
 
 
 # -- the marker -----------------------------------------------------------------------------

@@ -133,7 +133,7 @@ def run_poses(video_path: Path, out: Path, options: PosesOptions, reporter: Repo
     started = time.perf_counter()
     options.check()
     source = video.FrameSource(video_path)
-    given = options.inference.given_intrinsics(source.info)
+    options.inference.given_intrinsics(source.info)  # bad intrinsics are refused before the heavy work
     configure_threads(options.threads)
     folder = OutputFolder(Path(out), SCENE, settings=options.result_key(video_path), overwrite=options.overwrite,
                           resume=options.resume,
@@ -151,7 +151,8 @@ def run_poses(video_path: Path, out: Path, options: PosesOptions, reporter: Repo
                 f"only {len(keyframes)} keyframes could be chosen from {keyframes.frames_in_range} frames; poses "
                 "need at least 3", "use a longer clip, or lower --flow-target (or --stride 1) to take more frames")
         original = (source.info.width, source.info.height)
-        size_out = options.export.written_size(keyframes.working_size, original)
+        given = options.inference.given_intrinsics(source.info, keyframes.choice.get("picture"))
+        size_out = options.export.written_size(keyframes.working_size, keyframes.shown_size)
         written_frames = len(keyframes) if not options.frames.wanted else \
             max(len(keyframes), -(-keyframes.frames_in_range // options.frames.every))
         folder.check_free_space(disk_estimate(written_frames, keyframes.working_size, size_out),
@@ -161,7 +162,8 @@ def run_poses(video_path: Path, out: Path, options: PosesOptions, reporter: Repo
                               file_identity(options.flow.flow_weights)),
             lambda path: run_flow(keyframes.images, estimator, path, reporter, workers=threads(),
                                   picture=keyframes.working_picture()), FlowSet.load)
-        working_given = None if given is None else video.scale_intrinsics(given, original, keyframes.working_size)
+        working_given = None if given is None else video.scale_intrinsics(
+            keyframes.shown_intrinsics(given), keyframes.shown_size, keyframes.working_size)
         inference = stages.run(
             "inference", stage_key("inference", inference_stage.VERSION, options.inference, stages.key("flow"),
                                    model_identity(options.inference.model), working_given),
@@ -190,9 +192,9 @@ def run_poses(video_path: Path, out: Path, options: PosesOptions, reporter: Repo
         tick = time.perf_counter()
         wanted = sorted(set(keyframes.indices) | set(frames.indices if frames else []))
         if options.export.image_size == "original":
-            images = (f.image for f in source.frames(frame_range, only=set(wanted)))
+            images = (keyframes.shown(f.image) for f in source.frames(frame_range, only=set(wanted)))
         elif frames:
-            images = (video.resize(f.image, keyframes.working_size) for f in source.frames(frame_range, only=set(wanted)))
+            images = (keyframes.to_working(f.image) for f in source.frames(frame_range, only=set(wanted)))
         else:
             images = (keyframes.images[k] for k in range(len(keyframes)))
         files = None
@@ -260,8 +262,8 @@ def _inference(folder: OutputFolder, path: Path, keyframes: KeyframeSet, flows: 
     """The network's stage, with the test-time adaptation `--finetune-steps` asks for (its weights
     are kept in the result, for `render`)."""
     from ..inference import run_inference
+    from ..memory import release_memory
     from ..network import NetworkClips
-    from ..workspace import release_memory
 
     checkpoint, device = load_model(options.inference.model, options.device)
     clips = NetworkClips(keyframes.images, flows, checkpoint, device)
