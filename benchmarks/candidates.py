@@ -79,7 +79,7 @@ def run(seq: dict, out: Path, known: bool, held_out_share: float, config: str = 
     are no flags; `model`: another checkpoint than the shipped one) and every start's row."""
     from flowcam_cli.commands.poses import PosesOptions, run_poses
     from flowcam_cli.errors import FlowcamError
-    from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
+    from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory, result_frame_numbers
     from flowcam_cli.summary import Summary
 
     flags = {**CONFIGS[config](held_out_share), "overwrite": True, **({"model": model} if model else {})}
@@ -94,6 +94,8 @@ def run(seq: dict, out: Path, known: bool, held_out_share: float, config: str = 
     summary = Summary.read(out)
     truth = read_trajectory(seq["seq_dir"])
     details = summary.refinement.details
+    number = result_frame_numbers(out)  # as the referee numbers the images (not always their positions)
+    indices = [number[name] for name in summary.images]
     rows = []
     with np.load(out / "work" / "reconstruction" / "candidates.npz") as cameras:
         for key in cameras.files:
@@ -101,14 +103,14 @@ def run(seq: dict, out: Path, known: bool, held_out_share: float, config: str = 
             world = cameras[key]
             start = details["starts"].get(name, {})
             held = start.get("held_out") or {}
-            estimate = {i: m for i, m in zip(summary.indices, world) if np.isfinite(m).all()}
+            estimate = {i: m for i, m in zip(indices, world) if np.isfinite(m).all()}
             metrics = evaluate_trajectory(estimate, truth)
             rows.append({"start": name, "ate_pct": metrics["ate_pct_path"],
                          "held_out_share": held.get("within_px_share"), "held_out_median_px": held.get("median_px"),
                          "observations_kept": start.get("observations_kept")})
     final = evaluate_trajectory(read_trajectory(out), truth)["ate_pct_path"]
     return {"rows": rows, "final_ate_pct": final, "chosen": summary.refinement.start, "choice": details.get("choice"),
-            "keyframes": summary.frames_total, "indices": list(summary.indices), "seconds": seconds,
+            "keyframes": summary.frames_total, "indices": indices, "seconds": seconds,
             "verdict": summary.overall,
             "depth_verdict": summary.depth_verdict.overall if summary.depth_verdict else None,
             "timings_s": summary.timings_s}
@@ -154,7 +156,8 @@ def colmap_side(seq: dict, work: Path, known: bool, runs: int, keyframes: list[i
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sequences", nargs="+", default=None, help="names in ../shared/data or synthetic kinds")
+    parser.add_argument("--sequences", nargs="+", default=None,
+                        help="names in ../shared/data (NAME@N: its every N-th frame) or synthetic kinds")
     parser.add_argument("--no-intrinsics", action="store_true", help="run without the true intrinsics")
     parser.add_argument("--runs", type=int, default=1, help="runs per sequence (the adjustment varies between runs)")
     parser.add_argument("--held-out-share", type=float, default=0.2, help="of the feature tracks, held out to score by")

@@ -156,9 +156,25 @@ def encode_video(frames: list[Path], path: Path, fps: float) -> Path:
 def prepare_sequence(name: str, work: Path, source: str = "frames") -> dict:
     """Sequence folder, the frames COLMAP reads and flowcam's input (`source` "frames": the
     sequence's frames folder; "video": the mp4 encoded from it and, for COLMAP, its decoded
-    frames), intrinsics and notes."""
+    frames), intrinsics and notes. `NAME@N`: every N-th frame of a shared sequence (faster motion,
+    its frame numbers kept), flowcam reading a folder of links to them."""
     kind = name[len("synthetic_"):] if name.startswith("synthetic_") else name
     notes = []
+    base, _, every = name.partition("@")
+    if every and (SHARED / base / "gt_poses.txt").exists():  # NAME@N: every N-th frame, faster motion
+        if source != "frames":
+            raise SystemExit(f"{name}: a sequence's every N-th frame is read as frames only")
+        seq = prepare_sequence(base, work)
+        frames = seq["frames"][::int(every)]
+        frames_dir = work / "sequences" / name / "frames"  # flowcam's input: links to those frames
+        frames_dir.mkdir(parents=True, exist_ok=True)
+        for f in frames:
+            if not (frames_dir / f.name).exists():
+                (frames_dir / f.name).symlink_to(f.resolve())
+        in_range = {int(re.findall(r"\d+", f.stem)[-1]) for f in frames}
+        return {**seq, "name": name, "frames_dir": frames_dir, "frames": frames, "n_frames": len(frames),
+                "n_gt": len(gt_indices(seq["seq_dir"]) & in_range), "fps": seq["fps"] / int(every),
+                "flowcam_input": frames_dir, "notes": seq["notes"] + [f"every {every}th frame"]}
     if (SHARED / name / "gt_poses.txt").exists():
         seq_dir = SHARED / name
         undist = seq_dir / "frames_undistorted"
@@ -650,8 +666,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sequences", nargs="+", metavar="NAME",
-                        help="shared sequence names and/or synthetic kinds (forward, orbit, pan, shake, handheld, "
-                             "curve; 'synthetic_' prefix optional). Default: all shared + every synthetic kind")
+                        help="shared sequence names (NAME@N: its every N-th frame) and/or synthetic kinds (forward, "
+                             "orbit, pan, shake, handheld, curve; 'synthetic_' prefix optional). Default: all shared "
+                             "+ every synthetic kind")
     parser.add_argument("--colmap-size", type=int, default=640, help="long side of COLMAP's images (default 640)")
     parser.add_argument("--skip-colmap", action="store_true")
     parser.add_argument("--colmap-mappers", nargs="+", default=["incremental", "global"],

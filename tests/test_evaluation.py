@@ -90,6 +90,24 @@ def test_read_trajectory_folders(tmp_path):
     assert_same_trajectory(ev.read_trajectory(tmp_path / "text"), other)
 
 
+def test_a_results_images_are_numbered_as_the_referee_numbers_them(tmp_path):
+    """An image folder of every fourth frame (000000, 000004, …): the result's images are its
+    keyframes 0, 1, 2, … of the folder, and are scored by the numbers in their names, as
+    trajeval scores them; names that carry no distinct number keep their source frame numbers."""
+    import json
+
+    gt = random_trajectory(6, seed=3)
+    traj = {4 * k: m for k, m in gt.items()}
+    out = tmp_path / "out"
+    write_colmap(out / "sparse" / "0", traj)
+    names = [f"frame_{k:06d}.png" for k in sorted(traj)]
+    (out / "summary.json").write_text(json.dumps({"images": names, "keyframes": {"indices": list(range(6))}}))
+    assert_same_trajectory(ev.read_trajectory(out), traj)
+    (out / "summary.json").write_text(json.dumps({"images": ["a.png", "b2.png", "c2.png"],
+                                                  "keyframes": {"indices": [0, 3, 5]}}))
+    assert ev.result_frame_numbers(out) == {"a.png": 0, "b2.png": 3, "c2.png": 5}
+
+
 @pytest.mark.parametrize("content, match", [
     (None, "does not exist"),
     ("1 2 3 4 5\n", r"\[5\] numbers"),

@@ -89,7 +89,8 @@ def test_image_folders_keep_their_names_and_exif(tmp_path):
         assert (out / "images" / name).read_bytes() == (folder / name).read_bytes()  # copied: EXIF and all
     rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
     assert sorted(im.name for im in rec.images.values()) == sorted(names)
-    assert sorted(read_trajectory(out)) == summary["keyframes"]["indices"]  # numbered by position, not name
+    numbers = sorted(int(n[len("IMG_"):-len(".JPG")]) for n in names)  # as the referee numbers them: by name
+    assert sorted(read_trajectory(out)) == numbers and numbers[:2] == [1000, 1014]
 
 
 def test_a_rotated_jpeg_is_written_upright_with_its_exif(tmp_path):

@@ -268,8 +268,8 @@ def test_a_picture_in_wide_bars_gets_the_keyframes_of_a_video_of_its_crop(tmp_pa
                               KeyframeOptions(), tmp_path / "b", Reporter())
     x0, y0, x1, y1 = barred.crop
     assert y0 == 0 and y1 == 72 and 80 < x0 < 85 and 171 < x1 < 176  # inside the picture, a pixel or two in
-    cropped = decode_keyframes(video.FrameSource(write_folder(tmp_path / "crop", [f[:, x0 - 80:x1 - 80] for f in frames])),
-                               KeyframeOptions(), tmp_path / "c", Reporter())
+    crop = write_folder(tmp_path / "crop", [f[:, x0 - 80:x1 - 80] for f in frames])
+    cropped = decode_keyframes(video.FrameSource(crop), KeyframeOptions(), tmp_path / "c", Reporter())
     assert barred.indices == cropped.indices and len(barred) >= 6
     assert barred.choice["motion_fraction"] == cropped.choice["motion_fraction"]  # measured on the same thumbnails
     assert all(np.array_equal(barred.images[k], cropped.images[k]) for k in range(len(barred)))

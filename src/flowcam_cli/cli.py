@@ -294,7 +294,8 @@ def poses(
     with _errors(verbose):
         options = poses_options(
             start=start, end=end, max_frames=max_frames, resolution=resolution, stride=stride,
-            flow_target=flow_target, keep_bars=keep_bars, flow=flow, flow_preset=flow_preset, flow_weights=flow_weights, focal=focal, fov=fov,
+            flow_target=flow_target, keep_bars=keep_bars, flow=flow, flow_preset=flow_preset,
+            flow_weights=flow_weights, focal=focal, fov=fov,
             intrinsics=intrinsics, distortion=distortion, camera_model=camera_model, undistort=undistort,
             model=model, device=device, window=window, overlap=overlap,
             refine=refine, init=init, feature_matches=feature_matches,
@@ -407,7 +408,8 @@ def batch(
     reporter = TerminalReporter(quiet)
     with _errors(verbose):
         options = poses_options(start=start, end=end, max_frames=max_frames, resolution=resolution, stride=stride,
-                                flow_target=flow_target, keep_bars=keep_bars, focal=focal, fov=fov, model=model, refine=refine,
+                                flow_target=flow_target, keep_bars=keep_bars, focal=focal, fov=fov, model=model,
+                                refine=refine,
                                 image_size=image_size, image_names=image_names, dense_depth=dense_depth,
                                 depth_size=depth_size, downscales=downscales, frames=frames, every=every,
                                 max_memory=max_memory, device=device)

@@ -128,18 +128,25 @@ def _colmap_model_dir(folder: Path) -> Path | None:
     return None
 
 
-def _flowcam_frame_numbers(folder: Path) -> dict[str, int] | None:
-    """Image name → source frame number, from a flowcam result's summary.json (image-folder
-    results keep their source file names, whose digits need not be frame numbers)."""
+def result_frame_numbers(folder: Path) -> dict[str, int] | None:
+    """Image name → frame number of a flowcam result's images, as the referee
+    (../shared/tools/trajeval.py) numbers them: the last number in each name. Only where the names
+    do not all carry a distinct number (an image folder's own file names need not) the source
+    frame number from summary.json; None: no summary."""
     import json
+    import re
 
     try:
         summary = json.loads((folder / "summary.json").read_text())
         frames = summary.get("frames") or {}  # --frames all: the frames registered beside the keyframes
-        return dict(zip(summary["images"], summary["keyframes"]["indices"])) | dict(
+        numbers = dict(zip(summary["images"], summary["keyframes"]["indices"])) | dict(
             zip(frames.get("images", []), frames.get("indices", [])))
     except (OSError, ValueError, KeyError, TypeError):
         return None
+    digits = [re.findall(r"\d+", Path(name).stem) for name in numbers]
+    if all(digits) and len({int(d[-1]) for d in digits}) == len(digits):
+        return {name: int(d[-1]) for name, d in zip(numbers, digits)}
+    return numbers
 
 
 def estimated_frame_count(path: str | Path) -> int | None:
@@ -170,7 +177,7 @@ def read_trajectory(path: str | Path) -> dict[int, np.ndarray]:
 
     Folders: a sequence folder (``gt_poses.txt``), then a COLMAP model found in the folder,
     ``sparse/0`` or ``sparse`` (so our output folder prefers ``sparse/0``; a flowcam result's
-    images are numbered by its summary), then ``trajectory_frames.tum``. Files: TUM (8 columns)
+    images numbered by `result_frame_numbers`), then ``trajectory_frames.tum``. Files: TUM (8 columns)
     or KITTI (12 columns), told apart by content.
     """
     path = Path(path)
@@ -179,7 +186,7 @@ def read_trajectory(path: str | Path) -> dict[int, np.ndarray]:
             return read_tum(path / "gt_poses.txt")
         model_dir = _colmap_model_dir(path)
         if model_dir is not None:
-            return read_world_from_cam(model_dir, _flowcam_frame_numbers(path))
+            return read_world_from_cam(model_dir, result_frame_numbers(path))
         for name in ("trajectory_frames.tum", "trajectory.tum"):  # the second: older flowcam results
             if (path / name).is_file():
                 return read_tum(path / name)
