@@ -164,6 +164,8 @@ def prepare_sequence(name: str, work: Path, source: str = "frames") -> dict:
     if every and (SHARED / base / "gt_poses.txt").exists():  # NAME@N: every N-th frame, faster motion
         if source != "frames":
             raise SystemExit(f"{name}: a sequence's every N-th frame is read as frames only")
+        if not every.isdigit() or int(every) < 1:
+            raise SystemExit(f"{name}: NAME@N takes a whole number N >= 1 (every N-th frame)")
         seq = prepare_sequence(base, work)
         frames = seq["frames"][::int(every)]
         frames_dir = work / "sequences" / name / "frames"  # flowcam's input: links to those frames
@@ -174,7 +176,7 @@ def prepare_sequence(name: str, work: Path, source: str = "frames") -> dict:
         in_range = {int(re.findall(r"\d+", f.stem)[-1]) for f in frames}
         return {**seq, "name": name, "frames_dir": frames_dir, "frames": frames, "n_frames": len(frames),
                 "n_gt": len(gt_indices(seq["seq_dir"]) & in_range), "fps": seq["fps"] / int(every),
-                "flowcam_input": frames_dir, "notes": seq["notes"] + [f"every {every}th frame"]}
+                "flowcam_input": frames_dir, "notes": seq["notes"] + [f"one frame in {every}"]}
     if (SHARED / name / "gt_poses.txt").exists():
         seq_dir = SHARED / name
         undist = seq_dir / "frames_undistorted"
