@@ -38,7 +38,8 @@ def test_two_unrelated_shots_become_two_models(tmp_path):
     """An orbit in one scene, then a cut to a forward walk in another: nothing joins them, so
     they are written as sparse/0 and sparse/1, each right in its own frame, and the run says so
     (weak, never good). Before, the few flow pixels that passed the consistency test across the
-    cut glued the two into one model called good."""
+    cut glued the two into one model called good. No track joins the shots, so the network's
+    start, which could only join what tracks join, is not run."""
     a = synthetic.render_sequence("orbit", "room", n_frames=30, width=192, height=144, seed=12, motion_scale=1.5)
     b = synthetic.render_sequence("forward", "ground", n_frames=30, width=192, height=144, seed=3)
     path = write_video(tmp_path / "two.mp4", list(a.images) + list(b.images), fps=15.0)
@@ -46,6 +47,8 @@ def test_two_unrelated_shots_become_two_models(tmp_path):
     summary = poses(path, out, intrinsics=known_intrinsics(a), resolution=96, **GEOMETRY_ONLY)
     assert summary["verdict"]["overall"] == "weak"
     assert any("came apart into 2 pieces" in w for w in summary["warnings"])
+    refinement = summary["refinement"]  # no track crosses the cut: the network's start could not join the pieces
+    assert refinement["pieces_no_track_joins"] == 2 and list(refinement["starts"]) == ["global"]
     models = summary["models"]
     assert [m["folder"] for m in models] == ["sparse/0", "sparse/1"] and not (out / "sparse" / "2").exists()
     truth = {i: (a.world_from_cam[i] if i < 30 else b.world_from_cam[i - 30]) for i in range(60)}

@@ -15,8 +15,9 @@ FlowCam composes frame-to-frame poses, so it drifts. This stage runs in three ph
    (`adjustment.sparse_model`); only where it fails (a keyframe unplaced, pieces, weak
    keyframes) or the intrinsics are unknown and the feature tracks do not settle the camera
    (`verdict.camera_settled`), the global mapper over flow and features (windows past
-   `max_global_keyframes`) and the network's chained poses (across broken pairs re-localised by
-   PnP on verified feature matches lifted with the network's depth: `bridged`). The first start
+   `max_global_keyframes`) and, where that one has doubts too, the network's chained poses
+   (across broken pairs re-localised by PnP on verified feature matches lifted with the
+   network's depth: `bridged`; not for pieces that no track joins, `track_pieces`). The first start
    (PREFERENCE: all tracks adjusted first) not worse on the held-out tracks than the best beyond
    the score's noise is chosen (`heldout.choose`), so never worse by it than COLMAP's own answer.
    With unknown intrinsics (and `focal_from="features"`) the camera comes from an adjustment of
@@ -391,6 +392,12 @@ def bridged(prepared: PreparedTracks, inputs: ReconstructionInputs) -> np.ndarra
 # -- 2. the starts ----------------------------------------------------------------------------
 
 
+def track_pieces(tracks: Tracks, frames: int) -> int:
+    """How many pieces the tracks hold the keyframes in (joined by at least MIN_COVISIBLE[1]
+    points, as `find_pieces` joins a model's): no adjustment of them gives fewer."""
+    return len(connected_pieces(tracks.point, tracks.frame, frames, MIN_COVISIBLE[1]))
+
+
 def adjust_start(prepared: PreparedTracks, views: Views, options: ReconstructionOptions, world: np.ndarray,
                  camera, advance, init: str = "depth"):
     """One start's adjustment (`adjustment.sparse_model`: the model, its figures, whether it is
@@ -494,8 +501,11 @@ def run_starts(prepared: PreparedTracks, inputs: ReconstructionInputs, options: 
             with reporter.stage("bundle adjustment", total=total) as advance:
                 starts["global"] = adjust_start(prepared, views, options, world, mapped, advance, init="triangulate")
             reasons = mapper_doubts(starts["global"][0], starts["global"][2], frames)
-            if len(report.get("models", [])) > 1:  # our tracks may join what it left apart
-                reasons.append(f"the global mapper placed the keyframes in {len(report['models'])} pieces")
+            pieces = len(report.get("models", []))
+            if pieces > 1 and track_pieces(prepared.all_tracks, frames) < pieces:  # ours may join what it left apart
+                reasons.append(f"the global mapper placed the keyframes in {pieces} pieces")
+            elif pieces > 1:  # a cut no track crosses: no adjustment joins the pieces, the network's start neither
+                stats["pieces_no_track_joins"] = pieces
             if report.get("filled_from_network"):
                 reasons.append(f"{len(report['filled_from_network'])} keyframe(s) no window of the global mapper "
                                "placed started from the network's motion")
