@@ -29,7 +29,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from flowcam_cli.colmap import read_world_from_cam
+from flowcam_cli.colmap import frame_index_from_name, read_world_from_cam
 from flowcam_cli.errors import ExportError, InputError
 
 # The keys of `evaluate_trajectory`'s result that the referee prints too (JSON-ready values).
@@ -134,7 +134,6 @@ def result_frame_numbers(folder: Path) -> dict[str, int] | None:
     do not all carry a distinct number (an image folder's own file names need not) the source
     frame number from summary.json; None: no summary."""
     import json
-    import re
 
     try:
         summary = json.loads((folder / "summary.json").read_text())
@@ -143,10 +142,11 @@ def result_frame_numbers(folder: Path) -> dict[str, int] | None:
             zip(frames.get("images", []), frames.get("indices", [])))
     except (OSError, ValueError, KeyError, TypeError):
         return None
-    digits = [re.findall(r"\d+", Path(name).stem) for name in numbers]
-    if all(digits) and len({int(d[-1]) for d in digits}) == len(digits):
-        return {name: int(d[-1]) for name, d in zip(numbers, digits)}
-    return numbers
+    try:
+        by_name = {name: frame_index_from_name(name) for name in numbers}
+    except InputError:  # a name without a number
+        return numbers
+    return by_name if len(set(by_name.values())) == len(by_name) else numbers
 
 
 def estimated_frame_count(path: str | Path) -> int | None:

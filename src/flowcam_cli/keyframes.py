@@ -558,16 +558,11 @@ class KeyframeSet:
     @property
     def shown_size(self) -> tuple[int, int]:
         """(width, height) in source pixels of what the images show: the crop, or the whole frame."""
-        if self.crop:
-            return self.crop[2] - self.crop[0], self.crop[3] - self.crop[1]
-        return self.source["width"], self.source["height"]
+        return crop_size(self.crop, (self.source["width"], self.source["height"]))
 
     def shown(self, image: np.ndarray) -> np.ndarray:
         """A source frame as the images show it (the crop), at its own resolution."""
-        if not self.crop:
-            return image
-        x0, y0, x1, y1 = self.crop
-        return image[y0:y1, x0:x1]
+        return crop_image(image, self.crop)
 
     def to_working(self, image: np.ndarray) -> np.ndarray:
         """A source frame as a working image: cropped, then resized to the working size."""
@@ -658,7 +653,7 @@ def decode_keyframes(source: video.FrameSource, options: KeyframeOptions, folder
             warnings.append(f"{bars}: the picture alone is used and written, cropped to x {crop[0]}-{crop[2]}, "
                             f"y {crop[1]}-{crop[3]} (the camera's principal point in the crop's pixels; --keep-bars "
                             "keeps the whole frame)")
-            own = video.working_size(crop[2] - crop[0], crop[3] - crop[1], THUMBNAIL_LONG_SIDE)
+            own = video.working_size(*crop_size(crop), THUMBNAIL_LONG_SIDE)
             if max(x1 - x0, y1 - y0) < REDO_THUMBNAILS * max(own):  # the choice sees the crop as a video of it would
                 thumbs = _thumbnails(source, frame_range, usable, crop, own, folder, reporter)
                 x0, y0, x1, y1 = 0, 0, *own
@@ -679,16 +674,14 @@ def decode_keyframes(source: video.FrameSource, options: KeyframeOptions, folder
             sharper_by=options.sharper_by,
         )
     chosen = [usable[p] for p in choice.positions]
-    shown = (info.width, info.height) if crop is None else (crop[2] - crop[0], crop[3] - crop[1])
-    size = working_size_for(*shown, options.resolution)
+    size = working_size_for(*crop_size(crop, (info.width, info.height)), options.resolution)
     images = DiskArray.create(array_path(folder, "images"), (len(chosen), size[1], size[0], 3), np.uint8)
     timestamps, names = [], []
     with reporter.stage("load keyframes", total=len(chosen)) as advance:
         for k, frame in enumerate(source.frames(frame_range, only=set(chosen))):
             if frame.index != chosen[k]:
                 break
-            image = frame.image if crop is None else frame.image[crop[1]:crop[3], crop[0]:crop[2]]
-            images.write(k, video.resize(image, size))
+            images.write(k, video.resize(crop_image(frame.image, crop), size))
             timestamps.append(frame.timestamp_s)
             names.append(frame.name)
             advance(1)
@@ -724,19 +717,28 @@ def _source_box(box: tuple[int, int, int, int], thumb_size: tuple[int, int], siz
 def _thumbnails(source: video.FrameSource, frame_range, usable: list[int], crop: list[int], size: tuple[int, int],
                 folder: Path, reporter) -> DiskArray:
     """The usable frames' thumbnails again, of the crop at `size` (a second pass over the input)."""
-    x0, y0, x1, y1 = crop
     thumbs = DiskArray.create(array_path(folder, "picture_thumbnails"), (len(usable), size[1], size[0]), np.uint8)
     with reporter.stage("decode the picture", total=len(usable)) as advance:
         k = 0
         for frame in source.frames(frame_range, only=set(usable)):
             if k == len(usable) or frame.index != usable[k]:
                 break
-            thumbs.write(k, video.to_gray(video.resize(frame.image[y0:y1, x0:x1], size)))
+            thumbs.write(k, video.to_gray(video.resize(crop_image(frame.image, crop), size)))
             k += 1
             advance(1)
     if k != len(usable):
         raise InputError(f"{source.path} changed while reading: {len(usable)} frames, then {k}")
     return thumbs
+
+
+def crop_size(crop: list[int] | None, size: tuple[int, int] | None = None) -> tuple[int, int]:
+    """(width, height) of a crop (x0, y0, x1, y1, the end exclusive); None: the whole `size`."""
+    return size if crop is None else (crop[2] - crop[0], crop[3] - crop[1])
+
+
+def crop_image(image: np.ndarray, crop: list[int] | None) -> np.ndarray:
+    """The pixels of `image` inside a crop (a view, no copy); None: the whole image."""
+    return image if crop is None else image[crop[1]:crop[3], crop[0]:crop[2]]
 
 
 def crop_inside(box: tuple[int, int, int, int], thumb_size: tuple[int, int], size: tuple[int, int]) -> list[int]:
