@@ -153,6 +153,11 @@ def encode_video(frames: list[Path], path: Path, fps: float) -> Path:
     return path
 
 
+def gt_count(seq_dir: Path, frames: list[Path]) -> int:
+    """How many of `frames` (numbered by the last number in their names) have a ground-truth pose."""
+    return len(gt_indices(seq_dir) & {int(re.findall(r"\d+", f.stem)[-1]) for f in frames})
+
+
 def prepare_sequence(name: str, work: Path, source: str = "frames") -> dict:
     """Sequence folder, the frames COLMAP reads and flowcam's input (`source` "frames": the
     sequence's frames folder; "video": the mp4 encoded from it and, for COLMAP, its decoded
@@ -173,9 +178,8 @@ def prepare_sequence(name: str, work: Path, source: str = "frames") -> dict:
         for f in frames:
             if not (frames_dir / f.name).exists():
                 (frames_dir / f.name).symlink_to(f.resolve())
-        in_range = {int(re.findall(r"\d+", f.stem)[-1]) for f in frames}
         return {**seq, "name": name, "frames_dir": frames_dir, "frames": frames, "n_frames": len(frames),
-                "n_gt": len(gt_indices(seq["seq_dir"]) & in_range), "fps": seq["fps"] / int(every),
+                "n_gt": gt_count(seq["seq_dir"], frames), "fps": seq["fps"] / int(every),
                 "flowcam_input": frames_dir, "notes": seq["notes"] + [f"one frame in {every}"]}
     if (SHARED / name / "gt_poses.txt").exists():
         seq_dir = SHARED / name
@@ -211,12 +215,12 @@ def prepare_sequence(name: str, work: Path, source: str = "frames") -> dict:
     if static:
         notes.append("static")
     fx, fy, cx, cy, w, h = read_intrinsics(seq_dir)
-    in_range = {int(re.findall(r"\d+", f.stem)[-1]) for f in frames}
+    n_gt = gt_count(seq_dir, frames)
     if source == "video":
         frames = decode_video(video_path, frames, work / "decoded" / name)
         notes.append("both read the mp4v video")
     return {"name": name, "seq_dir": seq_dir, "frames_dir": frames_dir, "frames": frames,
-            "n_frames": len(frames), "n_gt": len(gt_indices(seq_dir) & in_range), "fps": fps,
+            "n_frames": len(frames), "n_gt": n_gt, "fps": fps,
             "flowcam_input": video_path if source == "video" else frames_dir, "K": (fx, fy, cx, cy),
             "size": (w, h), "static": static, "notes": notes}
 
