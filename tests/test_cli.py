@@ -80,3 +80,20 @@ def test_help_does_not_import_torch():
     code = "import sys, flowcam_cli.cli; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_the_report_names_the_written_depth_files_sizes(small_result):
+    # the PNGs a consumer loads beside the images are at the image size, the .npy at the maps' own
+    import cv2
+    import numpy as np
+
+    from flowcam_cli.cli import poses_report
+    from flowcam_cli.summary import Summary
+
+    summary = Summary.from_dict(json.loads((small_result / "summary.json").read_text()))
+    stem = summary.images[0].rsplit(".", 1)[0]
+    png = cv2.imread(str(small_result / "depth" / f"{stem}.png"), cv2.IMREAD_UNCHANGED).shape
+    npy = np.load(small_result / "depth" / f"{stem}.npy").shape
+    assert png != npy  # (the small clip's maps are smaller than its images)
+    line = next(line for line in poses_report(small_result, summary).splitlines() if line.strip().startswith("images"))
+    assert f"depth maps {png[1]}x{png[0]} (.png), {npy[1]}x{npy[0]} (.npy)" in line, line

@@ -338,7 +338,8 @@ def poses_report(out: Path, summary) -> str:
         + (f"; {left_out} under {written_points['min_angle_deg']:g}° of triangulation angle not written"
            if left_out else ""),
         f"  images         {summary.written_image_size[0]}x{summary.written_image_size[1]}; depth maps "
-        f"{summary.depth_size[0]}x{summary.depth_size[1]}",
+        f"{summary.written_image_size[0]}x{summary.written_image_size[1]} (.png), "
+        f"{summary.depth_size[0]}x{summary.depth_size[1]} (.npy)",
         f"  time           {summary.timings_s['total']:.1f} s ("
         + ", ".join(f"{name} {value:.1f}" for name, value in summary.timings_s.items() if name != "total")
         + ")",
