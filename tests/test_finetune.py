@@ -70,6 +70,8 @@ def test_finetune_rewrites_the_result_keeps_the_previous_numbers_and_reports_its
     last = np.mean([p["loss"] for p in info["losses"][-2:]])
     assert info["loss_window"] == 2 and info["loss_first"] == pytest.approx(first) and info["loss_last"] == pytest.approx(last)
     assert f"loss {first:.4f} → {last:.4f}, means of the first and last 2 steps" in result.output
+    count = len(before["images"])  # the export's progress counts the images it exported again
+    assert f"export: {count}/{count} (" in result.output, result.output
 
 
 def test_resume_continues_from_the_saved_step(scene):

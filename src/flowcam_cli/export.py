@@ -343,6 +343,8 @@ def export_scene(folder: Path, keyframes, names: list[str], reconstruction, maps
             times=trajectory_times(indices, timestamps, keyframes.source.get("fps")),
             model_working=model, size_out=size_out, world_from_cam=world, pieces=pieces, options=options)
         depth_pngs_at(folder / "depth", names, size_out)  # the PNGs a consumer reads beside the images, at their size
+        if images is None:  # (already there: the stage's count is of the scene written for them)
+            advance(len(names))
         if options.dense_depth:  # of sparse/0
             main = pieces[0]
             shown = [names[k] for k in main]
