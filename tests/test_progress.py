@@ -17,3 +17,18 @@ def test_long_stages_show_progress_with_totals(small_clip, tmp_path):
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert lines["depth"].startswith(f"depth: {summary['frames_total']}/{summary['frames_total']} (")
     assert lines["export"].startswith("export: ") and "\r" not in result.stderr
+
+
+def test_a_stage_that_counts_nothing_says_done_not_zero():
+    import io
+
+    from flowcam_cli.progress import TerminalReporter
+
+    stream = io.StringIO()
+    reporter = TerminalReporter(stream=stream)
+    with reporter.stage("global mapper", total=None):
+        pass
+    with reporter.stage("keyframes", total=None) as advance:
+        advance(7)
+    lines = stream.getvalue().splitlines()
+    assert lines[0].startswith("global mapper: done (") and lines[1].startswith("keyframes: 7 ("), lines
