@@ -9,10 +9,13 @@ import signal
 import subprocess
 import sys
 
+import cv2
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from flowcam_cli.cli import app
+from flowcam_cli.cli import app, poses_report
+from flowcam_cli.summary import Summary
 
 from conftest import QUICK_FLAGS, flowcam, start_flowcam, wait_for
 
@@ -84,12 +87,6 @@ def test_help_does_not_import_torch():
 
 def test_the_report_names_the_written_depth_files_sizes(small_result):
     # the PNGs a consumer loads beside the images are at the image size, the .npy at the maps' own
-    import cv2
-    import numpy as np
-
-    from flowcam_cli.cli import poses_report
-    from flowcam_cli.summary import Summary
-
     summary = Summary.from_dict(json.loads((small_result / "summary.json").read_text()))
     stem = summary.images[0].rsplit(".", 1)[0]
     png = cv2.imread(str(small_result / "depth" / f"{stem}.png"), cv2.IMREAD_UNCHANGED).shape

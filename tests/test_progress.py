@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import io
 import json
+
+from flowcam_cli.progress import TerminalReporter
 
 from conftest import flowcam
 
@@ -20,10 +23,6 @@ def test_long_stages_show_progress_with_totals(small_clip, tmp_path):
 
 
 def test_a_stage_that_counts_nothing_says_done_not_zero():
-    import io
-
-    from flowcam_cli.progress import TerminalReporter
-
     stream = io.StringIO()
     reporter = TerminalReporter(stream=stream)
     with reporter.stage("global mapper", total=None):

@@ -58,8 +58,12 @@ class TerminalReporter(Reporter):
 
         def line(prefix: str) -> str:
             elapsed = time.monotonic() - started
-            done = (f"{state['count']}/{total}" if total else f"{state['count']}" if state["count"]
-                    else "done" if prefix == "done" else "running")  # (a stage that counts nothing)
+            if total:
+                done = f"{state['count']}/{total}"
+            elif state["count"]:
+                done = f"{state['count']}"
+            else:  # a stage that counts nothing
+                done = "done" if prefix == "done" else "running"
             left = ""
             if total and 0 < state["count"] < total and prefix != "done":
                 left = f", about {elapsed / state['count'] * (total - state['count']):.0f} s left"
