@@ -318,6 +318,10 @@ def poses_report(out: Path, summary) -> str:
     written_points = summary.points_written or {}
     left_out = written_points.get("left_out")
     models = summary.models or []
+
+    def size(width_height) -> str:
+        return f"{width_height[0]}x{width_height[1]}"
+
     lines = [
         f"wrote {out}/",
         f"  keyframes      {len(k['indices'])} of {summary.input['frames_in_range']} frames ({k['method']}), "
@@ -337,9 +341,9 @@ def poses_report(out: Path, summary) -> str:
         + (" (bundle adjusted)" if ref.adjusted else "")
         + (f"; {left_out} under {written_points['min_angle_deg']:g}° of triangulation angle not written"
            if left_out else ""),
-        f"  images         {summary.written_image_size[0]}x{summary.written_image_size[1]}; depth maps "
-        f"{summary.written_image_size[0]}x{summary.written_image_size[1]} (.png), "
-        f"{summary.depth_size[0]}x{summary.depth_size[1]} (.npy)",
+        f"  images         {size(summary.written_image_size)}; depth maps "
+        f"{size(summary.consumer_layout.get('depth_png_size', summary.written_image_size))} (.png), "
+        f"{size(summary.depth_size)} (.npy)",
         f"  time           {summary.timings_s['total']:.1f} s ("
         + ", ".join(f"{name} {value:.1f}" for name, value in summary.timings_s.items() if name != "total")
         + ")",
