@@ -7,14 +7,13 @@ import pytest
 
 from flowcam_cli import video
 from flowcam_cli.arrays import DiskArray
+from flowcam_cli.bars import crop_inside, picture_box
 from flowcam_cli.errors import ConfigError, InputError
 from flowcam_cli.keyframes import (
     KeyframeOptions,
     KeyframeSet,
     choose_keyframes,
-    crop_inside,
     decode_keyframes,
-    picture_box,
     select_keyframes,
     window_starts,
     working_size_for,
