@@ -4,6 +4,7 @@ model (frames.py), and what the export writes of them."""
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pycolmap
@@ -16,7 +17,7 @@ from flowcam_cli.errors import ConfigError
 from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
 from flowcam_cli.flow import consistency_mask, consistent_at
 
-from conftest import QUICK, poses
+from conftest import QUICK, poses, same_cameras
 
 
 def test_a_frame_is_registered_against_a_keyframe_on_each_side_or_the_two_nearest():
@@ -220,6 +221,23 @@ def test_every_frame_gets_a_pose_an_image_and_a_depth_map(all_frames, small_clip
     same = {i: read_trajectory(out)[i] for i in summary["keyframes"]["indices"]}
     before = read_trajectory(small_result)
     assert max(np.abs(same[i][:3, 3] - before[i][:3, 3]).max() for i in same) < 1e-6
+
+
+def test_a_keyframe_result_asked_again_for_every_frame_reuses_its_stages(all_frames, small_clip, small_result,
+                                                                         tmp_path):
+    """`--frames all --resume` on a keyframe result computes only what the flag changes (the
+    frames, the depth maps, the export) and writes what a whole run with it writes."""
+    out = tmp_path / "out"
+    shutil.copytree(small_result, out, symlinks=True)
+    summary = poses(small_clip, out, **QUICK, frames="all", dense_depth=True, resume=True)
+    assert {"keyframes", "flow", "inference", "tracks", "reconstruction"} <= set(summary["resumed_stages"])
+    assert "depth" not in summary["resumed_stages"] and "frames" not in summary["resumed_stages"]
+    whole, _ = all_frames
+    assert same_cameras(whole, out, tolerance=1e-9)
+    for name in ("depth", "images"):
+        assert sorted(p.name for p in (out / name).iterdir()) == sorted(p.name for p in (whole / name).iterdir())
+    for depth in (whole / "depth").glob("*.npy"):
+        assert np.array_equal(np.load(depth), np.load(out / "depth" / depth.name)), depth.name
 
 
 def test_the_dense_workspace_holds_every_frame_with_its_depth(all_frames):

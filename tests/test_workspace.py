@@ -284,3 +284,140 @@ def test_a_flag_added_later_keeps_the_stage_keys_of_earlier_results_at_its_defau
     assert stage_key("keyframes", 1, After(keep_bars=True), "video") != stage_key("keyframes", 1, Before(), "video")
     assert stage_key("keyframes", 1, After(resolution=96), "video") == stage_key("keyframes", 1, Before(96), "video")
     assert flag_values(After()) == {"resolution": None, "keep_bars": False}
+
+
+def _stage_run(folder, name: str, key: str, computed: list, *, outside: bool = False):
+    """One stage of a toy run: its result, a file in work/NAME, computed (and named in `computed`)
+    unless a run under the same key finished it."""
+    from flowcam_cli.workspace import Stages
+
+    def compute(path):
+        computed.append(name)
+        (path / "result.txt").write_text(f"{name} {key}")
+        return f"{name} {key}"
+
+    stages = folder if isinstance(folder, Stages) else Stages(folder)
+    return stages.run(name, key, compute, lambda path: (path / "result.txt").read_text(), outside=outside)
+
+
+def test_resume_on_a_complete_result_reuses_the_stages_whose_key_is_unchanged(tmp_path):
+    """A complete result asked again with other settings and --resume: each stage whose key is
+    the same is loaded (hard links: no copy), the others are computed, a stage whose result lies
+    partly outside its work folder is computed again, and stages this run does not run are not
+    in the new result."""
+    from flowcam_cli import workspace
+
+    out = tmp_path / "out"
+    computed: list[str] = []
+    with workspace.OutputFolder(out, "scene", settings="a").open() as folder:
+        stages = workspace.Stages(folder)
+        for name, key in (("one", "k1"), ("two", "k2"), ("old", "k0")):
+            _stage_run(stages, name, key, computed)
+        _stage_run(stages, "maps", "k3", computed, outside=True)
+        folder.commit()
+    assert computed == ["one", "two", "old", "maps"]
+    first = (out / "work" / "one" / "result.txt").stat()
+    computed.clear()
+    folder = workspace.OutputFolder(out, "scene", settings="b", resume=True).open()
+    assert any("complete result" in n and "one" in n for n in folder.notices)
+    with folder:
+        stages = workspace.Stages(folder)
+        assert _stage_run(stages, "one", "k1", computed) == "one k1"
+        assert (folder.work / "one" / "result.txt").stat().st_ino == first.st_ino  # linked, not copied
+        assert _stage_run(stages, "two", "k2 changed", computed) == "two k2 changed"
+        _stage_run(stages, "maps", "k3", computed, outside=True)
+        assert (out / "work" / "two" / "result.txt").read_text() == "two k2"  # the result as it was, meanwhile
+        stages.prune()
+        folder.commit()
+    assert computed == ["two", "maps"] and stages.resumed == ["one"]
+    assert sorted(p.name for p in (out / "work").iterdir()) == ["maps", "one", "two"]  # "old" was not run
+    assert (out / "work" / "two" / "result.txt").read_text() == "two k2 changed"
+
+
+def test_a_failed_run_that_reused_a_complete_results_stages_leaves_it_whole(tmp_path):
+    from flowcam_cli import workspace
+
+    out = tmp_path / "out"
+    with workspace.OutputFolder(out, "scene", settings="a").open() as folder:
+        _stage_run(folder, "one", "k1", [])
+        folder.commit()
+    before = files_of(out)
+    with pytest.raises(RuntimeError), workspace.OutputFolder(out, "scene", settings="b", resume=True).open() as folder:
+        stages = workspace.Stages(folder)
+        _stage_run(stages, "one", "k1", [])
+        raise RuntimeError("a later stage failed")
+    assert files_of(out) == before and (out / "work" / "one" / "result.txt").read_text() == "one k1"
+    assert workspace.is_complete(out, "scene", "a")
+
+
+def test_stages_of_another_flowcam_version_or_an_unfinished_swap_are_not_reused(tmp_path, monkeypatch):
+    """A stage's code may change between versions under the same key, and a result whose swap was
+    interrupted may be half old, half new: neither is reused with other settings."""
+    from flowcam_cli import workspace
+
+    out = tmp_path / "out"
+    with workspace.OutputFolder(out, "scene", settings="a").open() as folder:
+        _stage_run(folder, "one", "k1", [])
+        folder.commit()
+    monkeypatch.setattr(workspace, "_version", lambda: "another")
+    computed: list[str] = []
+    with workspace.OutputFolder(out, "scene", settings="b", resume=True).open() as folder:
+        assert any("nothing to resume" in n for n in folder.notices)
+        _stage_run(folder, "one", "k1", computed)
+        folder.commit()
+    assert computed == ["one"]
+    marker = json.loads((out / workspace.MARKER).read_text())
+    (out / workspace.MARKER).write_text(json.dumps({**marker, "status": "writing"}))
+    computed.clear()
+    with workspace.OutputFolder(out, "scene", settings="c", resume=True, overwrite=True).open() as folder:
+        _stage_run(folder, "one", "k1", computed)
+    assert computed == ["one"]
+
+
+def test_an_interrupted_run_with_other_settings_keeps_only_its_reusable_stages(tmp_path):
+    """--resume on a killed run made with other settings: its stages wholly in their work folders
+    stay (reused where the key matches), the rest of it (a stage that wrote into the export,
+    the export being built) goes; without --resume it all goes, as before."""
+    from flowcam_cli import workspace
+
+    out = tmp_path / "out"
+    folder = workspace.OutputFolder(out, "scene", settings="a").open()
+    stages = workspace.Stages(folder)
+    _stage_run(stages, "one", "k1", [])
+    _stage_run(stages, "maps", "k2", [], outside=True)
+    (folder.partial / "depth").mkdir()
+    (folder.partial / "depth" / "frame_000000.npy").write_bytes(b"half an export")
+    folder._lock.release()  # the run is killed here: its partial result stays
+    computed: list[str] = []
+    folder = workspace.OutputFolder(out, "scene", settings="b", resume=True).open()
+    assert any("other settings" in n and "one" in n for n in folder.notices)
+    assert not (folder.partial / "depth").exists() and not (folder.work / "maps").exists()
+    with folder:
+        stages = workspace.Stages(folder)
+        _stage_run(stages, "one", "k1", computed)
+        _stage_run(stages, "maps", "k2", computed, outside=True)
+        folder.commit()
+    assert computed == ["maps"] and stages.resumed == ["one"]
+
+
+def test_where_hard_links_are_not_possible_a_complete_results_stages_are_computed_again(tmp_path, monkeypatch):
+    """Reuse never copies (the flow of a long video could fill the disk): without hard links the
+    stages are computed again, and the result in DIR is as it was until the new one replaces it."""
+    from flowcam_cli import workspace
+
+    out = tmp_path / "out"
+    with workspace.OutputFolder(out, "scene", settings="a").open() as folder:
+        _stage_run(folder, "one", "k1", [])
+        folder.commit()
+
+    def no_links(self, target):
+        raise OSError(errno.EPERM, "Operation not permitted")
+
+    monkeypatch.setattr(Path, "hardlink_to", no_links)
+    computed: list[str] = []
+    with workspace.OutputFolder(out, "scene", settings="b", resume=True).open() as folder:
+        assert any("nothing to resume" in n for n in folder.notices)
+        assert not (folder.work / "one").exists()
+        _stage_run(folder, "one", "k1", computed)
+        folder.commit()
+    assert computed == ["one"] and (out / "work" / "one" / "result.txt").read_text() == "one k1"

@@ -270,8 +270,9 @@ def poses(
     ] = False,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing result that flowcam wrote "
                                                                 "(files flowcam did not write are never touched).")] = False,
-    resume: Annotated[bool, typer.Option("--resume", help="Continue a run that was killed, from its last complete "
-                                                          "stage (same settings), instead of starting again.")] = False,
+    resume: Annotated[bool, typer.Option("--resume", help="Reuse the finished stages of an earlier run in --out (a "
+                                                          "killed one, or the result there) whose inputs and options "
+                                                          "are unchanged, instead of computing them again.")] = False,
     threads: Threads = None,
     max_memory: MaxMemory = None,
     json_out: JsonOut = False,
@@ -286,7 +287,8 @@ def poses(
     Stages: decode and keyframes, optical flow, the network (intrinsics, feed-forward poses and
     depth), flow tracks, bundle adjustment, depth maps, every frame (with --frames all), export.
     Each stage's result is kept in the output's work area; after a kill, --resume continues from
-    the last complete stage.
+    the last complete stage. With other flags, --resume reuses the stages they do not change: a
+    result asked again with --frames all computes only the frames and the depth maps.
     """
     from .commands.poses import run_poses
 
@@ -355,7 +357,7 @@ def poses_report(out: Path, summary) -> str:
     if summary.verdict is not None and summary.verdict.notes:
         lines.append(f"  network        {'; '.join(summary.verdict.notes)}")
     if summary.resumed_stages:
-        lines.append(f"  resumed        {', '.join(summary.resumed_stages)} from the interrupted run")
+        lines.append(f"  resumed        {', '.join(summary.resumed_stages)} (from the earlier run in this folder)")
     if summary.warnings:
         lines.append(f"  warnings       {len(summary.warnings)} (see summary.json)")
     return "\n".join(lines)

@@ -12,13 +12,20 @@ An output folder DIR that flowcam writes holds, beside the results:
                              A run that fills the disk keeps it (less the stage it was writing)
                              and says how much more room `--resume` needs.
 
+`--resume` with other settings, or on a complete result, reuses the finished stages of that run
+whose key (options, inputs, upstream keys) this run computes again, and computes the rest: the
+stages whose whole result lies in work/<stage>/, written by this flowcam version (a complete
+result's are hard-linked, so it stays whole until this run replaces it).
+
 Everything is built inside DIR and moved into place at the end, so DIR may be a mount point
 (`docker -v $PWD/out:/out`) or a symbolic link (the link stays, its target is filled). A
 result counts as complete only once the marker says so: an interrupted swap is detected.
 
 Large per-frame arrays (keyframes, flow) live on disk as `arrays.DiskArray`s.
 
-Nothing here imports torch: these checks run before the heavy work starts.
+Nothing here imports torch: these checks run before the heavy work starts. The module is longer
+than most: the marker, the lock, the partial run and the stages it reuses are one idea (what may
+be in DIR, and when), read together.
 """
 
 from __future__ import annotations
@@ -124,6 +131,24 @@ def file_identity(path: str | Path | None) -> dict | None:
     return {"path": str(path.resolve()), "size": size, "mtime_ns": stat.st_mtime_ns}
 
 
+def link_tree(source: Path, target: Path, *, copy: bool = True) -> None:
+    """Hard-link every file of `source` into `target` (where links are not possible: copy it, or
+    with `copy=False` raise the OSError): results reused by a new run cost no space and leave the
+    old result whole until it is replaced."""
+    for path in source.rglob("*"):
+        dest = target / path.relative_to(source)
+        if path.is_dir():
+            dest.mkdir(parents=True, exist_ok=True)
+            continue
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            dest.hardlink_to(path)
+        except OSError:
+            if not copy:
+                raise
+            shutil.copy2(path, dest)
+
+
 def folder_bytes(path: Path) -> int:
     total = 0
     for root, _, files in os.walk(path):
@@ -154,6 +179,22 @@ def parse_size(text: str | None) -> int | None:
         raise ConfigError(f"{text!r} is not a memory size", "write e.g. 4G, 1500M or 800MiB")
     value, prefix, _ = match.groups()
     return int(float(value) * 1024 ** " kmgt".index(prefix or " "))
+
+
+def reusable_stages(work: Path) -> list[str]:
+    """The stages under `work` that a run with other settings may reuse where its key for them is
+    theirs: complete, written by this flowcam version (a stage's code may change between versions
+    under the same key), their whole result in their own folder."""
+    out = []
+    for record_file in sorted(work.glob("*/stage.json"), key=lambda p: p.stat().st_mtime_ns):  # in the order run
+        try:
+            record = json.loads(record_file.read_text())
+        except (OSError, ValueError):
+            continue
+        own = record.get("outside_work") is False  # older records lack it: not reused
+        if record.get("complete") and record.get("flowcam_version") == _version() and own:
+            out.append(record_file.parent.name)
+    return out
 
 
 # -- the marker -----------------------------------------------------------------------------
@@ -414,15 +455,52 @@ class OutputFolder:
                 self.resumed = True
                 self.notices.append(f"resuming the interrupted run in {self.shown} (started {run.get('started', '?')})")
                 return
-            size = human_bytes(folder_bytes(self.partial))
-            shutil.rmtree(self.partial)
-            why = "it was made with other settings" if self.resume else "pass --resume to continue one instead"
-            self.notices.append(f"removed the partial results of an interrupted run in {self.shown} ({size}; {why})")
+            kept = self._keep_reusable(self.partial / "work") if self.resume else []
+            if kept:
+                self.notices.append(f"resuming the interrupted run in {self.shown}, which was made with other "
+                                    f"settings: of its finished stages ({', '.join(kept)}), those whose inputs and "
+                                    "options are unchanged are reused")
+            else:
+                size = human_bytes(folder_bytes(self.partial))
+                shutil.rmtree(self.partial)
+                why = "it was made with other settings" if self.resume else "pass --resume to continue one instead"
+                self.notices.append(f"removed the partial results of an interrupted run in {self.shown} "
+                                    f"({size}; {why})")
+        elif self.resume and self.previous is not None and self.previous.get("status") == "complete" \
+                and (self.path / "work").is_dir():
+            for stage in reusable_stages(self.path / "work"):
+                try:  # links only: a copy of the flow of a long video could fill the disk
+                    link_tree(self.path / "work" / stage, self.work / stage, copy=False)
+                except OSError:
+                    shutil.rmtree(self.work / stage, ignore_errors=True)
+            kept = reusable_stages(self.work) if self.work.is_dir() else []
+            if kept:
+                self.resumed = True
+                self.notices.append(f"{self.shown} holds a complete result: of its finished stages "
+                                    f"({', '.join(kept)}), those whose inputs and options are unchanged are reused "
+                                    "(the result stays as it is until this run replaces it)")
+            else:
+                self.notices.append(f"nothing to resume in {self.shown}: starting from the beginning")
         elif self.resume:
             self.notices.append(f"nothing to resume in {self.shown}: starting from the beginning")
-        self.work.mkdir(parents=True)
+        self.work.mkdir(parents=True, exist_ok=True)
         write_json_atomic(run_file, {"settings_hash": self.settings, "pid": os.getpid(),
                                      "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "flowcam_version": _version()})
+
+    def _keep_reusable(self, work: Path) -> list[str]:
+        """An interrupted run made with other settings, kept for `--resume` as far as it can be: its
+        reusable stages (`reusable_stages`) stay, everything else in the partial run goes.
+        Returns the stages kept (none: nothing is removed, the caller removes it all)."""
+        kept = reusable_stages(work) if work.is_dir() else []
+        if kept:
+            self.resumed = True
+            for path in [*(p for p in self.partial.iterdir() if p.name != "work"),
+                         *(p for p in work.iterdir() if p.name not in kept)]:
+                if path.is_dir() and not path.is_symlink():
+                    shutil.rmtree(path)
+                else:
+                    path.unlink()
+        return kept
 
     def check_free_space(self, needed_bytes: float, what: str = "the results") -> None:
         """Refuse to go on when the file system of DIR has less room than `needed_bytes`, less what a
@@ -489,10 +567,13 @@ class OutputFolder:
             return None
         return record if record.get("key") == key and record.get("complete") else None
 
-    def finish_stage(self, name: str, key: str, record: dict | None = None) -> None:
-        """Mark a stage complete (written last, after all of the stage's files)."""
-        write_json_atomic(self.stage_dir(name) / "stage.json", {"stage": name, "key": key, "complete": True,
-                                                                **(record or {})})
+    def finish_stage(self, name: str, key: str, record: dict | None = None, *, outside: bool = False) -> None:
+        """Mark a stage complete (written last, after all of the stage's files). `outside`: some
+        of its result lies outside work/NAME (in the export being built), so only a resumed run
+        with the same settings may reuse it."""
+        write_json_atomic(self.stage_dir(name) / "stage.json", {
+            "stage": name, "key": key, "complete": True, "flowcam_version": _version(), "outside_work": outside,
+            **(record or {})})
 
     def reset_stage(self, name: str) -> Path:
         shutil.rmtree(self.work / name, ignore_errors=True)
@@ -560,8 +641,9 @@ class Stages:
         self.resumed: list[str] = []
         self.keys: dict[str, str] = {}
 
-    def run(self, name: str, key: str, compute, load):
-        """compute(path) → the result, written into path (work/NAME); load(path) reads it back."""
+    def run(self, name: str, key: str, compute, load, *, outside: bool = False):
+        """compute(path) → the result, written into path (work/NAME); load(path) reads it back.
+        `outside`: compute writes part of its result elsewhere (`OutputFolder.finish_stage`)."""
         tick = time.perf_counter()
         self.keys[name] = key
         if self.folder.stage_done(name, key):
@@ -570,10 +652,18 @@ class Stages:
         else:
             with self.guard(name):
                 result = compute(self.folder.reset_stage(name))
-                self.folder.finish_stage(name, key)
+                self.folder.finish_stage(name, key, outside=outside)
             release_memory()
         self.timings[name] = round(time.perf_counter() - tick, 3)
         return result
+
+    def prune(self) -> None:
+        """Remove the work folders of stages this run did not run or load (reused from an
+        earlier run with other settings, they would not belong to this result)."""
+        if self.folder.work.is_dir():
+            for path in self.folder.work.iterdir():
+                if path.is_dir() and path.name not in self.keys:
+                    shutil.rmtree(path)
 
     def guard(self, name: str):
         """A full disk during step `name` becomes the user's error (`OutputFolder.space_error`)."""

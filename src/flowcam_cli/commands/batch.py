@@ -11,10 +11,11 @@ with one path per line, or a .csv file with a `path` column and optional `name` 
 every, downscales, ...).
 
 A result that is complete and was made with the same settings is skipped; a killed one resumes
-from its last complete stage; one that failed in an earlier batch is skipped unless
-`retry_failed`. One failing input never stops the others. Workers (`jobs` processes, or Ray
-tasks) each load the model once and use `threads` cores; by default the cores this process may
-use are shared out so that nothing is oversubscribed. `shard` "i/N" takes every N-th input
+from its last complete stage, and one made with other settings is made again, reusing the stages
+the new settings leave unchanged (`poses --resume`); one that failed in an earlier batch is
+skipped unless `retry_failed`. One failing input never stops the others. Workers (`jobs`
+processes, or Ray tasks) each load the model once and use `threads` cores; by default the cores
+this process may use are shared out so that nothing is oversubscribed. `shard` "i/N" takes every N-th input
 (from the i-th, 1-based) for job arrays; each shard writes its own report.
 """
 

@@ -13,7 +13,6 @@ one's key figures under "previous".
 from __future__ import annotations
 
 import re
-import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,7 +25,7 @@ from ..keyframes import KeyframeSet
 from ..progress import Reporter
 from ..runtime import configure_threads, configured_threads, model_path
 from ..summary import FILE, SCENE, Summary, read_result, scene_fields
-from ..workspace import OutputFolder, Stages, adopt, read_marker, settings_hash
+from ..workspace import OutputFolder, Stages, adopt, link_tree, read_marker, settings_hash
 from .poses import FINETUNE_CHECKPOINT, PosesOptions, estimate_scene, register_all_frames
 
 
@@ -78,21 +77,6 @@ def parse_duration(text: str | None) -> float | None:
         raise ConfigError(f"--time {text!r} is not a duration", "write e.g. 90s, 10m or 1h30m")
     hours, minutes, seconds = (float(g) if g else 0.0 for g in match.groups())
     return hours * 3600 + minutes * 60 + seconds
-
-
-def link_tree(source: Path, target: Path) -> None:
-    """Hard-link (or copy, where links are not possible) every file of `source` into `target`:
-    results reused by a new run cost no space and leave the old result whole until it is replaced."""
-    for path in source.rglob("*"):
-        dest = target / path.relative_to(source)
-        if path.is_dir():
-            dest.mkdir(parents=True, exist_ok=True)
-            continue
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        try:
-            dest.hardlink_to(path)
-        except OSError:
-            shutil.copy2(path, dest)
 
 
 def input_changed(summary: Summary, options: PosesOptions, keyframes_key: str) -> str | None:

@@ -4,7 +4,8 @@
 
 Each stage writes a typed result into the run's work area (DIR/work/ once complete) under a key:
 the hash of its options, its VERSION and the keys of the stages it reads. A killed run restarts
-with `resume` from the last complete stage and gives the same result. torch is imported only
+with `resume` from the last complete stage and gives the same result; with other options, or on
+a complete result, `resume` reuses the stages whose keys they leave unchanged. torch is imported only
 once a stage needs it, so bad input and bad options are reported at once.
 """
 
@@ -167,7 +168,8 @@ def run_poses(video_path: Path, out: Path, options: PosesOptions, reporter: Repo
         inference = stages.run(
             "inference", stage_key("inference", inference_stage.VERSION, options.inference, stages.key("flow"),
                                    model_identity(options.inference.model), working_given),
-            lambda path: _inference(folder, path, keyframes, flows, options, working_given, reporter), Inference.load)
+            lambda path: _inference(folder, path, keyframes, flows, options, working_given, reporter), Inference.load,
+            outside=options.inference.finetune_steps > 0)  # the adapted weights go into the result
         names = export.image_names(keyframes.indices, keyframes.names, keyframes.source["kind"],
                                    options.export.image_names)
         scene = estimate_scene(stages, keyframes, flows, inference, names, options, intrinsics_known=given is not None,
@@ -211,6 +213,7 @@ def run_poses(video_path: Path, out: Path, options: PosesOptions, reporter: Repo
             stages.time("export", tick)
             summary.timings_s = {**stages.timings, "total": round(time.perf_counter() - started, 3)}
             summary.write(folder.partial)
+        stages.prune()
         folder.commit(extra={"summary": FILE})
     return summary
 
@@ -254,7 +257,7 @@ def register(stages: Stages, source, frame_range, keyframes: KeyframeSet, scene,
         return result
 
     return stages.run("frames", stage_key("frames", frames_stage.VERSION, options.frames, stages.key("depth"),
-                                          options.export.image_names), compute, FrameSet.load)
+                                          options.export.image_names), compute, FrameSet.load, outside=True)
 
 
 def _inference(folder: OutputFolder, path: Path, keyframes: KeyframeSet, flows: FlowSet, options: PosesOptions,
@@ -355,6 +358,6 @@ def estimate_scene(stages: Stages, keyframes: KeyframeSet, flows: FlowSet, infer
         return maps
 
     maps = stages.run("depth", stage_key("depth", depth_stage.VERSION, options.depth, stages.key("reconstruction")),
-                      compute_depth, lambda path: DepthMaps.load(path, maps_folder))
+                      compute_depth, lambda path: DepthMaps.load(path, maps_folder), outside=True)
     return Scene(reconstruction, maps, doubts + list(inference.diagnostics.get("warnings", [])) + reconstruction.warnings,
                  features.stats if features is not None else None)
