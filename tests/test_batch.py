@@ -90,6 +90,22 @@ def test_manifest_and_flags_carry_every_frame_and_the_downscales(tmp_path, monke
     assert (chosen.frames.frames, chosen.frames.every, chosen.export.downscales) == ("all", 3, 0)
 
 
+def test_a_batch_asked_again_for_every_frame_reuses_its_stages_and_counts_every_registered_frame(small_clip,
+                                                                                                   tmp_path):
+    """A done result asked again with other settings is made again from the stages they leave
+    unchanged (`poses --resume`), and the report's `registered` counts the frames too."""
+    root = tmp_path / "root"
+    first = runner.invoke(app, ["batch", str(small_clip), "--out", str(root), *BATCH_FLAGS, "--quiet", "--json"])
+    row = json.loads(first.output)["videos"][0]
+    assert row["status"] == "done" and row["registered"] == row["keyframes"] < row["frames"] == 24
+    again = runner.invoke(app, ["batch", str(small_clip), "--out", str(root), *BATCH_FLAGS, "--frames", "all",
+                                "--quiet", "--json"])
+    row = json.loads(again.output)["videos"][0]
+    assert row["status"] == "done" and row["registered"] == 24
+    summary = json.loads((root / row["name"] / "summary.json").read_text())
+    assert {"keyframes", "flow", "inference", "tracks", "reconstruction"} <= set(summary["resumed_stages"])
+
+
 def test_batch_statuses_skip_what_is_done_and_report_everything(videos, tmp_path):
     root = tmp_path / "root"
     first = runner.invoke(app, ["batch", str(videos), "--out", str(root), *BATCH_FLAGS, "--quiet", "--json"])

@@ -407,7 +407,8 @@ def batch(
 ) -> None:
     """Run 'flowcam poses' on many inputs into --out/NAME, with a report.
 
-    Done results (same settings) are skipped, killed ones resume, failed ones are retried only
+    Done results (same settings) are skipped, killed ones resume, those made with other settings
+    are made again from the stages the new ones leave unchanged, failed ones are retried only
     with --retry-failed; one bad input never stops the others; Ctrl-C stops cleanly and a rerun
     continues. Exit code 1 when any input failed."""
     from .commands.batch import BatchOptions, run_batch

@@ -235,7 +235,8 @@ def run_job(job: dict, root: str, options: dict) -> dict:
         poses_options = PosesOptions.from_flags(**{**options, **job.overrides, "overwrite": True, "resume": True})
         summary = run_poses(Path(job.input), out, poses_options, log)
         row.update(status="done", frames=summary.input["frames_in_range"], keyframes=summary.frames_total,
-                   registered=summary.frames_registered, models=len(summary.models), verdict=summary.overall,
+                   registered=summary.frames_registered + (summary.frames or {}).get("registered", 0),
+                   models=len(summary.models), verdict=summary.overall,
                    depth_verdict=summary.depth_verdict.overall if summary.depth_verdict else None, error=None)
         log.line("done")
     except Interrupted as exc:
