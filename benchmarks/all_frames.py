@@ -15,7 +15,9 @@ all-frames run's keyframe cameras, rotations slerped and centres linear in the f
 registering them is worth, and the yardstick for the ATE over all frames, which weights the path
 by frames, not by motion as the keyframes do. Issue 30's
 targets: every frame registered, the ATE over all frames within 10 % of the keyframes' own, the
-time at most 1.5x the keyframe run.
+time at most 1.5x the keyframe run. Last, the keyframe result asked again with `--frames all
+--resume` (which reuses its stages): its time, and how far its cameras are from the all-frames
+run's (largest centre difference, in units of the path's extent).
 """
 
 from __future__ import annotations
@@ -44,7 +46,8 @@ def run(seq: dict, out: Path, flags: dict) -> dict:
     estimate = read_trajectory(out)
     keyframes = set(summary.keyframes["indices"])
     frames = summary.frames or {}
-    return {"seconds": seconds, "ate_pct": evaluate_trajectory(estimate, truth)["ate_pct_path"],
+    return {"seconds": seconds, "ate_pct": evaluate_trajectory(estimate, truth)["ate_pct_path"], "out": str(out),
+            "resumed": summary.resumed_stages,
             "ate_pct_keyframes": evaluate_trajectory({i: m for i, m in estimate.items() if i in keyframes},
                                                      truth)["ate_pct_path"],
             "registered": len(estimate), "keyframes": len(keyframes),
@@ -86,6 +89,21 @@ def interpolated(estimate: dict, keyframes: list[int]) -> dict:
     return out
 
 
+def camera_gap(a: Path, b: Path) -> float:
+    """The largest difference of two results' camera centres, in units of the first's extent
+    (inf where they hold other frames)."""
+    import numpy as np
+
+    from flowcam_cli.evaluation import read_trajectory
+
+    pa, pb = read_trajectory(Path(a)), read_trajectory(Path(b))
+    if pa.keys() != pb.keys():
+        return float("inf")
+    centres = np.array([pa[i][:3, 3] for i in pa])
+    extent = float(np.ptp(centres, axis=0).max()) or 1.0
+    return max(float(np.abs(pa[i][:3, 3] - pb[i][:3, 3]).max()) for i in pa) / extent
+
+
 def warm_up() -> None:
     """The libraries imported and the shipped model loaded before the first timed run (which
     would pay for them alone)."""
@@ -110,26 +128,32 @@ def main() -> int:
     work = work_folder(args.work, "flowcam-all-frames-")
     wanted = {"frames": "all", "every": args.every}
     print("| sequence | keyframe run: registered, ATE % | all frames: registered of asked, ATE % over all "
-          "(over its keyframes) | interpolated instead | time keyframes → all (frames stage) | ratio |")
-    print("|---|---|---|---|---|---|")
+          "(over its keyframes) | interpolated instead | time keyframes → all (frames stage) | ratio | "
+          "asked again with --resume: time (camera gap) |")
+    print("|---|---|---|---|---|---|---|")
     results = {}
     for name in args.sequences:
         seq = prepare_sequence(name, work)
-        runs = {"keyframes": [], "all": []}
+        runs = {"keyframes": [], "all": [], "again": []}
         warm_up()
         for n in range(args.runs):  # the order alternates, so neither side gains from what the other left warm
             for label, flags in (("keyframes", {}), ("all", wanted))[::1 if n % 2 == 0 else -1]:
                 runs[label].append(run(seq, work / name / f"{label}{n}", flags))
+            runs["again"].append(run(seq, work / name / f"keyframes{n}", {**wanted, "resume": True}))
+            runs["again"][-1]["camera_gap"] = camera_gap(runs["all"][n]["out"], runs["again"][-1]["out"])
         key, every = runs["keyframes"], runs["all"]
         ate_k, ate_a = _median([r["ate_pct"] for r in key]), _median([r["ate_pct"] for r in every])
         ate_ak = _median([r["ate_pct_keyframes"] for r in every])
         ate_i = _median([r["ate_pct_interpolated"] for r in every])
         time_k, time_a = _median([r["seconds"] for r in key]), _median([r["seconds"] for r in every])
         stage = _median([r["frames_stage_s"] or 0.0 for r in every])
+        again = _median([r["seconds"] for r in runs["again"]])
+        gap = max(r["camera_gap"] for r in runs["again"])
         spread = (lambda m: f" ({m[1]:.3f}–{m[2]:.3f})" if args.runs > 1 else "")
         print(f"| {name} | {key[0]['registered']}, {ate_k[0]:.3f}{spread(ate_k)} | {every[0]['registered']} of "
               f"{every[0]['requested']}, {ate_a[0]:.3f}{spread(ate_a)} ({ate_ak[0]:.3f}) | {ate_i[0]:.3f} | {time_k[0]:.1f} s → "
-              f"{time_a[0]:.1f} s ({stage[0]:.1f} s) | {time_a[0] / time_k[0]:.2f}x |", flush=True)
+              f"{time_a[0]:.1f} s ({stage[0]:.1f} s) | {time_a[0] / time_k[0]:.2f}x | {again[0]:.1f} s ({gap:.1e}) |",
+              flush=True)
         results[name] = runs
     if args.json:
         args.json.write_text(json.dumps(results, indent=1, default=str))
