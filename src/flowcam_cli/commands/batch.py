@@ -15,8 +15,8 @@ from its last complete stage, and one made with other settings is made again, re
 the new settings leave unchanged (`poses --resume`); one that failed in an earlier batch is
 skipped unless `retry_failed`. One failing input never stops the others. Workers (`jobs`
 processes, or Ray tasks) each load the model once and use `threads` cores; by default the cores
-this process may use are shared out so that nothing is oversubscribed. `shard` "i/N" takes every N-th input
-(from the i-th, 1-based) for job arrays; each shard writes its own report.
+this process may use are shared out so that nothing is oversubscribed. `shard` "i/N" takes every
+N-th input (from the i-th, 1-based) for job arrays; each shard writes its own report.
 """
 
 from __future__ import annotations

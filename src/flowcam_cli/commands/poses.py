@@ -5,8 +5,8 @@
 Each stage writes a typed result into the run's work area (DIR/work/ once complete) under a key:
 the hash of its options, its VERSION and the keys of the stages it reads. A killed run restarts
 with `resume` from the last complete stage and gives the same result; with other options, or on
-a complete result, `resume` reuses the stages whose keys they leave unchanged. torch is imported only
-once a stage needs it, so bad input and bad options are reported at once.
+a complete result, `resume` reuses the stages whose keys they leave unchanged. torch is imported
+only once a stage needs it, so bad input and bad options are reported at once.
 """
 
 from __future__ import annotations
