@@ -316,6 +316,9 @@ def test_resume_on_a_complete_result_reuses_the_stages_whose_key_is_unchanged(tm
         _stage_run(stages, "maps", "k3", computed, outside=True)
         folder.commit()
     assert computed == ["one", "two", "old", "maps"]
+    with pytest.raises(ExportError, match="already holds") as refused:  # neither flag: refused, both named
+        workspace.OutputFolder(out, "scene", settings="b").open()
+    assert "--resume" in refused.value.hint and "--overwrite" in refused.value.hint
     first = (out / "work" / "one" / "result.txt").stat()
     computed.clear()
     folder = workspace.OutputFolder(out, "scene", settings="b", resume=True).open()

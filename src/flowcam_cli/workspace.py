@@ -429,7 +429,8 @@ class OutputFolder:
         if has_result and not (self.overwrite or self.resume):
             state = "an incomplete" if marker.get("status") != "complete" else "a"
             raise ExportError(f"{self.shown} already holds {state} flowcam result",
-                              "pass --overwrite to replace it, or choose another --out")
+                              "pass --resume to replace it reusing the stages your flags leave unchanged, "
+                              "--overwrite to replace it from the start, or choose another --out")
         kept = user_entries(self.path, marker)
         if kept:
             self.notices.append(f"{self.shown} holds {len(kept)} file(s) flowcam did not write "
