@@ -231,6 +231,49 @@ def test_the_focal_length_comes_from_the_feature_tracks_and_is_held(orbit_result
     assert again.focal_std_pct > 0
 
 
+class _Counting:
+    """A reporter that keeps each stage's total and what advanced it."""
+
+    def __init__(self):
+        self.stages: dict[str, list] = {}
+
+    def stage(self, name, total=None):
+        import contextlib
+
+        counts = self.stages.setdefault(name, [total, 0])
+
+        @contextlib.contextmanager
+        def context():
+            def advance(n=1):
+                counts[1] += n
+            yield advance
+        return context()
+
+    def warn(self, message):
+        pass
+
+
+@pytest.mark.parametrize("known", [False, True])
+def test_the_focal_length_from_colmaps_answer_is_one_pass_and_every_adjustment_bar_ends_full(
+        known, orbit_result, small_result, tmp_path, monkeypatch):
+    """COLMAP's answer has its camera adjusted already: the feature tracks' fit of an unknown focal
+    length from it (and the fit again without k1) is one adjustment pass, the adjustment of all
+    tracks three. Whatever passes run, every adjustment's progress ends at its total."""
+    out = small_result if known else orbit_result[0]
+    inputs = reconstruction.ReconstructionInputs.load(out / "work", intrinsics_known=known)
+    passes: list[bool] = []
+    original = colmap.bundle_adjust
+    monkeypatch.setattr(colmap, "bundle_adjust", lambda rec, **k: passes.append(k["refine_focal"]) or original(rec, **k))
+    reporter = _Counting()
+    (tmp_path / "again").mkdir()
+    stats = reconstruction.reconstruct(inputs, ReconstructionOptions(), tmp_path / "again", reporter).stats
+    adjustments = {name: counts for name, counts in reporter.stages.items() if name.startswith("bundle adjustment")}
+    assert adjustments and all(total == done for total, done in adjustments.values()), adjustments
+    if not known:
+        assert not stats.details["calibration"]["distortion_test"]["kept"]  # so the focal length is fitted twice
+        assert passes == [True, True, False, False, False]  # one pass each, then three with the camera held
+
+
 def test_every_start_is_scored_on_held_out_tracks_and_the_rule_can_choose_by_them(small_clip, tmp_path):
     """`init="all"` runs every start — the global mapper over flow and features, COLMAP's own
     answer over the feature matches alone (as it is, and adjusted with the flow tracks), the

@@ -207,7 +207,7 @@ DISTORTION_SIGMAS = 3.0  # camera model auto: k1 is kept where it lies this many
 
 
 def feature_calibration(world, camera, views: Views, feature_tracks: Tracks, options, *, refine_extra: bool,
-                        select_distortion: bool, advance, init: str):
+                        select_distortion: bool, advance, init: str, adjusted: bool = False):
     """The cameras (frame, 4, 4) and the camera (focal length, and distortion where refined) of
     an adjustment of the feature tracks alone from the same start, and a report; None (the
     report says why: `rejected`) where they do not determine the focal length: an adjustment
@@ -216,15 +216,21 @@ def feature_calibration(world, camera, views: Views, feature_tracks: Tracks, opt
     chained flow drifts, and its drift pulls the focal length short. With `select_distortion`
     (camera model auto), a k1 within DISTORTION_SIGMAS of its uncertainty from 0 is not supported
     by the data: it is held at 0 and the focal length adjusted again without it (a free k1 the
-    data do not determine trades against the focal length and bends the poses)."""
-    def fit(start, cam, extra, how):  # the adjustment and, where it kept enough points, its uncertainty
+    data do not determine trades against the focal length and bends the poses). From a start
+    already adjusted with its focal length free (`adjusted`: a mapper's answer), and for that
+    second fit, one adjustment pass (`sparse_model`'s `single_pass`): the two passes after it
+    move the focal length by a small share of its uncertainty (benchmarks/README.md, "One pass
+    for the focal length from an adjusted start")."""
+    def fit(start, cam, extra, how, single):  # the adjustment and, where it kept enough points, its uncertainty
         rec, stats, usable = sparse_model(start, cam, views, feature_tracks, options, adjust=True,
-                                          refine_focal=True, refine_extra=extra, advance=advance, init=how)
+                                          refine_focal=True, refine_extra=extra, advance=advance, init=how,
+                                          single_pass=single)
         determined = usable and stats["points3D"] >= options.min_calibration_points
         return rec, stats, usable, colmap.focal_uncertainty(rec, refine_extra=extra) if determined else None
 
-    rec, stats, usable, uncertainty = fit(world, camera, refine_extra, init)
+    rec, stats, usable, uncertainty = fit(world, camera, refine_extra, init, adjusted)
     report: dict = {}
+    refit = False
     if select_distortion and refine_extra and uncertainty is not None and uncertainty.get("distortion_std"):
         k1, sigma = stats["camera"]["k1"], uncertainty["distortion_std"][0]
         kept = sigma is not None and abs(k1) >= DISTORTION_SIGMAS * sigma
@@ -236,7 +242,11 @@ def feature_calibration(world, camera, views: Views, feature_tracks: Tracks, opt
             for i in pinhole.extra_params_idxs():
                 params[i] = 0.0
             pinhole.params = params
-            rec, stats, usable, uncertainty = fit(colmap.read_model(rec, len(views.names))[0], pinhole, False, "triangulate")
+            rec, stats, usable, uncertainty = fit(colmap.read_model(rec, len(views.names))[0], pinhole, False,
+                                                  "triangulate", True)
+            refit = True
+    if select_distortion and refine_extra and not refit:
+        advance(BA_ITERATIONS)  # the refit's share of the progress (`PreparedTracks.ba_iterations`)
     report.update({"points3D": stats["points3D"], "rms_px": stats["rms_px"], "camera": stats["camera"]})
     if not usable or stats["points3D"] < options.min_calibration_points:
         report["rejected"] = f"the feature tracks alone gave no usable adjustment ({stats['points3D']} points)"
@@ -330,6 +340,7 @@ def sparse_model(world_from_cam: np.ndarray, camera, views: Views, all_tracks: T
     if adjust and tracks.count >= 10:
         runs = [colmap.bundle_adjust(rec, **flags, max_iterations=BA_PASSES[0], on_iterations=advance)]
         if single_pass:
+            advance(BA_PASSES[1] + BA_PASSES[2])  # the passes not run: every call's share of the progress is whole
             stats["outliers_removed"] = colmap.remove_outliers(rec, outlier_px)
             stats["bundle_adjustment"], usable = runs, runs[0]["usable"]
             return _finish(rec, stats, frames), stats, usable
@@ -343,6 +354,8 @@ def sparse_model(world_from_cam: np.ndarray, camera, views: Views, all_tracks: T
             rec = colmap.build_reconstruction(cameras, names, adjusted_camera, observations, points[ok],
                                               track_colors(tracks, images))
             runs.append(colmap.bundle_adjust(rec, **flags, max_iterations=BA_PASSES[1], on_iterations=advance))
+        else:
+            advance(BA_PASSES[1])
         stats["retriangulated"] = int(ok.sum())
         stats["rms_px_before_outlier_removal"] = colmap.reprojection_rms(rec)
         stats["observations_before_outlier_removal"] = int(colmap.observation_counts(rec, frames).sum())

@@ -399,11 +399,12 @@ def track_pieces(tracks: Tracks, frames: int) -> int:
 
 
 def adjust_start(prepared: PreparedTracks, views: Views, options: ReconstructionOptions, world: np.ndarray,
-                 camera, advance, init: str = "depth"):
+                 camera, advance, init: str = "depth", adjusted: bool = False):
     """One start's adjustment (`adjustment.sparse_model`: the model, its figures, whether it is
     usable); the camera's unknowns from the feature tracks alone where they determine them, held
     while all tracks adjust: an unknown focal length (and k1), or a distortion beside known
-    intrinsics (`adjustment.distortion_beside`)."""
+    intrinsics (`adjustment.distortion_beside`). `adjusted`: the start is a mapper's answer,
+    bundle-adjusted with its camera free (`adjustment.feature_calibration`)."""
     calibration, known = None, not prepared.refine_focal
     if prepared.calibration_tracks is not None:
         if known:
@@ -413,7 +414,7 @@ def adjust_start(prepared: PreparedTracks, views: Views, options: Reconstruction
             held, calibration = feature_calibration(world, camera, views, prepared.calibration_tracks, options,
                                                     refine_extra=prepared.refine_extra,
                                                     select_distortion=prepared.select_distortion, advance=advance,
-                                                    init=init)
+                                                    init=init, adjusted=adjusted)
         if held is not None:  # from the features' cameras, which agree with it
             result = sparse_model(held[0], held[1], views, prepared.all_tracks, options, adjust=True,
                                   refine_focal=False, refine_extra=False, advance=advance, init="triangulate")
@@ -476,7 +477,7 @@ def run_starts(prepared: PreparedTracks, inputs: ReconstructionInputs, options: 
                 starts["features"][1]["focal_source"] = "COLMAP's global mapper over the feature matches"
             with reporter.stage("bundle adjustment (features start)", total=total) as advance:
                 starts["features+tracks"] = adjust_start(prepared, views, options, world, mapped, advance,
-                                                         init="triangulate")
+                                                         init="triangulate", adjusted=True)
             # unknown intrinsics: its mapper's camera can be far off (k1 of the wrong sign) unless our
             # feature tracks alone then determine it
             anchored = not mapper_doubts(starts["features"][0], True, frames) and (
@@ -499,7 +500,8 @@ def run_starts(prepared: PreparedTracks, inputs: ReconstructionInputs, options: 
         report["registered"] = registered
         if registered == frames:
             with reporter.stage("bundle adjustment", total=total) as advance:
-                starts["global"] = adjust_start(prepared, views, options, world, mapped, advance, init="triangulate")
+                starts["global"] = adjust_start(prepared, views, options, world, mapped, advance, init="triangulate",
+                                                adjusted=frames <= options.max_global_keyframes)  # one mapper run
             reasons = mapper_doubts(starts["global"][0], starts["global"][2], frames)
             pieces = len(report.get("models", []))
             if pieces > 1 and track_pieces(prepared.all_tracks, frames) < pieces:  # ours may join what it left apart
