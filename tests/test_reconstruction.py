@@ -272,6 +272,36 @@ def test_the_focal_length_from_colmaps_answer_is_one_pass_and_every_adjustment_b
     if not known:
         assert not stats.details["calibration"]["distortion_test"]["kept"]  # so the focal length is fitted twice
         assert passes == [True, True, False, False, False]  # one pass each, then three with the camera held
+        assert stats.details["calibration"]["passes"] == 1
+
+
+def test_a_mappers_camera_that_one_pass_moves_far_gets_all_three(orbit_result, tmp_path, monkeypatch):
+    """Where COLMAP's answer comes with a camera far off (here: its focal length made 10 % long),
+    the one pass moves the focal length beyond START_SIGMAS of its uncertainty, and the fit runs
+    again with all three passes from there: the focal length ends where it does from a good start."""
+    from flowcam_cli import adjustment
+
+    out, summary = orbit_result
+    original = reconstruction.features_start
+
+    def far_off(*args, **kwargs):
+        world, camera, report = original(*args, **kwargs)
+        camera = colmap.copy_camera(camera)
+        params = list(camera.params)
+        for i in camera.focal_length_idxs():
+            params[i] *= 1.1
+        camera.params = params
+        return world, camera, report
+
+    monkeypatch.setattr(reconstruction, "features_start", far_off)
+    inputs = reconstruction.ReconstructionInputs.load(out / "work", intrinsics_known=False)
+    (tmp_path / "again").mkdir()
+    stats = reconstruction.reconstruct(inputs, ReconstructionOptions(), tmp_path / "again", _Counting()).stats
+    calibration = stats.details["calibration"]
+    assert calibration["passes"] == 3
+    assert calibration["one_pass_moved_focal_px"] > adjustment.START_SIGMAS * calibration["focal_uncertainty"][
+        "focal_std_px"]
+    assert stats.camera["fx"] == pytest.approx(summary["refinement"]["camera"]["fx"], rel=0.005)
 
 
 def test_every_start_is_scored_on_held_out_tracks_and_the_rule_can_choose_by_them(small_clip, tmp_path):

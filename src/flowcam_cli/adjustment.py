@@ -204,6 +204,7 @@ CALIBRATION_OBSERVATIONS = 300_000  # feature observations at most in the focal 
 MIN_CALIBRATION_POINTS = 100  # feature points the focal length's own adjustment must keep (an option's default)
 MAX_CALIBRATION_STD_PCT = 5.0  # and the most uncertainty (1 sigma, % of the focal length) it may leave
 DISTORTION_SIGMAS = 3.0  # camera model auto: k1 is kept where it lies this many sigmas from 0, else held at 0
+START_SIGMAS = 3.0  # a focal length one pass moves farther than this many sigmas from an adjusted start: three passes
 
 
 def feature_calibration(world, camera, views: Views, feature_tracks: Tracks, options, *, refine_extra: bool,
@@ -220,16 +221,28 @@ def feature_calibration(world, camera, views: Views, feature_tracks: Tracks, opt
     already adjusted with its focal length free (`adjusted`: a mapper's answer), and for that
     second fit, one adjustment pass (`sparse_model`'s `single_pass`): the two passes after it
     move the focal length by a small share of its uncertainty (benchmarks/README.md, "One pass
-    for the focal length from an adjusted start")."""
-    def fit(start, cam, extra, how, single):  # the adjustment and, where it kept enough points, its uncertainty
+    for the focal length from an adjusted start"). Where that pass moves the focal length
+    farther than START_SIGMAS of its uncertainty, the start was not at the optimum (a mapper's
+    camera far off): the fit runs again with all three passes from where the pass ended."""
+    def fit(start, cam, extra, how, single, counted=True):
+        """The adjustment and, where it kept enough points, its uncertainty (`counted`: in the progress)."""
         rec, stats, usable = sparse_model(start, cam, views, feature_tracks, options, adjust=True,
-                                          refine_focal=True, refine_extra=extra, advance=advance, init=how,
-                                          single_pass=single)
+                                          refine_focal=True, refine_extra=extra, init=how, single_pass=single,
+                                          advance=advance if counted else lambda n=1: None)
         determined = usable and stats["points3D"] >= options.min_calibration_points
         return rec, stats, usable, colmap.focal_uncertainty(rec, refine_extra=extra) if determined else None
 
     rec, stats, usable, uncertainty = fit(world, camera, refine_extra, init, adjusted)
-    report: dict = {}
+    report: dict = {"passes": 1 if adjusted else 3}
+    if adjusted and uncertainty is not None:
+        start_focal = max(float(camera.params[i]) for i in camera.focal_length_idxs())
+        moved = abs(max(float(v) for v in colmap.read_camera(rec).params[list(camera.focal_length_idxs())])
+                    - start_focal)
+        if moved > START_SIGMAS * uncertainty["focal_std_px"]:
+            # the start was not at the optimum: three passes from there (beyond the bar's total, which waits)
+            report.update(passes=3, one_pass_moved_focal_px=moved)
+            rec, stats, usable, uncertainty = fit(colmap.read_model(rec, len(views.names))[0], colmap.read_camera(rec),
+                                                  refine_extra, "triangulate", False, counted=False)
     refit = False
     if select_distortion and refine_extra and uncertainty is not None and uncertainty.get("distortion_std"):
         k1, sigma = stats["camera"]["k1"], uncertainty["distortion_std"][0]
