@@ -235,14 +235,16 @@ def feature_calibration(world, camera, views: Views, feature_tracks: Tracks, opt
     rec, stats, usable, uncertainty = fit(world, camera, refine_extra, init, adjusted)
     report: dict = {"passes": 1 if adjusted else 3}
     if adjusted and uncertainty is not None:
-        start_focal = max(float(camera.params[i]) for i in camera.focal_length_idxs())
-        moved = abs(max(float(v) for v in colmap.read_camera(rec).params[list(camera.focal_length_idxs())])
-                    - start_focal)
+        def focal(cam):
+            return max(float(cam.params[i]) for i in cam.focal_length_idxs())
+
+        ended = colmap.read_camera(rec)
+        moved = abs(focal(ended) - focal(camera))
         if moved > START_SIGMAS * uncertainty["focal_std_px"]:
             # the start was not at the optimum: three passes from there (beyond the bar's total, which waits)
             report.update(passes=3, one_pass_moved_focal_px=moved)
-            rec, stats, usable, uncertainty = fit(colmap.read_model(rec, len(views.names))[0], colmap.read_camera(rec),
-                                                  refine_extra, "triangulate", False, counted=False)
+            rec, stats, usable, uncertainty = fit(colmap.read_model(rec, len(views.names))[0], ended, refine_extra,
+                                                  "triangulate", False, counted=False)
     refit = False
     if select_distortion and refine_extra and uncertainty is not None and uncertainty.get("distortion_std"):
         k1, sigma = stats["camera"]["k1"], uncertainty["distortion_std"][0]

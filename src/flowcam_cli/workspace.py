@@ -469,12 +469,13 @@ class OutputFolder:
                                     f"({size}; {why})")
         elif self.resume and self.previous is not None and self.previous.get("status") == "complete" \
                 and (self.path / "work").is_dir():
+            kept = []
             for stage in reusable_stages(self.path / "work"):
                 try:  # links only: a copy of the flow of a long video could fill the disk
                     link_tree(self.path / "work" / stage, self.work / stage, copy=False)
+                    kept.append(stage)
                 except OSError:
                     shutil.rmtree(self.work / stage, ignore_errors=True)
-            kept = reusable_stages(self.work) if self.work.is_dir() else []
             if kept:
                 self.resumed = True
                 self.notices.append(f"{self.shown} holds a complete result: of its finished stages "
