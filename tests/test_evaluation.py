@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import importlib.util
 import math
+import struct
+import zlib
 from pathlib import Path
 
 import cv2
@@ -14,7 +16,7 @@ import torch
 
 from flowcam_cli import evaluation as ev
 from flowcam_cli import geometry as g
-from flowcam_cli.errors import InputError
+from flowcam_cli.errors import ConfigError, InputError
 
 from conftest import assert_same_trajectory, random_trajectory, write_colmap
 
@@ -265,7 +267,32 @@ def test_plot_trajectories_writes_a_readable_png(tmp_path):
     assert img is not None and img.shape == (660, 1300, 3)
     for colour in (ev._GT_COLOUR, ev._EST_COLOUR):
         assert (np.abs(img.astype(int) - colour).sum(-1) < 30).sum() > 500, colour
+    assert ev.plot_written_by_flowcam(path)
+    data, at, kinds = path.read_bytes(), 8, []  # every chunk's CRC holds, the signature chunk included
+    while at < len(data):
+        length, kind = struct.unpack(">I4s", data[at:at + 8])
+        crc = struct.unpack(">I", data[at + 8 + length:at + 12 + length])[0]
+        assert crc == zlib.crc32(data[at + 4:at + 8 + length])
+        kinds.append(kind)
+        at += 12 + length
+    assert kinds[:2] == [b"IHDR", b"tEXt"] and kinds[-1] == b"IEND"
     # a static camera (zero extent) still plots
     still = np.zeros((5, 3))
     ev.plot_trajectories(still, still, tmp_path / "still.png")
     assert cv2.imread(str(tmp_path / "still.png")) is not None
+
+
+def test_the_eval_plot_never_lands_on_a_file_flowcam_did_not_write(tmp_path):
+    model = tmp_path / "sparse"
+    model.mkdir()
+    assert ev.plot_path(model, None) == model / "eval.png"
+    (model / "eval.png").write_bytes(b"\x89PNG\r\n\x1a\n a user's own plot")
+    assert ev.plot_path(model, None) == model / "eval-2.png"  # kept; the plot goes beside it
+    ev.plot_trajectories(np.eye(3), np.eye(3), model / "eval-2.png")
+    assert ev.plot_path(model, None) == model / "eval-2.png"  # flowcam's own plot is rewritten
+    tum = tmp_path / "estimate.tum"
+    assert ev.plot_path(tum, None) == tmp_path / "estimate_eval.png"
+    with pytest.raises(ConfigError, match="exists and was not written by flowcam"):
+        ev.plot_path(tum, model / "eval.png")
+    assert ev.plot_path(tum, model / "eval-2.png") == model / "eval-2.png"
+    assert (model / "eval.png").read_bytes().endswith(b"a user's own plot")

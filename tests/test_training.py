@@ -56,6 +56,29 @@ def test_cosine_learning_rate_and_kept_checkpoints_survive_a_resume(tmp_path):
                                                                        model_config=TINY).history)
 
 
+def test_an_existing_checkpoint_is_continued_or_replaced_only_when_asked_and_a_foreign_file_never(tmp_path):
+    out = tmp_path / "model.pt"
+    training.train(out, tiny_config(steps=2), model_config=TINY)
+    before = out.read_bytes()
+    with pytest.raises(ConfigError, match=r"a flowcam checkpoint at step 2.*--resume continues it, --overwrite"):
+        training.train(out, tiny_config(steps=2), model_config=TINY)
+    assert out.read_bytes() == before  # nothing trained, nothing written
+    assert load_checkpoint(training.train(out, tiny_config(steps=1), model_config=TINY, overwrite=True).checkpoint
+                           ).step == 1  # started over
+    foreign = tmp_path / "notes.pt"
+    foreign.write_text("a user's file")
+    kept = tmp_path / "run.step000002.pt"
+    kept.write_text("another user's file, where --keep-every would put step 2")
+    for path, config in ((foreign, tiny_config(steps=1)), (tmp_path / "run.pt", tiny_config(steps=2, keep_every=2))):
+        for overwrite in (False, True):
+            with pytest.raises(ConfigError, match="is not a flowcam checkpoint: flowcam never writes over it"):
+                training.train(path, config, model_config=TINY, overwrite=overwrite)
+    assert foreign.read_text() == "a user's file" and kept.read_text().startswith("another user's")
+    assert not (tmp_path / "run.pt").exists()
+    with pytest.raises(ConfigError, match="is a folder"):
+        training.train(tmp_path, tiny_config(), model_config=TINY)
+
+
 def test_photometric_augmentation_changes_colours_not_geometry():
     import random
 

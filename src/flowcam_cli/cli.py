@@ -446,6 +446,9 @@ def train(
     out: Annotated[Path, typer.Option("--out", "-o", help="Checkpoint to write (.pt); also the --resume point.")] = Path("flowcam.pt"),
     steps: Annotated[int, typer.Option(min=1, help="Total optimisation steps, counting resumed ones.")] = 2000,
     resume: Annotated[bool, typer.Option("--resume", help="Continue from the checkpoint at --out.")] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Start over and replace the flowcam checkpoint at --out "
+                                            "(and its kept step checkpoints); a file flowcam did not write is never "
+                                            "replaced.")] = False,
     init: Annotated[Optional[Path], typer.Option(help="Start from this checkpoint's weights (e.g. the shipped model).")] = None,
     synthetic: Annotated[bool, typer.Option("--synthetic/--no-synthetic",
                                             help="Also draw clips from synthetic scenes generated on the fly.")] = True,
@@ -512,7 +515,7 @@ def train(
                 )
 
         result = training.train(
-            out, config, data=data, model_config=model_config, resume=resume, init=init,
+            out, config, data=data, model_config=model_config, resume=resume, overwrite=overwrite, init=init,
             device=str(resolve_device(device)), on_step=on_step, on_validate=on_validate,
             imagenet_weights=imagenet_weights,
         )
@@ -546,7 +549,8 @@ def eval_command(
     ],
     plot: Annotated[
         Optional[Path],
-        typer.Option(help="Where to write the plot PNG (default: eval.png in PRED's folder, or beside PRED's file)."),
+        typer.Option(help="Where to write the plot PNG (default: eval.png in PRED's folder, or beside PRED's file; "
+                    "a file there that flowcam did not write is kept, and the plot named eval-2.png, ...)."),
     ] = None,
     no_plot: Annotated[bool, typer.Option("--no-plot", help="Do not write the plot.")] = False,
     json_out: JsonOut = False,
@@ -566,7 +570,7 @@ def eval_command(
         metrics = {k: result[k] for k in evaluation.METRIC_KEYS}
         metrics["estimated"] = estimated
         if not no_plot:
-            plot = plot or (pred / "eval.png" if pred.is_dir() else pred.with_name(pred.stem + "_eval.png"))
+            plot = evaluation.plot_path(pred, plot)
             evaluation.plot_trajectories(
                 result["gt_centres"], result["est_centres_aligned"], plot, title=f"{pred.name} vs {gt.name}"
             )

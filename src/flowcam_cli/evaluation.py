@@ -24,13 +24,15 @@ Metrics (GT units unless stated):
 from __future__ import annotations
 
 import math
+import struct
+import zlib
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from flowcam_cli.colmap import frame_index_from_name, read_world_from_cam
-from flowcam_cli.errors import ExportError, InputError
+from flowcam_cli.errors import ConfigError, ExportError, InputError
 
 # The keys of `evaluate_trajectory`'s result that the referee prints too (JSON-ready values).
 METRIC_KEYS = ("frames", "registered", "ate_rmse", "ate_pct_path", "gt_path_length",
@@ -420,6 +422,56 @@ def plot_trajectories(gt_centres: np.ndarray, est_centres_aligned: np.ndarray | 
     try:
         if not ok:
             raise OSError("PNG encoding failed")
-        Path(path).write_bytes(png.tobytes())
+        Path(path).write_bytes(_signed_png(png.tobytes()))
     except OSError as err:
         raise ExportError(f"cannot write the trajectory plot {path}: {err}") from err
+
+
+PNG_SOFTWARE = b"flowcam-cli"  # the plots' tEXt "Software" entry: how `plot_written_by_flowcam` knows its own
+
+
+def _signed_png(png: bytes) -> bytes:
+    """The PNG with a tEXt chunk `Software: flowcam-cli` right after its header chunk."""
+    data = b"Software\0" + PNG_SOFTWARE
+    chunk = struct.pack(">I", len(data)) + b"tEXt" + data + struct.pack(">I", zlib.crc32(b"tEXt" + data))
+    header_end = 8 + 8 + 13 + 4  # the signature, then IHDR: length and type, 13 bytes, its CRC
+    return png[:header_end] + chunk + png[header_end:]
+
+
+def plot_written_by_flowcam(path: str | Path) -> bool:
+    """Whether the file at `path` is a plot flowcam wrote (a PNG whose text chunks before the image
+    data say `Software: flowcam-cli`)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(1 << 16)
+    except OSError:
+        return False
+    if not head.startswith(b"\x89PNG\r\n\x1a\n"):
+        return False
+    at = 8
+    while at + 8 <= len(head):
+        length, kind = struct.unpack(">I4s", head[at:at + 8])
+        if kind == b"IDAT":
+            return False
+        if kind == b"tEXt" and head[at + 8:at + 8 + length] == b"Software\0" + PNG_SOFTWARE:
+            return True
+        at += 12 + length
+    return False
+
+
+def plot_path(pred: Path, plot: Path | None) -> Path:
+    """Where `flowcam eval` writes its plot, never over a file flowcam did not write: `plot` as
+    given (refused if it holds such a file), or by default eval.png in PRED's folder (PRED_eval.png
+    beside a file), else the first of eval-2.png, eval-3.png, ... that is free or flowcam's."""
+    if plot is not None:
+        if Path(plot).exists() and not plot_written_by_flowcam(plot):
+            raise ConfigError(f"--plot {plot} exists and was not written by flowcam: flowcam never writes over it",
+                              "choose another --plot path, or --no-plot")
+        return Path(plot)
+    pred = Path(pred)
+    folder, stem = (pred, "eval") if pred.is_dir() else (pred.parent, f"{pred.stem}_eval")
+    for n in range(1, 1000):
+        path = folder / (f"{stem}.png" if n == 1 else f"{stem}-{n}.png")
+        if not path.exists() or plot_written_by_flowcam(path):
+            return path
+    raise ConfigError(f"no free name for the plot in {folder}", "give --plot PATH, or --no-plot")

@@ -641,6 +641,21 @@ def save_checkpoint(path: Path, model: FlowCamModel, *, step: int = 0, metadata:
     tmp.replace(path)
 
 
+def checkpoint_step(path: str | Path) -> int | None:
+    """The step of the flowcam checkpoint at `path`, or None where no flowcam checkpoint is there
+    (a missing file, another program's, a damaged one). Reads the payload memory-mapped where it
+    can, without building the network."""
+    for mmap in (True, False):
+        try:
+            payload = torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
+        except Exception:
+            continue
+        if isinstance(payload, dict) and payload.get("format") == CHECKPOINT_FORMAT:
+            return int(payload.get("step", 0))
+        return None
+    return None
+
+
 def load_checkpoint(path: str | Path | None = None, *, device: str | torch.device = "cpu") -> Checkpoint:
     """Load a checkpoint (the shipped default when `path` is None) onto `device`, strictly: any
     missing or unexpected key is a CheckpointError naming them."""

@@ -22,7 +22,7 @@ from .. import video
 from ..errors import ConfigError, InputError
 from ..evaluation import evaluate_trajectory
 from ..keyframes import select_keyframes
-from ..model import ClipInputs, FlowCamModel, ModelConfig, load_checkpoint, save_checkpoint
+from ..model import ClipInputs, FlowCamModel, ModelConfig, checkpoint_step, load_checkpoint, save_checkpoint
 from . import synthetic
 from .losses import TrainConfig, TrainingClip, clip_losses, make_clip
 
@@ -254,16 +254,41 @@ def kept_checkpoint(out: Path, step: int) -> Path:
     return out.with_name(f"{out.stem}.step{step:06d}{out.suffix}")
 
 
+def check_out(out: Path, config: TrainConfig, *, resume: bool, overwrite: bool) -> None:
+    """Refuse, before any training, to write over a file flowcam did not write or a checkpoint the
+    user did not ask to replace: `out` and, with `keep_every`, the step checkpoints beside it.
+    `resume` continues `out` (and may rewrite its later step checkpoints: the same run's),
+    `overwrite` starts over and replaces flowcam checkpoints, never anything else."""
+    out = Path(out)
+    if out.is_dir():
+        raise ConfigError(f"--out {out} is a folder", "give the checkpoint's file name, e.g. --out flowcam.pt")
+    targets = [] if resume else [out]
+    if config.keep_every > 0:
+        targets += [kept_checkpoint(out, s) for s in range(config.keep_every, config.steps + 1, config.keep_every)]
+    for path in targets:
+        if not path.exists():
+            continue
+        step = checkpoint_step(path)
+        if step is None:
+            raise ConfigError(f"{path} exists and is not a flowcam checkpoint: flowcam never writes over it",
+                              "choose another --out")
+        if not (overwrite or resume):
+            raise ConfigError(f"{path} exists (a flowcam checkpoint at step {step})",
+                              "--resume continues it, --overwrite starts over and replaces it, or choose another --out")
+
+
 def train(out: Path, config: TrainConfig, *, data: Path | None = None, model_config: ModelConfig | None = None,
-          resume: bool = False, init: Path | None = None, imagenet_weights: Path | None = None,
+          resume: bool = False, overwrite: bool = False, init: Path | None = None, imagenet_weights: Path | None = None,
           device: str = "cpu",
           on_step: Callable[[int, dict], None] | None = None, on_validate: Callable[[int, dict], None] | None = None,
           stop: Callable[[], bool] | None = None) -> TrainResult:
     """Train and write checkpoints to `out` (a .pt path; `out` is also the resume point).
 
     Ctrl-C (SIGINT) finishes the current step, saves a checkpoint and returns with
-    ``interrupted=True``. Under torchrun each rank draws different clips; rank 0 writes."""
+    ``interrupted=True``. Under torchrun each rank draws different clips; rank 0 writes. An
+    existing `out` is continued with `resume`, replaced with `overwrite` (`check_out`)."""
     out = Path(out)
+    check_out(out, config, resume=resume, overwrite=overwrite)
     rank, world = _distributed()
     if world > 1 and torch.cuda.is_available():
         device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
