@@ -62,6 +62,9 @@ def test_range_in_frames_and_seconds_keeps_source_numbers(tmp_path):
     assert by_time == [5, 6, 7, 8, 9, 10, 11]
     only = [f.index for f in source.frames(only={3, 11, 17})]
     assert only == [3, 11, 17]
+    for start, end in (("5", "9"), ("0.5s", "1.2s"), (None, "25"), ("15", None), ("1.5s", None), ("30", None)):
+        frames = len(list(source.frames(video.FrameRange.parse(start, end))))
+        assert video.FrameRange.parse(start, end).count_within(20, 10.0) == frames, (start, end)  # the bar's total
 
 
 @pytest.mark.parametrize("text", ["abc", "1.5", "-3", "2m"])
@@ -237,7 +240,7 @@ def test_range_outside_the_video(tmp_path):
     path = write_video(tmp_path / "short.mp4", sliding_frames(5, 1.0))
     result = _poses(path, "--out", tmp_path / "out", "--start", "50")
     assert result.exit_code == 1
-    assert "requested range" in result.output
+    assert "requested range" in result.output and "input's length: 5 frames (0.5 s at 10 fps)" in result.output
 
 
 def test_seconds_on_an_image_folder_is_a_config_error(tmp_path):

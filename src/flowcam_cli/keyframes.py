@@ -553,6 +553,13 @@ class KeyframeSet:
         return KeyframeSet(**record, folder=Path(folder))
 
 
+def _length(info: video.SourceInfo) -> str:
+    """An input's length as a user reads it: '75 frames (5.0 s at 15 fps)', or '40 images'."""
+    if info.kind == "images":
+        return f"{info.frame_count} images"
+    return f"{info.frame_count} frames" + (f" ({info.frame_count / info.fps:.1f} s at {info.fps:g} fps)" if info.fps else "")
+
+
 def decode_keyframes(source: video.FrameSource, options: KeyframeOptions, folder: Path, reporter) -> KeyframeSet:
     """Stream the input once for thumbnails, choose keyframes, decode those at the working size
     into `folder` (images.npy) and return the set (also saved as folder/keyframes.json)."""
@@ -571,7 +578,7 @@ def decode_keyframes(source: video.FrameSource, options: KeyframeOptions, folder
     measure = options.sharpness_window > 0 and options.stride is None
     borders = Borders(thumb_size)
     decoded = 0
-    with reporter.stage("decode", total=info.frame_count) as advance:
+    with reporter.stage("decode", total=frame_range.count_within(info.frame_count, info.fps)) as advance:
         for frame in source.frames(frame_range, stats=stats):
             decoded += 1
             thumbnail = video.to_gray(video.resize(frame.image, thumb_size))
@@ -589,7 +596,7 @@ def decode_keyframes(source: video.FrameSource, options: KeyframeOptions, folder
     ranged = frame_range != video.FrameRange()
     if decoded == 0:
         raise InputError(f"no decodable frames in {source.path}" + (" in the requested range" if ranged else ""),
-                         "check --start/--end against the video's length" if ranged else None)
+                         f"check --start/--end against the input's length: {_length(info)}" if ranged else None)
     if decoded == 1:
         raise InputError(f"{source.path} gives a single frame; camera poses need a video or at least 3 images "
                          "with camera motion")

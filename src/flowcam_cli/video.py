@@ -104,6 +104,18 @@ class FrameRange:
                 return False
         return True
 
+    def count_within(self, frame_count: int, fps: float | None) -> int:
+        """About how many frames of an input of `frame_count` frames the range holds (its bounds in
+        seconds read at `fps`, without one as no bound): a progress bar's total."""
+        start = self.start_frame
+        end = frame_count if self.end_frame is None else min(self.end_frame, frame_count)
+        if fps:
+            if self.start_s is not None:
+                start = max(start, math.ceil(self.start_s * fps - 1e-6))
+            if self.end_s is not None:
+                end = min(end, math.ceil(self.end_s * fps - 1e-6))
+        return max(end - start, 0)
+
     def past_end(self, index: int, timestamp_s: float | None) -> bool:
         if self.end_frame is not None and index >= self.end_frame:
             return True
