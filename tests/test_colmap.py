@@ -201,3 +201,15 @@ def test_pycolmap_is_loaded_after_opencv_so_that_png_writes_survive():
     quiet = subprocess.run([sys.executable, "-W", "error::RuntimeWarning", "-c", "import cv2, pycolmap, flowcam_cli"],
                            capture_output=True, text=True, timeout=120)
     assert quiet.returncode == 0, quiet.stderr[-2000:]
+
+
+def test_a_global_mapper_that_finds_no_model_says_so_in_its_report_and_not_on_stderr(tmp_path, capfd):
+    rng = np.random.default_rng(0)
+    camera = pycolmap.Camera(model="PINHOLE", width=320, height=240, params=[300, 300, 160, 120])
+    keypoints = [rng.uniform(0, 300, (200, 2)) for _ in range(3)]
+    pairs = [(0, 1), (1, 2), (0, 2)]
+    matches = [np.stack([np.arange(200), rng.permutation(200)], 1) for _ in pairs]  # no scene behind them
+    found, mapped, report = colmap.global_mapping(["a.png", "b.png", "c.png"], camera, keypoints, pairs, matches,
+                                                  intrinsics_known=True, work=tmp_path)
+    assert found == [] and mapped is None and report["models"] == []
+    assert "Failed to create sparse model" not in capfd.readouterr().err  # glog's E-lines: noise to a user

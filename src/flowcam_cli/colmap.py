@@ -718,7 +718,9 @@ def global_mapping(names: list[str], camera: pycolmap.Camera, keypoints: list[np
     verify.ransac.max_error = 2.0
     verify.ransac.random_seed = seed  # deterministic: the same result from every run
     report = {"pairs": len(pairs)}
-    with _quiet(0 if os.environ.get("FLOWCAM_COLMAP_LOG") else 2):
+    # COLMAP's own errors kept off stderr too: a mapper that fails says so in `report` (no model), and
+    # the reconstruction goes on from another start and tells the user in its own words
+    with _quiet(0 if os.environ.get("FLOWCAM_COLMAP_LOG") else 3):
         db = pycolmap.Database.open(str(database))
         try:
             camera_id = db.write_camera(camera)
