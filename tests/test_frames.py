@@ -226,12 +226,13 @@ def test_every_frame_gets_a_pose_an_image_and_a_depth_map(all_frames, small_clip
 def test_a_keyframe_result_asked_again_for_every_frame_reuses_its_stages(all_frames, small_clip, small_result,
                                                                          tmp_path):
     """`--frames all --resume` on a keyframe result computes only what the flag changes (the
-    frames, the depth maps, the export) and writes what a whole run with it writes."""
+    frames and the export; the keyframes' depth maps are reused) and writes what a whole run with
+    it writes."""
     out = tmp_path / "out"
     shutil.copytree(small_result, out, symlinks=True)
     summary = poses(small_clip, out, **QUICK, frames="all", dense_depth=True, resume=True)
-    assert {"keyframes", "flow", "inference", "tracks", "reconstruction"} <= set(summary["resumed_stages"])
-    assert "depth" not in summary["resumed_stages"] and "frames" not in summary["resumed_stages"]
+    assert {"keyframes", "flow", "inference", "tracks", "reconstruction", "depth"} <= set(summary["resumed_stages"])
+    assert "frames" not in summary["resumed_stages"]
     whole, _ = all_frames
     assert same_cameras(whole, out, tolerance=1e-9)
     for name in ("depth", "images"):
@@ -292,7 +293,7 @@ def test_the_flow_back_to_the_keyframe_is_its_own_estimators(all_frames, small_c
     out, summary = all_frames
     keyframes = KeyframeSet.load(out / "work" / "keyframes")
     context = frames._Context(keyframes, Reconstruction.load(out / "work" / "reconstruction"),
-                              DepthMaps.load(out / "work" / "depth", out / "depth"), out / "depth")
+                              DepthMaps.load(out / "work" / "depth"), out / "depth")
     frame = next(f for f in video.FrameSource(small_clip).frames(video.FrameRange())
                  if f.index == summary["frames"]["indices"][0])
     calls = {"to": [], "back": []}

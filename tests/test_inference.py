@@ -59,7 +59,7 @@ def test_a_doubtful_focal_sweep_warns_unless_the_adjustment_settles_the_focal_le
     out, written = orbit_result
     work = out / "work"
     keyframes, network = KeyframeSet.load(work / "keyframes"), Inference.load(work / "inference")
-    recon, maps = Reconstruction.load(work / "reconstruction"), DepthMaps.load(work / "depth", out / "depth")
+    recon, maps = Reconstruction.load(work / "reconstruction"), DepthMaps.load(work / "depth")
     assert recon.stats.focal_std_pct <= verdict.MAX_FOCAL_STD_PCT and written["intrinsics"]["warnings"] == []
     assert focal_doubts([doubt], recon.stats) == []  # the adjustment determined the focal length
     network.intrinsics_info["warnings"] = [doubt]

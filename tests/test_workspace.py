@@ -210,6 +210,42 @@ def test_a_full_disk_keeps_the_finished_stages_and_resume_finishes_the_run(small
     assert sorted(p.name for p in (out / "depth").iterdir()) == sorted(p.name for p in (small_result / "depth").iterdir())
 
 
+def test_a_result_asked_again_with_other_export_options_reuses_its_depth_and_a_failed_export_leaves_it_whole(
+        small_clip, small_result, tmp_path, monkeypatch):
+    """The depth maps are the depth stage's own (work/depth/maps), hard-linked into depth/: a run
+    that changes only the export reuses them, and its export replaces the files it writes rather
+    than writing through the links, so a run that fails leaves the result in DIR byte for byte."""
+    from flowcam_cli import export
+
+    out = tmp_path / "out"
+    shutil.copytree(small_result, out, symlinks=True)
+    summary = poses(small_clip, out, **QUICK, image_size="working", resume=True)  # maps and images: one size
+    assert {"reconstruction", "depth"} <= set(summary["resumed_stages"])
+    maps = out / "work" / "depth" / "maps"
+    stem = next(maps.glob("*.npy")).stem
+    for name in (f"{stem}.npy", f"{stem}.confidence.png"):
+        assert os.path.samefile(maps / name, out / "depth" / name), name  # one file, not two
+    before = files_of(out)
+    real = export.depth_pngs_at
+
+    def fails_after_writing(folder, names, size):
+        real(folder, names, size)  # at the original size: every confidence PNG written again
+        raise RuntimeError("the export failed")
+
+    monkeypatch.setattr(export, "depth_pngs_at", fails_after_writing)
+    with pytest.raises(RuntimeError, match="the export failed"):
+        poses(small_clip, out, **QUICK, resume=True)
+    assert files_of(out) == before  # the result in DIR as it was, the maps it shares with the failed run included
+    monkeypatch.setattr(export, "depth_pngs_at", real)
+    summary = poses(small_clip, out, **QUICK, resume=True)
+    assert "depth" in summary["resumed_stages"]
+    written, working = tuple(summary["written_image_size"])[::-1], tuple(summary["working_size"])[::-1]
+    assert written != working
+    for name in (f"{stem}.png", f"{stem}.confidence.png"):
+        assert cv2.imread(str(out / "depth" / name), cv2.IMREAD_UNCHANGED).shape == written, name
+    assert cv2.imread(str(maps / f"{stem}.confidence.png"), cv2.IMREAD_UNCHANGED).shape == working
+
+
 def test_a_full_disk_while_writing_the_images_is_said_as_such_by_the_cli(small_clip, tmp_path, monkeypatch):
     from flowcam_cli import export
 

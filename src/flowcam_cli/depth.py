@@ -34,10 +34,12 @@ that the 99th percentile of the depth is DEPTH_UNIT_TARGET units. Then depth in 
 unit fits a 16-bit PNG (up to 65.5 units) with 1 % precision down to 0.1 unit, which is what
 nerfstudio reads by default (`depth_unit_scale_factor` 1e-3).
 
-Written per keyframe into the output's depth/ folder: STEM.npy (float32 z-depth, 0 = invalid),
-STEM.confidence.png (uint8, confidence × 255) and preview/STEM.png (colours, not data); the
-export adds STEM.png (uint16, thousandths of a unit, 0 = invalid) at the written images' size
-and rewrites the confidence PNG at that size where it differs (`depth_pngs_at`).
+Written per keyframe into the stage's own folder (work/depth/maps, so that a run with other
+export options reuses them): STEM.npy (float32 z-depth, 0 = invalid), STEM.confidence.png
+(uint8, confidence × 255) and preview/STEM.png (colours, not data). The export links them into
+the output's depth/ folder (`publish_maps`), adds STEM.png (uint16, thousandths of a unit, 0 =
+invalid) at the written images' size and writes the confidence PNG again at that size where it
+differs (`depth_pngs_at`).
 
 The module is longer than most: the triangulation, the cross-view check, the fill and the
 confidence share their constants and one sliding window of keyframes, and stay together.
@@ -55,9 +57,11 @@ from . import video
 from .errors import ConfigError, InputError
 from .workspace import read_record, tuning, write_json_atomic
 
-VERSION = 8  # 3: the network's depth scaled locally where it fills in; 4: measured from 0.5° of triangulation angle;
+VERSION = 9  # 3: the network's depth scaled locally where it fills in; 4: measured from 0.5° of triangulation angle;
 # 5: from 0.02°, confidence lowered at depth edges; 6: confidence from the predicted depth error; 7: 4 neighbours a side
 # 8: measured only within the depth range of the keyframe's own sparse points (their 1st-99th percentiles)
+# 9: the maps in the stage's folder (MAPS), linked into the export
+MAPS = "maps"  # the keyframes' maps, inside the stage's folder (work/depth/maps)
 DEPTH_UNIT_TARGET = 20.0  # the 99th percentile of the depth, in scene units
 PNG_UNIT = 1e-3  # a 16-bit depth PNG counts thousandths of a scene unit
 NEIGHBOURS = 4  # keyframes on each side the flow is chained to
@@ -324,7 +328,7 @@ def pixel_confidence(error: np.ndarray, consistent: np.ndarray, checked: np.ndar
 
 @dataclass
 class DepthMaps:
-    """The stage's result: the maps themselves are in the output's depth/ folder, this record (in
+    """The stage's result: the maps themselves are in `folder` (work/depth/maps), this record (in
     work/depth/depth.json) says how they relate to the reconstruction."""
 
     scene_scale: float  # scene units per reconstruction unit
@@ -332,17 +336,41 @@ class DepthMaps:
     names: list[str]  # image names, in keyframe order
     stats: dict = field(default_factory=dict)
     size: list[int] = field(default_factory=list)  # (width, height) of the maps; empty: the working size
+    folder: Path | None = field(default=None, repr=False)  # the maps' folder; None: already in the export's depth/
 
     def save(self, folder: Path) -> None:
-        write_json_atomic(Path(folder) / "depth.json", asdict(self))
+        """The record (not the maps' folder: the work area moves when the result is committed)."""
+        write_json_atomic(Path(folder) / "depth.json", {k: v for k, v in asdict(self).items() if k != "folder"})
 
     @staticmethod
-    def load(folder: Path, maps: Path) -> DepthMaps:
-        """The record in `folder`, whose maps are in `maps` (they must be there)."""
+    def load(folder: Path) -> DepthMaps:
+        """The record in `folder` (a run's work/depth), whose maps are in folder/MAPS (they must be there)."""
         record = read_record(Path(folder) / "depth.json", "the depth record")
-        if not Path(maps).is_dir():
+        maps = Path(folder) / MAPS
+        if not maps.is_dir():
             raise InputError("the depth maps of the interrupted run are missing")
-        return DepthMaps(**record)
+        return DepthMaps(**record, folder=maps)
+
+
+def publish_maps(maps: DepthMaps, target: Path) -> None:
+    """The keyframes' maps into the export's depth folder `target`, hard-linked (copied where the
+    file system makes no links; a file already there, from an export a kill interrupted, replaced):
+    they cost no space twice, and `depth_pngs_at` writes no file in place, so the stage's own stay
+    as they were (a later run may reuse them). Nothing to do where the maps are there already."""
+    import shutil
+
+    if maps.folder is None or Path(maps.folder).resolve() == Path(target).resolve():
+        return
+    for path in sorted(Path(maps.folder).rglob("*")):
+        if path.is_dir():
+            continue
+        dest = target / path.relative_to(maps.folder)
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        dest.unlink(missing_ok=True)
+        try:
+            dest.hardlink_to(path)
+        except OSError:
+            shutil.copy2(path, dest)
 
 
 def within_point_range(z: np.ndarray, point_z: np.ndarray | None, widen: float = POINT_RANGE) -> np.ndarray:
@@ -608,14 +636,16 @@ def depth_pngs_at(folder: Path, names: list[str], size: tuple[int, int]) -> None
     stays at the map's size."""
     from .runtime import in_order
 
-    def write(name: str) -> None:
+    def write(name: str) -> None:  # each file replaced, never written in place: it may be a link to the stage's
         data, png, conf, _ = depth_names(name)
         depth = np.load(folder / data)
         if depth.shape != (size[1], size[0]):
             depth = video.resize_nearest(depth, size)
             confidence = _read_confidence_png(folder, name)
             if confidence is not None:
+                (folder / conf).unlink()
                 video.write_image(folder / conf, video.resize_nearest(confidence, size))
+        (folder / png).unlink(missing_ok=True)
         video.write_image(folder / png, _png_millis(depth)[0])
 
     for _ in in_order(write, names):
@@ -718,4 +748,4 @@ def write_depth(depth_low: np.ndarray, observations: list[tuple[np.ndarray, np.n
         stats["confident_from"] = CONFIDENT
         if dense:  # what that confidence means for a measured pixel
             stats["confident_predicted_error"] = CONFIDENT_ERROR
-    return DepthMaps(scene_scale, factors, list(image_names), stats, list(out_size))
+    return DepthMaps(scene_scale, factors, list(image_names), stats, list(out_size), folder=Path(out))

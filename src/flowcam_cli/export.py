@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from . import colmap, video
-from .depth import depth_names, depth_pngs_at
+from .depth import depth_names, depth_pngs_at, publish_maps
 from .errors import ConfigError, ExportError
 from .evaluation import plot_trajectories
 from .runtime import in_order
@@ -342,6 +342,7 @@ def export_scene(folder: Path, keyframes, names: list[str], reconstruction, maps
             folder, names=names, indices=indices,
             times=trajectory_times(indices, timestamps, keyframes.source.get("fps")),
             model_working=model, size_out=size_out, world_from_cam=world, pieces=pieces, options=options)
+        publish_maps(maps, folder / "depth")  # the keyframes' maps, from the depth stage's folder
         depth_pngs_at(folder / "depth", names, size_out)  # the PNGs a consumer reads beside the images, at their size
         if images is None:  # (already there: the stage's count is of the scene written for them)
             advance(len(names))

@@ -245,6 +245,7 @@ def register_frames(source, frame_range, keyframes, reconstruction, maps, depth_
     from .depth import save_map
 
     tick = time.perf_counter()
+    (depth_folder / "preview").mkdir(parents=True, exist_ok=True)
     context = _Context(keyframes, reconstruction, maps, depth_folder, options.refine_window)
     skip = set(keyframes.indices) | set(keyframes.blank_frames)
     expected = (keyframes.frames_in_range + options.every - 1) // options.every
@@ -372,8 +373,9 @@ class _Context:
                 if len(self._cache) > 6:
                     self._cache.pop(next(iter(self._cache)))
                 name = self.maps.names[kf]
-                depth = np.load(self.depth_folder / depth_names(name)[0])
-                confidence = read_confidence(self.depth_folder, name, depth.shape)
+                folder = self.maps.folder or self.depth_folder  # the depth stage's own, or already in the export
+                depth = np.load(folder / depth_names(name)[0])
+                confidence = read_confidence(folder, name, depth.shape)
                 image = self.keyframes.images[kf]
                 self._cache[kf] = (image, depth, np.ones(depth.shape, np.float32) if confidence is None else confidence,
                                    video.to_gray(image) if self.refine_window else None)

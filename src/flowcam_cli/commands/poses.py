@@ -244,7 +244,8 @@ def register_all_frames(stages: Stages, source, frame_range, keyframes: Keyframe
 
 def register(stages: Stages, source, frame_range, keyframes: KeyframeSet, scene, name_of, estimators: tuple,
              options: PosesOptions, reporter) -> FrameSet:
-    """The frames stage (`frames.register_frames`), its depth maps beside the keyframes'."""
+    """The frames stage (`frames.register_frames`), its depth maps into the export's depth/ folder
+    (where the export links the keyframes' beside them)."""
     from .. import frames as frames_stage
 
     maps_folder = stages.folder.partial / "depth"
@@ -312,8 +313,8 @@ class Scene:
 
 def estimate_scene(stages: Stages, keyframes: KeyframeSet, flows: FlowSet, inference: Inference, names: list[str],
                    options: PosesOptions, *, intrinsics_known: bool, reporter) -> Scene:
-    """Tracks and feature matches, the reconstruction, the depth maps (into the partial result's
-    depth/ folder), with their keys from `stages.key("inference")`."""
+    """Tracks and feature matches, the reconstruction, the depth maps (into work/depth/maps; the
+    export links them into depth/), with their keys from `stages.key("inference")`."""
     from .. import matching
     from .. import reconstruction as recon
     from .. import tracks as tracks_stage
@@ -349,15 +350,14 @@ def estimate_scene(stages: Stages, keyframes: KeyframeSet, flows: FlowSet, infer
         reporter.warn(f"weak: {check['reason']}")
     for note in verdict.notes:
         reporter.warn(f"note on the network: {note}")
-    maps_folder = stages.folder.partial / "depth"
 
     def compute_depth(path: Path) -> DepthMaps:
-        maps = depth_stage.run_depth(inference.depth, reconstruction, flows, names, maps_folder, options.depth,
-                                     reporter, workers=threads(), picture=keyframes.working_picture())
+        maps = depth_stage.run_depth(inference.depth, reconstruction, flows, names, path / depth_stage.MAPS,
+                                     options.depth, reporter, workers=threads(), picture=keyframes.working_picture())
         maps.save(path)
         return maps
 
     maps = stages.run("depth", stage_key("depth", depth_stage.VERSION, options.depth, stages.key("reconstruction")),
-                      compute_depth, lambda path: DepthMaps.load(path, maps_folder), outside=True)
+                      compute_depth, DepthMaps.load)
     return Scene(reconstruction, maps, doubts + list(inference.diagnostics.get("warnings", [])) + reconstruction.warnings,
                  features.stats if features is not None else None)
