@@ -239,6 +239,12 @@ def test_a_keyframe_result_asked_again_for_every_frame_reuses_its_stages(all_fra
         assert sorted(p.name for p in (out / name).iterdir()) == sorted(p.name for p in (whole / name).iterdir())
     for depth in (whole / "depth").glob("*.npy"):
         assert np.array_equal(np.load(depth), np.load(out / "depth" / depth.name)), depth.name
+    # asked again with another export flag: the export alone, the frames' depth maps carried too
+    again = poses(small_clip, out, **QUICK, frames="all", dense_depth=True, downscales=0, resume=True)
+    assert {"depth", "frames"} <= set(again["resumed_stages"]) and not (out / "images_2").exists()
+    assert sorted(p.name for p in (out / "depth").iterdir()) == sorted(p.name for p in (whole / "depth").iterdir())
+    for depth in (whole / "depth").glob("*.npy"):
+        assert np.array_equal(np.load(depth), np.load(out / "depth" / depth.name)), depth.name
 
 
 def test_the_dense_workspace_holds_every_frame_with_its_depth(all_frames):

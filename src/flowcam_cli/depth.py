@@ -352,19 +352,20 @@ class DepthMaps:
         return DepthMaps(**record, folder=maps)
 
 
-def publish_maps(maps: DepthMaps, target: Path) -> None:
-    """The keyframes' maps into the export's depth folder `target`, hard-linked (copied where the
-    file system makes no links; a file already there, from an export a kill interrupted, replaced):
-    they cost no space twice, and `depth_pngs_at` writes no file in place, so the stage's own stay
-    as they were (a later run may reuse them). Nothing to do where the maps are there already."""
+def publish_maps(folder: Path | None, target: Path) -> None:
+    """A stage's maps (the keyframes' in work/depth/maps, the frames' in work/frames/maps) into the
+    export's depth folder `target`, hard-linked (copied where the file system makes no links; a
+    file already there, from an export a kill interrupted, replaced): they cost no space twice, and
+    `depth_pngs_at` writes no file in place, so the stage's own stay as they were (a later run may
+    reuse them). Nothing to do where the maps are there already (`folder` None or `target`)."""
     import shutil
 
-    if maps.folder is None or Path(maps.folder).resolve() == Path(target).resolve():
+    if folder is None or Path(folder).resolve() == Path(target).resolve():
         return
-    for path in sorted(Path(maps.folder).rglob("*")):
+    for path in sorted(Path(folder).rglob("*")):
         if path.is_dir():
             continue
-        dest = target / path.relative_to(maps.folder)
+        dest = target / path.relative_to(folder)
         dest.parent.mkdir(parents=True, exist_ok=True)
         dest.unlink(missing_ok=True)
         try:

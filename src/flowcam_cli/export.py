@@ -342,7 +342,8 @@ def export_scene(folder: Path, keyframes, names: list[str], reconstruction, maps
             folder, names=names, indices=indices,
             times=trajectory_times(indices, timestamps, keyframes.source.get("fps")),
             model_working=model, size_out=size_out, world_from_cam=world, pieces=pieces, options=options)
-        publish_maps(maps, folder / "depth")  # the keyframes' maps, from the depth stage's folder
+        for stage_maps in (maps.folder, frames.folder if frames is not None else None):  # from the stages' folders
+            publish_maps(stage_maps, folder / "depth")
         depth_pngs_at(folder / "depth", names, size_out)  # the PNGs a consumer reads beside the images, at their size
         if images is None:  # (already there: the stage's count is of the scene written for them)
             advance(len(names))

@@ -34,11 +34,12 @@ from pathlib import Path
 import numpy as np
 
 from . import video
-from .errors import ConfigError
+from .errors import ConfigError, InputError
 from .runtime import in_order
 from .workspace import read_record, tuning, write_json_atomic
 
-VERSION = 2  # 2: the correspondences refined by Lucas-Kanade
+VERSION = 3  # 2: the correspondences refined by Lucas-Kanade; 3: the depth maps in the stage's folder (MAPS)
+MAPS = "maps"  # the frames' depth maps, inside the stage's folder (work/frames/maps); the export links them
 FRAME_CHOICES = ("keyframes", "all")
 SAMPLES = 3000  # correspondences per neighbour (a grid over its confident depth)
 MAX_ERROR_PX = 2.0  # RANSAC's inlier bound, in working pixels
@@ -90,6 +91,7 @@ class FrameSet:
     piece: list[int] = field(default_factory=list)  # the model (position in reconstruction.pieces) of each
     world_from_cam: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))  # reconstruction units
     stats: dict = field(default_factory=dict)
+    folder: Path | None = field(default=None, repr=False)  # their depth maps; None: in the export's depth/ already
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -97,13 +99,17 @@ class FrameSet:
     def save(self, folder: Path) -> None:
         np.save(Path(folder) / "world_from_cam.npy", self.world_from_cam)
         write_json_atomic(Path(folder) / "frames.json", {"version": VERSION, **{
-            k: v for k, v in asdict(self).items() if k != "world_from_cam"}})
+            k: v for k, v in asdict(self).items() if k not in ("world_from_cam", "folder")}})
 
     @staticmethod
     def load(folder: Path) -> FrameSet:
+        """The record in `folder` (a run's work/frames), whose depth maps are in folder/MAPS."""
         record = read_record(Path(folder) / "frames.json", "the registered frames", VERSION)
         record.pop("version")
-        return FrameSet(**record, world_from_cam=np.load(Path(folder) / "world_from_cam.npy"))
+        maps = Path(folder) / MAPS
+        if not maps.is_dir():
+            raise InputError("the registered frames' depth maps are missing")
+        return FrameSet(**record, world_from_cam=np.load(Path(folder) / "world_from_cam.npy"), folder=maps)
 
 
 # -- geometry (pure functions) -----------------------------------------------------------------
@@ -295,6 +301,7 @@ def register_frames(source, frame_range, keyframes, reconstruction, maps, depth_
     finally:
         cv2.setNumThreads(opencv_threads)
     out.world_from_cam = np.stack(cameras) if cameras else np.zeros((0, 4, 4))
+    out.folder = Path(depth_folder)
     out.stats = {
         "requested": requested, "registered": len(out), "left_out": left_out,
         "every": options.every,

@@ -244,21 +244,19 @@ def register_all_frames(stages: Stages, source, frame_range, keyframes: Keyframe
 
 def register(stages: Stages, source, frame_range, keyframes: KeyframeSet, scene, name_of, estimators: tuple,
              options: PosesOptions, reporter) -> FrameSet:
-    """The frames stage (`frames.register_frames`), its depth maps into the export's depth/ folder
-    (where the export links the keyframes' beside them)."""
+    """The frames stage (`frames.register_frames`), its depth maps into work/frames/maps (the
+    export links them into depth/, beside the keyframes')."""
     from .. import frames as frames_stage
-
-    maps_folder = stages.folder.partial / "depth"
 
     def compute(path: Path) -> FrameSet:
         result = frames_stage.register_frames(
-            source, frame_range, keyframes, scene.reconstruction, scene.depth, maps_folder,
+            source, frame_range, keyframes, scene.reconstruction, scene.depth, path / frames_stage.MAPS,
             name_of, estimators, options.frames, reporter, workers=threads())
         result.save(path)
         return result
 
     return stages.run("frames", stage_key("frames", frames_stage.VERSION, options.frames, stages.key("depth"),
-                                          options.export.image_names), compute, FrameSet.load, outside=True)
+                                          options.export.image_names), compute, FrameSet.load)
 
 
 def _inference(folder: OutputFolder, path: Path, keyframes: KeyframeSet, flows: FlowSet, options: PosesOptions,
