@@ -460,3 +460,19 @@ def test_where_hard_links_are_not_possible_a_complete_results_stages_are_compute
         _stage_run(folder, "one", "k1", computed)
         folder.commit()
     assert computed == ["one"] and (out / "work" / "one" / "result.txt").read_text() == "one k1"
+
+
+def test_where_hard_links_are_not_possible_the_depth_maps_are_copied_into_the_export(small_clip, small_result,
+                                                                                       tmp_path, monkeypatch):
+    """On a file system without hard links (FAT, some network shares) the export copies the
+    stages' depth maps into depth/: every map there, each file its own."""
+    def no_links(self, target):
+        raise OSError(errno.EPERM, "Operation not permitted")
+
+    monkeypatch.setattr(Path, "hardlink_to", no_links)
+    out = tmp_path / "out"
+    poses(small_clip, out, **QUICK)
+    assert sorted(p.name for p in (out / "depth").iterdir()) == sorted(p.name for p in (small_result / "depth").iterdir())
+    for depth in (out / "work" / "depth" / "maps").glob("*.npy"):
+        copy = out / "depth" / depth.name
+        assert not os.path.samefile(depth, copy) and copy.read_bytes() == depth.read_bytes()
