@@ -71,6 +71,8 @@ CONFIGS = {  # the reconstruction's options of each way of choosing a start
     "target2": lambda share: {"held_out_share": share, "flow_target": 0.02},
     # the sharpest frame within 1 +- 0.5 targets a keyframe, where 1.2 times as sharp as the target's own pick
     "sharp": lambda share: {"held_out_share": share, "sharpness_window": 0.5},
+    # more SIFT keypoints a keyframe (`MatchingOptions.max_features`; COLMAP extracts up to 8192)
+    "features4096": lambda share: {"held_out_share": share, "max_features": 4096},
 }
 
 
