@@ -73,6 +73,8 @@ CONFIGS = {  # the reconstruction's options of each way of choosing a start
     "sharp": lambda share: {"held_out_share": share, "sharpness_window": 0.5},
     # more SIFT keypoints a keyframe (`MatchingOptions.max_features`; COLMAP extracts up to 8192)
     "features4096": lambda share: {"held_out_share": share, "max_features": 4096},
+    # every pair of keyframes up to 5 apart SIFT-matched (2 by default; COLMAP's sequential matching: 10)
+    "sequential5": lambda share: {"held_out_share": share, "sequential": 5},
 }
 
 
