@@ -476,3 +476,26 @@ def test_where_hard_links_are_not_possible_the_depth_maps_are_copied_into_the_ex
     for depth in (out / "work" / "depth" / "maps").glob("*.npy"):
         copy = out / "depth" / depth.name
         assert not os.path.samefile(depth, copy) and copy.read_bytes() == depth.read_bytes()
+
+
+def test_a_run_killed_during_its_export_resumes_to_the_whole_result(small_clip, small_result, tmp_path):
+    """A run killed part way through its export (every stage finished, some of the export's files
+    in the partial result, nerfstudio's colmap/sparse/0 link among them): --resume writes the
+    export whole again over what the killed one left, and gives the result a whole run gives."""
+    out = tmp_path / "out"
+    partial = out / ".flowcam-partial"
+    shutil.copytree(small_result / "work", partial / "work", symlinks=True)  # what the killed run had finished
+    settings = json.loads((small_result / ".flowcam.json").read_text())["settings_hash"]
+    (partial / "run.json").write_text(json.dumps({"settings_hash": settings}))
+    shutil.copytree(small_result / "colmap", partial / "colmap", symlinks=True)  # the killed export's part
+    (partial / "images").mkdir()
+    first = sorted((small_result / "images").iterdir())[0]
+    (partial / "images" / first.name).write_bytes(first.read_bytes()[:100])  # an image half-written
+    summary = poses(small_clip, out, **QUICK, resume=True)
+    assert {"reconstruction", "depth"} <= set(summary["resumed_stages"])
+    assert same_cameras(small_result, out)
+    for name in ("images", "depth"):
+        assert sorted(p.name for p in (out / name).iterdir()) == sorted(p.name for p in (small_result / name).iterdir())
+    assert (out / "images" / first.name).read_bytes() == first.read_bytes()
+    assert (out / "colmap" / "sparse" / "0" / "cameras.bin").is_file()
+

@@ -581,6 +581,17 @@ class OutputFolder:
         shutil.rmtree(self.work / name, ignore_errors=True)
         return self.stage_dir(name)
 
+    def clear_export(self, keep: Iterable[str] = ()) -> None:
+        """Remove what an export that was killed part way left in the partial result (everything but
+        the work area, the run's record and `keep`), so that the export writes the result whole."""
+        for path in list(self.partial.iterdir()):
+            if path.name in ("work", "run.json", *keep):
+                continue
+            if path.is_dir() and not path.is_symlink():
+                shutil.rmtree(path)
+            else:
+                path.unlink()
+
     # -- the end ---------------------------------------------------------------------------
     def commit(self, keep: Iterable[str] = (), extra: dict | None = None) -> None:
         """Move the partial result into DIR: flowcam's previous entries go (except `keep`), the

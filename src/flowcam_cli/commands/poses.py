@@ -205,6 +205,7 @@ def run_poses(video_path: Path, out: Path, options: PosesOptions, reporter: Repo
                                                                             else {})
             files = [Path(keyframes.source["path"]) / by_index[i] for i in wanted]
         with stages.guard("export"):
+            folder.clear_export(keep=(Path(FINETUNE_CHECKPOINT).parts[0],))  # a killed export's files
             written = export.export_scene(folder.partial, keyframes, names, scene.reconstruction, scene.depth,
                                           size_out, options.export, reporter, images=images, source_files=files,
                                           frames=frames, frame_names=frame_names)
