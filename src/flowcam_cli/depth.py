@@ -354,24 +354,14 @@ class DepthMaps:
 
 def publish_maps(folder: Path | None, target: Path) -> None:
     """A stage's maps (the keyframes' in work/depth/maps, the frames' in work/frames/maps) into the
-    export's depth folder `target`, hard-linked (copied where the file system makes no links; a
-    file already there, from an export a kill interrupted, replaced): they cost no space twice, and
-    `depth_pngs_at` writes no file in place, so the stage's own stay as they were (a later run may
-    reuse them). Nothing to do where the maps are there already (`folder` None or `target`)."""
-    import shutil
+    export's depth folder `target`, hard-linked (`workspace.link_tree`: copied where the file
+    system makes no links): they cost no space twice, and `depth_pngs_at` writes no file in place,
+    so the stage's own stay as they were (a later run may reuse them). Nothing to do where the maps
+    are there already (`folder` None or `target`)."""
+    from .workspace import link_tree
 
-    if folder is None or Path(folder).resolve() == Path(target).resolve():
-        return
-    for path in sorted(Path(folder).rglob("*")):
-        if path.is_dir():
-            continue
-        dest = target / path.relative_to(folder)
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        dest.unlink(missing_ok=True)
-        try:
-            dest.hardlink_to(path)
-        except OSError:
-            shutil.copy2(path, dest)
+    if folder is not None and Path(folder).resolve() != Path(target).resolve():
+        link_tree(Path(folder), Path(target))
 
 
 def within_point_range(z: np.ndarray, point_z: np.ndarray | None, widen: float = POINT_RANGE) -> np.ndarray:

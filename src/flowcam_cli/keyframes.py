@@ -553,13 +553,6 @@ class KeyframeSet:
         return KeyframeSet(**record, folder=Path(folder))
 
 
-def _length(info: video.SourceInfo) -> str:
-    """An input's length as a user reads it: '75 frames (5.0 s at 15 fps)', or '40 images'."""
-    if info.kind == "images":
-        return f"{info.frame_count} images"
-    return f"{info.frame_count} frames" + (f" ({info.frame_count / info.fps:.1f} s at {info.fps:g} fps)" if info.fps else "")
-
-
 def decode_keyframes(source: video.FrameSource, options: KeyframeOptions, folder: Path, reporter) -> KeyframeSet:
     """Stream the input once for thumbnails, choose keyframes, decode those at the working size
     into `folder` (images.npy) and return the set (also saved as folder/keyframes.json)."""
@@ -596,7 +589,7 @@ def decode_keyframes(source: video.FrameSource, options: KeyframeOptions, folder
     ranged = frame_range != video.FrameRange()
     if decoded == 0:
         raise InputError(f"no decodable frames in {source.path}" + (" in the requested range" if ranged else ""),
-                         f"check --start/--end against the input's length: {_length(info)}" if ranged else None)
+                         f"check --start/--end against the input's length: {info.length_text()}" if ranged else None)
     if decoded == 1:
         raise InputError(f"{source.path} gives a single frame; camera poses need a video or at least 3 images "
                          "with camera motion")

@@ -50,6 +50,13 @@ class SourceInfo:
     frame_count: int  # as reported by the container, or the number of image files
     names: list[str] = field(default_factory=list)  # image file names (folders only)
 
+    def length_text(self) -> str:
+        """The input's length as a user reads it: '75 frames (5.0 s at 15 fps)', or '40 images'."""
+        if self.kind == "images":
+            return f"{self.frame_count} images"
+        seconds = f" ({self.frame_count / self.fps:.1f} s at {self.fps:g} fps)" if self.fps else ""
+        return f"{self.frame_count} frames{seconds}"
+
 
 @dataclass(frozen=True)
 class FrameRange:

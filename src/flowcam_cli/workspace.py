@@ -149,6 +149,14 @@ def link_tree(source: Path, target: Path, *, copy: bool = True) -> None:
             shutil.copy2(path, dest)
 
 
+def remove_entry(path: Path) -> None:
+    """Remove a file, a link (never what it points to) or a folder with everything in it."""
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    else:
+        path.unlink()
+
+
 def folder_bytes(path: Path) -> int:
     total = 0
     for root, _, files in os.walk(path):
@@ -498,10 +506,7 @@ class OutputFolder:
             self.resumed = True
             for path in [*(p for p in self.partial.iterdir() if p.name != "work"),
                          *(p for p in work.iterdir() if p.name not in kept)]:
-                if path.is_dir() and not path.is_symlink():
-                    shutil.rmtree(path)
-                else:
-                    path.unlink()
+                remove_entry(path)
         return kept
 
     def check_free_space(self, needed_bytes: float, what: str = "the results") -> None:
@@ -585,12 +590,8 @@ class OutputFolder:
         """Remove what an export that was killed part way left in the partial result (everything but
         the work area, the run's record and `keep`), so that the export writes the result whole."""
         for path in list(self.partial.iterdir()):
-            if path.name in ("work", "run.json", *keep):
-                continue
-            if path.is_dir() and not path.is_symlink():
-                shutil.rmtree(path)
-            else:
-                path.unlink()
+            if path.name not in ("work", "run.json", *keep):
+                remove_entry(path)
 
     # -- the end ---------------------------------------------------------------------------
     def commit(self, keep: Iterable[str] = (), extra: dict | None = None) -> None:
