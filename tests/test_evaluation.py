@@ -296,3 +296,21 @@ def test_the_eval_plot_never_lands_on_a_file_flowcam_did_not_write(tmp_path):
         ev.plot_path(tum, model / "eval.png")
     assert ev.plot_path(tum, model / "eval-2.png") == model / "eval-2.png"
     assert (model / "eval.png").read_bytes().endswith(b"a user's own plot")
+
+
+def test_a_plot_written_into_a_flowcam_result_is_listed_as_flowcam_s(tmp_path):
+    from flowcam_cli import workspace
+
+    result = tmp_path / "result"
+    (result / "colmap" / "sparse" / "0").mkdir(parents=True)
+    workspace._write_marker(result, kind="poses", status="complete", entries=["colmap"], settings=None)
+    plot = ev.plot_path(result, None)
+    ev.claim_plot(plot)
+    ev.plot_trajectories(np.eye(3), np.eye(3), plot)
+    assert workspace.user_entries(result, workspace.read_marker(result)) == []  # --overwrite replaces it
+    ev.claim_plot(result / "colmap" / "sparse" / "0" / "eval.png")  # inside an entry it already lists
+    assert workspace.read_marker(result)["entries"] == ["colmap", "eval.png"]
+    elsewhere = tmp_path / "other" / "eval.png"
+    elsewhere.parent.mkdir()
+    ev.claim_plot(elsewhere)  # no flowcam result around it: nothing to record
+    assert not (elsewhere.parent / workspace.MARKER).exists()

@@ -571,6 +571,7 @@ def eval_command(
         metrics["estimated"] = estimated
         if not no_plot:
             plot = evaluation.plot_path(pred, plot)
+            evaluation.claim_plot(plot)
             evaluation.plot_trajectories(
                 result["gt_centres"], result["est_centres_aligned"], plot, title=f"{pred.name} vs {gt.name}"
             )

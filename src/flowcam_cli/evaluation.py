@@ -33,6 +33,7 @@ import numpy as np
 
 from flowcam_cli.colmap import frame_index_from_name, read_world_from_cam
 from flowcam_cli.errors import ConfigError, ExportError, InputError
+from flowcam_cli.workspace import adopt, read_marker
 
 # The keys of `evaluate_trajectory`'s result that the referee prints too (JSON-ready values).
 METRIC_KEYS = ("frames", "registered", "ate_rmse", "ate_pct_path", "gt_path_length",
@@ -475,3 +476,14 @@ def plot_path(pred: Path, plot: Path | None) -> Path:
         if not path.exists() or plot_written_by_flowcam(path):
             return path
     raise ConfigError(f"no free name for the plot in {folder}", "give --plot PATH, or --no-plot")
+
+
+def claim_plot(path: Path) -> None:
+    """Record the plot about to be written at `path` as flowcam's in the marker of the flowcam
+    result folder it lies in, if any (so that an `--overwrite` of that result replaces it and
+    does not keep it as a file of the user's)."""
+    path = Path(path).resolve()
+    for folder in path.parents:
+        if read_marker(folder) is not None:
+            adopt(folder, path.relative_to(folder).parts[0])
+            return

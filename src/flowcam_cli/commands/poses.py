@@ -347,8 +347,6 @@ def estimate_scene(stages: Stages, keyframes: KeyframeSet, flows: FlowSet, infer
                             "know them (--fov, --focal), or check the video for cuts and motion blur")
     for check in verdict.checks:
         reporter.warn(f"weak: {check['reason']}")
-    for note in verdict.notes:
-        reporter.warn(f"note on the network: {note}")
 
     def compute_depth(path: Path) -> DepthMaps:
         maps = depth_stage.run_depth(inference.depth, reconstruction, flows, names, path / depth_stage.MAPS,
