@@ -7,7 +7,7 @@
 For every sequence (default: each real sequence in ../shared/data, then synthetic "room" scenes
 of the trajectory kinds forward, orbit, pan, shake and curve (a walk into a 130–170° turn), 60
 frames at 320x240, and handheld, 370 frames at 540x360 with fast head turns and motion blur,
-rendered by flowcam_cli.synthetic) it runs
+rendered by flowcam_cli.synthetic; handheld_rs, the same read by a rolling shutter, when named) it runs
 
 - COLMAP, pycolmap 4.x: SIFT extraction on the CPU (one shared camera), sequential matching,
   then the incremental mapper and the global mapper (`pycolmap.global_mapping`, GLOMAP; without
@@ -84,6 +84,9 @@ SYNTHETIC_KINDS = ("forward", "orbit", "pan", "shake", "handheld", "curve")
 # how each synthetic kind is rendered (room scene, seed SYNTHETIC_SEED); handheld is the stand-in for
 # real hand-held video with fast head turns (a median of ~4° a frame, up to ~14°) and motion blur
 SYNTHETIC_RENDER = {"handheld": {"n_frames": 370, "width": 540, "height": 360, "fps": 30.0, "shutter": 0.1}}
+# named variants of a kind, run only when named: handheld_rs is the stand-in read by a phone's rolling shutter (the
+# rows read out over 60 % of the frame interval, about 20 ms at 30 fps)
+SYNTHETIC_VARIANTS = {"handheld_rs": ("handheld", {**SYNTHETIC_RENDER["handheld"], "readout": 0.6})}
 # (a shutter of half the frame interval blurred nearly every SIFT feature of the fine textures away on the fast
 # turns, and COLMAP failed on it too: not the failure of issue 29, where COLMAP succeeds)
 SYNTHETIC_DEFAULT = {"n_frames": 60, "width": 320, "height": 240, "fps": 15.0}
@@ -193,16 +196,16 @@ def prepare_sequence(name: str, work: Path, source: str = "frames") -> dict:
             video_path = encode_video(frames, work / "videos" / f"{name}.mp4", fps)
         if (seq_dir / "distortion.txt").exists() and frames_dir.name == "frames":
             notes.append("frames mildly distorted; both tools get pinhole K")
-    elif kind in SYNTHETIC_KINDS or kind == "static":
+    elif kind in SYNTHETIC_KINDS or kind in SYNTHETIC_VARIANTS or kind == "static":
         from flowcam_cli.training import synthetic
 
         name = f"synthetic_{kind}"
         seq_dir = work / "sequences" / name
-        render = SYNTHETIC_RENDER.get(kind, SYNTHETIC_DEFAULT)
+        trajectory, render = SYNTHETIC_VARIANTS.get(kind, (kind, SYNTHETIC_RENDER.get(kind, SYNTHETIC_DEFAULT)))
         if not ((seq_dir / "video.mp4").exists() and (seq_dir / "gt_poses.txt").exists()):
             log(f"[{name}] rendering {render['n_frames']} frames at {render['width']}x{render['height']} "
                 f"(room, seed {SYNTHETIC_SEED})")
-            seq = synthetic.render_sequence(kind, scene="room", seed=SYNTHETIC_SEED, **render)
+            seq = synthetic.render_sequence(trajectory, scene="room", seed=SYNTHETIC_SEED, **render)
             synthetic.write_sequence(seq, seq_dir, overwrite=True)
         frames_dir = seq_dir / "frames"
         frames = frame_files(frames_dir)
@@ -210,7 +213,7 @@ def prepare_sequence(name: str, work: Path, source: str = "frames") -> dict:
         video_path = seq_dir / "video.mp4"
     else:
         raise SystemExit(f"unknown sequence {name!r}: not in {SHARED} and not a synthetic kind "
-                         f"({', '.join(SYNTHETIC_KINDS)}, optionally prefixed 'synthetic_')")
+                         f"({', '.join((*SYNTHETIC_KINDS, *SYNTHETIC_VARIANTS))}, optionally prefixed 'synthetic_')")
     static = kind == "static" or name.startswith("euroc")
     if static:
         notes.append("static")
@@ -673,8 +676,9 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sequences", nargs="+", metavar="NAME",
                         help="shared sequence names (NAME@N: its every N-th frame) and/or synthetic kinds (forward, "
-                             "orbit, pan, shake, handheld, curve; 'synthetic_' prefix optional). Default: all shared "
-                             "+ every synthetic kind")
+                             "orbit, pan, shake, handheld, curve, and handheld_rs: the stand-in with a rolling "
+                             "shutter; 'synthetic_' prefix optional). Default: all shared + every synthetic kind but "
+                             "handheld_rs")
     parser.add_argument("--colmap-size", type=int, default=640, help="long side of COLMAP's images (default 640)")
     parser.add_argument("--skip-colmap", action="store_true")
     parser.add_argument("--colmap-mappers", nargs="+", default=["incremental", "global"],
@@ -701,9 +705,10 @@ def main(argv: list[str] | None = None) -> int:
     names = args.sequences or default_sequences()
     for name in names:  # fail before hours of runs, not in the middle
         kind = name[len("synthetic_"):] if name.startswith("synthetic_") else name
-        if not (SHARED / name / "gt_poses.txt").exists() and kind not in (*SYNTHETIC_KINDS, "static"):
+        if not (SHARED / name / "gt_poses.txt").exists() and kind not in (*SYNTHETIC_KINDS, *SYNTHETIC_VARIANTS,
+                                                                           "static"):
             raise SystemExit(f"unknown sequence {name!r}: not in {SHARED} and not a synthetic kind "
-                             f"({', '.join(SYNTHETIC_KINDS)}, optionally prefixed 'synthetic_')")
+                             f"({', '.join((*SYNTHETIC_KINDS, *SYNTHETIC_VARIANTS))}, optionally prefixed 'synthetic_')")
     extra = shlex.split(args.flowcam_args)
     temp = None
     if args.work:

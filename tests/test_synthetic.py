@@ -443,3 +443,28 @@ def test_write_sequence_quaternions_for_every_branch_and_no_silent_overwrite(tmp
     S.write_sequence(short, out, video=False, overwrite=True)
     assert sorted(p.name for p in (out / "frames").iterdir()) == ["000000.png", "000001.png"]
     assert len(np.loadtxt(out / "gt_poses.txt")) == 2
+
+
+def test_a_rolling_shutter_reads_the_rows_below_the_middle_later_along_the_turn():
+    """Pins the rolling shutter's convention: the middle row is read at the frame's pose, the last
+    row `readout / 2` of a frame interval later, turned that far toward the next frame's rotation
+    (a camera yawing toward +x sees there what the sharp frame shows f·tan(angle) to the right),
+    the first row as far back toward the previous one; a camera that does not turn is unchanged."""
+    k = S.intrinsics_from_fov(64, 48, 60.0)
+    yaw = np.radians(4.0)
+    poses = np.stack([np.eye(4)] * 3)
+    for f in range(3):
+        c, s = np.cos(yaw * f), np.sin(yaw * f)
+        poses[f, :3, :3] = [[c, 0, s], [0, 1, 0], [-s, 0, c]]  # turning toward +x, 4° a frame
+    maps = S.rolling_shutter_maps(poses, k, (64, 48), readout=0.5)
+    centre_x = k[0, 2]
+    column = int(round(centre_x))
+    shift = k[0, 0] * np.tan(yaw * 0.25)  # a quarter frame of turn at either end
+    assert abs(maps[1, 47, column, 0] - (column + shift)) < 0.05  # the last row: later, turned toward +x
+    assert abs(maps[1, 0, column, 0] - (column - shift)) < 0.05  # the first row: earlier, turned back
+    middle = maps[1, 23:25, :, 0] - np.arange(64)
+    assert np.abs(middle).max() < shift / 20  # the middle rows: (nearly) the frame's own pixels
+    assert np.all(np.diff(maps[1, :, column, 0]) > 0)  # row by row further along the turn
+    still = np.stack([np.eye(4)] * 3)
+    image = (np.arange(48 * 64 * 3) % 251).reshape(1, 48, 64, 3).repeat(3, axis=0).astype(np.uint8)
+    np.testing.assert_array_equal(S.rolling_shutter(image, still, k, 0.5), image)

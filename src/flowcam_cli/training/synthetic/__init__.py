@@ -46,10 +46,12 @@ from .trajectories import (
     SyntheticSequence,
     make_trajectory,
     render_sequence,
+    rolling_shutter,
+    rolling_shutter_maps,
     rotational_blur,
     write_sequence,
 )
 
 __all__ = ["SCENE_KINDS", "TRAJECTORY_KINDS", "Material", "Primitive", "Scene", "SyntheticSequence", "intrinsics_from_fov",
-           "make_scene", "make_trajectory", "render_sequence", "render_views", "rotational_blur", "scene_clearance",
-           "write_sequence"]
+           "make_scene", "make_trajectory", "render_sequence", "render_views", "rolling_shutter", "rolling_shutter_maps",
+           "rotational_blur", "scene_clearance", "write_sequence"]

@@ -1,5 +1,5 @@
 """Camera paths through a scene (forward, orbit, pan, shake, handheld, curve, static), a rendered sequence
-(optionally with rotational motion blur),
+(optionally with rotational motion blur and a rolling shutter),
 and its ground truth written in the layout of the shared test sequences
 (`flowcam_cli.training.synthetic`)."""
 
@@ -28,7 +28,8 @@ class SyntheticSequence:
     depth: (frame, height, width) float32 z-depth, > 0 everywhere.
     world_from_cam: (frame, 4, 4) float64, OpenCV camera axes.
     intrinsics: (3, 3) float64 pixels at (height, width).
-    kind, scene, seed, fps, supersample, motion_scale, shutter: how it was made (`render_sequence`).
+    kind, scene, seed, fps, supersample, motion_scale, shutter, readout: how it was made
+    (`render_sequence`).
     """
 
     images: np.ndarray
@@ -42,6 +43,7 @@ class SyntheticSequence:
     supersample: int = 1
     motion_scale: float = 1.0
     shutter: float = 0.0
+    readout: float = 0.0
 
     @property
     def n_frames(self) -> int:
@@ -293,28 +295,35 @@ def make_trajectory(scene: Scene, kind: str = "orbit", *, n_frames: int = 60, mo
 
 def render_sequence(kind: str = "orbit", scene: str = "room", *, n_frames: int = 60, width: int = 256,
                     height: int = 192, fov_deg: float = 60.0, seed: int = 0, motion_scale: float = 1.0,
-                    fps: float = 15.0, supersample: int = 1, shutter: float = 0.0) -> SyntheticSequence:
+                    fps: float = 15.0, supersample: int = 1, shutter: float = 0.0,
+                    readout: float = 0.0) -> SyntheticSequence:
     """Render a random scene (`scene`, `seed`) seen along a trajectory of `kind`.
 
     fov_deg is the horizontal field of view. shutter > 0: each frame is exposed for that share
     of the frame interval, centred on its pose, and blurred by the camera's rotation over it
-    (`rotational_blur`; translation's share of the blur is left out). Returns a
+    (`rotational_blur`; translation's share of the blur is left out). readout > 0: a rolling
+    shutter whose rows are read out top to bottom over that share of the frame interval, the
+    middle row at the frame's pose (`rolling_shutter`; rotation only, like the blur). Returns a
     SyntheticSequence with images (frame, height, width, 3) uint8, z-depth (frame, height, width)
-    float32 (unblurred), world_from_cam (frame, 4, 4) and intrinsics (3, 3)."""
+    float32 (of the frame's pose: neither blurred nor rolled), world_from_cam (frame, 4, 4) and
+    intrinsics (3, 3)."""
     description = make_scene(scene, seed)
     world_from_cam = make_trajectory(description, kind, n_frames=n_frames, motion_scale=motion_scale, seed=seed)
     intrinsics = intrinsics_from_fov(width, height, fov_deg)
-    margin = _blur_margin(world_from_cam, intrinsics, shutter, (width, height)) if shutter > 0 else 0
+    turn = shutter + readout  # the most of a frame interval any row's view is turned by, both ways together
+    margin = _blur_margin(world_from_cam, intrinsics, turn, (width, height)) if turn > 0 else 0
     wide = intrinsics.copy()
     wide[:2, 2] += margin
     images, depth = render_views(description, world_from_cam, wide, width + 2 * margin, height + 2 * margin,
                                  supersample=supersample)
     if shutter > 0:
         images = rotational_blur(images, world_from_cam, wide, shutter)
+    if readout > 0:
+        images = rolling_shutter(images, world_from_cam, wide, readout, rows=(margin, margin + height))
     crop = (slice(None), slice(margin, margin + height), slice(margin, margin + width))
     return SyntheticSequence(np.ascontiguousarray(images[crop]), np.ascontiguousarray(depth[crop]), world_from_cam,
                              intrinsics, kind, scene, int(seed), float(fps), int(supersample), float(motion_scale),
-                             float(shutter))
+                             float(shutter), float(readout))
 
 
 def _relative_rotations(world_from_cam: np.ndarray) -> np.ndarray:
@@ -369,6 +378,43 @@ def rotational_blur(images: np.ndarray, world_from_cam: np.ndarray, intrinsics: 
         total += images[f]
         out[f] = np.clip(np.round(total / (samples + 1)), 0, 255).astype(np.uint8)
     return out
+
+
+def rolling_shutter_maps(world_from_cam: np.ndarray, intrinsics: np.ndarray, size: tuple[int, int],
+                         readout: float, rows: tuple[int, int] | None = None) -> np.ndarray:
+    """(frame, height, width, 2) float32 source pixels of a rolling shutter: the pixel (x, y) of
+    frame f, read `readout` of the frame interval after the first row of `rows` (default: the
+    image's) times the row's share of them, minus half of it (so the middle row is read at the
+    frame's pose), sees what the sharp frame sees at the returned pixel — the camera turned
+    toward the next frame's rotation (rows below the middle) or the previous one's (above), as
+    `rotational_blur` turns it. Rotation only: the translation within a readout is left out."""
+    import cv2
+
+    width, height = size
+    first, last = rows if rows is not None else (0, height)
+    k = np.asarray(intrinsics, np.float64)
+    k_inv = np.linalg.inv(k)
+    xs, ys = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    bearings = np.stack([xs, ys, np.ones_like(xs)], axis=-1) @ k_inv.T  # (height, width, 3)
+    t = ((np.arange(height) - first) / max(last - 1 - first, 1) - 0.5) * readout  # frames after the pose
+    out = np.empty((len(world_from_cam), height, width, 2), np.float32)
+    for f, (before, after) in enumerate(_relative_rotations(world_from_cam)):
+        rotations = np.stack([cv2.Rodrigues((after if dt >= 0 else before) * abs(dt))[0] for dt in t])
+        seen = np.einsum("yij,yxj->yxi", k @ rotations, bearings)  # the row's camera → this frame's pixels
+        out[f] = (seen[..., :2] / seen[..., 2:]).astype(np.float32)
+    return out
+
+
+def rolling_shutter(images: np.ndarray, world_from_cam: np.ndarray, intrinsics: np.ndarray, readout: float,
+                    rows: tuple[int, int] | None = None) -> np.ndarray:
+    """The frames as a rolling shutter reads them while the camera turns (`rolling_shutter_maps`),
+    each a per-row warp of the frame (bilinear; the border repeated, as the blur does)."""
+    import cv2
+
+    height, width = images.shape[1:3]
+    maps = rolling_shutter_maps(world_from_cam, intrinsics, (width, height), readout, rows)
+    return np.stack([cv2.remap(image, m[..., 0], m[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+                     for image, m in zip(images, maps)])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -448,7 +494,8 @@ def write_sequence(seq: SyntheticSequence, out_dir: str | Path, *, video: bool =
         "# Synthetic sequence\n\n"
         f"Rendered by `flowcam_cli.synthetic.render_sequence({seq.kind!r}, {seq.scene!r}, n_frames={n}, "
         f"width={width}, height={height}, fov_deg={fov_deg:.6g}, seed={seq.seed}, fps={seq.fps:g}, "
-        f"motion_scale={seq.motion_scale:g}, supersample={seq.supersample}, shutter={seq.shutter:g})`.\n\n"
+        f"motion_scale={seq.motion_scale:g}, supersample={seq.supersample}, shutter={seq.shutter:g}"
+        + (f", readout={seq.readout:g}" if seq.readout else "") + ")`.\n\n"
         "Exact ground truth, generated by flowcam-cli (no third-party data). gt_poses.txt: "
         "camera-to-world, OpenCV camera axes; the world frame has y pointing down (gravity) and is in "
         "metres. depth/NNNNNN.npy: float32 z-depth (camera-frame z, not ray distance) of the "
