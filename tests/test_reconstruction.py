@@ -266,7 +266,8 @@ def test_the_focal_length_from_colmaps_answer_is_one_pass_and_every_adjustment_b
     monkeypatch.setattr(colmap, "bundle_adjust", lambda rec, **k: passes.append(k["refine_focal"]) or original(rec, **k))
     reporter = _Counting()
     (tmp_path / "again").mkdir()
-    stats = reconstruction.reconstruct(inputs, ReconstructionOptions(), tmp_path / "again", reporter).stats
+    stats = reconstruction.reconstruct(inputs, ReconstructionOptions(rolling_shutter="off"), tmp_path / "again",
+                                       reporter).stats
     adjustments = {name: counts for name, counts in reporter.stages.items() if name.startswith("bundle adjustment")}
     assert adjustments and all(total == done for total, done in adjustments.values()), adjustments
     if not known:

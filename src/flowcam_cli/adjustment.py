@@ -384,6 +384,21 @@ def sparse_model(world_from_cam: np.ndarray, camera, views: Views, all_tracks: T
     return _finish(rec, stats, frames), stats, usable
 
 
+def quick_fit(world_from_cam: np.ndarray, camera, names: list[str], tracks: Tracks, options, iterations: int):
+    """The cameras after one short adjustment (at most `iterations`) of `tracks` triangulated from
+    `world_from_cam`, `camera` held, and whether it was usable: a cheap look at how well some
+    observations fit (no outliers removed, no colours)."""
+    pinhole, k = pinhole_tracks(tracks, camera)
+    points, ok = triangulate(pinhole, world_from_cam, k, max_error_px=4 * options.outlier_px)
+    kept = tracks.keep(ok)
+    if kept.count < 10:
+        return world_from_cam, False
+    rec = colmap.build_reconstruction(world_from_cam, names, camera, (kept.point, kept.frame, kept.xy), points[ok],
+                                      np.zeros((kept.count, 3), np.uint8))
+    run = colmap.bundle_adjust(rec, refine_focal=False, loss_scale_px=options.loss_scale_px, max_iterations=iterations)
+    return colmap.read_model(rec, len(names))[0], run["usable"]
+
+
 def _finish(rec, stats: dict, frames: int):
     """`rec`, with `sparse_model`'s closing figures added to `stats`."""
     stats["reprojection_error_px_after"] = colmap.mean_reprojection_error(rec)

@@ -219,6 +219,11 @@ def poses(
                                "worth, 'all' of those, and the network-free 'constant-velocity' and 'essential' "
                                "(essential-matrix odometry).")
     ] = "auto",
+    rolling_shutter: Annotated[
+        str, typer.Option(help="'auto': where the camera turns fast, find the readout of a rolling shutter (rows or "
+                               "columns, either way) the held-out feature tracks favour, and reconstruct again with "
+                               "it undone where that is better beyond chance; 'off': a global shutter assumed.")
+    ] = "auto",
     feature_matches: Annotated[
         bool, typer.Option("--feature-matches/--no-feature-matches",
                            help="Match SIFT features between keyframes, neighbours and those flow does not join (jumps, "
@@ -300,7 +305,7 @@ def poses(
             flow_weights=flow_weights, focal=focal, fov=fov,
             intrinsics=intrinsics, distortion=distortion, camera_model=camera_model, undistort=undistort,
             model=model, device=device, window=window, overlap=overlap,
-            refine=refine, init=init, feature_matches=feature_matches,
+            refine=refine, init=init, rolling_shutter=rolling_shutter, feature_matches=feature_matches,
             flow_confidence=flow_confidence, track_span=track_span, focal_from=focal_from, finetune_steps=finetune_steps, image_size=image_size, image_names=image_names,
             downscales=downscales, frames=frames, every=every, depth_method=depth_method, depth_size=depth_size, network_depth_size=network_depth_size, text=text, dense_depth=dense_depth, overwrite=overwrite, resume=resume,
             threads=threads, max_memory=max_memory,

@@ -420,7 +420,8 @@ def network_fill(network: np.ndarray, measured: np.ndarray, fallback_scale: floa
 
 def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.ndarray, point_scales: list[float],
                 options: DepthOptions = DepthOptions(), *, size: tuple[int, int], on_frame=None,
-                piece: np.ndarray | None = None, workers: int = 2, point_depths: list[np.ndarray] | None = None):
+                piece: np.ndarray | None = None, workers: int = 2, point_depths: list[np.ndarray] | None = None,
+                unroll=None):
     """Yield, per keyframe: (measured depth, the filled depth, confidence) at the maps' size
     (`map_size(size, options.depth_size)`: the working size `size`, that of the flow and the
     camera, or smaller, where a map pixel takes the mean flow of the working pixels it covers
@@ -428,12 +429,17 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
     geometric consistency check. `piece` (frame,): the model of each keyframe, when the video
     came apart (neighbours only within a model). `point_depths`: per keyframe, the depths of the
     sparse points it sees; a measured depth outside their range (`within_point_range`) is not
-    measured. With `workers` > 1, `workers` threads
+    measured. `unroll(xy, frames)`: where the reconstruction undid a rolling shutter
+    (`Reconstruction.unrolled`), each pixel and its match are moved alike before they are
+    triangulated (the map stays on the image's pixel grid). With `workers` > 1, `workers` threads
     triangulate the keyframes after the window while this one checks and fills, a lighter part
     that leaves its core mostly to them (numpy releases the GIL; `write_depth` holds numpy's BLAS
     to one thread meanwhile, whose threads only spin on these tall, thin products). Each
     consecutive pair's flow is read once (`OneWayCache`). The maps are the same either way."""
+    import functools
     from concurrent.futures import ThreadPoolExecutor
+
+    import cv2
 
     from . import colmap
 
@@ -444,22 +450,43 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
     k = np.array(camera.calibration_matrix(), np.float64)
     grid = _grid((height, width)).astype(np.float64) / [sx, sy]  # the map's pixel centres, in working pixels
     pinhole = colmap.pinhole_pixels(camera, grid)
-    rays = np.concatenate([pinhole, np.ones((len(grid), 1))], 1) @ np.linalg.inv(k).T
+    k_inv = np.linalg.inv(k)
+    rays = np.concatenate([pinhole, np.ones((len(grid), 1))], 1) @ k_inv.T
     offsets = colmap.undistortion_map(camera)  # None for a pinhole camera (the model is at the working size)
     cam_from_world = np.linalg.inv(world_from_cam)
     cache = OneWayCache(flows, 2 * (2 * neighbours + workers + 1))  # both ways over the keyframes in flight
 
+    @functools.lru_cache(maxsize=4 * neighbours + 2 * workers + 4)
+    def shift_field(frame: int) -> np.ndarray:  # (height, width, 2) how far the undoing moves each map pixel
+        return (unroll(grid, np.full(len(grid), frame)) - grid).reshape(height, width, 2).astype(np.float32)
+
+    def moved(xy: np.ndarray, frame: int) -> np.ndarray:  # the field sampled at `xy` (it is smooth: once a frame)
+        if unroll is None:
+            return xy
+        at = (xy * [sx, sy] - 0.5).astype(np.float32).reshape(height, width, 2)  # (remap's maps: under 32767 a side)
+        shift = cv2.remap(shift_field(frame), at[..., 0], at[..., 1], cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_REPLICATE)
+        return xy + shift.reshape(-1, 2)
+
+    def rays_of(f: int) -> np.ndarray:  # keyframe f's pixels' rays (z = 1), the shutter undone
+        if unroll is None:
+            return rays
+        own = grid + shift_field(f).reshape(-1, 2)
+        return np.concatenate([colmap.pinhole_pixels(camera, own), np.ones((len(grid), 1))], 1) @ k_inv.T
+
     def triangulated(f: int):
         matched, poses, valid, near = [], [], [], []
+        own = rays_of(f)
         for j, flow, ok in neighbour_flows(cache, f, frames, neighbours, piece):
             if out_size != tuple(size):
                 flow, ok = video.resize(flow, out_size), video.resize(ok.astype(np.float32), out_size) > 0.999
-            matched.append(colmap.pinhole_pixels_by_map(offsets, grid + flow.reshape(-1, 2).astype(np.float64)))
+            matched.append(colmap.pinhole_pixels_by_map(offsets, moved(grid + flow.reshape(-1, 2).astype(np.float64),
+                                                                       j)))
             poses.append(cam_from_world[j] @ world_from_cam[f])
             valid.append(ok.ravel())
             near.append(j)
         if matched:
-            found = triangulate_pixels(rays, matched, poses, k, valid)
+            found = triangulate_pixels(own, matched, poses, k, valid)
         else:
             empty = np.zeros(len(grid))
             found = Triangulation(empty, empty, np.zeros(len(grid), np.int64), empty, empty)
@@ -491,7 +518,7 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
             for j in near:
                 _, _, error_j, measured_j = measure(j)
                 others.append((cam_from_world[j] @ world_from_cam[f], measured_j, error_j))
-            consistent[at], checked[at] = cross_check(rays[at] * z[at, None], error[at], others, k, camera,
+            consistent[at], checked[at] = cross_check(rays_of(f)[at] * z[at, None], error[at], others, k, camera,
                                                       (sx, sy), (height, width))
             keep = measured & (consistent >= 1)
             if point_depths is not None and f < len(point_depths):
@@ -668,7 +695,8 @@ def run_depth(network_depth: np.ndarray, reconstruction, flows, names: list[str]
     adjusted = reconstruction.stats.adjusted
     size = tuple(flows.size)
     dense = adjusted and options.depth_method == "dense" and len(names) >= 2
-    cameras = (reconstruction.world_from_cam, colmap.read_camera(model), reconstruction.pieces) if dense else None
+    cameras = (reconstruction.world_from_cam, colmap.read_camera(model), reconstruction.pieces,
+               reconstruction.unrolled if reconstruction.unroll is not None else None) if dense else None
     return write_depth(network_depth, colmap.point_observations(model, len(names)), size, names, out, options,
                        rescale_to_points=adjusted, reporter=reporter, flows=flows, cameras=cameras, workers=workers,
                        picture=picture)
@@ -680,8 +708,9 @@ def write_depth(depth_low: np.ndarray, observations: list[tuple[np.ndarray, np.n
                 workers: int = 2, picture: tuple[int, int, int, int] | None = None) -> DepthMaps:
     """The maps into `out`, at the working size `size` or smaller (`options.depth_size`, see
     `map_size`): dense from `flows` and `cameras` (world_from_cam, the pycolmap camera, the
-    pieces), else the network's depth `depth_low` scaled per keyframe to the sparse points seen at
-    `observations` (with `rescale_to_points`); 0 outside `picture` (see `run_depth`)."""
+    pieces, and the rolling shutter's undoing or None: `dense_depth`'s `unroll`), else the
+    network's depth `depth_low` scaled per keyframe to the sparse points seen at `observations`
+    (with `rescale_to_points`); 0 outside `picture` (see `run_depth`)."""
     import time
     from contextlib import nullcontext
 
@@ -710,10 +739,10 @@ def write_depth(depth_low: np.ndarray, observations: list[tuple[np.ndarray, np.n
     single_blas = threadpool_limits(1, user_api="blas") if dense and workers > 1 else nullcontext()
     with reporter.stage("depth", total=frames) as advance, single_blas:
         if dense:
-            world_from_cam, camera, pieces = cameras
+            world_from_cam, camera, pieces, unroll = cameras
             maps = dense_depth(flows, world_from_cam, camera, depth_low, factors, options, size=size,
                                piece=piece_of_frames(pieces, frames), workers=workers,
-                               point_depths=[z for _, z in observations])
+                               point_depths=[z for _, z in observations], unroll=unroll)
         else:
             maps = ((None, upsample_depth(low, out_size) * factor, None) for low, factor in zip(depth_low, factors))
         for name, (measured, filled, confidence) in zip(image_names, maps):

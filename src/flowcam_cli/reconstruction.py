@@ -27,6 +27,11 @@ FlowCam composes frame-to-frame poses, so it drifts. This stage runs in three ph
    adjustment estimates k1 and k2 beside them, held, and keeps them only where their covariance
    puts them clearly off 0 (`adjustment.distortion_beside`): nominal intrinsics of a lens that
    distorts get its distortion, rectified or distortion-free video keeps the given pinhole.
+   `undo_rolling_shutter` (phase 2b): where the chosen cameras turn fast enough for a readout to
+   matter, short adjustments of the feature tracks moved by candidate readouts (`rolling`: rows
+   or columns, either way) find the one the held-out tracks favour; beyond their noise, phase 1
+   and 2 run again on the observations with it undone, kept only where the held-out tracks
+   (undone alike) say so beyond SIGNIFICANT_Z standard errors.
 3. `describe`: the pieces the model holds together, the weakly seen keyframes, the warnings, the
    verdict (`verdict.assess`) and where each keyframe's pose came from.
 
@@ -38,12 +43,14 @@ longer than most: its three phases share the starts' options and figures, read t
 from __future__ import annotations
 
 import json
+import shutil
+import time
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
 
-from . import colmap, heldout
+from . import colmap, heldout, rolling
 from .adjustment import (
     BA_ITERATIONS,
     CALIBRATION_OBSERVATIONS,
@@ -58,6 +65,7 @@ from .adjustment import (
     distortion_beside,
     feature_calibration,
     merge_tracks,
+    quick_fit,
     sparse_model,
     square_pixels,
     thin_tracks,
@@ -78,17 +86,18 @@ from .tracks import Tracks, connected_pieces, split_at_pairs, split_by_span, spl
 from .verdict import MIN_COVISIBLE, MIN_FRAME_OBSERVATIONS, Verdict, assess, camera_settled, mapper_doubts
 from .workspace import parse_size, read_record, tuning
 
-VERSION = 12  # 2: focal uncertainty; 3: pieces; 4: windows; 5: focal from the feature tracks; 6: k1 where supported;
+VERSION = 13  # 2: focal uncertainty; 3: pieces; 4: windows; 5: focal from the feature tracks; 6: k1 where supported;
 # 7: the Cauchy loss's scale 2 -> 0.5 px; 8: COLMAP's own answer first, by the held-out score; 9: beyond its noise
 # 10: no PnP links in the adjustments (re-localised across broken flow only for the network's start)
 # 11: unknown intrinsics the feature tracks settle: COLMAP's own answer alone, no other start
-# 12: known intrinsics: k1, k2 beside them where the feature tracks support them
+# 12: known intrinsics: k1, k2 beside them where the feature tracks support them; 13: a rolling shutter undone
 DEFAULT_MAX_OBSERVATIONS = 2_000_000  # about 3.5 GB of bundle adjustment; --max-memory scales it
 BYTES_PER_OBSERVATION = 2000  # peak memory per adjusted observation (global mapper, Ceres, covariance), with margin
 MEMORY_BASE = 750 * 2**20  # the resident memory before the adjustment (libraries and the other stages), with margin
 REFINE = ("ba", "none")
 INIT = ("auto", "network", "global", "features", "all") + tuple(NETWORK_FREE_STARTS)
 CHOOSE = ("held_out", "observations")
+ROLLING_SHUTTER = ("auto", "off")
 PREFERENCE = ("features+tracks", "global", "network")  # among starts the held-out score cannot tell apart: all tracks
 CAMERA_MODELS = ("auto",) + colmap.CAMERA_MODELS
 FOCAL_FROM = ("all", "features")
@@ -121,10 +130,12 @@ class ReconstructionOptions:
     choose: str = tuning("held_out")  # the rule among the starts: "held_out" (score), or "observations" (kept)
     anchor: bool = tuning(True)  # init "auto" starts from COLMAP's own answer, the flow-based starts only where
     # it fails (False: the global mapper over flow and features first, as before issue 29)
+    rolling_shutter: str = "auto"  # "auto": a rolling shutter undone where the held-out tracks say so; "off"
+    rolling_passes: int = tuning(2)  # reconstructions from the undone observations, each from the last's cameras
 
     def check(self) -> None:
         for name, allowed in (("refine", REFINE), ("init", INIT), ("camera_model", CAMERA_MODELS),
-                              ("focal_from", FOCAL_FROM), ("choose", CHOOSE)):
+                              ("focal_from", FOCAL_FROM), ("choose", CHOOSE), ("rolling_shutter", ROLLING_SHUTTER)):
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"--{name.replace('_', '-')} {getattr(self, name)!r}: choose one of {', '.join(allowed)}")
         if self.distortion is not None and (len(self.distortion) not in (1, 2, 4)
@@ -261,6 +272,16 @@ class Reconstruction:
     weak_keyframes: list[int] = field(default_factory=list)  # positions
     pieces: list[list[int]] = field(default_factory=list)  # positions of each model's keyframes, largest first
     # (always set by `reconstruct`: one piece of every keyframe when the video held together)
+    unroll: dict | None = None  # the rolling shutter the observations were undone with: "velocity" (frame, 3),
+    # "intrinsics" (3, 3), "readout", "axis" (`rolling.unroll`'s arguments); None: a global shutter
+
+    def unrolled(self, xy: np.ndarray, frame: np.ndarray) -> np.ndarray:
+        """Pixels of keyframes `frame` moved as the observations were (`unroll`; unchanged without)."""
+        if self.unroll is None:
+            return np.asarray(xy, np.float64)
+        u = self.unroll
+        return rolling.unroll(xy, frame, np.asarray(u["velocity"]), np.asarray(u["intrinsics"]),
+                              tuple(u["size"]), u["readout"], u["axis"])
 
     def main_piece(self) -> list[int]:
         """The keyframes (positions) of sparse/0: the largest piece."""
@@ -274,8 +295,8 @@ class Reconstruction:
         (folder / "reconstruction.json").write_text(json.dumps({
             "version": VERSION, "intrinsics": self.intrinsics.tolist(), "stats": self.stats.to_dict(),
             "pose_source": self.pose_source, "warnings": self.warnings, "weak_keyframes": self.weak_keyframes,
-            "pieces": self.pieces},
-            indent=1, default=float))
+            "pieces": self.pieces, "unroll": self.unroll},
+            indent=1, default=_plain))
 
     @staticmethod
     def load(folder: Path) -> Reconstruction:
@@ -286,7 +307,11 @@ class Reconstruction:
             raise InputError(f"the reconstruction in {folder} is unreadable ({exc})", "rerun 'flowcam poses'") from None
         return Reconstruction(world, np.array(record["intrinsics"]), folder / "model",
                               ReconstructionStats.from_dict(record["stats"]), record["pose_source"],
-                              record["warnings"], record["weak_keyframes"], record["pieces"])
+                              record["warnings"], record["weak_keyframes"], record["pieces"], record.get("unroll"))
+
+
+def _plain(value):
+    return value.tolist() if isinstance(value, np.ndarray) else float(value)
 
 
 # -- 1. the tracks ----------------------------------------------------------------------------
@@ -558,7 +583,7 @@ def find_pieces(rec, frames: int) -> list[list[int]]:
 
 
 def describe(prepared: PreparedTracks, starts: Starts, inputs: ReconstructionInputs, options: ReconstructionOptions,
-             folder: Path) -> Reconstruction:
+             folder: Path, unroll: dict | None = None) -> Reconstruction:
     """Phase 3 (see the module docstring): the chosen model written to folder/model, and the result."""
     frames, indices, static = len(inputs.names), inputs.indices, inputs.static
     rec, stats_model, _ = starts.results[starts.chosen]
@@ -639,13 +664,139 @@ def describe(prepared: PreparedTracks, starts: Starts, inputs: ReconstructionInp
         details={k: v for k, v in stats.items() if k not in typed})
     model_dir = folder / "model"
     colmap.write_model(rec, model_dir)
-    result = Reconstruction(refined, refined_k, model_dir, result_stats, pose_source, warnings, weak, pieces)
+    result = Reconstruction(refined, refined_k, model_dir, result_stats, pose_source, warnings, weak, pieces, unroll)
     result.save(folder)
     return result
 
 
+# -- 2b. a rolling shutter --------------------------------------------------------------------
+
+ROLLING_TRIALS = (("y", 0.5), ("y", -0.5), ("x", 0.5), ("x", -0.5))  # the readout's direction, at half a frame
+ROLLING_MAGNITUDES = (0.25, 1.0)  # then the best direction's readout at these shares of the frame interval
+ROLLING_MIN_SHIFT_PX = 1.0  # below this `rolling.largest_shift_px`, no readout could move an observation by a pixel
+ROLLING_TRIAL_OBSERVATIONS = 20_000  # feature observations at most in each trial's adjustment
+ROLLING_TRIAL_ITERATIONS = 15  # and its iterations
+ROLLING_TRIAL_Z = 3.0  # the best of seven trials beats the one with no readout beyond this many standard errors
+
+
+def _chosen_errors(prepared: PreparedTracks, starts: Starts, frames: int) -> tuple[np.ndarray, np.ndarray, object]:
+    """The chosen start's cameras, their `heldout.errors` on its own held-out tracks, and its camera."""
+    rec = starts.results[starts.chosen][0]
+    world, camera = colmap.read_model(rec, frames)[0], colmap.read_camera(rec)
+    return world, heldout.errors(world, camera, prepared.held_out), camera
+
+
+def readout_trials(prepared: PreparedTracks, views: Views, options: ReconstructionOptions, world: np.ndarray, camera,
+                   velocity: np.ndarray, advance) -> tuple[tuple[str, float], float, list[dict]]:
+    """The readout the held-out tracks favour: for no readout, each of ROLLING_TRIALS, the best
+    direction at ROLLING_MAGNITUDES and at the peak of the parabola through its three shares, the
+    feature tracks (bounded) moved by it and adjusted in one short pass from `world` with
+    `camera` held (`adjustment.quick_fit`), and the held-out tracks moved alike scored against
+    them; where no direction beats none, no magnitude is tried. Returns the best (axis, readout),
+    how many standard errors its share lies above the trial with none (`heldout.paired_z`), and
+    every trial's record."""
+    k = np.array(camera.calibration_matrix(), np.float64)
+    fit = bounded(prepared.features.tracks, ROLLING_TRIAL_OBSERVATIONS)[0]
+
+    def trial(axis: str, readout: float):
+        moved = rolling.unrolled(fit, velocity, k, views.size, readout, axis)
+        cameras, usable = quick_fit(world, camera, views.names, moved, options, ROLLING_TRIAL_ITERATIONS)
+        advance()
+        held = rolling.unrolled(prepared.held_out, velocity, k, views.size, readout, axis)
+        error = heldout.errors(cameras, camera, held)
+        return error if usable else np.full(len(error), np.inf)
+
+    errors = {("y", 0.0): trial("y", 0.0)}
+    for axis, readout in ROLLING_TRIALS:
+        errors[(axis, readout)] = trial(axis, readout)
+    share = {key: float((error <= heldout.INLIER_PX).mean()) for key, error in errors.items()}
+    axis, readout = max(ROLLING_TRIALS, key=lambda key: share[key])
+    if share[(axis, readout)] <= share[("y", 0.0)]:  # every direction worse than none: no magnitude can mend it
+        advance(len(ROLLING_MAGNITUDES) + 1)
+        z = heldout.paired_z(errors[(axis, readout)], errors[("y", 0.0)], prepared.held_out)
+        return (axis, readout), z, [{"axis": a, "readout": r, "within_px_share": share[(a, r)]} for a, r in errors]
+    sign = float(np.sign(readout))
+    for magnitude in ROLLING_MAGNITUDES:
+        errors[(axis, magnitude * sign)] = trial(axis, magnitude * sign)
+    share = {key: float((error <= heldout.INLIER_PX).mean()) for key, error in errors.items()}
+    tried = sorted(abs(r) for a, r in errors if a == axis and r * sign > 0)
+    a, b, _ = np.polyfit(tried, [share[(axis, m * sign)] for m in tried], 2)
+    peak = float(np.clip(-b / (2 * a), tried[0], tried[-1])) if a < 0 else tried[0]
+    if min(abs(peak - m) for m in tried) > 0.05:  # the peak of the parabola through the three, between them
+        key = (axis, round(peak, 2) * sign)
+        errors[key] = trial(*key)
+        share[key] = float((errors[key] <= heldout.INLIER_PX).mean())
+    else:
+        advance()
+    best = max((key for key in errors if key[1] != 0), key=lambda key: share[key])
+    z = heldout.paired_z(errors[best], errors[("y", 0.0)], prepared.held_out)
+    return best, z, [{"axis": a, "readout": r, "within_px_share": share[(a, r)]} for a, r in errors]
+
+
+def undo_rolling_shutter(prepared: PreparedTracks, starts: Starts, inputs: ReconstructionInputs,
+                         options: ReconstructionOptions, folder: Path, reporter):
+    """Phase 2b: where the camera turns fast enough for a readout to matter, the readout the
+    held-out tracks favour (`readout_trials`); beyond their noise, the reconstruction again from
+    the observations with it undone (`rolling_passes` times, each from the last one's angular
+    velocities), kept only where its held-out share beats the one before beyond SIGNIFICANT_Z
+    standard errors. Returns the (prepared, starts, inputs) to describe and the phase's record."""
+    frames = len(inputs.names)
+    record: dict = {"checked": False}
+    if (options.rolling_shutter == "off" or not starts.adjusted or inputs.static or frames < 3
+            or prepared.features is None or not len(prepared.held_out.point) or not prepared.features.tracks.count):
+        return prepared, starts, inputs, record
+    world, error, camera = _chosen_errors(prepared, starts, frames)
+    velocity = rolling.angular_velocities(world, inputs.indices)
+    k = np.array(camera.calibration_matrix(), np.float64)
+    record["shift_px"] = shift = rolling.largest_shift_px(velocity, k)
+    if shift < ROLLING_MIN_SHIFT_PX:
+        return prepared, starts, inputs, record
+    views = Views(inputs.names, inputs.images, inputs.depth, inputs.size)
+    with reporter.stage("rolling shutter", total=len(ROLLING_TRIALS) + len(ROLLING_MAGNITUDES) + 2) as advance:
+        (axis, readout), z, trials = readout_trials(prepared, views, options, world, camera, velocity, advance)
+    record.update(checked=True, trials=trials, best={"axis": axis, "readout": readout}, trial_z=z, passes=[])
+    if z <= ROLLING_TRIAL_Z:
+        return prepared, starts, inputs, record
+    best, used = (prepared, starts, inputs), None
+    for _ in range(options.rolling_passes):
+        moved = rolling.unrolled_inputs(inputs, velocity, k, readout, axis)
+        scratch = folder / "unrolled"
+        scratch.mkdir(exist_ok=True)
+        again = prepare_tracks(moved, options)
+        retried = run_starts(again, moved, options, scratch, reporter)
+        if not retried.adjusted:
+            break
+        world_again, error_again, camera_again = _chosen_errors(again, retried, frames)
+        gain = heldout.paired_z(error_again, error, prepared.held_out)
+        kept = bool(gain > heldout.SIGNIFICANT_Z)
+        record["passes"].append({"z_against_before": gain, "kept": kept, "start": retried.chosen,
+                                 "within_px_share": float((error_again <= heldout.INLIER_PX).mean())})
+        if not kept:
+            break
+        (scratch / "candidates.npz").replace(folder / "candidates.npz")
+        best, error = (again, retried, moved), error_again
+        used = {"velocity": velocity, "intrinsics": k, "size": list(inputs.size), "readout": readout, "axis": axis}
+        velocity = rolling.angular_velocities(world_again, inputs.indices)
+        k = np.array(camera_again.calibration_matrix(), np.float64)
+    shutil.rmtree(folder / "unrolled", ignore_errors=True)
+    if best[1] is not starts:
+        record["undone"] = {"axis": axis, "readout": readout}
+        lines = "rows" if axis == "y" else "columns"
+        first, last = ("top", "bottom") if axis == "y" else ("left", "right")
+        if readout < 0:
+            first, last = last, first
+        best[1].warnings.append(f"a rolling shutter was undone: the {lines} read {first} to {last} over "
+                                f"{100 * abs(readout):.0f} % of the frame interval while the camera turned (the poses "
+                                "are those of each frame's middle line)")
+    return (*best, {**record, "_unroll": used})
+
+
 def reconstruct(inputs: ReconstructionInputs, options: ReconstructionOptions, folder: Path, reporter) -> Reconstruction:
-    """The stage: the three phases of the module docstring; the model is written to folder/model."""
+    """The stage: the phases of the module docstring; the model is written to folder/model."""
     prepared = prepare_tracks(inputs, options)
     starts = run_starts(prepared, inputs, options, folder, reporter)
-    return describe(prepared, starts, inputs, options, folder)
+    began = time.perf_counter()
+    prepared, starts, inputs, record = undo_rolling_shutter(prepared, starts, inputs, options, folder, reporter)
+    unroll = record.pop("_unroll", None)
+    starts.stats["rolling_shutter"] = {**record, "seconds": round(time.perf_counter() - began, 2)}
+    return describe(prepared, starts, inputs, options, folder, unroll)

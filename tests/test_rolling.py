@@ -1,0 +1,122 @@
+"""The rolling-shutter correction's conventions (`flowcam_cli.rolling`), pinned against the
+synthetic renderer's rolling shutter: what one reads out, the other undoes."""
+
+import json
+
+import numpy as np
+import pytest
+
+from flowcam_cli import reconstruction, rolling
+from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
+from flowcam_cli.progress import Reporter
+from flowcam_cli.training import synthetic as S
+
+from conftest import GEOMETRY_ONLY, known_intrinsics, poses
+
+
+def _turning(rates_deg: list[float], axis: int = 1) -> np.ndarray:
+    """Cameras at the origin turning about one of their axes, frame f by the sum of the first f rates."""
+    cameras = np.stack([np.eye(4)] * len(rates_deg))
+    angles = np.radians(np.concatenate([[0.0], np.cumsum(rates_deg[:-1])]))
+    for f, a in enumerate(angles):
+        c, s = np.cos(a), np.sin(a)
+        i, j = [(1, 2), (2, 0), (0, 1)][axis]
+        cameras[f, i, i] = cameras[f, j, j] = c
+        cameras[f, i, j], cameras[f, j, i] = -s, s
+    return cameras
+
+
+def test_angular_velocity_is_the_turn_per_video_frame_in_each_camera_s_axes():
+    cameras = _turning([2.0] * 7)  # a constant yaw of 2° a frame
+    keyframes = [0, 2, 3, 6]
+    velocity = rolling.angular_velocities(cameras[keyframes], keyframes)
+    np.testing.assert_allclose(velocity, np.tile([0.0, np.radians(2.0), 0.0], (4, 1)), atol=1e-12)
+    # the turn is about the camera's own axis: a camera rolled by 90° first sees the same yaw as a pitch
+    rolled = cameras.copy()
+    rolled[:, :3, :3] = cameras[:, :3, :3] @ np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    velocity = rolling.angular_velocities(rolled[keyframes], keyframes)
+    np.testing.assert_allclose(np.abs(velocity[:, 0]), np.radians(2.0), atol=1e-12)
+
+
+def test_unroll_undoes_the_renderer_s_rolling_shutter():
+    """A pixel of a rolling-shutter frame, unrolled with the camera's velocity and the readout,
+    lands where the renderer read it from the sharp frame (`rolling_shutter_maps`), for rows
+    either way and for columns; no readout moves nothing."""
+    k = S.intrinsics_from_fov(96, 64, 60.0)
+    cameras = _turning([5.0] * 3, axis=1)
+    maps = S.rolling_shutter_maps(cameras, k, (96, 64), readout=0.6)
+    ys, xs = np.mgrid[0:64:7, 0:96:9]
+    xy = np.stack([xs.ravel(), ys.ravel()], 1).astype(float)
+    velocity = rolling.angular_velocities(cameras, [0, 1, 2])
+    frame = np.ones(len(xy), int)
+    # the renderer's rows are read from row 0 to row 63 (its middle between them); ours from 0 to the height
+    moved = rolling.unroll(xy, frame, velocity, k, (96, 63), 0.6)
+    np.testing.assert_allclose(moved, maps[1, ys.ravel(), xs.ravel()], atol=0.02)
+    backwards = rolling.unroll(xy, frame, velocity, k, (96, 63), -0.6)
+    assert np.all(np.sign(backwards[:, 0] - xy[:, 0]) == -np.sign(moved[:, 0] - xy[:, 0]))
+    columns = rolling.unroll(xy, frame, velocity, k, (96, 64), 0.6, axis="x")
+    left = xy[:, 0] < 40
+    # a yaw read by columns: the left ones earlier, turned back; along x, a little y at the corners
+    assert np.all(columns[left, 0] < xy[left, 0] + 1e-9) and np.abs(columns[:, 1] - xy[:, 1]).max() < 1.0
+    np.testing.assert_array_equal(rolling.unroll(xy, frame, velocity, k, (96, 64), 0.0), xy)
+
+
+def test_the_largest_shift_is_half_the_median_turn_at_the_focal_length():
+    velocity = np.array([[0.0, 0.01, 0.0], [0.0, 0.02, 0.0], [0.03, 0.0, 0.0]])
+    assert abs(rolling.largest_shift_px(velocity, np.diag([500.0, 500.0, 1.0])) - 0.02 * 500 / 2) < 1e-12
+    assert rolling.largest_shift_px(np.zeros((0, 3)), np.eye(3)) == 0.0
+
+
+@pytest.fixture(scope="module")
+def rolled_result(tmp_path_factory):
+    """`flowcam poses` on a 40-frame hand-held clip, 256x192, read by a rolling shutter over the
+    whole frame interval (the intrinsics given): (the clip's folder, the result)."""
+    seq = S.render_sequence("handheld", "room", n_frames=40, width=256, height=192, seed=2, fps=30.0, readout=1.0)
+    clip = S.write_sequence(seq, tmp_path_factory.mktemp("rolled") / "clip", video=False)
+    out = clip.parent / "result"
+    poses(clip / "frames", out, resolution=256, intrinsics=known_intrinsics(seq), **GEOMETRY_ONLY)
+    return clip, out
+
+
+def test_a_rolling_shutter_is_found_and_undone(rolled_result, tmp_path):
+    """On the rolled clip the readout's direction is found (rows, top to bottom), the
+    reconstruction from the undone observations is kept, and its cameras are closer to the truth
+    than the same stage's with a global shutter assumed (measured: 3.3 % of the path against
+    16.2 %; the clip is small and hard either way)."""
+    clip, out = rolled_result
+    summary = json.loads((out / "summary.json").read_text())
+    record = summary["refinement"]["rolling_shutter"]
+    assert record["undone"]["axis"] == "y" and record["undone"]["readout"] > 0, record
+    assert any("rolling shutter was undone" in w for w in summary["warnings"])
+    truth = read_trajectory(clip)
+    undone = evaluate_trajectory(read_trajectory(out), truth)["ate_pct_path"]
+    inputs = reconstruction.ReconstructionInputs.load(out / "work", intrinsics_known=True)
+    (tmp_path / "off").mkdir()
+    off = reconstruction.reconstruct(inputs, reconstruction.ReconstructionOptions(rolling_shutter="off"),
+                                     tmp_path / "off", Reporter())
+    assumed = evaluate_trajectory({i: c for i, c in zip(inputs.indices, off.world_from_cam)}, truth)["ate_pct_path"]
+    assert undone < 0.7 * assumed, (undone, assumed)
+
+
+def test_a_global_shutter_clip_keeps_its_reconstruction(orbit_result):
+    """The orbit (a global shutter): whether or not its turn is fast enough to try readouts, no
+    reconstruction from undone observations replaces its own."""
+    _, summary = orbit_result
+    record = summary["refinement"]["rolling_shutter"]
+    assert "undone" not in record and not any(p["kept"] for p in record.get("passes", [])), record
+
+
+def test_the_undone_shutter_is_kept_with_the_reconstruction_for_the_depth(rolled_result):
+    """The rolled clip's reconstruction keeps what its observations were undone with, and moves a
+    keyframe's pixels exactly as `rolling.unroll` does; a reconstruction without one moves nothing."""
+    _, out = rolled_result
+    rec = reconstruction.Reconstruction.load(out / "work" / "reconstruction")
+    u = rec.unroll
+    assert u is not None and u["axis"] == "y" and u["readout"] > 0
+    assert np.asarray(u["velocity"]).shape == (len(rec.world_from_cam), 3)
+    xy, frame = np.array([[10.0, 5.0], [100.0, 180.0]]), np.array([3, 3])
+    np.testing.assert_array_equal(rec.unrolled(xy, frame), rolling.unroll(
+        xy, frame, np.asarray(u["velocity"]), np.asarray(u["intrinsics"]), tuple(u["size"]), u["readout"], u["axis"]))
+    assert np.abs(rec.unrolled(xy, frame) - xy).max() > 0.5  # the first and last rows move
+    plain = reconstruction.Reconstruction(rec.world_from_cam, rec.intrinsics, rec.model_dir, rec.stats)
+    np.testing.assert_array_equal(plain.unrolled(xy, frame), xy)
