@@ -674,8 +674,8 @@ def describe(prepared: PreparedTracks, starts: Starts, inputs: ReconstructionInp
 ROLLING_TRIALS = (("y", 0.5), ("y", -0.5), ("x", 0.5), ("x", -0.5))  # the readout's direction, at half a frame
 ROLLING_MAGNITUDES = (0.25, 1.0)  # then the best direction's readout at these shares of the frame interval
 ROLLING_MIN_SHIFT_PX = 1.0  # below this `rolling.largest_shift_px`, no readout could move an observation by a pixel
-ROLLING_TRIAL_OBSERVATIONS = 20_000  # feature observations at most in each trial's adjustment
-ROLLING_TRIAL_ITERATIONS = 15  # and its iterations
+ROLLING_TRIAL_OBSERVATIONS = 10_000  # feature observations at most in each trial's adjustment
+ROLLING_TRIAL_ITERATIONS = 10  # and its iterations
 ROLLING_TRIAL_Z = 3.0  # the best of seven trials beats the one with no readout beyond this many standard errors
 
 
