@@ -25,8 +25,6 @@ import numpy as np
 from .matching import FeatureMatches, feature_tracks
 from .tracks import Tracks
 
-AXES = ("y", "x")
-
 
 def _log_rotation(rotation: np.ndarray) -> np.ndarray:
     """(n, 3) axis-angle of (n, 3, 3) rotations (angles below pi)."""
@@ -43,7 +41,7 @@ def angular_velocities(world_from_cam: np.ndarray, indices) -> np.ndarray:
     """(frame, 3) each keyframe's angular velocity in its own camera axes, radians a frame
     interval of the video: the mean of the turns to the keyframes before and after it, each over
     the frames between them (`indices`: the keyframes' frame numbers); a keyframe's velocity
-    turns its camera toward the next one's."""
+    turns its camera toward the next one's; 0 where a neighbour has no pose."""
     rotation = np.asarray(world_from_cam, np.float64)[:, :3, :3]
     indices = np.asarray(indices, np.float64)
     n = len(rotation)
@@ -57,7 +55,7 @@ def angular_velocities(world_from_cam: np.ndarray, indices) -> np.ndarray:
     out[:-1] += ahead
     out[1:] += behind
     out[1:-1] /= 2
-    return out
+    return np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0)  # a keyframe without a pose: no turn known
 
 
 def unroll(xy: np.ndarray, frame: np.ndarray, velocity: np.ndarray, intrinsics: np.ndarray,
