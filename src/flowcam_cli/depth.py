@@ -491,10 +491,10 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
             empty = np.zeros(len(grid))
             found = Triangulation(empty, empty, np.zeros(len(grid), np.int64), empty, empty)
         measured = (found.z > 0) & (found.agree >= 1) & (found.angle >= min_angle)
-        return near, measured, predicted_error(found, measured), np.where(measured, found.z, 0.0)
+        return near, measured, predicted_error(found, measured), np.where(measured, found.z, 0.0), own
 
     pool = ThreadPoolExecutor(workers, thread_name_prefix="depth") if workers > 1 else None
-    raw: dict = {}  # keyframe → (its neighbours, measured, predicted error, measured depth), or the future of it
+    raw: dict = {}  # keyframe → (neighbours, measured, predicted error, measured depth, its rays), or its future
 
     def start(f: int):
         if f not in raw:
@@ -511,14 +511,14 @@ def dense_depth(flows, world_from_cam: np.ndarray, camera, network_depth: np.nda
             if pool is not None:
                 for ahead in range(f, min(frames, f + neighbours + workers)):
                     start(ahead)
-            near, measured, error, z = measure(f)
+            near, measured, error, z, own = measure(f)
             consistent, checked = np.zeros(len(z), np.int64), np.zeros(len(z), np.int64)
             at = np.flatnonzero(measured)  # only a measured pixel's agreement counts
             others = []
             for j in near:
-                _, _, error_j, measured_j = measure(j)
+                _, _, error_j, measured_j, _ = measure(j)
                 others.append((cam_from_world[j] @ world_from_cam[f], measured_j, error_j))
-            consistent[at], checked[at] = cross_check(rays_of(f)[at] * z[at, None], error[at], others, k, camera,
+            consistent[at], checked[at] = cross_check(own[at] * z[at, None], error[at], others, k, camera,
                                                       (sx, sy), (height, width))
             keep = measured & (consistent >= 1)
             if point_depths is not None and f < len(point_depths):

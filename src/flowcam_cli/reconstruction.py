@@ -37,7 +37,8 @@ FlowCam composes frame-to-frame poses, so it drifts. This stage runs in three ph
 
 The result (`Reconstruction`, in work/reconstruction/) holds the cameras, the intrinsics, the
 COLMAP model at the working size and the statistics (`ReconstructionStats`). The module is
-longer than most: its three phases share the starts' options and figures, read together.
+longer than most: its phases share the starts' options and figures, read together (phase 2b
+runs phases 1 and 2 again).
 """
 
 from __future__ import annotations
@@ -697,39 +698,37 @@ def readout_trials(prepared: PreparedTracks, views: Views, options: Reconstructi
     every trial's record."""
     k = np.array(camera.calibration_matrix(), np.float64)
     fit = bounded(prepared.features.tracks, ROLLING_TRIAL_OBSERVATIONS)[0]
+    errors: dict[tuple[str, float], np.ndarray] = {}
+    share: dict[tuple[str, float], float] = {}
 
-    def trial(axis: str, readout: float):
+    def trial(axis: str, readout: float) -> None:
         moved = rolling.unrolled(fit, velocity, k, views.size, readout, axis)
         cameras, usable = quick_fit(world, camera, views.names, moved, options, ROLLING_TRIAL_ITERATIONS)
         advance()
         held = rolling.unrolled(prepared.held_out, velocity, k, views.size, readout, axis)
         error = heldout.errors(cameras, camera, held)
-        return error if usable else np.full(len(error), np.inf)
+        errors[(axis, readout)] = error if usable else np.full(len(error), np.inf)
+        share[(axis, readout)] = float((errors[(axis, readout)] <= heldout.INLIER_PX).mean())
 
-    errors = {("y", 0.0): trial("y", 0.0)}
-    for axis, readout in ROLLING_TRIALS:
-        errors[(axis, readout)] = trial(axis, readout)
-    share = {key: float((error <= heldout.INLIER_PX).mean()) for key, error in errors.items()}
-    axis, readout = max(ROLLING_TRIALS, key=lambda key: share[key])
-    if share[(axis, readout)] <= share[("y", 0.0)]:  # every direction worse than none: no magnitude can mend it
+    none = ("y", 0.0)
+    for key in (none, *ROLLING_TRIALS):
+        trial(*key)
+    axis, readout = best = max(ROLLING_TRIALS, key=share.get)
+    if share[best] <= share[none]:  # every direction worse than none: no magnitude can mend it
         advance(len(ROLLING_MAGNITUDES) + 1)
-        z = heldout.paired_z(errors[(axis, readout)], errors[("y", 0.0)], prepared.held_out)
-        return (axis, readout), z, [{"axis": a, "readout": r, "within_px_share": share[(a, r)]} for a, r in errors]
-    sign = float(np.sign(readout))
-    for magnitude in ROLLING_MAGNITUDES:
-        errors[(axis, magnitude * sign)] = trial(axis, magnitude * sign)
-    share = {key: float((error <= heldout.INLIER_PX).mean()) for key, error in errors.items()}
-    tried = sorted(abs(r) for a, r in errors if a == axis and r * sign > 0)
-    a, b, _ = np.polyfit(tried, [share[(axis, m * sign)] for m in tried], 2)
-    peak = float(np.clip(-b / (2 * a), tried[0], tried[-1])) if a < 0 else tried[0]
-    if min(abs(peak - m) for m in tried) > 0.05:  # the peak of the parabola through the three, between them
-        key = (axis, round(peak, 2) * sign)
-        errors[key] = trial(*key)
-        share[key] = float((errors[key] <= heldout.INLIER_PX).mean())
     else:
-        advance()
-    best = max((key for key in errors if key[1] != 0), key=lambda key: share[key])
-    z = heldout.paired_z(errors[best], errors[("y", 0.0)], prepared.held_out)
+        sign = float(np.sign(readout))
+        for magnitude in ROLLING_MAGNITUDES:
+            trial(axis, magnitude * sign)
+        tried = sorted(abs(r) for a, r in errors if a == axis and r * sign > 0)
+        a, b, _ = np.polyfit(tried, [share[(axis, m * sign)] for m in tried], 2)
+        peak = float(np.clip(-b / (2 * a), tried[0], tried[-1])) if a < 0 else tried[0]
+        if min(abs(peak - m) for m in tried) > 0.05:  # the peak of the parabola through the three, between them
+            trial(axis, round(peak, 2) * sign)
+        else:
+            advance()
+        best = max((key for key in errors if key[1] != 0), key=share.get)
+    z = heldout.paired_z(errors[best], errors[none], prepared.held_out)
     return best, z, [{"axis": a, "readout": r, "within_px_share": share[(a, r)]} for a, r in errors]
 
 
@@ -758,10 +757,10 @@ def undo_rolling_shutter(prepared: PreparedTracks, starts: Starts, inputs: Recon
     if z <= ROLLING_TRIAL_Z:
         return prepared, starts, inputs, record
     best, used = (prepared, starts, inputs), None
+    scratch = folder / "unrolled"  # the passes' mapper space and candidates, the kept pass's moved up
+    scratch.mkdir(exist_ok=True)
     for _ in range(options.rolling_passes):
         moved = rolling.unrolled_inputs(inputs, velocity, k, readout, axis)
-        scratch = folder / "unrolled"
-        scratch.mkdir(exist_ok=True)
         again = prepare_tracks(moved, options)
         retried = run_starts(again, moved, options, scratch, reporter)
         if not retried.adjusted:
@@ -778,7 +777,7 @@ def undo_rolling_shutter(prepared: PreparedTracks, starts: Starts, inputs: Recon
         used = {"velocity": velocity, "intrinsics": k, "size": list(inputs.size), "readout": readout, "axis": axis}
         velocity = rolling.angular_velocities(world_again, inputs.indices)
         k = np.array(camera_again.calibration_matrix(), np.float64)
-    shutil.rmtree(folder / "unrolled", ignore_errors=True)
+    shutil.rmtree(scratch, ignore_errors=True)
     if best[1] is not starts:
         record["undone"] = {"axis": axis, "readout": readout}
         lines = "rows" if axis == "y" else "columns"

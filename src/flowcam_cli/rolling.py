@@ -20,21 +20,11 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import cv2
 import numpy as np
 
 from .matching import FeatureMatches, feature_tracks
 from .tracks import Tracks
-
-
-def _log_rotation(rotation: np.ndarray) -> np.ndarray:
-    """(n, 3) axis-angle of (n, 3, 3) rotations (angles below pi)."""
-    cos = np.clip((np.trace(rotation, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
-    angle = np.arccos(cos)
-    vector = np.stack([rotation[:, 2, 1] - rotation[:, 1, 2], rotation[:, 0, 2] - rotation[:, 2, 0],
-                       rotation[:, 1, 0] - rotation[:, 0, 1]], axis=1)
-    sine = np.sin(angle)
-    scale = np.where(sine > 1e-12, angle / np.maximum(2 * sine, 1e-300), 0.5)  # small angles: the vector is 2 sin
-    return vector * scale[:, None]
 
 
 def angular_velocities(world_from_cam: np.ndarray, indices) -> np.ndarray:
@@ -43,19 +33,19 @@ def angular_velocities(world_from_cam: np.ndarray, indices) -> np.ndarray:
     the frames between them (`indices`: the keyframes' frame numbers); a keyframe's velocity
     turns its camera toward the next one's; 0 where a neighbour has no pose."""
     rotation = np.asarray(world_from_cam, np.float64)[:, :3, :3]
-    indices = np.asarray(indices, np.float64)
     n = len(rotation)
     out = np.zeros((n, 3))
     if n < 2:
         return out
-    step = _log_rotation(np.einsum("fji,fjk->fik", rotation[:-1], rotation[1:]))  # f → f + 1, in f's axes
-    gaps = np.maximum(np.diff(indices), 1.0)[:, None]
-    ahead = step / gaps
-    behind = -_log_rotation(np.einsum("fji,fjk->fik", rotation[1:], rotation[:-1])) / gaps  # at f + 1
-    out[:-1] += ahead
-    out[1:] += behind
+    # the turn from f to f + 1 in f's axes; its axis is the same in f + 1's (a rotation keeps its axis)
+    steps = np.einsum("fji,fjk->fik", rotation[:-1], rotation[1:])
+    turns = np.array([cv2.Rodrigues(step)[0].ravel() if np.isfinite(step).all() else np.full(3, np.nan)
+                      for step in steps])
+    rate = turns / np.maximum(np.diff(np.asarray(indices, np.float64)), 1.0)[:, None]
+    out[:-1] += rate
+    out[1:] += rate
     out[1:-1] /= 2
-    return np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0)  # a keyframe without a pose: no turn known
+    return np.nan_to_num(out, nan=0.0)  # a keyframe beside one without a pose: no turn known
 
 
 def unroll(xy: np.ndarray, frame: np.ndarray, velocity: np.ndarray, intrinsics: np.ndarray,
