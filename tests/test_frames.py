@@ -67,6 +67,7 @@ def test_the_carried_depth_is_the_keyframes_points_seen_from_the_frame():
     context.world, context.k_inv = world_kf[None], np.linalg.inv(k)
     context._centres, context._lock = {}, threading.Lock()
     context.keyframe = lambda kf: (None, depth, confidence)
+    context.unrolled_at_keyframe = lambda xy, kf: xy  # a global shutter
     carried, carried_confidence = frames._carried_depth((0, to_frame, to_keyframe), cam_from_world, context)
 
     rows, cols = np.mgrid[0:h, 0:w]
@@ -103,6 +104,7 @@ def test_a_distorted_keyframes_depth_is_read_at_its_own_pixels():
     context.world, context.k_inv = world_kf[None], np.linalg.inv(k)
     context._centres, context._offsets, context._lock = {}, None, threading.Lock()
     context.keyframe = lambda kf: (None, depth, confidence)
+    context.unrolled_at_keyframe = lambda xy, kf: xy  # a global shutter
     carried, _ = frames._carried_depth((0, -to_keyframe, to_keyframe), cam_from_world, context)
 
     rows, cols = np.mgrid[0:h, 0:w]

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from flowcam_cli import reconstruction, rolling
-from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory
+from flowcam_cli.evaluation import evaluate_trajectory, read_trajectory, rotation_angle_deg
 from flowcam_cli.progress import Reporter
 from flowcam_cli.training import synthetic as S
 
@@ -120,3 +120,63 @@ def test_the_undone_shutter_is_kept_with_the_reconstruction_for_the_depth(rolled
     assert np.abs(rec.unrolled(xy, frame) - xy).max() > 0.5  # the first and last rows move
     plain = reconstruction.Reconstruction(rec.world_from_cam, rec.intrinsics, rec.model_dir, rec.stats)
     np.testing.assert_array_equal(plain.unrolled(xy, frame), xy)
+
+
+def test_a_frame_between_keyframes_turns_at_the_rate_of_its_gap(rolled_result):
+    """`rolling.gap_velocity`: a frame between two keyframes turns as they do from one to the
+    other, per frame interval (the keyframes' own velocities average their gaps either side: where
+    they crowd a fast turn, the frames between slower ones would inherit it); beyond the ends, the
+    first or last gap's. `Reconstruction.unrolled_between` moves a frame's pixels by it."""
+    cameras = _turning([1.0, 1.0, 3.0, 3.0, 3.0, 3.0, 3.0])  # 1° a frame to frame 2, then 3°
+    keyframes = [0, 2, 3, 6]
+    world = cameras[keyframes]
+    for index, rate in ((1, 1.0), (2.5, 3.0), (4, 3.0), (9, 3.0)):
+        np.testing.assert_allclose(rolling.gap_velocity(world, keyframes, index), [0.0, np.radians(rate), 0.0],
+                                   atol=1e-12)
+    no_pose = world.copy()
+    no_pose[3] = np.nan
+    np.testing.assert_array_equal(rolling.gap_velocity(no_pose, keyframes, 4), np.zeros(3))
+    _, out = rolled_result
+    rec = reconstruction.Reconstruction.load(out / "work" / "reconstruction")
+    indices = json.loads((out / "work" / "keyframes" / "keyframes.json").read_text())["indices"]
+    xy, u = np.array([[10.0, 5.0], [100.0, 180.0]]), rec.unroll
+    index = indices[3] + 0.5
+    velocity = rolling.gap_velocity(rec.world_from_cam[[3, 4]], indices[3:5], index)
+    moved = rec.unrolled_between(xy, index, [4, 3], indices)  # the neighbours in any order
+    np.testing.assert_allclose(moved, rolling.unroll(
+        xy, np.zeros(2, int), velocity[None], np.asarray(u["intrinsics"]), tuple(u["size"]), u["readout"], u["axis"]))
+    assert np.abs(moved - xy).max() > 0.1
+
+
+def test_every_frame_of_a_rolled_clip_is_registered_with_the_shutter_undone(rolled_result, tmp_path, monkeypatch):
+    """`--frames all` on the rolled clip: with the keyframes' depth lifted along the rays the model
+    sees them by and each frame's observations undone at its gap's rate, every frame is registered
+    and its turn from its nearest keyframe is closer to the truth than with nothing undone
+    (measured: a median error of 0.20° against 0.30°)."""
+    import shutil
+
+    clip, out = rolled_result
+    given = json.loads((out / "summary.json").read_text())["settings"]["intrinsics"]
+    seq_flags = {"resolution": 256, "intrinsics": tuple(given)}
+
+    truth = read_trajectory(clip)
+
+    def every_frame(name: str) -> tuple[dict, float]:
+        again = tmp_path / name
+        shutil.copytree(out, again, symlinks=True)
+        summary = poses(clip / "frames", again, frames="all", resume=True, **seq_flags, **GEOMETRY_ONLY)
+        assert "reconstruction" in summary["resumed_stages"]
+        estimate, keyframes = read_trajectory(again), sorted(summary["keyframes"]["indices"])
+        errors = []  # each frame's turn from its nearest keyframe against the true turn, degrees
+        for i in set(estimate) - set(keyframes):
+            j = min(keyframes, key=lambda k: abs(k - i))
+            turn = np.linalg.inv(estimate[j]) @ estimate[i] @ np.linalg.inv(np.linalg.inv(truth[j]) @ truth[i])
+            errors.append(rotation_angle_deg(turn[:3, :3]))
+        return summary["frames"], float(np.median(errors))
+
+    undone, undone_deg = every_frame("undone")
+    monkeypatch.setattr(reconstruction.Reconstruction, "unrolled", lambda self, xy, frame: np.asarray(xy, float))
+    monkeypatch.setattr(reconstruction.Reconstruction, "unrolled_between", lambda self, xy, *_: np.asarray(xy, float))
+    plain, plain_deg = every_frame("plain")
+    assert not undone["left_out"] and undone["registered"] == undone["requested"]
+    assert undone_deg < 0.8 * plain_deg, (undone_deg, plain_deg)

@@ -16,7 +16,10 @@ COLMAP's loss, `refine_pose`) with the keyframes, the intrinsics and the points 
 a bounded adjustment of that one camera. A frame is left out, with its reason in summary.json,
 when fewer than MIN_INLIERS correspondences or under MIN_INLIER_SHARE of them agree, or when its
 camera centre lies farther from the segment between its neighbours' centres than MAX_OFF_PATH
-times their distance (a solution that jumped).
+times their distance (a solution that jumped). Where the reconstruction undid a rolling shutter
+(`Reconstruction.unroll`), the keyframes' pixels are lifted along the rays the model sees them by
+and the frame's observations are moved alike, by its neighbours' turn over the gap it lies in
+(`Reconstruction.unrolled_between`).
 
 Its depth map is the nearer neighbour's depth carried by the frame's consistent flow to it and
 moved into the frame's camera, with that neighbour's confidence. The maps go into the output's
@@ -38,7 +41,8 @@ from .errors import ConfigError, InputError
 from .runtime import in_order
 from .workspace import read_record, tuning, write_json_atomic
 
-VERSION = 3  # 2: the correspondences refined by Lucas-Kanade; 3: the depth maps in the stage's folder (MAPS)
+VERSION = 4  # 2: the correspondences refined by Lucas-Kanade; 3: the depth maps in the stage's folder (MAPS);
+# 4: a rolling shutter the reconstruction undid, undone alike
 MAPS = "maps"  # the frames' depth maps, inside the stage's folder (work/frames/maps); the export links them
 FRAME_CHOICES = ("keyframes", "all")
 SAMPLES = 3000  # correspondences per neighbour (a grid over its confident depth)
@@ -364,6 +368,17 @@ class _Context:
                 self._offsets = colmap.undistortion_map(self.camera)
         return colmap.pinhole_pixels_by_map(self._offsets, xy)
 
+    def unrolled_at_keyframe(self, xy: np.ndarray, kf: int) -> np.ndarray:
+        """Keyframe `kf`'s pixels `xy` where the model's camera sees them (`Reconstruction.unrolled`)."""
+        return self.reconstruction.unrolled(xy, np.full(len(xy), kf))
+
+    def _grid_pinhole(self, kf: int) -> np.ndarray:
+        from . import colmap
+
+        if self.reconstruction.unroll is None:
+            return self.grid_pinhole
+        return colmap.pinhole_pixels(self.camera, self.unrolled_at_keyframe(self.grid + 0.5, kf))
+
     def keyframe(self, kf: int) -> tuple:
         """Keyframe `kf`'s image, depth and confidence."""
         return self._cached(kf)[:3]
@@ -371,6 +386,11 @@ class _Context:
     def keyframe_gray(self, kf: int) -> np.ndarray | None:
         """Keyframe `kf`'s image in grey, made once with its depth (for `refine_matches`; None when off)."""
         return self._cached(kf)[3]
+
+    def keyframe_grid_pinhole(self, kf: int) -> np.ndarray:
+        """The pinhole pixels keyframe `kf`'s grid centres are seen at by the model: with a rolling
+        shutter undone (`Reconstruction.unrolled`), where its camera sees them; else `grid_pinhole`."""
+        return self._cached(kf)[4]
 
     def _cached(self, kf: int) -> tuple:
         from .depth import depth_names, read_confidence
@@ -385,7 +405,7 @@ class _Context:
                 confidence = read_confidence(folder, name, depth.shape)
                 image = self.keyframes.images[kf]
                 self._cache[kf] = (image, depth, np.ones(depth.shape, np.float32) if confidence is None else confidence,
-                                   video.to_gray(image) if self.refine_window else None)
+                                   video.to_gray(image) if self.refine_window else None, self._grid_pinhole(kf))
             return self._cache[kf]
 
     def register(self, frame, estimator, back_estimator) -> tuple:
@@ -399,7 +419,7 @@ class _Context:
         nearest = min(range(len(indices)), key=lambda kf: abs(indices[kf] - frame.index))
         piece = self.piece_of.get(nearest, 0)
         near = neighbours(frame.index, indices, self.reconstruction.pieces[piece])
-        grid, centres, pinhole = self.grid, self.grid + 0.5, self.grid_pinhole
+        grid, centres = self.grid, self.grid + 0.5
         pairs, points2d, points3d = [], [], []
         width, height = self.working
         for n, kf in enumerate(sorted(near, key=lambda j: abs(indices[j] - frame.index))):
@@ -412,7 +432,7 @@ class _Context:
             else:  # the other: one way only, RANSAC keeps what agrees
                 moved = centres + to_frame[grid[:, 1], grid[:, 0]]
                 ok = (moved[:, 0] >= 0) & (moved[:, 0] <= width) & (moved[:, 1] >= 0) & (moved[:, 1] <= height)
-            xyz, has = lift(depth, centres, pinhole, self.world[kf], self.k_inv, self.working)
+            xyz, has = lift(depth, centres, self.keyframe_grid_pinhole(kf), self.world[kf], self.k_inv, self.working)
             measured = has & (_sample(confidence, centres, self.working) > MEASURED)
             use = ok & (measured if measured.sum() >= 4 * MIN_INLIERS else has)
             seen = centres[use] + to_frame[grid[use, 1], grid[use, 0]]
@@ -421,7 +441,7 @@ class _Context:
                 seen, kept = refine_matches(self.keyframe_gray(kf), image_gray, centres[use], seen,
                                             self.refine_window)
                 seen, xyz = seen[kept], xyz[kept]
-            points2d.append(seen)
+            points2d.append(self.reconstruction.unrolled_between(seen, frame.index, near, indices))  # as the model would
             points3d.append(xyz)
         reason, pose, counts = _solve(np.concatenate(points2d), np.concatenate(points3d), self.camera,
                                       self.world, near)
@@ -473,7 +493,7 @@ def _carried_depth(pair, cam_from_world, context: _Context) -> tuple[np.ndarray,
                        np.clip(centres[:, 1].astype(np.int64), 0, working[1] - 1)]
         ok = consistent_at(to_keyframe, to_frame, pixels)
         target = centres + to_keyframe[pixels[:, 1], pixels[:, 0]]
-    pinhole = context.pinhole_at(target)
+    pinhole = context.pinhole_at(context.unrolled_at_keyframe(target, kf))
     z_kf = _sample(kf_depth, target, working)  # the map is indexed by the camera's own pixels
     # the frame's z of the keyframe's point z_kf * K^-1 (x, y, 1): linear in x and y for each depth
     to_frame_z = cam_from_world[2, :3] @ context.world[kf, :3, :3] @ context.k_inv

@@ -280,9 +280,23 @@ class Reconstruction:
         """Pixels of keyframes `frame` moved as the observations were (`unroll`; unchanged without)."""
         if self.unroll is None:
             return np.asarray(xy, np.float64)
+        return self._unrolled(xy, frame, np.asarray(self.unroll["velocity"]))
+
+    def unrolled_between(self, xy: np.ndarray, index: float, keyframes: list[int], keyframe_indices) -> np.ndarray:
+        """Pixels of video frame `index` between the keyframes moved alike, by the turn of these
+        cameras over the gap it lies in (`rolling.gap_velocity`): `keyframes` the positions of the
+        ones either side of it, in its piece (`frames.neighbours`), `keyframe_indices` every
+        keyframe's frame number."""
+        if self.unroll is None:
+            return np.asarray(xy, np.float64)
+        order = sorted(keyframes, key=lambda k: keyframe_indices[k])
+        velocity = rolling.gap_velocity(self.world_from_cam[order], [keyframe_indices[k] for k in order], index)
+        return self._unrolled(xy, np.zeros(len(xy), np.int64), velocity[None])
+
+    def _unrolled(self, xy: np.ndarray, frame: np.ndarray, velocity: np.ndarray) -> np.ndarray:
         u = self.unroll
-        return rolling.unroll(xy, frame, np.asarray(u["velocity"]), np.asarray(u["intrinsics"]),
-                              tuple(u["size"]), u["readout"], u["axis"])
+        return rolling.unroll(xy, frame, velocity, np.asarray(u["intrinsics"]), tuple(u["size"]), u["readout"],
+                              u["axis"])
 
     def main_piece(self) -> list[int]:
         """The keyframes (positions) of sparse/0: the largest piece."""

@@ -48,6 +48,23 @@ def angular_velocities(world_from_cam: np.ndarray, indices) -> np.ndarray:
     return np.nan_to_num(out, nan=0.0)  # a keyframe beside one without a pose: no turn known
 
 
+def gap_velocity(world_from_cam: np.ndarray, indices, index: float) -> np.ndarray:
+    """(3,) the angular velocity of video frame `index` between keyframes: the turn from the
+    keyframe before it to the one after it (`world_from_cam`, `indices` their frame numbers,
+    increasing), per frame interval, in the first one's axes (the first or last gap beyond the
+    ends; 0 where either has no pose). A frame between keyframes turns slower than they do where
+    the keyframes crowd a fast turn; the gap's own rate is the one its frames share."""
+    indices = np.asarray(indices, np.float64)
+    if len(indices) < 2:
+        return np.zeros(3)
+    after = int(np.clip(np.searchsorted(indices, index, side="right"), 1, len(indices) - 1))
+    rotation = np.asarray(world_from_cam, np.float64)[[after - 1, after], :3, :3]
+    step = rotation[0].T @ rotation[1]
+    if not np.isfinite(step).all():
+        return np.zeros(3)
+    return cv2.Rodrigues(step)[0].ravel() / max(indices[after] - indices[after - 1], 1.0)
+
+
 def unroll(xy: np.ndarray, frame: np.ndarray, velocity: np.ndarray, intrinsics: np.ndarray,
            size: tuple[int, int], readout: float, axis: str = "y") -> np.ndarray:
     """(n, 2) the observations `xy` (pixels, of keyframes `frame`) where the frame's own camera
