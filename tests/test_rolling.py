@@ -148,6 +148,29 @@ def test_a_frame_between_keyframes_turns_at_the_rate_of_its_gap(rolled_result):
     assert np.abs(moved - xy).max() > 0.1
 
 
+@pytest.mark.parametrize("only", ["features", "features+tracks"])
+def test_a_pass_reruns_the_chosen_start_alone(only, orbit_result, tmp_path):
+    """A rolling-shutter pass asks `run_starts` for one start (the one chosen before): that one
+    is the only candidate and the choice, and no other start is computed (COLMAP's answer under
+    `features+tracks` is run, being what it adjusts, but is no candidate)."""
+    out, _ = orbit_result
+    inputs = reconstruction.ReconstructionInputs.load(out / "work", intrinsics_known=False)
+    options = reconstruction.ReconstructionOptions()
+    prepared = reconstruction.prepare_tracks(inputs, options)
+    stages: list[str] = []
+
+    class Stages(Reporter):
+        def stage(self, name, total=None):
+            stages.append(name)
+            return super().stage(name, total)
+
+    starts = reconstruction.run_starts(prepared, inputs, options, tmp_path, Stages(), only=only)
+    assert set(starts.results) == {only} and starts.chosen == only and starts.adjusted
+    assert set(starts.stats["starts"]) == {only} and "global_mapper" not in starts.stats
+    expected = ["global mapper (features)"] + (["bundle adjustment (features start)"] if only != "features" else [])
+    assert stages == expected, stages
+
+
 def test_every_frame_of_a_rolled_clip_is_registered_with_the_shutter_undone(rolled_result, tmp_path, monkeypatch):
     """`--frames all` on the rolled clip: with the keyframes' depth lifted along the rays the model
     sees them by and each frame's observations undone at its gap's rate, every frame is registered

@@ -30,8 +30,9 @@ FlowCam composes frame-to-frame poses, so it drifts. This stage runs in three ph
    `undo_rolling_shutter` (phase 2b): where the chosen cameras turn fast enough for a readout to
    matter, short adjustments of the feature tracks moved by candidate readouts (`rolling`: rows
    or columns, either way) find the one the held-out tracks favour; beyond their noise, phase 1
-   and 2 run again on the observations with it undone, kept only where the held-out tracks
-   (undone alike) say so beyond SIGNIFICANT_Z standard errors.
+   and the chosen start alone (`run_starts(only=)`: the rest of phase 2 chose it on this video)
+   run again on the observations with it undone, kept only where the held-out tracks (undone
+   alike) say so beyond SIGNIFICANT_Z standard errors.
 3. `describe`: the pieces the model holds together, the weakly seen keyframes, the warnings, the
    verdict (`verdict.assess`) and where each keyframe's pose came from.
 
@@ -87,11 +88,12 @@ from .tracks import Tracks, connected_pieces, split_at_pairs, split_by_span, spl
 from .verdict import MIN_COVISIBLE, MIN_FRAME_OBSERVATIONS, Verdict, assess, camera_settled, mapper_doubts
 from .workspace import parse_size, read_record, tuning
 
-VERSION = 13  # 2: focal uncertainty; 3: pieces; 4: windows; 5: focal from the feature tracks; 6: k1 where supported;
+VERSION = 14  # 2: focal uncertainty; 3: pieces; 4: windows; 5: focal from the feature tracks; 6: k1 where supported;
 # 7: the Cauchy loss's scale 2 -> 0.5 px; 8: COLMAP's own answer first, by the held-out score; 9: beyond its noise
 # 10: no PnP links in the adjustments (re-localised across broken flow only for the network's start)
 # 11: unknown intrinsics the feature tracks settle: COLMAP's own answer alone, no other start
-# 12: known intrinsics: k1, k2 beside them where the feature tracks support them; 13: a rolling shutter undone
+# 12: known intrinsics: k1, k2 beside them where the feature tracks support them; 13: a rolling shutter undone;
+# 14: its passes rerun the chosen start alone; the readout at the peak of the trials' parabola
 DEFAULT_MAX_OBSERVATIONS = 2_000_000  # about 3.5 GB of bundle adjustment; --max-memory scales it
 BYTES_PER_OBSERVATION = 2000  # peak memory per adjusted observation (global mapper, Ceres, covariance), with margin
 MEMORY_BASE = 750 * 2**20  # the resident memory before the adjustment (libraries and the other stages), with margin
@@ -494,11 +496,14 @@ class Starts:
 
 
 def run_starts(prepared: PreparedTracks, inputs: ReconstructionInputs, options: ReconstructionOptions, folder: Path,
-               reporter) -> Starts:
-    """Phase 2 (see the module docstring; `folder`: the global mapper's scratch space)."""
+               reporter, only: str | None = None) -> Starts:
+    """Phase 2 (see the module docstring; `folder`: the global mapper's scratch space). `only`: the
+    one start of that name (a rolling-shutter pass: the start chosen before), none of the others."""
     frames, views = len(inputs.names), Views(inputs.names, inputs.images, inputs.depth, inputs.size)
     adjust = options.adjust and not inputs.static
     start, stats, warnings = options.init, {}, []
+    if only is not None:  # the `init` that runs that start, and no other beside it
+        start = {"features+tracks": "features"}.get(only, only)
     starts: dict = {}
     reasons: list[str] = []
     total = prepared.ba_iterations
@@ -515,12 +520,13 @@ def run_starts(prepared: PreparedTracks, inputs: ReconstructionInputs, options: 
             starts["features"] = as_it_is(world, mapped, views, prepared.all_tracks, options)
             if prepared.refine_focal:
                 starts["features"][1]["focal_source"] = "COLMAP's global mapper over the feature matches"
-            with reporter.stage("bundle adjustment (features start)", total=total) as advance:
-                starts["features+tracks"] = adjust_start(prepared, views, options, world, mapped, advance,
-                                                         init="triangulate", adjusted=True)
+            if only in (None, "features+tracks"):
+                with reporter.stage("bundle adjustment (features start)", total=total) as advance:
+                    starts["features+tracks"] = adjust_start(prepared, views, options, world, mapped, advance,
+                                                             init="triangulate", adjusted=True)
             # unknown intrinsics: its mapper's camera can be far off (k1 of the wrong sign) unless our
             # feature tracks alone then determine it
-            anchored = not mapper_doubts(starts["features"][0], True, frames) and (
+            anchored = only is None and not mapper_doubts(starts["features"][0], True, frames) and (
                 not prepared.refine_focal or camera_settled(*starts["features+tracks"][1:]))
     if adjust and (start in ("global", "all") or (start == "auto" and not anchored)) and frames >= 3:
         # the mapper's input bounded like the adjustment's: its memory grows with the correspondences
@@ -564,6 +570,8 @@ def run_starts(prepared: PreparedTracks, inputs: ReconstructionInputs, options: 
         world = NETWORK_FREE_STARTS[start](prepared.flow_tracks, prepared.camera, frames)
         with reporter.stage(f"bundle adjustment ({start} start)", total=total) as advance:
             starts[start] = adjust_start(prepared, views, options, world, prepared.camera, advance, init="triangulate")
+    if only is not None:  # the start it derives from (COLMAP's answer under its adjustment) is no candidate
+        starts = {name: result for name, result in starts.items() if name == only}
     usable = {name: result for name, result in starts.items() if result[2] or not adjust}
     if not usable:
         warnings.append("bundle adjustment did not give a usable solution (or had too few tracks to run); "
@@ -707,7 +715,8 @@ def readout_trials(prepared: PreparedTracks, views: Views, options: Reconstructi
     direction at ROLLING_MAGNITUDES and at the peak of the parabola through its three shares, the
     feature tracks (bounded) moved by it and adjusted in one short pass from `world` with
     `camera` held (`adjustment.quick_fit`), and the held-out tracks moved alike scored against
-    them; where no direction beats none, no magnitude is tried. Returns the best (axis, readout),
+    them; where no direction beats none, no magnitude is tried. The readout is the parabola's
+    peak where it has one between them, else the best trial. Returns the best (axis, readout),
     how many standard errors its share lies above the trial with none (`heldout.paired_z`), and
     every trial's record."""
     k = np.array(camera.calibration_matrix(), np.float64)
@@ -736,12 +745,17 @@ def readout_trials(prepared: PreparedTracks, views: Views, options: Reconstructi
             trial(axis, magnitude * sign)
         tried = sorted(abs(r) for a, r in errors if a == axis and r * sign > 0)
         a, b, _ = np.polyfit(tried, [share[(axis, m * sign)] for m in tried], 2)
-        peak = float(np.clip(-b / (2 * a), tried[0], tried[-1])) if a < 0 else tried[0]
-        if min(abs(peak - m) for m in tried) > 0.05:  # the peak of the parabola through the three, between them
-            trial(axis, round(peak, 2) * sign)
+        if a < 0:  # the peak of the parabola through the three, between them: steadier than the best of
+            # three shares that differ by their noise near it
+            peak = round(float(np.clip(-b / (2 * a), tried[0], tried[-1])), 2)
+            if (axis, peak * sign) not in errors:
+                trial(axis, peak * sign)
+            else:
+                advance()
+            best = (axis, peak * sign)
         else:
             advance()
-        best = max((key for key in errors if key[1] != 0), key=share.get)
+            best = max((key for key in errors if key[1] != 0), key=share.get)
     z = heldout.paired_z(errors[best], errors[none], prepared.held_out)
     return best, z, [{"axis": a, "readout": r, "within_px_share": share[(a, r)]} for a, r in errors]
 
@@ -749,8 +763,8 @@ def readout_trials(prepared: PreparedTracks, views: Views, options: Reconstructi
 def undo_rolling_shutter(prepared: PreparedTracks, starts: Starts, inputs: ReconstructionInputs,
                          options: ReconstructionOptions, folder: Path, reporter):
     """Phase 2b: where the camera turns fast enough for a readout to matter, the readout the
-    held-out tracks favour (`readout_trials`); beyond their noise, the reconstruction again from
-    the observations with it undone (`rolling_passes` times, each from the last one's angular
+    held-out tracks favour (`readout_trials`); beyond their noise, the chosen start again (alone)
+    from the observations with it undone (`rolling_passes` times, each from the last one's angular
     velocities), kept only where its held-out share beats the one before beyond SIGNIFICANT_Z
     standard errors. Returns the (prepared, starts, inputs) to describe and the phase's record."""
     frames = len(inputs.names)
@@ -776,7 +790,7 @@ def undo_rolling_shutter(prepared: PreparedTracks, starts: Starts, inputs: Recon
     for _ in range(options.rolling_passes):
         moved = rolling.unrolled_inputs(inputs, velocity, k, readout, axis)
         again = prepare_tracks(moved, options)
-        retried = run_starts(again, moved, options, scratch, reporter)
+        retried = run_starts(again, moved, options, scratch, reporter, only=starts.chosen)
         if not retried.adjusted:
             break
         world_again, error_again, camera_again = _chosen_errors(again, retried, frames)
