@@ -134,7 +134,7 @@ class ReconstructionOptions:
     anchor: bool = tuning(True)  # init "auto" starts from COLMAP's own answer, the flow-based starts only where
     # it fails (False: the global mapper over flow and features first, as before issue 29)
     rolling_shutter: str = "auto"  # "auto": a rolling shutter undone where the held-out tracks say so; "off"
-    rolling_passes: int = tuning(2)  # reconstructions from the undone observations, each from the last's cameras
+    rolling_passes: int = tuning(2)  # the chosen start again from the undone observations, each from the last's cameras
 
     def check(self) -> None:
         for name, allowed in (("refine", REFINE), ("init", INIT), ("camera_model", CAMERA_MODELS),
