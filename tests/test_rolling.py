@@ -98,6 +98,44 @@ def test_a_rolling_shutter_is_found_and_undone(rolled_result, tmp_path):
     assert undone < 0.7 * assumed, (undone, assumed)
 
 
+def test_a_kept_pass_tries_the_readout_again_near_the_one_it_used(rolled_result):
+    """After the first pass is kept, the readout is tried again from its cameras around the one
+    it used, for the next pass: on the rolled clip (read over the whole frame interval) it stays
+    near the truth (measured: 0.98 from 0.9, 1.0 and 1.1; the first trials' three magnitudes
+    would put their parabola's peak at 0.83 from the same cameras)."""
+    _, out = rolled_result
+    record = json.loads((out / "summary.json").read_text())["refinement"]["rolling_shutter"]
+    first = record["passes"][0]
+    assert first["kept"] and len(record["passes"]) == 2, record["passes"]
+    again = first["readout_again"]
+    assert [t["readout"] for t in again["trials"]] == [0.9, 1.0, 1.1], again
+    assert abs(again["readout"] - 1.0) <= 0.05, again
+
+
+@pytest.mark.parametrize("peak, middle, expected", [(0.6, 0.5, 0.6), (0.63, 0.6, 0.63), (1.3, 0.95, 1.0),
+                                                    (-1.0, 0.5, 0.4)])
+def test_the_readout_tried_again_is_the_peak_of_three_shares(peak, middle, expected, monkeypatch):
+    """`refine_readout` scores the readout it is given and ROLLING_REFINE_STEP either side (the
+    sign kept: rows read bottom to top stay so), takes the peak of the parabola through the three
+    shares, inside them and at most a whole frame interval; where the shares have no peak
+    between them, the best of the three."""
+    def fake_errors(*_):
+        def errors(axis, readout):  # a share of 1 - (|readout| - peak)^2 within the inlier bound
+            share = 1 - (abs(readout) - peak) ** 2 if peak > 0 else 1 - abs(readout)  # no peak: falling
+            bound = reconstruction.heldout.INLIER_PX
+            return np.where(np.arange(10_000) < share * 10_000, 0.0, 2 * bound)
+        return errors
+
+    monkeypatch.setattr(reconstruction, "_readout_errors", fake_errors)
+    calls = []
+    for sign in (1, -1):
+        found, trials = reconstruction.refine_readout(None, None, None, None, None, None, "y", sign * middle,
+                                                      lambda n=1: calls.append(n))
+        assert found == pytest.approx(sign * expected, abs=0.011), (found, trials)
+        assert [t["readout"] for t in trials] == pytest.approx([sign * (middle + d) for d in (-0.1, 0.0, 0.1)])
+    assert len(calls) == 6
+
+
 def test_a_global_shutter_clip_keeps_its_reconstruction(orbit_result):
     """The orbit (a global shutter): whether or not its turn is fast enough to try readouts, no
     reconstruction from undone observations replaces its own."""

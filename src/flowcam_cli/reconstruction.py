@@ -32,7 +32,8 @@ FlowCam composes frame-to-frame poses, so it drifts. This stage runs in three ph
    or columns, either way) find the one the held-out tracks favour; beyond their noise, phase 1
    and the chosen start alone (`run_starts(only=)`: the rest of phase 2 chose it on this video)
    run again on the observations with it undone, kept only where the held-out tracks (undone
-   alike) say so beyond SIGNIFICANT_Z standard errors.
+   alike) say so beyond SIGNIFICANT_Z standard errors; each next pass tries the readout again
+   from the kept one's cameras (`refine_readout`).
 3. `describe`: the pieces the model holds together, the weakly seen keyframes, the warnings, the
    verdict (`verdict.assess`) and where each keyframe's pose came from.
 
@@ -88,12 +89,13 @@ from .tracks import Tracks, connected_pieces, split_at_pairs, split_by_span, spl
 from .verdict import MIN_COVISIBLE, MIN_FRAME_OBSERVATIONS, Verdict, assess, camera_settled, mapper_doubts
 from .workspace import parse_size, read_record, tuning
 
-VERSION = 14  # 2: focal uncertainty; 3: pieces; 4: windows; 5: focal from the feature tracks; 6: k1 where supported;
+VERSION = 15  # 2: focal uncertainty; 3: pieces; 4: windows; 5: focal from the feature tracks; 6: k1 where supported;
 # 7: the Cauchy loss's scale 2 -> 0.5 px; 8: COLMAP's own answer first, by the held-out score; 9: beyond its noise
 # 10: no PnP links in the adjustments (re-localised across broken flow only for the network's start)
 # 11: unknown intrinsics the feature tracks settle: COLMAP's own answer alone, no other start
 # 12: known intrinsics: k1, k2 beside them where the feature tracks support them; 13: a rolling shutter undone;
 # 14: its passes rerun the chosen start alone; the readout at the peak of the trials' parabola
+# 15: the readout tried again from each kept pass's cameras for the next
 DEFAULT_MAX_OBSERVATIONS = 2_000_000  # about 3.5 GB of bundle adjustment; --max-memory scales it
 BYTES_PER_OBSERVATION = 2000  # peak memory per adjusted observation (global mapper, Ceres, covariance), with margin
 MEMORY_BASE = 750 * 2**20  # the resident memory before the adjustment (libraries and the other stages), with margin
@@ -700,6 +702,8 @@ ROLLING_MIN_SHIFT_PX = 1.0  # below this `rolling.largest_shift_px`, no readout 
 ROLLING_TRIAL_OBSERVATIONS = 10_000  # feature observations at most in each trial's adjustment
 ROLLING_TRIAL_ITERATIONS = 10  # and its iterations
 ROLLING_TRIAL_Z = 3.0  # the best of seven trials beats the one with no readout beyond this many standard errors
+ROLLING_REFINE_STEP = 0.1  # from a kept pass's cameras, the readout tried again this share of the frame interval
+# either side of the one it used
 
 
 def _chosen_errors(prepared: PreparedTracks, starts: Starts, frames: int) -> tuple[np.ndarray, np.ndarray, object]:
@@ -707,6 +711,28 @@ def _chosen_errors(prepared: PreparedTracks, starts: Starts, frames: int) -> tup
     rec = starts.results[starts.chosen][0]
     world, camera = colmap.read_model(rec, frames)[0], colmap.read_camera(rec)
     return world, heldout.errors(world, camera, prepared.held_out), camera
+
+
+def _readout_errors(prepared: PreparedTracks, views: Views, options: ReconstructionOptions, world: np.ndarray, camera,
+                    velocity: np.ndarray):
+    """A function of (axis, readout): the held-out tracks' errors (inf where the fit is unusable)
+    after the feature tracks (bounded) moved by that readout are adjusted in one short pass from
+    `world` with `camera` held (`adjustment.quick_fit`), the held-out tracks moved alike."""
+    k = np.array(camera.calibration_matrix(), np.float64)
+    fit = bounded(prepared.features.tracks, ROLLING_TRIAL_OBSERVATIONS)[0]
+
+    def errors(axis: str, readout: float) -> np.ndarray:
+        moved = rolling.unrolled(fit, velocity, k, views.size, readout, axis)
+        cameras, usable = quick_fit(world, camera, views.names, moved, options, ROLLING_TRIAL_ITERATIONS)
+        error = heldout.errors(cameras, camera, rolling.unrolled(prepared.held_out, velocity, k, views.size, readout,
+                                                                 axis))
+        return error if usable else np.full(len(error), np.inf)
+
+    return errors
+
+
+def _share(error: np.ndarray) -> float:
+    return float((error <= heldout.INLIER_PX).mean())
 
 
 def readout_trials(prepared: PreparedTracks, views: Views, options: ReconstructionOptions, world: np.ndarray, camera,
@@ -719,19 +745,14 @@ def readout_trials(prepared: PreparedTracks, views: Views, options: Reconstructi
     peak where it has one between them, else the best trial. Returns the best (axis, readout),
     how many standard errors its share lies above the trial with none (`heldout.paired_z`), and
     every trial's record."""
-    k = np.array(camera.calibration_matrix(), np.float64)
-    fit = bounded(prepared.features.tracks, ROLLING_TRIAL_OBSERVATIONS)[0]
+    scored = _readout_errors(prepared, views, options, world, camera, velocity)
     errors: dict[tuple[str, float], np.ndarray] = {}
     share: dict[tuple[str, float], float] = {}
 
     def trial(axis: str, readout: float) -> None:
-        moved = rolling.unrolled(fit, velocity, k, views.size, readout, axis)
-        cameras, usable = quick_fit(world, camera, views.names, moved, options, ROLLING_TRIAL_ITERATIONS)
+        errors[(axis, readout)] = scored(axis, readout)
+        share[(axis, readout)] = _share(errors[(axis, readout)])
         advance()
-        held = rolling.unrolled(prepared.held_out, velocity, k, views.size, readout, axis)
-        error = heldout.errors(cameras, camera, held)
-        errors[(axis, readout)] = error if usable else np.full(len(error), np.inf)
-        share[(axis, readout)] = float((errors[(axis, readout)] <= heldout.INLIER_PX).mean())
 
     none = ("y", 0.0)
     for key in (none, *ROLLING_TRIALS):
@@ -760,13 +781,36 @@ def readout_trials(prepared: PreparedTracks, views: Views, options: Reconstructi
     return best, z, [{"axis": a, "readout": r, "within_px_share": share[(a, r)]} for a, r in errors]
 
 
+def refine_readout(prepared: PreparedTracks, views: Views, options: ReconstructionOptions, world: np.ndarray, camera,
+                   velocity: np.ndarray, axis: str, readout: float, advance) -> tuple[float, list[dict]]:
+    """The readout again from the cameras of a pass that undid `readout` (`world`, `velocity`
+    from them): scored as in `readout_trials` at it and ROLLING_REFINE_STEP either side, the peak
+    of the parabola through the three where it has one between them, else the best of them; at
+    most a whole frame interval. The first model's cameras, bent by the shutter, favour a readout
+    short of the truth, and the three magnitudes the first trials span are a coarse parabola;
+    from a pass's cameras the shares peak at it (benchmarks/README.md "A rolling shutter").
+    Returns the readout and the trials' records."""
+    scored = _readout_errors(prepared, views, options, world, camera, velocity)
+    sign, middle = float(np.sign(readout)), abs(readout)
+    tried = [round(middle + step, 2) for step in (-ROLLING_REFINE_STEP, 0.0, ROLLING_REFINE_STEP)]
+    shares = []
+    for magnitude in tried:
+        shares.append(_share(scored(axis, magnitude * sign)))
+        advance()
+    a, b, _ = np.polyfit(tried, shares, 2)
+    found = float(np.clip(-b / (2 * a), tried[0], tried[-1])) if a < 0 else tried[int(np.argmax(shares))]
+    found = round(min(found, 1.0), 2)
+    return found * sign, [{"axis": axis, "readout": m * sign, "within_px_share": s} for m, s in zip(tried, shares)]
+
+
 def undo_rolling_shutter(prepared: PreparedTracks, starts: Starts, inputs: ReconstructionInputs,
                          options: ReconstructionOptions, folder: Path, reporter):
     """Phase 2b: where the camera turns fast enough for a readout to matter, the readout the
     held-out tracks favour (`readout_trials`); beyond their noise, the chosen start again (alone)
-    from the observations with it undone (`rolling_passes` times, each from the last one's angular
-    velocities), kept only where its held-out share beats the one before beyond SIGNIFICANT_Z
-    standard errors. Returns the (prepared, starts, inputs) to describe and the phase's record."""
+    from the observations with it undone (`rolling_passes` times, each from the last kept one's
+    angular velocities and with the readout tried again from its cameras: `refine_readout`), kept
+    only where its held-out share beats the one before beyond SIGNIFICANT_Z standard errors.
+    Returns the (prepared, starts, inputs) to describe and the phase's record."""
     frames = len(inputs.names)
     record: dict = {"checked": False}
     if (options.rolling_shutter == "off" or not starts.adjusted or inputs.static or frames < 3
@@ -784,10 +828,15 @@ def undo_rolling_shutter(prepared: PreparedTracks, starts: Starts, inputs: Recon
     record.update(checked=True, trials=trials, best={"axis": axis, "readout": readout}, trial_z=z, passes=[])
     if z <= ROLLING_TRIAL_Z:
         return prepared, starts, inputs, record
-    best, used = (prepared, starts, inputs), None
+    best, used, kept_cameras = (prepared, starts, inputs), None, None
     scratch = folder / "unrolled"  # the passes' mapper space and candidates, the kept pass's moved up
     scratch.mkdir(exist_ok=True)
     for _ in range(options.rolling_passes):
+        if kept_cameras is not None:  # the readout again from the kept pass's cameras, which the shutter bent less
+            with reporter.stage("rolling shutter (readout again)", total=3) as advance:
+                readout, retrials = refine_readout(prepared, views, options, *kept_cameras, velocity, axis, readout,
+                                                   advance)
+            record["passes"][-1]["readout_again"] = {"readout": readout, "trials": retrials}
         moved = rolling.unrolled_inputs(inputs, velocity, k, readout, axis)
         again = prepare_tracks(moved, options)
         retried = run_starts(again, moved, options, scratch, reporter, only=starts.chosen)
@@ -805,8 +854,10 @@ def undo_rolling_shutter(prepared: PreparedTracks, starts: Starts, inputs: Recon
         used = {"velocity": velocity, "intrinsics": k, "size": list(inputs.size), "readout": readout, "axis": axis}
         velocity = rolling.angular_velocities(world_again, inputs.indices)
         k = np.array(camera_again.calibration_matrix(), np.float64)
+        kept_cameras = (world_again, camera_again)
     shutil.rmtree(scratch, ignore_errors=True)
     if best[1] is not starts:
+        readout = used["readout"]  # the kept pass's (a later one tried again and not kept may differ)
         record["undone"] = {"axis": axis, "readout": readout}
         lines = "rows" if axis == "y" else "columns"
         first, last = ("top", "bottom") if axis == "y" else ("left", "right")
