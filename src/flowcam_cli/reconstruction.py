@@ -786,10 +786,10 @@ def refine_readout(prepared: PreparedTracks, views: Views, options: Reconstructi
     """The readout again from the cameras of a pass that undid `readout` (`world`, `velocity`
     from them): scored as in `readout_trials` at it and ROLLING_REFINE_STEP either side, the peak
     of the parabola through the three where it has one between them, else the best of them; at
-    most a whole frame interval. The first model's cameras, bent by the shutter, favour a readout
-    short of the truth, and the three magnitudes the first trials span are a coarse parabola;
-    from a pass's cameras the shares peak at it (benchmarks/README.md "A rolling shutter").
-    Returns the readout and the trials' records."""
+    most a whole frame interval, at least half a step (the direction found stays). The first
+    model's cameras, bent by the shutter, favour a readout short of the truth, and the three
+    magnitudes the first trials span are a coarse parabola; from a pass's cameras the shares peak
+    at it (benchmarks/README.md "A rolling shutter"). Returns the readout and the trials' records."""
     scored = _readout_errors(prepared, views, options, world, camera, velocity)
     sign, middle = float(np.sign(readout)), abs(readout)
     tried = [round(middle + step, 2) for step in (-ROLLING_REFINE_STEP, 0.0, ROLLING_REFINE_STEP)]
@@ -799,7 +799,7 @@ def refine_readout(prepared: PreparedTracks, views: Views, options: Reconstructi
         advance()
     a, b, _ = np.polyfit(tried, shares, 2)
     found = float(np.clip(-b / (2 * a), tried[0], tried[-1])) if a < 0 else tried[int(np.argmax(shares))]
-    found = round(min(found, 1.0), 2)
+    found = round(float(np.clip(found, ROLLING_REFINE_STEP / 2, 1.0)), 2)  # rows still read the way found
     return found * sign, [{"axis": axis, "readout": m * sign, "within_px_share": s} for m, s in zip(tried, shares)]
 
 
