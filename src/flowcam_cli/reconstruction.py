@@ -735,6 +735,14 @@ def _share(error: np.ndarray) -> float:
     return float((error <= heldout.INLIER_PX).mean())
 
 
+def _parabola_peak(readouts: list[float], shares: list[float]) -> float | None:
+    """The peak of the parabola through three (readout, share), kept between the outer two; None
+    where it opens upward (no peak): near the peak three shares differ by their noise, the
+    parabola through them is steadier than the best of them."""
+    a, b, _ = np.polyfit(readouts, shares, 2)
+    return float(np.clip(-b / (2 * a), readouts[0], readouts[-1])) if a < 0 else None
+
+
 def readout_trials(prepared: PreparedTracks, views: Views, options: ReconstructionOptions, world: np.ndarray, camera,
                    velocity: np.ndarray, advance) -> tuple[tuple[str, float], float, list[dict]]:
     """The readout the held-out tracks favour: for no readout, each of ROLLING_TRIALS, the best
@@ -765,10 +773,9 @@ def readout_trials(prepared: PreparedTracks, views: Views, options: Reconstructi
         for magnitude in ROLLING_MAGNITUDES:
             trial(axis, magnitude * sign)
         tried = sorted(abs(r) for a, r in errors if a == axis and r * sign > 0)
-        a, b, _ = np.polyfit(tried, [share[(axis, m * sign)] for m in tried], 2)
-        if a < 0:  # the peak of the parabola through the three, between them: steadier than the best of
-            # three shares that differ by their noise near it
-            peak = round(float(np.clip(-b / (2 * a), tried[0], tried[-1])), 2)
+        peak = _parabola_peak(tried, [share[(axis, m * sign)] for m in tried])
+        if peak is not None:
+            peak = round(peak, 2)
             if (axis, peak * sign) not in errors:
                 trial(axis, peak * sign)
             else:
@@ -797,8 +804,9 @@ def refine_readout(prepared: PreparedTracks, views: Views, options: Reconstructi
     for magnitude in tried:
         shares.append(_share(scored(axis, magnitude * sign)))
         advance()
-    a, b, _ = np.polyfit(tried, shares, 2)
-    found = float(np.clip(-b / (2 * a), tried[0], tried[-1])) if a < 0 else tried[int(np.argmax(shares))]
+    found = _parabola_peak(tried, shares)
+    if found is None:
+        found = tried[int(np.argmax(shares))]
     found = round(float(np.clip(found, ROLLING_REFINE_STEP / 2, 1.0)), 2)  # rows still read the way found
     return found * sign, [{"axis": axis, "readout": m * sign, "within_px_share": s} for m, s in zip(tried, shares)]
 
