@@ -142,6 +142,7 @@ def test_a_global_shutter_clip_keeps_its_reconstruction(orbit_result):
     _, summary = orbit_result
     record = summary["refinement"]["rolling_shutter"]
     assert "undone" not in record and not any(p["kept"] for p in record.get("passes", [])), record
+    assert "all_tracks_left_out" not in summary["refinement"]
 
 
 def test_the_undone_shutter_is_kept_with_the_reconstruction_for_the_depth(rolled_result):
@@ -207,6 +208,46 @@ def test_a_pass_reruns_the_chosen_start_alone(only, orbit_result, tmp_path):
     assert set(starts.stats["starts"]) == {only} and "global_mapper" not in starts.stats
     expected = ["global mapper (features)"] + (["bundle adjustment (features start)"] if only != "features" else [])
     assert stages == expected, stages
+
+
+@pytest.mark.parametrize("found", [True, False])
+def test_a_shutter_seen_in_colmap_s_answer_leaves_the_all_tracks_start_out(found, orbit_result, tmp_path):
+    """With the intrinsics known, `run_starts` asks `rolled` about COLMAP's answer as it is,
+    before adjusting it with all tracks; where a shutter is seen, that adjustment is not run on
+    the rolled observations (and the record says why), else it runs as before."""
+    out, _ = orbit_result
+    inputs = reconstruction.ReconstructionInputs.load(out / "work", intrinsics_known=True)
+    options = reconstruction.ReconstructionOptions()
+    prepared = reconstruction.prepare_tracks(inputs, options)
+    asked: list[str] = []
+
+    def rolled(start, rec):
+        asked.append(start)
+        assert rec is not None
+        return found
+
+    starts = reconstruction.run_starts(prepared, inputs, options, tmp_path, Reporter(), rolled=rolled)
+    assert asked == ["features"]
+    assert ("features+tracks" in starts.results) is not found, set(starts.results)
+    assert ("all_tracks_left_out" in starts.stats) is found
+    if found:
+        assert starts.chosen == "features" and set(starts.stats["starts"]) == {"features"}
+
+
+def test_the_rolled_clip_looks_once_from_colmap_s_answer(rolled_result):
+    """On the rolled clip the readout trials run once, from COLMAP's answer as it is; the readout
+    brings more than ROLLING_LEAVE_OUT_GAIN of the held-out observations within the bound, so its
+    adjustment with all tracks is not run on the rolled observations: the passes rerun COLMAP's
+    answer from the undone ones."""
+    _, out = rolled_result
+    details = json.loads((out / "summary.json").read_text())["refinement"]
+    record = details["rolling_shutter"]
+    assert record["trials_from"] == "features" and record["trial_z"] > reconstruction.ROLLING_TRIAL_Z, record
+    assert record["trial_gain"] >= reconstruction.ROLLING_LEAVE_OUT_GAIN, record
+    assert "all_tracks_left_out" in details
+    assert all(p["start"] == "features" for p in record["passes"]), record["passes"]
+    with np.load(out / "work" / "reconstruction" / "candidates.npz") as cameras:
+        assert cameras.files == ["features"], cameras.files
 
 
 def test_every_frame_of_a_rolled_clip_is_registered_with_the_shutter_undone(rolled_result, tmp_path, monkeypatch):

@@ -27,13 +27,17 @@ FlowCam composes frame-to-frame poses, so it drifts. This stage runs in three ph
    adjustment estimates k1 and k2 beside them, held, and keeps them only where their covariance
    puts them clearly off 0 (`adjustment.distortion_beside`): nominal intrinsics of a lens that
    distorts get its distortion, rectified or distortion-free video keeps the given pinhole.
-   `undo_rolling_shutter` (phase 2b): where the chosen cameras turn fast enough for a readout to
+   `undo_rolling_shutter` (phase 2b): where the cameras turn fast enough for a readout to
    matter, short adjustments of the feature tracks moved by candidate readouts (`rolling`: rows
-   or columns, either way) find the one the held-out tracks favour; beyond their noise, phase 1
-   and the chosen start alone (`run_starts(only=)`: the rest of phase 2 chose it on this video)
-   run again on the observations with it undone, kept only where the held-out tracks (undone
-   alike) say so beyond SIGNIFICANT_Z standard errors; each next pass tries the readout again
-   from the kept one's cameras (`refine_readout`).
+   or columns, either way) find the one the held-out tracks favour (`look_for_shutter`: with the
+   intrinsics known, once, from COLMAP's answer as it is, before phase 2 adjusts it with all
+   tracks — where a shutter is seen that brings ROLLING_LEAVE_OUT_GAIN more of the held-out
+   observations within the inlier bound, that adjustment is left out: on rolled observations it
+   loses to the answer, and once they are undone it adds nothing; else from the chosen start);
+   beyond their noise, phase 1 and the chosen start alone (`run_starts(only=)`: the rest of
+   phase 2 chose it on this video) run again on the observations with it undone, kept only where
+   the held-out tracks (undone alike) say so beyond SIGNIFICANT_Z standard errors; each next pass
+   tries the readout again from the kept one's cameras (`refine_readout`).
 3. `describe`: the pieces the model holds together, the weakly seen keyframes, the warnings, the
    verdict (`verdict.assess`) and where each keyframe's pose came from.
 
@@ -89,13 +93,14 @@ from .tracks import Tracks, connected_pieces, split_at_pairs, split_by_span, spl
 from .verdict import MIN_COVISIBLE, MIN_FRAME_OBSERVATIONS, Verdict, assess, camera_settled, mapper_doubts
 from .workspace import parse_size, read_record, tuning
 
-VERSION = 15  # 2: focal uncertainty; 3: pieces; 4: windows; 5: focal from the feature tracks; 6: k1 where supported;
+VERSION = 16  # 2: focal uncertainty; 3: pieces; 4: windows; 5: focal from the feature tracks; 6: k1 where supported;
 # 7: the Cauchy loss's scale 2 -> 0.5 px; 8: COLMAP's own answer first, by the held-out score; 9: beyond its noise
 # 10: no PnP links in the adjustments (re-localised across broken flow only for the network's start)
 # 11: unknown intrinsics the feature tracks settle: COLMAP's own answer alone, no other start
 # 12: known intrinsics: k1, k2 beside them where the feature tracks support them; 13: a rolling shutter undone;
 # 14: its passes rerun the chosen start alone; the readout at the peak of the trials' parabola
 # 15: the readout tried again from each kept pass's cameras for the next
+# 16: the readout trials from COLMAP's answer as it is; a shutter seen there leaves its all-tracks adjustment out
 DEFAULT_MAX_OBSERVATIONS = 2_000_000  # about 3.5 GB of bundle adjustment; --max-memory scales it
 BYTES_PER_OBSERVATION = 2000  # peak memory per adjusted observation (global mapper, Ceres, covariance), with margin
 MEMORY_BASE = 750 * 2**20  # the resident memory before the adjustment (libraries and the other stages), with margin
@@ -498,9 +503,13 @@ class Starts:
 
 
 def run_starts(prepared: PreparedTracks, inputs: ReconstructionInputs, options: ReconstructionOptions, folder: Path,
-               reporter, only: str | None = None) -> Starts:
+               reporter, only: str | None = None, rolled=None) -> Starts:
     """Phase 2 (see the module docstring; `folder`: the global mapper's scratch space). `only`: the
-    one start of that name (a rolling-shutter pass: the start chosen before), none of the others."""
+    one start of that name (a rolling-shutter pass: the start chosen before), none of the others.
+    `rolled(name, model)`: whether a start's cameras show a rolling shutter that explains much of
+    the held-out error (`look_for_shutter`), asked of COLMAP's answer as it is (`init` auto, the
+    intrinsics known); where they do, its adjustment with all tracks is not run on the rolled
+    observations (the passes of phase 2b rerun COLMAP's answer from the undone ones)."""
     frames, views = len(inputs.names), Views(inputs.names, inputs.images, inputs.depth, inputs.size)
     adjust = options.adjust and not inputs.static
     start, stats, warnings = options.init, {}, []
@@ -522,7 +531,12 @@ def run_starts(prepared: PreparedTracks, inputs: ReconstructionInputs, options: 
             starts["features"] = as_it_is(world, mapped, views, prepared.all_tracks, options)
             if prepared.refine_focal:
                 starts["features"][1]["focal_source"] = "COLMAP's global mapper over the feature matches"
-            if only in (None, "features+tracks"):
+            shutter = (only is None and rolled is not None and start == "auto" and not prepared.refine_focal
+                       and starts["features"][2] and rolled("features", starts["features"][0]))
+            if shutter:  # the flow tracks, rolled alike, lose to it there and add nothing once undone
+                stats["all_tracks_left_out"] = ("a rolling shutter seen in COLMAP's answer: it is rerun from the "
+                                                "undone observations")
+            if only in (None, "features+tracks") and not shutter:
                 with reporter.stage("bundle adjustment (features start)", total=total) as advance:
                     starts["features+tracks"] = adjust_start(prepared, views, options, world, mapped, advance,
                                                              init="triangulate", adjusted=True)
@@ -702,13 +716,14 @@ ROLLING_MIN_SHIFT_PX = 1.0  # below this `rolling.largest_shift_px`, no readout 
 ROLLING_TRIAL_OBSERVATIONS = 10_000  # feature observations at most in each trial's adjustment
 ROLLING_TRIAL_ITERATIONS = 10  # and its iterations
 ROLLING_TRIAL_Z = 3.0  # the best of seven trials beats the one with no readout beyond this many standard errors
+ROLLING_LEAVE_OUT_GAIN = 0.05  # a readout found in COLMAP's answer that raises the held-out share within the inlier
+# bound by this much leaves its adjustment with all tracks out (benchmarks/README.md "A rolling shutter")
 ROLLING_REFINE_STEP = 0.1  # from a kept pass's cameras, the readout tried again this share of the frame interval
 # either side of the one it used
 
 
-def _chosen_errors(prepared: PreparedTracks, starts: Starts, frames: int) -> tuple[np.ndarray, np.ndarray, object]:
-    """The chosen start's cameras, their `heldout.errors` on its own held-out tracks, and its camera."""
-    rec = starts.results[starts.chosen][0]
+def _start_errors(prepared: PreparedTracks, rec, frames: int) -> tuple[np.ndarray, np.ndarray, object]:
+    """A start's cameras (its model `rec`), their `heldout.errors` on the held-out tracks, and its camera."""
     world, camera = colmap.read_model(rec, frames)[0], colmap.read_camera(rec)
     return world, heldout.errors(world, camera, prepared.held_out), camera
 
@@ -811,31 +826,71 @@ def refine_readout(prepared: PreparedTracks, views: Views, options: Reconstructi
     return found * sign, [{"axis": axis, "readout": m * sign, "within_px_share": s} for m, s in zip(tried, shares)]
 
 
-def undo_rolling_shutter(prepared: PreparedTracks, starts: Starts, inputs: ReconstructionInputs,
-                         options: ReconstructionOptions, folder: Path, reporter):
-    """Phase 2b: where the camera turns fast enough for a readout to matter, the readout the
-    held-out tracks favour (`readout_trials`); beyond their noise, the chosen start again (alone)
-    from the observations with it undone (`rolling_passes` times, each from the last kept one's
-    angular velocities and with the readout tried again from its cameras: `refine_readout`), kept
-    only where its held-out share beats the one before beyond SIGNIFICANT_Z standard errors.
-    Returns the (prepared, starts, inputs) to describe and the phase's record."""
+@dataclass
+class ShutterLook:
+    """The readout trials from one start's cameras (`look_for_shutter`): the phase's record so far,
+    the cameras (`world`, `camera`), their held-out `error`s and angular `velocity`; `found`, the
+    (axis, readout) beyond ROLLING_TRIAL_Z, None where there is nothing to undo, and its `gain`."""
+
+    start: str
+    record: dict
+    world: np.ndarray | None = None
+    camera: object = None
+    error: np.ndarray | None = None
+    velocity: np.ndarray | None = None
+    found: tuple[str, float] | None = None
+    gain: float = 0.0  # the best readout's held-out share within the inlier bound above none's
+
+
+def look_for_shutter(prepared: PreparedTracks, inputs: ReconstructionInputs, options: ReconstructionOptions,
+                     start: str, rec, reporter) -> ShutterLook:
+    """The readout trials (`readout_trials`) from the cameras of the start `start` (its model
+    `rec`), where a readout could move an observation by ROLLING_MIN_SHIFT_PX."""
     frames = len(inputs.names)
-    record: dict = {"checked": False}
-    if (options.rolling_shutter == "off" or not starts.adjusted or inputs.static or frames < 3
-            or prepared.features is None or not len(prepared.held_out.point) or not prepared.features.tracks.count):
-        return prepared, starts, inputs, record
-    world, error, camera = _chosen_errors(prepared, starts, frames)
-    velocity = rolling.angular_velocities(world, inputs.indices)
-    k = np.array(camera.calibration_matrix(), np.float64)
-    record["shift_px"] = shift = rolling.largest_shift_px(velocity, k)
+    look = ShutterLook(start, {"checked": False})
+    if (options.rolling_shutter == "off" or inputs.static or frames < 3 or prepared.features is None
+            or not len(prepared.held_out.point) or not prepared.features.tracks.count):
+        return look
+    look.world, look.error, look.camera = _start_errors(prepared, rec, frames)
+    look.velocity = rolling.angular_velocities(look.world, inputs.indices)
+    k = np.array(look.camera.calibration_matrix(), np.float64)
+    look.record["shift_px"] = shift = rolling.largest_shift_px(look.velocity, k)
     if shift < ROLLING_MIN_SHIFT_PX:
-        return prepared, starts, inputs, record
+        return look
     views = Views(inputs.names, inputs.images, inputs.depth, inputs.size)
     with reporter.stage("rolling shutter", total=len(ROLLING_TRIALS) + len(ROLLING_MAGNITUDES) + 2) as advance:
-        (axis, readout), z, trials = readout_trials(prepared, views, options, world, camera, velocity, advance)
-    record.update(checked=True, trials=trials, best={"axis": axis, "readout": readout}, trial_z=z, passes=[])
-    if z <= ROLLING_TRIAL_Z:
+        (axis, readout), z, trials = readout_trials(prepared, views, options, look.world, look.camera, look.velocity,
+                                                    advance)
+    share = {(t["axis"], t["readout"]): t["within_px_share"] for t in trials}
+    look.gain = share[(axis, readout)] - share[("y", 0.0)]
+    look.record.update(checked=True, trials_from=start, trials=trials, best={"axis": axis, "readout": readout},
+                       trial_z=z, trial_gain=look.gain, passes=[])
+    if z > ROLLING_TRIAL_Z:
+        look.found = (axis, readout)
+    return look
+
+
+def undo_rolling_shutter(prepared: PreparedTracks, starts: Starts, inputs: ReconstructionInputs,
+                         options: ReconstructionOptions, folder: Path, reporter, look: ShutterLook | None = None):
+    """Phase 2b: where the camera turns fast enough for a readout to matter, the readout the
+    held-out tracks favour (`look_for_shutter` from the chosen start's cameras, or `look`, made in
+    phase 2 from COLMAP's answer: where it finds none, or that answer is chosen); beyond their
+    noise, the chosen start again (alone) from the observations with it undone (`rolling_passes`
+    times, each from the last kept one's angular velocities and with the readout tried again from
+    its cameras: `refine_readout`), kept only where its held-out share beats the one before
+    beyond SIGNIFICANT_Z standard errors.
+    Returns the (prepared, starts, inputs) to describe and the phase's record."""
+    frames = len(inputs.names)
+    if not starts.adjusted:
+        return prepared, starts, inputs, {"checked": False}
+    if look is None or (look.found is not None and look.start != starts.chosen):  # its no stands for every start
+        look = look_for_shutter(prepared, inputs, options, starts.chosen, starts.results[starts.chosen][0], reporter)
+    record = look.record
+    if look.found is None:
         return prepared, starts, inputs, record
+    (axis, readout), error, velocity = look.found, look.error, look.velocity
+    k = np.array(look.camera.calibration_matrix(), np.float64)
+    views = Views(inputs.names, inputs.images, inputs.depth, inputs.size)
     best, used, kept_cameras = (prepared, starts, inputs), None, None
     scratch = folder / "unrolled"  # the passes' mapper space and candidates, the kept pass's moved up
     scratch.mkdir(exist_ok=True)
@@ -850,7 +905,7 @@ def undo_rolling_shutter(prepared: PreparedTracks, starts: Starts, inputs: Recon
         retried = run_starts(again, moved, options, scratch, reporter, only=starts.chosen)
         if not retried.adjusted:
             break
-        world_again, error_again, camera_again = _chosen_errors(again, retried, frames)
+        world_again, error_again, camera_again = _start_errors(again, retried.results[retried.chosen][0], frames)
         gain = heldout.paired_z(error_again, error, prepared.held_out)
         kept = bool(gain > heldout.SIGNIFICANT_Z)
         record["passes"].append({"z_against_before": gain, "kept": kept, "start": retried.chosen,
@@ -880,9 +935,21 @@ def undo_rolling_shutter(prepared: PreparedTracks, starts: Starts, inputs: Recon
 def reconstruct(inputs: ReconstructionInputs, options: ReconstructionOptions, folder: Path, reporter) -> Reconstruction:
     """The stage: the phases of the module docstring; the model is written to folder/model."""
     prepared = prepare_tracks(inputs, options)
-    starts = run_starts(prepared, inputs, options, folder, reporter)
+    looks: list[ShutterLook] = []  # the trials from COLMAP's answer, where phase 2 asked for them
+    spent = [0.0]
+
+    def rolled(start: str, rec) -> bool:
+        began = time.perf_counter()
+        looks.append(look_for_shutter(prepared, inputs, options, start, rec, reporter))
+        spent[0] += time.perf_counter() - began
+        return looks[-1].found is not None and looks[-1].gain >= ROLLING_LEAVE_OUT_GAIN
+
+    first = run_starts(prepared, inputs, options, folder, reporter, rolled=rolled)
     began = time.perf_counter()
-    prepared, starts, inputs, record = undo_rolling_shutter(prepared, starts, inputs, options, folder, reporter)
+    prepared, starts, inputs, record = undo_rolling_shutter(prepared, first, inputs, options, folder, reporter,
+                                                            looks[0] if looks else None)
     unroll = record.pop("_unroll", None)
-    starts.stats["rolling_shutter"] = {**record, "seconds": round(time.perf_counter() - began, 2)}
+    if "all_tracks_left_out" in first.stats:  # a kept pass's figures replace the first's, not this
+        starts.stats["all_tracks_left_out"] = first.stats["all_tracks_left_out"]
+    starts.stats["rolling_shutter"] = {**record, "seconds": round(time.perf_counter() - began + spent[0], 2)}
     return describe(prepared, starts, inputs, options, folder, unroll)
