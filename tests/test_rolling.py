@@ -136,6 +136,34 @@ def test_the_readout_tried_again_is_the_peak_of_three_shares(peak, middle, expec
     assert len(calls) == 6
 
 
+def test_the_trials_find_a_readout_of_a_third_of_the_frame_interval(monkeypatch):
+    """`readout_trials` tries each direction at a quarter of the frame interval: a readout of 0.3
+    (held-out share falling off faster past it, as measured on a rolled clip: 0.61 with none,
+    0.83 at 0.25, 0.60 at 0.5) is found beyond the gate, where trials at a half scored below none
+    and no magnitude was tried."""
+    from types import SimpleNamespace
+
+    n = 10_000
+    held = SimpleNamespace(point=np.arange(n) // 5, count=n // 5)  # five observations a track
+
+    def share_of(axis, readout):
+        if axis != "y" or readout < 0:
+            return 0.3
+        return max(0.05, 0.85 - (2.5 if readout < 0.3 else 6.0) * (readout - 0.3) ** 2)
+
+    def fake_errors(*_):
+        order = np.random.default_rng(0).permutation(n)  # the same observations pass first in every trial
+        bound = reconstruction.heldout.INLIER_PX
+        return lambda axis, readout: np.where(order < share_of(axis, readout) * n, 0.0, 2 * bound)
+
+    monkeypatch.setattr(reconstruction, "_readout_errors", fake_errors)
+    (axis, readout), z, trials = reconstruction.readout_trials(SimpleNamespace(held_out=held), None, None, None, None,
+                                                               None, lambda n=1: None)
+    assert axis == "y" and 0.25 <= readout <= 0.35, (axis, readout, trials)
+    assert z > reconstruction.ROLLING_TRIAL_Z
+    assert share_of("y", 0.5) < share_of("y", 0.0)  # a half overshoots: the step that missed it
+
+
 def test_a_global_shutter_clip_keeps_its_reconstruction(orbit_result):
     """The orbit (a global shutter): whether or not its turn is fast enough to try readouts, no
     reconstruction from undone observations replaces its own."""

@@ -93,7 +93,7 @@ from .tracks import Tracks, connected_pieces, split_at_pairs, split_by_span, spl
 from .verdict import MIN_COVISIBLE, MIN_FRAME_OBSERVATIONS, Verdict, assess, camera_settled, mapper_doubts
 from .workspace import parse_size, read_record, tuning
 
-VERSION = 16  # 2: focal uncertainty; 3: pieces; 4: windows; 5: focal from the feature tracks; 6: k1 where supported;
+VERSION = 17  # 2: focal uncertainty; 3: pieces; 4: windows; 5: focal from the feature tracks; 6: k1 where supported;
 # 7: the Cauchy loss's scale 2 -> 0.5 px; 8: COLMAP's own answer first, by the held-out score; 9: beyond its noise
 # 10: no PnP links in the adjustments (re-localised across broken flow only for the network's start)
 # 11: unknown intrinsics the feature tracks settle: COLMAP's own answer alone, no other start
@@ -101,6 +101,7 @@ VERSION = 16  # 2: focal uncertainty; 3: pieces; 4: windows; 5: focal from the f
 # 14: its passes rerun the chosen start alone; the readout at the peak of the trials' parabola
 # 15: the readout tried again from each kept pass's cameras for the next
 # 16: the readout trials from COLMAP's answer as it is; a shutter seen there leaves its all-tracks adjustment out
+# 17: the readout's direction tried at a quarter of the frame interval, not a half
 DEFAULT_MAX_OBSERVATIONS = 2_000_000  # about 3.5 GB of bundle adjustment; --max-memory scales it
 BYTES_PER_OBSERVATION = 2000  # peak memory per adjusted observation (global mapper, Ceres, covariance), with margin
 MEMORY_BASE = 750 * 2**20  # the resident memory before the adjustment (libraries and the other stages), with margin
@@ -710,8 +711,9 @@ def describe(prepared: PreparedTracks, starts: Starts, inputs: ReconstructionInp
 
 # -- 2b. a rolling shutter --------------------------------------------------------------------
 
-ROLLING_TRIALS = (("y", 0.5), ("y", -0.5), ("x", 0.5), ("x", -0.5))  # the readout's direction, at half a frame
-ROLLING_MAGNITUDES = (0.25, 1.0)  # then the best direction's readout at these shares of the frame interval
+ROLLING_TRIALS = (("y", 0.25), ("y", -0.25), ("x", 0.25), ("x", -0.25))  # the readout's direction, at a quarter of
+# the frame interval (a half overshoots a readout of 0.3 so far that it scores below none)
+ROLLING_MAGNITUDES = (0.5, 1.0)  # then the best direction's readout at these shares of the frame interval
 ROLLING_MIN_SHIFT_PX = 1.0  # below this `rolling.largest_shift_px`, no readout could move an observation by a pixel
 ROLLING_TRIAL_OBSERVATIONS = 10_000  # feature observations at most in each trial's adjustment
 ROLLING_TRIAL_ITERATIONS = 10  # and its iterations
