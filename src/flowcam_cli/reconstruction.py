@@ -842,13 +842,14 @@ class ShutterLook:
     velocity: np.ndarray | None = None
     found: tuple[str, float] | None = None
     gain: float = 0.0  # the best readout's held-out share within the inlier bound above none's
+    seconds: float = 0.0  # the look's
 
 
 def look_for_shutter(prepared: PreparedTracks, inputs: ReconstructionInputs, options: ReconstructionOptions,
                      start: str, rec, reporter) -> ShutterLook:
     """The readout trials (`readout_trials`) from the cameras of the start `start` (its model
     `rec`), where a readout could move an observation by ROLLING_MIN_SHIFT_PX."""
-    frames = len(inputs.names)
+    frames, began = len(inputs.names), time.perf_counter()
     look = ShutterLook(start, {"checked": False})
     if (options.rolling_shutter == "off" or inputs.static or frames < 3 or prepared.features is None
             or not len(prepared.held_out.point) or not prepared.features.tracks.count):
@@ -858,6 +859,7 @@ def look_for_shutter(prepared: PreparedTracks, inputs: ReconstructionInputs, opt
     k = np.array(look.camera.calibration_matrix(), np.float64)
     look.record["shift_px"] = shift = rolling.largest_shift_px(look.velocity, k)
     if shift < ROLLING_MIN_SHIFT_PX:
+        look.seconds = time.perf_counter() - began
         return look
     views = Views(inputs.names, inputs.images, inputs.depth, inputs.size)
     with reporter.stage("rolling shutter", total=len(ROLLING_TRIALS) + len(ROLLING_MAGNITUDES) + 2) as advance:
@@ -869,6 +871,7 @@ def look_for_shutter(prepared: PreparedTracks, inputs: ReconstructionInputs, opt
                        trial_z=z, trial_gain=look.gain, passes=[])
     if z > ROLLING_TRIAL_Z:
         look.found = (axis, readout)
+    look.seconds = time.perf_counter() - began
     return look
 
 
@@ -938,12 +941,9 @@ def reconstruct(inputs: ReconstructionInputs, options: ReconstructionOptions, fo
     """The stage: the phases of the module docstring; the model is written to folder/model."""
     prepared = prepare_tracks(inputs, options)
     looks: list[ShutterLook] = []  # the trials from COLMAP's answer, where phase 2 asked for them
-    spent = [0.0]
 
     def rolled(start: str, rec) -> bool:
-        began = time.perf_counter()
         looks.append(look_for_shutter(prepared, inputs, options, start, rec, reporter))
-        spent[0] += time.perf_counter() - began
         return looks[-1].found is not None and looks[-1].gain >= ROLLING_LEAVE_OUT_GAIN
 
     first = run_starts(prepared, inputs, options, folder, reporter, rolled=rolled)
@@ -953,5 +953,5 @@ def reconstruct(inputs: ReconstructionInputs, options: ReconstructionOptions, fo
     unroll = record.pop("_unroll", None)
     if "all_tracks_left_out" in first.stats:  # a kept pass's figures replace the first's, not this
         starts.stats["all_tracks_left_out"] = first.stats["all_tracks_left_out"]
-    starts.stats["rolling_shutter"] = {**record, "seconds": round(time.perf_counter() - began + spent[0], 2)}
+    starts.stats["rolling_shutter"] = {**record, "seconds": round(time.perf_counter() - began + sum(look.seconds for look in looks), 2)}
     return describe(prepared, starts, inputs, options, folder, unroll)
